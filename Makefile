@@ -1,0 +1,55 @@
+# make cache dataset=libero   -- set up, record LIBERO in the simulator, build the ground-truth cache
+# make test                   -- set up if needed, run the test suite
+SHELL := /bin/bash
+.SHELLFLAGS := -eu -o pipefail -c
+
+VENV ?= .venv
+PY := $(VENV)/bin/python
+dataset ?= libero
+teacher ?= sim_depth
+episodes ?= 2
+checkpoint ?=
+out ?= caches/$(notdir $(dataset))-$(teacher)
+cache ?= caches/libero-sim_depth
+train_out ?= runs/$(notdir $(cache))
+TEACHER_ARGS := $(if $(checkpoint),--checkpoint $(checkpoint),$(if $(filter pi3x,$(teacher)),--random-init,))
+
+# Python 3.12: python3.12 on PATH (a pyenv shim that has no 3.12 active fails its check), else any
+# pyenv-installed 3.12.
+define find_python312
+for p in "$$(command -v python3.12 || true)" "$$(pyenv root 2>/dev/null || echo $$HOME/.pyenv)"/versions/3.12*/bin/python3.12; do \
+  if [ -n "$$p" ] && "$$p" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null; then echo "$$p"; exit 0; fi; \
+done; echo "error: Python 3.12 not found (install python3.12 or pyenv install 3.12)" >&2; exit 1
+endef
+
+.PHONY: setup cache train audit test bench
+
+$(VENV)/.installed: pyproject.toml
+	@t0=$$(date +%s); py=$$($(find_python312)); \
+	[ -x $(PY) ] || "$$py" -m venv $(VENV); \
+	$(PY) -m pip install -q --upgrade pip; \
+	$(PY) -m pip install -q -e ".[libero,test]"; \
+	touch $@; echo "setup: $$(( $$(date +%s) - t0 )) s" >&2
+
+setup: $(VENV)/.installed
+
+cache: setup
+	@t0=$$(date +%s); \
+	if [ "$(dataset)" = libero ]; then $(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null; fi; \
+	t1=$$(date +%s); \
+	mkdir -p $(dir $(out)); \
+	path=$$($(VENV)/bin/g3vla-cache build --dataset $(dataset) --teacher $(teacher) $(TEACHER_ARGS) --out $(out)); \
+	t2=$$(date +%s); echo "stages: record $$(( t1 - t0 )) s, build $$(( t2 - t1 )) s" >&2; \
+	echo "$$path"
+
+audit: setup
+	@$(VENV)/bin/g3vla-cache audit $(cache)
+
+train: setup
+	@$(VENV)/bin/g3vla-train --cache $(cache) --out $(train_out)
+
+test: setup
+	@$(PY) -m pytest -q tests
+
+bench: setup
+	@$(PY) -m benchmarks.run_all

@@ -1,0 +1,26 @@
+"""Dataset fingerprint: identifies the exact dataset a cache was built from, so the trainer and a
+resumed build can refuse a cache whose dataset changed underneath it."""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+# The metadata files of a LeRobot v3 dataset; any change of episodes, lengths or features shows here.
+_METADATA_GLOBS = ("meta/info.json", "meta/tasks.parquet", "meta/episodes/*/*.parquet")
+
+
+def dataset_fingerprint(root: Path, camera_keys: list[str]) -> str:
+    """sha256 over the dataset's metadata files (path and content, in sorted order) and the feature
+    keys the cache uses."""
+    root = Path(root)
+    h = hashlib.sha256()
+    files = sorted({p for pattern in _METADATA_GLOBS for p in root.glob(pattern)})
+    if not files:
+        raise FileNotFoundError(f"no LeRobot metadata under {root}/meta")
+    for path in files:
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    for key in camera_keys:
+        h.update(key.encode())
+    return h.hexdigest()

@@ -1,0 +1,208 @@
+"""Cache format version 1 (DESIGN.md, "Cache format"): create, open and validate.
+
+A cache is a Zarr v3 group. Row n of every per-frame array is LeRobot global index n. Every
+per-frame array is sharded by S frames along axis 0, so shard s of every array is one object and
+parallel writers of different shards never touch the same object.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import zarr
+from zarr.codecs import BloscCodec
+
+from cache_schemas.errors import CacheError
+
+SCHEMA_NAME = "g3vla_cache"
+SCHEMA_VERSION = 1
+RESOLUTION = 224
+CHANNELS = ("ray_x", "ray_y", "log_z", "conf_logit")
+DEFAULT_TAU = 0.1
+ATTRS_KEY = "g3vla_cache"
+
+# blosc-zstd with byte shuffle: float16 targets are smooth in space (rays exactly so), which byte
+# shuffling turns into long runs; uint8 images compress slightly better without shuffle (FACTS.md).
+_FLOAT_CODEC = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
+_IMAGE_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle")
+
+
+@dataclass(frozen=True)
+class ArraySpec:
+    name: str
+    dtype: str
+    frame_shape: tuple[int, ...]  # shape of one row (one frame, all views)
+    compressor: BloscCodec | None
+    inner_chunk_frames: int | None  # None: one chunk per shard
+
+
+def array_specs(num_views: int, with_rgb: bool) -> list[ArraySpec]:
+    v, r = num_views, RESOLUTION
+    specs = [
+        # One frame, all views, per inner chunk: a training sample reads exactly one chunk.
+        ArraySpec("targets", "float16", (v, len(CHANNELS), r, r), _FLOAT_CODEC, 1),
+        ArraySpec("K", "float32", (v, 3, 3), _FLOAT_CODEC, None),
+        ArraySpec("c2w", "float32", (v, 4, 4), _FLOAT_CODEC, None),
+        ArraySpec("valid", "bool", (v,), _FLOAT_CODEC, None),
+        ArraySpec("episode_index", "int64", (), _FLOAT_CODEC, None),
+        ArraySpec("frame_index", "int64", (), _FLOAT_CODEC, None),
+    ]
+    if with_rgb:
+        specs.append(ArraySpec("rgb", "uint8", (v, 3, r, r), _IMAGE_CODEC, 1))
+    return specs
+
+
+def num_shards(num_frames: int, shard_size: int) -> int:
+    return -(-num_frames // shard_size)
+
+
+def shard_bounds(shard: int, num_frames: int, shard_size: int) -> tuple[int, int]:
+    """Global index range [start, stop) of shard `shard`."""
+    start = shard * shard_size
+    return start, min(start + shard_size, num_frames)
+
+
+def create_cache(
+    path: Path,
+    *,
+    num_frames: int,
+    cameras: list[str],
+    shard_size: int,
+    with_rgb: bool,
+    attrs: dict[str, Any],
+) -> None:
+    """Create an empty cache at `path` (which must not exist).
+
+    The skeleton is built beside `path` and renamed into place, so a path that exists always holds a
+    complete skeleton: an interrupted creation leaves nothing a later step could take for a cache.
+    """
+    if path.exists():
+        raise CacheError(f"{path} already exists")
+    if num_frames <= 0:
+        raise CacheError("cannot create a cache of zero frames")
+    staging = path.with_name(path.name + ".creating")
+    shutil.rmtree(staging, ignore_errors=True)
+    root = zarr.open_group(zarr.storage.LocalStore(staging), mode="w", zarr_format=3)
+    for spec in array_specs(len(cameras), with_rgb):
+        shape = (num_frames, *spec.frame_shape)
+        shard = (shard_size, *spec.frame_shape)
+        inner = shard if spec.inner_chunk_frames is None else (spec.inner_chunk_frames, *spec.frame_shape)
+        root.create_array(
+            spec.name,
+            shape=shape,
+            dtype=spec.dtype,
+            chunks=inner,
+            shards=shard,
+            compressors=spec.compressor,
+            fill_value=0,
+        )
+    # One chunk per element, so marking shard s done rewrites only its own tiny object.
+    root.create_array("shard_done", shape=(num_shards(num_frames, shard_size),), dtype="uint8", chunks=(1,), fill_value=0, compressors=None)
+    full_attrs = {
+        "schema": SCHEMA_NAME,
+        "version": SCHEMA_VERSION,
+        "resolution": RESOLUTION,
+        "channels": list(CHANNELS),
+        "cameras": list(cameras),
+        "shard_size": shard_size,
+        "num_frames": num_frames,
+        "gate_tau": DEFAULT_TAU,
+        "has_rgb": with_rgb,
+        "created_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
+        **attrs,
+    }
+    root.attrs[ATTRS_KEY] = full_attrs
+    os.replace(staging, path)
+
+
+@dataclass
+class Cache:
+    """An opened, validated cache."""
+
+    path: Path
+    group: zarr.Group
+    attrs: dict[str, Any]
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.attrs["num_frames"])
+
+    @property
+    def cameras(self) -> list[str]:
+        return list(self.attrs["cameras"])
+
+    @property
+    def shard_size(self) -> int:
+        return int(self.attrs["shard_size"])
+
+    @property
+    def num_shards(self) -> int:
+        return num_shards(self.num_frames, self.shard_size)
+
+    def array(self, name: str) -> zarr.Array:
+        return self.group[name]  # type: ignore[return-value]
+
+    def done_mask(self) -> np.ndarray:
+        return self.array("shard_done")[:] == 1
+
+    def is_complete(self) -> bool:
+        return bool(self.done_mask().all())
+
+    def shard_bounds(self, shard: int) -> tuple[int, int]:
+        return shard_bounds(shard, self.num_frames, self.shard_size)
+
+
+def open_cache(path: Path, *, mode: str = "r", require_complete: bool = True) -> Cache:
+    """Open and validate a cache; raises CacheError naming the first problem found."""
+    path = Path(path)
+    if not path.exists():
+        raise CacheError(f"no cache at {path}")
+    if path.is_file():
+        raise CacheError(f"{path} is a file, not a cache folder")
+    try:
+        group = zarr.open_group(zarr.storage.LocalStore(path, read_only=mode == "r"), mode="r" if mode == "r" else "r+", zarr_format=3)
+    except Exception as exc:  # zarr raises several types for "not a group"
+        raise CacheError(f"{path} is not a Zarr v3 group ({type(exc).__name__})") from None
+    attrs = group.attrs.get(ATTRS_KEY)
+    if not isinstance(attrs, dict) or attrs.get("schema") != SCHEMA_NAME:
+        raise CacheError(f"{path} is not a g3vla cache (no '{ATTRS_KEY}' attributes)")
+    if attrs.get("version") != SCHEMA_VERSION:
+        raise CacheError(f"{path} has cache schema version {attrs.get('version')}; this tool reads version {SCHEMA_VERSION}")
+    cache = Cache(path=path, group=group, attrs=attrs)
+    _validate_arrays(cache)
+    if require_complete and not cache.is_complete():
+        missing = int((~cache.done_mask()).sum())
+        raise CacheError(f"{path} is incomplete: {missing} of {cache.num_shards} shards not done (rerun the build to finish it)")
+    return cache
+
+
+def _validate_arrays(cache: Cache) -> None:
+    n, v = cache.num_frames, len(cache.cameras)
+    expected = {spec.name: spec for spec in array_specs(v, bool(cache.attrs.get("has_rgb")))}
+    present = set(cache.group.array_keys())
+    for name, spec in expected.items():
+        if name not in present:
+            raise CacheError(f"{cache.path}: array '{name}' is missing")
+        arr = cache.array(name)
+        if arr.shape != (n, *spec.frame_shape):
+            raise CacheError(f"{cache.path}: array '{name}' has shape {arr.shape}, expected {(n, *spec.frame_shape)}")
+        if np.dtype(arr.dtype) != np.dtype(spec.dtype):
+            raise CacheError(f"{cache.path}: array '{name}' has dtype {arr.dtype}, expected {spec.dtype}")
+    if "shard_done" not in present or cache.array("shard_done").shape != (cache.num_shards,):
+        raise CacheError(f"{cache.path}: 'shard_done' is missing or does not have one entry per shard")
+
+
+def check_fingerprint(cache: Cache, fingerprint: str, dataset_label: str) -> None:
+    """Refuse a cache built from another dataset (or from the same one since changed)."""
+    built_from = cache.attrs["dataset"]["fingerprint"]
+    if built_from != fingerprint:
+        raise CacheError(
+            f"{cache.path} was built from another dataset than {dataset_label} "
+            f"(fingerprint {built_from[:12]} != {fingerprint[:12]}); use a new output path"
+        )

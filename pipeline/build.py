@@ -1,0 +1,177 @@
+"""A cache build as data (`BuildConfig`), its preparation, and the shard function every executor runs.
+
+The shard is the unit of work: read its frames, convert, run the teacher, write, mark done.
+`ShardWorker` holds what one process needs (source, teacher, open cache) and is built from the
+config alone, so a Ray worker constructs its own from the same config as the local executor.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from cache_schemas.camera import ImageTransform
+from cache_schemas.errors import CacheError
+from cache_schemas.format import RESOLUTION, Cache, check_fingerprint, create_cache, open_cache
+from pipeline.convert import ConvertedBatch, convert_batch
+from pipeline.sources.lerobot_source import FrameBatch, LeRobotSource
+from pipeline.sources.profiles import DatasetProfile
+from pipeline.writer import write_shard
+from teacher.base import Teacher, TeacherBatch
+from teacher.registry import build_teacher
+
+TOOL_VERSION = "0.1.0"
+
+
+@dataclass(frozen=True)
+class BuildConfig:
+    dataset_root: Path
+    profile: DatasetProfile
+    out: Path
+    teacher: str = "sim_depth"
+    checkpoint: Path | None = None
+    random_init: bool = False
+    device: str = "cpu"
+    teacher_batch_size: int = 16
+    output_transform: str = "none"
+    shard_size: int = 64
+    with_rgb: bool = True
+    repo_id: str | None = None
+
+    def make_source(self) -> LeRobotSource:
+        return LeRobotSource(self.dataset_root, self.profile, repo_id=self.repo_id)
+
+    def make_teacher(self) -> Teacher:
+        return build_teacher(self.teacher, checkpoint=self.checkpoint, random_init=self.random_init, device=self.device, batch_size=self.teacher_batch_size)
+
+
+@dataclass
+class StageTimes:
+    """Seconds spent per stage, summed over shards (for the build report)."""
+
+    read: float = 0.0
+    convert: float = 0.0
+    teacher: float = 0.0
+    write: float = 0.0
+    frames: int = 0
+    extra: dict[str, float] = field(default_factory=dict)
+
+    def add(self, other: StageTimes) -> None:
+        self.read += other.read
+        self.convert += other.convert
+        self.teacher += other.teacher
+        self.write += other.write
+        self.frames += other.frames
+
+
+def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: Teacher) -> dict:
+    out_t = ImageTransform.parse(config.output_transform)
+    cameras = {}
+    for cam in config.profile.cameras:
+        cache_from_pinhole = cam.transform.then(out_t)
+        cameras[cam.name] = {
+            "stored_from_pinhole": cam.transform.value,
+            "output_transform": out_t.value,
+            "cache_from_pinhole": cache_from_pinhole.value,
+            "handedness": cache_from_pinhole.handedness,
+        }
+    return {
+        "teacher": teacher.info.as_attrs(),
+        "dataset": source.describe(),
+        "conventions": {
+            "pixel_centre": 0.5,
+            "camera_frame": "opencv",
+            "pose": "camera_to_world",
+            "depth_kind": teacher.info.depth_kind,
+            "cameras": cameras,
+        },
+        "tool_version": TOOL_VERSION,
+    }
+
+
+def prepare_cache(config: BuildConfig, source: LeRobotSource, teacher: Teacher) -> Cache:
+    """Create the cache, or reopen it to resume when it was started by the same build."""
+    if config.out.is_file():
+        raise CacheError(f"output path {config.out} is a file; give a folder path for the cache")
+    if not config.out.exists():
+        create_cache(
+            config.out,
+            num_frames=source.num_frames,
+            cameras=[c.name for c in config.profile.cameras],
+            shard_size=config.shard_size,
+            with_rgb=config.with_rgb,
+            attrs=cache_attrs(config, source, teacher),
+        )
+    cache = open_cache(config.out, mode="r+", require_complete=False)
+    check_fingerprint(cache, source.fingerprint(), str(config.dataset_root))
+    _check_same_build(cache, config, teacher)
+    return cache
+
+
+def _check_same_build(cache: Cache, config: BuildConfig, teacher: Teacher) -> None:
+    """A resumed build must produce what the first one started: same teacher, layout and options."""
+    a = cache.attrs
+    mismatches = []
+    if a["teacher"]["name"] != teacher.info.name or a["teacher"]["checkpoint_sha256"] != teacher.info.checkpoint_sha256:
+        mismatches.append(f"teacher {a['teacher']['name']} (built) vs {teacher.info.name}")
+    if a["shard_size"] != config.shard_size:
+        mismatches.append(f"shard size {a['shard_size']} vs {config.shard_size}")
+    if a["cameras"] != [c.name for c in config.profile.cameras]:
+        mismatches.append(f"cameras {a['cameras']} vs {[c.name for c in config.profile.cameras]}")
+    if bool(a["has_rgb"]) != config.with_rgb:
+        mismatches.append("rgb storage differs")
+    if any(c["output_transform"] != config.output_transform for c in a["conventions"]["cameras"].values()):
+        mismatches.append("output transform differs")
+    if mismatches:
+        raise CacheError(f"{cache.path} was started by a different build ({'; '.join(mismatches)}); use a new output path")
+
+
+class ShardWorker:
+    """Everything one process needs to turn shard numbers into written, done shards."""
+
+    def __init__(self, config: BuildConfig, cache: Cache | None = None):
+        self.config = config
+        self.source = config.make_source()
+        self.teacher = config.make_teacher()
+        self.cache = cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
+        self.output_transform = ImageTransform.parse(config.output_transform)
+
+    def read(self, shard: int) -> FrameBatch:
+        start, stop = self.cache.shard_bounds(shard)
+        return self.source.read(start, stop, with_depth=self.teacher.needs_depth)
+
+    def finish(self, shard: int, batch: FrameBatch, times: StageTimes) -> None:
+        """Convert, run the teacher, write and mark shard `shard` done."""
+        t0 = time.perf_counter()
+        frames = convert_batch(batch, self.config.profile, self.output_transform, RESOLUTION)
+        t1 = time.perf_counter()
+        targets = self._targets(frames)
+        t2 = time.perf_counter()
+        write_shard(self.cache, shard, batch, frames, targets)
+        t3 = time.perf_counter()
+        times.convert += t1 - t0
+        times.teacher += t2 - t1
+        times.write += t3 - t2
+        times.frames += len(batch.index)
+
+    def run(self, shard: int) -> StageTimes:
+        times = StageTimes()
+        t0 = time.perf_counter()
+        batch = self.read(shard)
+        times.read += time.perf_counter() - t0
+        self.finish(shard, batch, times)
+        return times
+
+    def _targets(self, frames: ConvertedBatch) -> np.ndarray:
+        n, v = frames.valid.shape
+        flat = TeacherBatch(
+            rgb=frames.rgb.reshape(n * v, *frames.rgb.shape[2:]),
+            K=frames.K.reshape(n * v, 3, 3),
+            depth=None if frames.depth is None else frames.depth.reshape(n * v, *frames.depth.shape[2:]),
+            valid=frames.valid.reshape(n * v),
+        )
+        out = self.teacher.predict(flat)
+        return out.reshape(n, v, *out.shape[1:])

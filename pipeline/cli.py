@@ -1,0 +1,131 @@
+"""`g3vla-cache`: record LIBERO, build a teacher cache, audit it.
+
+Every user-facing failure is a one-line `error: ...` on stderr and exit status 1.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from functools import wraps
+from pathlib import Path
+
+import click
+
+from cache_schemas.errors import G3VLAError
+
+
+def _user_errors(fn):
+    @wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except G3VLAError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(1)
+
+    return wrapper
+
+
+@click.group()
+def main() -> None:
+    """Teacher caches of dense geometry targets for VLA training."""
+
+
+@main.command("record-libero")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Dataset folder (default: the embedded location, data/libero).")
+@click.option("--episodes", default=2, show_default=True, help="Episodes to record.")
+@click.option("--suites", default="libero_object,libero_spatial", show_default=True)
+@click.option("--max-steps", default=220, show_default=True)
+@click.option("--seed", default=0, show_default=True)
+@_user_errors
+def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: int, seed: int) -> None:
+    """Record LIBERO episodes in the simulator into a LeRobot v3 dataset (skipped if it exists)."""
+    from pipeline.datasets import embedded_root
+    from pipeline.sources.libero_recorder import record_libero
+
+    root = out or embedded_root("libero")
+    if (root / "meta" / "info.json").is_file():
+        click.echo(f"dataset already recorded at {root}; delete it to record again", err=True)
+    else:
+        t0 = time.perf_counter()
+        record_libero(root, episodes=episodes, suites=tuple(suites.split(",")), max_steps=max_steps, seed=seed)
+        click.echo(f"recorded {episodes} episodes in {time.perf_counter() - t0:.1f} s", err=True)
+    click.echo(str(root))
+
+
+@main.command()
+@click.option("--dataset", required=True, help="'libero' (the embedded recording) or a LeRobot v3 dataset folder.")
+@click.option("--teacher", default="sim_depth", show_default=True)
+@click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Cache folder to create or resume.")
+@click.option("--checkpoint", type=click.Path(path_type=Path), default=None, help="Teacher checkpoint (pi3x: model.safetensors).")
+@click.option("--random-init", is_flag=True, help="pi3x with random weights (tests and benchmarks only; the cache says so).")
+@click.option("--profile", "profile_file", type=click.Path(path_type=Path), default=None, help="Dataset profile JSON (cameras, transforms, calibration).")
+@click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
+@click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
+@click.option("--shard-size", default=64, show_default=True)
+@click.option("--no-rgb", is_flag=True, help="Do not store the frames the teacher saw.")
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--batch-size", default=16, show_default=True, help="Teacher batch size.")
+@click.option("--executor", default="local", type=click.Choice(["local", "ray"]), show_default=True)
+@click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
+@click.option("--workers", default=None, type=int, help="Ray workers (default: one per GPU, else one per CPU).")
+@click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@_user_errors
+def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
+    """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
+    from pipeline.audit import audit_cache, format_report
+    from pipeline.build import BuildConfig, prepare_cache
+    from pipeline.datasets import resolve_dataset
+    from pipeline.lock import build_lock
+    from cache_schemas.format import open_cache
+
+    root, profile = resolve_dataset(dataset, profile_file, cameras.split(",") if cameras else None)
+    config = BuildConfig(
+        dataset_root=root, profile=profile, out=out, teacher=teacher, checkpoint=checkpoint, random_init=random_init,
+        device=device, teacher_batch_size=batch_size, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb,
+    )
+    t0 = time.perf_counter()
+    source = config.make_source()
+    source.check_calibration()
+    teacher_obj = config.make_teacher()
+    cache = prepare_cache(config, source, teacher_obj)
+    with build_lock(out):
+        todo = [int(s) for s in (~cache.done_mask()).nonzero()[0]]
+        if len(todo) < cache.num_shards:
+            click.echo(f"resuming: {cache.num_shards - len(todo)} of {cache.num_shards} shards already done", err=True)
+        t1 = time.perf_counter()
+        if executor == "ray":
+            from pipeline.executors.ray_executor import run_ray
+
+            times = run_ray(config, cache, todo, address=address, workers=workers, num_gpus_per_worker=num_gpus_per_worker, progress=not quiet)
+        else:
+            from pipeline.executors.local import run_local
+
+            times = run_local(config, cache, todo, progress=not quiet)
+        elapsed = time.perf_counter() - t1
+    if times.frames:
+        click.echo(
+            f"built {times.frames} frames in {elapsed:.1f} s ({times.frames / elapsed:.1f} frames/s; setup {t1 - t0:.1f} s); "
+            f"stage seconds: read {times.read:.1f}, convert {times.convert:.1f}, teacher {times.teacher:.1f}, write {times.write:.1f}",
+            err=True,
+        )
+    click.echo(format_report(audit_cache(open_cache(out))), err=True)
+    click.echo(str(out))
+
+
+@main.command()
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--tau", default=None, type=float, help="Gate threshold (default: the cache's).")
+@click.option("--max-frames", default=256, show_default=True, help="Frames sampled for statistics.")
+@_user_errors
+def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None:
+    """What a cache holds, and how trustworthy it is."""
+    from pipeline.audit import audit_cache, format_report
+    from cache_schemas.format import open_cache
+
+    report = audit_cache(open_cache(path, require_complete=False), tau=tau, max_frames=max_frames)
+    click.echo(json.dumps(report, indent=2) if as_json else format_report(report))

@@ -1,0 +1,195 @@
+"""Read frames of a LeRobot v3 dataset on disk through lerobot's own classes.
+
+The unit of reading is a contiguous range of global indices (a shard): each episode's part of the
+range is decoded in order from its video file, which is what makes a batch job fast (random access
+pays for opening and seeking the video per frame; FACTS.md).
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cache_schemas.errors import DatasetError
+from cache_schemas.fingerprint import dataset_fingerprint
+from pipeline.sources.profiles import CameraProfile, DatasetProfile
+
+_TOLERANCE_S = 1e-4  # LeRobotDataset's default frame-timestamp tolerance
+
+
+@dataclass(frozen=True)
+class CameraFrames:
+    """n frames of one camera, as the dataset stores them, with pinhole-camera calibration."""
+
+    rgb: np.ndarray  # (n, H, W, 3) uint8
+    depth: np.ndarray | None  # (n, H, W) float32 metres; NaN where the sensor gave no depth
+    K: np.ndarray  # (n, 3, 3) float64
+    c2w: np.ndarray  # (n, 4, 4) float64
+
+
+@dataclass(frozen=True)
+class FrameBatch:
+    index: np.ndarray  # (n,) int64 global index
+    episode_index: np.ndarray  # (n,) int64
+    frame_index: np.ndarray  # (n,) int64
+    cameras: dict[str, CameraFrames]
+
+
+class LeRobotSource:
+    """A LeRobot v3 dataset on disk plus the profile that says how to read its cameras."""
+
+    def __init__(self, root: Path, profile: DatasetProfile, repo_id: str | None = None, video_backend: str = "pyav"):
+        # Imported here so that `g3vla-cache --help` and the trainer's cache reader stay light.
+        from lerobot.datasets import LeRobotDataset
+
+        self.root = Path(root)
+        if not (self.root / "meta" / "info.json").is_file():
+            raise DatasetError(f"no LeRobot dataset at {self.root} (meta/info.json missing)")
+        self.repo_id = repo_id or f"local/{self.root.name}"
+        self.profile = profile
+        self.video_backend = video_backend
+        try:
+            # download_videos=False: everything must already be on disk; nothing is fetched.
+            self.dataset = LeRobotDataset(self.repo_id, root=self.root, download_videos=False, video_backend=video_backend)
+        except DatasetError:
+            raise
+        except Exception as exc:
+            raise DatasetError(f"cannot open LeRobot dataset at {self.root}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
+        self.meta = self.dataset.meta
+        if not profile.cameras:
+            raise DatasetError(f"profile '{profile.name}' names no camera")
+        for cam in profile.cameras:
+            cam.check_complete(self.meta.features)
+            if cam.rgb_key not in self.meta.video_keys:
+                raise DatasetError(f"camera '{cam.name}': '{cam.rgb_key}' is not a video feature")
+        self._columns = self.dataset.hf_dataset.with_format("numpy")
+        self._check_index_order()
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.meta.total_frames)
+
+    @property
+    def num_episodes(self) -> int:
+        return int(self.meta.total_episodes)
+
+    @property
+    def fps(self) -> int:
+        return int(self.meta.fps)
+
+    def camera_keys(self) -> list[str]:
+        keys: list[str] = []
+        for cam in self.profile.cameras:
+            keys += [k for k in (cam.rgb_key, cam.depth_key, cam.intrinsics_key, cam.extrinsics_key) if k]
+        return keys
+
+    def fingerprint(self) -> str:
+        return dataset_fingerprint(self.root, self.camera_keys())
+
+    def describe(self) -> dict:
+        return {
+            "repo_id": self.repo_id,
+            "root": str(self.root.resolve()),
+            "codebase_version": str(self.meta.info.codebase_version),
+            "fps": self.fps,
+            "num_frames": self.num_frames,
+            "num_episodes": self.num_episodes,
+            "fingerprint": self.fingerprint(),
+            "profile": self.profile.as_attrs(),
+        }
+
+    def _check_index_order(self) -> None:
+        index = self._columns["index"][:]
+        if len(index) != self.num_frames or not np.array_equal(index, np.arange(self.num_frames)):
+            raise DatasetError(f"{self.root}: frame rows are not the global indices 0..{self.num_frames - 1} in order")
+
+    def check_calibration(self) -> None:
+        """Validate the calibration of every frame up front (cheap: a few columns), so that a bad K
+        or pose fails the build before any shard is written."""
+        for cam in self.profile.cameras:
+            self._calibration(cam, 0, self.num_frames)
+
+    def read(self, start: int, stop: int, with_depth: bool) -> FrameBatch:
+        """Frames [start, stop) of every profile camera."""
+        rows = self._columns[start:stop]
+        episode_index = rows["episode_index"].astype(np.int64)
+        cameras = {}
+        for cam in self.profile.cameras:
+            K, c2w = self._calibration(cam, start, stop, rows)
+            rgb = self._decode(cam.rgb_key, rows, depth=False)
+            depth = None
+            if with_depth:
+                if cam.depth_key is None:
+                    raise DatasetError(f"camera '{cam.name}' has no depth feature, which this teacher needs")
+                depth = self._decode(cam.depth_key, rows, depth=True)
+            cameras[cam.name] = CameraFrames(rgb=rgb, depth=depth, K=K, c2w=c2w)
+        return FrameBatch(
+            index=rows["index"].astype(np.int64),
+            episode_index=episode_index,
+            frame_index=rows["frame_index"].astype(np.int64),
+            cameras=cameras,
+        )
+
+    def _calibration(self, cam: CameraProfile, start: int, stop: int, rows: dict | None = None) -> tuple[np.ndarray, np.ndarray]:
+        n = stop - start
+        if rows is None:
+            rows = self._columns.select_columns(cam.calibration_keys())[start:stop] if cam.calibration_keys() else {}
+        if cam.intrinsics_key:
+            K = np.asarray(rows[cam.intrinsics_key], dtype=np.float64).reshape(n, 3, 3)
+        else:
+            K = np.broadcast_to(np.asarray(cam.fixed_K, dtype=np.float64), (n, 3, 3))
+        if cam.extrinsics_key:
+            c2w = np.asarray(rows[cam.extrinsics_key], dtype=np.float64).reshape(n, 4, 4)
+        else:
+            c2w = np.broadcast_to(np.asarray(cam.fixed_c2w, dtype=np.float64), (n, 4, 4))
+        return cam.to_pinhole_calibration(K, c2w)
+
+    def _decode(self, key: str, rows: dict, depth: bool) -> np.ndarray:
+        """Decode `key` for the rows, one in-order pass per episode segment."""
+        from lerobot.configs.video import DEPTH_QMAX, DepthEncoderConfig
+        from lerobot.datasets.depth_utils import dequantize_depth
+        from lerobot.datasets.video_utils import decode_video_frames
+
+        episodes = rows["episode_index"]
+        timestamps = rows["timestamp"]
+        parts = []
+        for ep in _runs(episodes):
+            ep_meta = self.meta.episodes[int(episodes[ep.start])]
+            path = self.root / self.meta.get_video_file_path(int(episodes[ep.start]), key)
+            ts = [float(ep_meta[f"videos/{key}/from_timestamp"] + t) for t in timestamps[ep]]
+            try:
+                frames = decode_video_frames(path, ts, _TOLERANCE_S, self.video_backend, return_uint8=not depth, is_depth=depth)
+            except Exception as exc:
+                raise DatasetError(f"cannot decode {path.relative_to(self.root)}: {type(exc).__name__}: {_first_line(exc)}") from None
+            if frames.shape[0] != len(ts):
+                raise DatasetError(f"{path.relative_to(self.root)}: decoded {frames.shape[0]} frames, expected {len(ts)}")
+            if depth:
+                enc = DepthEncoderConfig.from_video_info(self.meta.features[key].get("info"))
+                metres = dequantize_depth(frames, depth_min=enc.depth_min, depth_max=enc.depth_max, shift=enc.shift, use_log=enc.use_log, output_unit="m")
+                d = metres.numpy()[:, 0].astype(np.float32)
+                # The quantiser clamps to [depth_min, depth_max]: its end codes mean "no depth here"
+                # (the far clip or a hole), never a surface at exactly that distance.
+                q = frames.numpy()[:, 0]
+                d[(q <= 0) | (q >= DEPTH_QMAX)] = np.nan
+                parts.append(d)
+            else:
+                parts.append(frames.numpy().transpose(0, 2, 3, 1))
+        return np.ascontiguousarray(np.concatenate(parts))
+
+
+def _runs(values: np.ndarray) -> list[slice]:
+    """Slices of consecutive equal values."""
+    edges = np.flatnonzero(np.diff(values)) + 1
+    bounds = [0, *edges.tolist(), len(values)]
+    return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+
+
+def _first_line(exc: BaseException) -> str:
+    text = str(exc).strip()
+    return text.splitlines()[0] if text else ""
+
+
+logging.getLogger("lerobot").setLevel(logging.WARNING)

@@ -1,0 +1,45 @@
+"""Ground-truth targets from simulator depth (DESIGN.md, Teachers: `sim_depth`)."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from cache_schemas.camera import ray_map
+from teacher.base import TeacherBatch, TeacherInfo
+
+# Far from the gate (sigmoid(20) ~ 1, sigmoid(-20) ~ 2e-9) for any tau in (0, 1); exact in float16.
+VALID_LOGIT = 20.0
+INVALID_LOGIT = -20.0
+
+
+class SimDepthTeacher:
+    """Ray from K (rule 4), log z from planar depth; depth that is non-finite or <= 0 is gated off.
+
+    The depth it receives is already nearest-neighbour resized by the convert step.
+    """
+
+    needs_depth = True
+
+    def __init__(self) -> None:
+        self.info = TeacherInfo(
+            name="sim_depth",
+            version="1",
+            checkpoint_sha256=None,
+            config={"valid_logit": VALID_LOGIT, "invalid_logit": INVALID_LOGIT},
+            depth_kind="planar_z_metres",
+        )
+
+    def predict(self, batch: TeacherBatch) -> np.ndarray:
+        if batch.depth is None:
+            raise ValueError("sim_depth needs depth")
+        b, h, w = batch.depth.shape
+        out = np.empty((b, 4, h, w), dtype=np.float32)
+        for i in range(b):
+            out[i, :2] = ray_map(batch.K[i], h, w)
+        depth = batch.depth
+        ok = np.isfinite(depth) & (depth > 0)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            out[:, 2] = np.where(ok, np.log(np.where(ok, depth, 1.0)), 0.0)
+        ok &= batch.valid[:, None, None]
+        out[:, 3] = np.where(ok, VALID_LOGIT, INVALID_LOGIT)
+        return out
