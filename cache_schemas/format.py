@@ -9,7 +9,9 @@ from __future__ import annotations
 
 import datetime as _dt
 import os
+import re
 import shutil
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,6 +28,9 @@ RESOLUTION = 224
 CHANNELS = ("ray_x", "ray_y", "log_z", "conf_logit")
 DEFAULT_TAU = 0.1
 ATTRS_KEY = "g3vla_cache"
+# A build holds an flock on this file inside the cache folder; it is not a Zarr object.
+LOCK_FILE = ".build.lock"
+warnings.filterwarnings("ignore", message=rf"Object at {re.escape(LOCK_FILE)} is not recognized")
 
 # blosc-zstd with byte shuffle: float16 targets are smooth in space (rays exactly so), which byte
 # shuffling turns into long runs; uint8 images compress slightly better without shuffle (FACTS.md).

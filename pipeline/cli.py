@@ -129,3 +129,7 @@ def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None
 
     report = audit_cache(open_cache(path, require_complete=False), tau=tau, max_frames=max_frames)
     click.echo(json.dumps(report, indent=2) if as_json else format_report(report))
+
+
+if __name__ == "__main__":
+    main()

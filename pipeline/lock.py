@@ -13,13 +13,12 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from cache_schemas.errors import CacheError
-
-LOCK_NAME = ".build.lock"
+from cache_schemas.format import LOCK_FILE
 
 
 @contextmanager
 def build_lock(cache_path: Path) -> Iterator[None]:
-    fd = os.open(Path(cache_path) / LOCK_NAME, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = os.open(Path(cache_path) / LOCK_FILE, os.O_RDWR | os.O_CREAT, 0o644)
     try:
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -4,15 +4,15 @@ Follows yyfz/Pi3 @ 9fa3ddb, pi3/models/pi3x.py (`Pi3X.forward_head`): the point 
 is xy (2 channels), its second is z (1 channel); z is clamped at 15 and exponentiated, and the local
 point is (xy * exp(z), exp(z)). The confidence head's output is a logit. Upstream then multiplies by
 a metric scale from a separate head, which the cache does not use.
+
+Pi3XNet's output channels are therefore (x of xy, y of xy, log z, confidence logit), the cache's
+(ray_x, ray_y, log_z, conf_logit).
 """
 
 from __future__ import annotations
 
 import torch
 from torch import Tensor
-
-# Channel order of Pi3XNet's output; equal to the cache's (ray_x, ray_y, log_z, conf_logit).
-RAW_CHANNELS = ("xy_x", "xy_y", "log_z", "conf_logit")
 
 # exp(15) ~ 3.3e6: upstream's guard against overflow of the depth exponential.
 LOG_Z_MAX = 15.0
