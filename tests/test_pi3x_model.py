@@ -155,11 +155,22 @@ def test_teacher_info_and_seeded_init() -> None:
     assert torch.equal(a.predict_raw(images), b.predict_raw(images))
 
 
-def test_bf16_autocast_keeps_heads_fp32() -> None:
+def test_bf16_autocast_runs_transformers_in_bf16_and_heads_in_fp32() -> None:
     teacher = Pi3XTeacher.random_init(TINY, device="cpu", seed=0, dtype=torch.bfloat16)
+    seen: dict[str, torch.dtype] = {}
+
+    def record(name: str, module: torch.nn.Module) -> None:
+        def hook(_module: torch.nn.Module, _inputs: object, output: torch.Tensor) -> None:
+            seen[name] = output.dtype
+
+        module.register_forward_hook(hook)
+
+    record("point_decoder", teacher.net.point_decoder)
+    record("point_head", teacher.net.point_head.upsample_blocks[0])
+    record("conf_head", teacher.net.conf_head.output_block[0])
     images = torch.rand(1, 3, 112, 112)
     low = teacher.predict_raw(images)
+    assert seen == {"point_decoder": torch.bfloat16, "point_head": torch.float32, "conf_head": torch.float32}
     teacher.dtype = torch.float32
     high = teacher.predict_raw(images)
-    assert low.dtype == torch.float32
     assert (low - high).abs().max() < 0.1 * high.abs().max()

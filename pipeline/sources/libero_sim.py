@@ -40,10 +40,40 @@ CONTROL_FREQ_HZ = 20  # LIBERO's control frequency: one env.step is 1/20 s
 
 
 def _configure_process() -> None:
-    """Headless rendering must be chosen before MuJoCo or PyOpenGL is imported anywhere, so this
-    runs when this module is imported; a user's explicit choice (e.g. osmesa) wins."""
+    """Runs on import: these must be in place before MuJoCo, PyOpenGL or LIBERO is first imported
+    anywhere in the process. A user's explicit renderer choice (e.g. osmesa) wins."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    _write_libero_config()
+
+
+def _write_libero_config() -> None:
+    """Point LIBERO_CONFIG_PATH at a private folder holding a config we write ourselves.
+
+    LIBERO reads (and on first import creates, prompting when run on a terminal) a config.yaml with
+    its data paths. One we rewrite on every run never goes stale when the venv moves and never
+    touches the user's ~/.libero. It has no "assets" entry: LIBERO finds meshes through
+    get_assets_path() instead, which `_libero()` points at `assets_dir()`.
+    """
+    package = importlib.util.find_spec("libero.libero")  # imports only the empty top-level `libero`
+    if package is None or package.origin is None:
+        return  # make_env reports the missing install
+    import yaml
+
+    benchmark_root = Path(package.origin).parent
+    config = {
+        "benchmark_root": str(benchmark_root),
+        "bddl_files": str(benchmark_root / "bddl_files"),
+        "init_states": str(benchmark_root / "init_files"),
+        "datasets": str(benchmark_root.parent / "datasets"),
+    }
+    cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
+    folder = cache / "g3vla" / "libero_config"
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f"config.yaml.{os.getpid()}"
+    tmp.write_text(yaml.safe_dump(config))
+    tmp.replace(folder / "config.yaml")  # atomic, so concurrent processes never read half a file
+    os.environ["LIBERO_CONFIG_PATH"] = str(folder)
 
 
 _configure_process()
@@ -82,39 +112,9 @@ def _is_installed(distribution: str) -> bool:
     return True
 
 
-def _write_libero_config() -> None:
-    """Point LIBERO_CONFIG_PATH at a private folder holding a config we write ourselves.
-
-    LIBERO reads (and on first import creates, possibly prompting on a terminal) a config.yaml with
-    its data paths. A config we rewrite on every run can never go stale when the venv moves, and
-    never touches the user's ~/.libero.
-    """
-    import yaml
-
-    package = importlib.util.find_spec("libero.libero")
-    if package is None or package.origin is None:
-        raise ModuleNotFoundError("LIBERO is not installed: pip install 'lerobot[libero]'")
-    benchmark_root = Path(package.origin).parent
-    config = {
-        "benchmark_root": str(benchmark_root),
-        "bddl_files": str(benchmark_root / "bddl_files"),
-        "init_states": str(benchmark_root / "init_files"),
-        "datasets": str(benchmark_root.parent / "datasets"),
-        "assets": str(assets_dir()),
-    }
-    cache = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache"))
-    folder = cache / "g3vla" / "libero_config"
-    folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f"config.yaml.{os.getpid()}"
-    tmp.write_text(yaml.safe_dump(config))
-    tmp.replace(folder / "config.yaml")  # atomic, so concurrent processes never read half a file
-    os.environ["LIBERO_CONFIG_PATH"] = str(folder)
-
-
 @functools.cache
 def _libero() -> Any:
-    """Import LIBERO once, configured: private config, assets from `assets_dir()`."""
-    _write_libero_config()
+    """Import LIBERO once, with its meshes and textures found in `assets_dir()`."""
     import libero.libero as libero_root
 
     # get_assets_path() returns this cache when it exists, instead of downloading from a hub.
@@ -152,13 +152,29 @@ def bddl_path(suite: str, task_id: int) -> Path:
     return Path(_libero().get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
 
 
-def goal_predicates(suite: str, task_id: int) -> list[tuple[str, ...]]:
-    """The task's goal as BDDL predicates, e.g. [("on", "akita_black_bowl_1", "plate_1")] (a
-    conjunction), read from the task file without building an environment."""
+@functools.cache
+def _problem(suite: str, task_id: int) -> dict[str, Any]:
     path = bddl_path(suite, task_id)
     from libero.libero.envs.bddl_utils import robosuite_parse_problem
 
-    return [tuple(p) for p in robosuite_parse_problem(str(path))["goal_state"]]
+    return robosuite_parse_problem(str(path))
+
+
+def goal_predicates(suite: str, task_id: int) -> list[tuple[str, ...]]:
+    """The task's goal as BDDL predicates, e.g. [("on", "akita_black_bowl_1", "plate_1")] (a
+    conjunction), read from the task file without building an environment."""
+    return [tuple(p) for p in _problem(suite, task_id)["goal_state"]]
+
+
+def entity_of(suite: str, task_id: int, name: str) -> str:
+    """The object or fixture a BDDL name refers to: itself, or the owner of a region such as
+    "basket_1_contain_region" (LIBERO names regions <entity>_<region>)."""
+    problem = _problem(suite, task_id)
+    entities = [e for group in ("objects", "fixtures") for names in problem[group].values() for e in names]
+    owners = [e for e in entities if name == e or name.startswith(e + "_")]
+    if not owners:
+        raise ValueError(f"{name!r} names no object or fixture of {suite} task {task_id}")
+    return max(owners, key=len)
 
 
 def make_env(suite: str, task_id: int, size: int = 256) -> OffScreenRenderEnv:

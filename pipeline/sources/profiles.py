@@ -60,15 +60,21 @@ class CameraProfile:
             raise DatasetError(f"camera '{self.name}' has no intrinsics (neither a per-frame feature nor fixed values)")
         if self.extrinsics_key is None and self.fixed_c2w is None:
             raise DatasetError(f"camera '{self.name}' has no camera pose (neither a per-frame feature nor fixed values)")
-        self.transform  # noqa: B018 -- raises on an unknown transform name
+        try:
+            self.transform  # noqa: B018 -- parsing is the check
+        except ValueError as exc:
+            raise DatasetError(f"camera '{self.name}': {exc}") from None
 
     def to_pinhole_calibration(self, K_raw: np.ndarray, c2w_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Bring (n, 3, 3) K and (n, 4, 4) c2w as stored by the source into the contract's
         pixel-centre and OpenCV-axes conventions, and check them."""
         K = integer_centre_to_half(K_raw) if self.pixel_centre == 0.0 else np.asarray(K_raw, dtype=np.float64)
         c2w = gl_to_cv_pose(c2w_raw) if self.pose_axes == "opengl" else np.asarray(c2w_raw, dtype=np.float64)
-        check_intrinsics(K, f"camera '{self.name}'")
-        check_pose(c2w, f"camera '{self.name}'")
+        try:
+            check_intrinsics(K, f"camera '{self.name}'")
+            check_pose(c2w, f"camera '{self.name}'")
+        except ValueError as exc:
+            raise DatasetError(str(exc)) from None
         return K, c2w
 
 

@@ -101,7 +101,7 @@ class Pi3XTeacher:
         todo = np.flatnonzero(np.asarray(batch.valid, dtype=bool))
         for start in range(0, len(todo), self.batch_size):
             rows = todo[start : start + self.batch_size]
-            frames = torch.from_numpy(np.ascontiguousarray(rgb[rows])).to(self.device)
+            frames = torch.from_numpy(rgb[rows]).to(self.device)  # fancy indexing copies: contiguous
             images = frames.permute(0, 3, 1, 2).float() / 255.0
             out[rows] = self.predict_raw(images).cpu().numpy()
         return out

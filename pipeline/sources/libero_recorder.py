@@ -1,0 +1,242 @@
+"""Record LIBERO episodes in the real simulator into a LeRobot v3 dataset, with depth and calibration.
+
+A scripted pick-and-place policy drives LIBERO's packaged tasks from their packaged initial states,
+using the ground-truth object geometry (move above, descend, close, lift, carry, lower, release).
+Every control step becomes one frame, at the control frequency (20 fps): observation before the
+step, the action taken. Images and depth are pinhole-upright; per-frame K and camera-to-world follow
+the camera contract, so a reader needs no flip for this source (stored_from_pinhole = none).
+"""
+
+from __future__ import annotations
+
+import contextlib
+import logging
+import shutil
+import time
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from pipeline.sources import libero_sim
+
+if TYPE_CHECKING:
+    from lerobot.datasets import LeRobotDataset
+    from libero.libero.envs import OffScreenRenderEnv
+
+log = logging.getLogger(__name__)
+
+FPS = libero_sim.CONTROL_FREQ_HZ
+# LIBERO's init states are not at rest (objects float or sink into the floor by centimetres);
+# like LeRobot's LIBERO env, step no-op actions before the first recorded frame.
+SETTLE_STEPS = 10
+_OPEN, _CLOSE = -1.0, 1.0
+
+
+def dataset_features(size: int) -> dict[str, dict]:
+    """The LeRobot features of a LIBERO recording (keys are the dataset contract of this source)."""
+    features: dict[str, dict] = {}
+    for camera in libero_sim.CAMERAS:
+        features[f"observation.images.{camera}"] = {
+            "dtype": "video",
+            "shape": (size, size, 3),
+            "names": ["height", "width", "channels"],
+        }
+        features[f"observation.depth.{camera}"] = {
+            "dtype": "video",
+            "shape": (size, size, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},  # LeRobot 0.6.1: 12-bit log-quantised lossless HEVC
+        }
+        # Flat vectors: LeRobot's stats reject 2-D per-frame features, and a key containing
+        # "image" would be taken for an image.
+        features[f"observation.calib.{camera}.intrinsics"] = {"dtype": "float32", "shape": (9,), "names": None}
+        features[f"observation.calib.{camera}.extrinsics"] = {"dtype": "float32", "shape": (16,), "names": None}
+    features["observation.state"] = {"dtype": "float32", "shape": (libero_sim.STATE_DIM,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (libero_sim.ACTION_DIM,), "names": None}
+    return features
+
+
+def dataset_frame(
+    frames: dict[str, libero_sim.CameraFrame], state: np.ndarray, action: np.ndarray, task: str
+) -> dict[str, object]:
+    """One `add_frame` dict from the cameras and robot state of a step and the action taken."""
+    frame: dict[str, object] = {}
+    for camera, view in frames.items():
+        frame[f"observation.images.{camera}"] = view.rgb
+        frame[f"observation.depth.{camera}"] = view.depth[..., None]  # float32 metres
+        frame[f"observation.calib.{camera}.intrinsics"] = view.K.astype(np.float32).reshape(9)
+        frame[f"observation.calib.{camera}.extrinsics"] = view.c2w.astype(np.float32).reshape(16)
+    frame["observation.state"] = np.asarray(state, dtype=np.float32)
+    frame["action"] = np.asarray(action, dtype=np.float32)
+    frame["task"] = task
+    return frame
+
+
+@contextlib.contextmanager
+def partial_dataset(root: Path, repo_id: str, size: int) -> Iterator[LeRobotDataset]:
+    """A LeRobot dataset written under `<root>.partial` and renamed to `root` once finalized, so an
+    interrupted recording never leaves a folder that looks finished."""
+    from lerobot.datasets import LeRobotDataset
+
+    root = Path(root)
+    if root.exists():
+        raise FileExistsError(f"{root} exists; the recorder writes a new dataset only")
+    partial = root.with_name(root.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)  # left by an interrupted run; never resumed
+    root.parent.mkdir(parents=True, exist_ok=True)
+    dataset = LeRobotDataset.create(
+        repo_id, FPS, dataset_features(size), root=partial, use_videos=True, video_backend="pyav"
+    )
+    yield dataset
+    dataset.finalize()
+    partial.rename(root)
+
+
+@dataclass(frozen=True)
+class EpisodeSpec:
+    suite: str
+    task_id: int
+    init_index: int
+
+
+def pick_place_goal(suite: str, task_id: int) -> tuple[str, str] | None:
+    """(object to pick, object to place it on or in) when the task is one pick-and-place, else None.
+
+    A goal region such as "basket_1_contain_region" belongs to the object whose name prefixes it.
+    """
+    goal = libero_sim.goal_predicates(suite, task_id)
+    if len(goal) != 1 or len(goal[0]) != 3 or goal[0][0] not in ("on", "in"):
+        return None
+    _, picked, target = goal[0]
+    return libero_sim.entity_of(suite, task_id, picked), libero_sim.entity_of(suite, task_id, target)
+
+
+def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[EpisodeSpec]:
+    """Which task and init state each episode uses: the supported tasks of all suites in a
+    seeded order, cycled; each pass over the tasks moves on to the next init state."""
+    tasks = [
+        (suite, task_id)
+        for suite in suites
+        for task_id in range(libero_sim.num_tasks(suite))
+        if pick_place_goal(suite, task_id) is not None
+    ]
+    if not tasks:
+        raise ValueError(f"no pick-and-place task in suites {list(suites)}")
+    order = np.random.default_rng(seed).permutation(len(tasks))
+    first_init = int(np.random.default_rng(seed).integers(1 << 16))
+    specs = []
+    for k in range(episodes):
+        suite, task_id = tasks[order[k % len(tasks)]]
+        n_init = len(libero_sim.init_states(suite, task_id))
+        specs.append(EpisodeSpec(suite, task_id, (first_init + k // len(tasks)) % n_init))
+    return specs
+
+
+def _orientation_error(target: np.ndarray, current_quat: np.ndarray) -> np.ndarray:
+    """World-frame axis-angle rotating the current eef orientation onto `target` (3x3)."""
+    from robosuite.utils.transform_utils import mat2quat, quat2axisangle, quat2mat
+
+    return quat2axisangle(mat2quat(target @ quat2mat(current_quat).T))
+
+
+class ScriptedPickPlace:
+    """Pick one object and put it on or into another, from ground-truth geometry.
+
+    Phases: above the grasp point, down to it, close, lift, carry above the target, lower until
+    the object's bottom is just above the target's top, open, retreat. Actions are delta-position
+    OSC commands (LIBERO scales 1.0 to 5 cm) clipped to [-1, 1]; the orientation is held at its
+    start value, so the fingers stay along the world y axis where LIBERO's Panda starts.
+    """
+
+    HOVER = 0.10  # metres above the grasp point before descending
+    CLEARANCE = 0.06  # metres between the carried object's bottom and everything it passes over
+    RELEASE_GAP = 0.02  # metres between the object's bottom and the target's top when releasing
+    WIDE = 0.09  # objects wider than this along the finger axis are grasped at the rim
+    GAIN = 1.0 / 0.05  # position error to action: 1.0 commands LIBERO's full 5 cm step
+    ROT_GAIN = 1.0 / 0.5
+    GRIP_STEPS = 15  # steps the fingers need to close or open
+
+    def __init__(self, env: OffScreenRenderEnv, picked: str, target: str) -> None:
+        self.env = env
+        self.picked = picked
+        self.target = target
+        self.phase = "approach"
+        self.phase_steps = 0
+        self.orientation: np.ndarray | None = None
+        self.grasp: np.ndarray | None = None
+        self.hold_offset = 0.0  # eef height above the picked object's bottom once grasped
+
+    @property
+    def done(self) -> bool:
+        return self.phase == "done"
+
+    def _bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        points = libero_sim.object_vertices(self.env, name)
+        return points.min(axis=0), points.max(axis=0)
+
+    def _grasp_point(self, eef: np.ndarray) -> np.ndarray:
+        lo, hi = self._bounds(self.picked)
+        centre = (lo + hi) / 2
+        half_y = (hi[1] - lo[1]) / 2
+        if 2 * half_y > self.WIDE:
+            # Too wide for the fingers: straddle the rim on the side nearer the gripper.
+            side = 1.0 if eef[1] > centre[1] else -1.0
+            return np.array([centre[0], centre[1] + side * (half_y - 0.015), hi[2] - 0.02])
+        height = hi[2] - lo[2]
+        return np.array([centre[0], centre[1], hi[2] - min(0.035, height / 2)])
+
+    def _target_heights(self) -> tuple[float, float]:
+        """(eef height to carry at, eef height to release at) for the grasped object."""
+        _, target_hi = self._bounds(self.target)
+        release = target_hi[2] + self.RELEASE_GAP + self.hold_offset
+        return release + self.CLEARANCE, release
+
+    def _next(self, phase: str) -> None:
+        self.phase, self.phase_steps = phase, 0
+
+    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        from robosuite.utils.transform_utils import quat2mat
+
+        eef, quat = obs["robot0_eef_pos"], obs["robot0_eef_quat"]
+        if self.orientation is None:
+            self.orientation = quat2mat(quat)
+        self.phase_steps += 1
+        goal, grip = eef, _OPEN
+        if self.phase in ("approach", "descend"):
+            self.grasp = self._grasp_point(eef)
+            goal = self.grasp + (np.array([0, 0, self.HOVER]) if self.phase == "approach" else 0)
+            if np.linalg.norm(goal - eef) < (0.01 if self.phase == "approach" else 0.006) or self.phase_steps > 60:
+                self._next("descend" if self.phase == "approach" else "close")
+        elif self.phase == "close":
+            goal, grip = self.grasp, _CLOSE
+            if self.phase_steps >= self.GRIP_STEPS:
+                self.hold_offset = eef[2] - self._bounds(self.picked)[0][2]
+                self._next("lift")
+        elif self.phase in ("lift", "carry", "lower"):
+            grip = _CLOSE
+            carry, release = self._target_heights()
+            lo, hi = self._bounds(self.target)
+            above_target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, carry])
+            goal = {
+                "lift": np.array([eef[0], eef[1], max(carry, self.grasp[2] + self.HOVER)]),
+                "carry": above_target,
+                "lower": np.array([above_target[0], above_target[1], release]),
+            }[self.phase]
+            if np.linalg.norm(goal - eef) < 0.015 or self.phase_steps > 80:
+                self._next({"lift": "carry", "carry": "lower", "lower": "release"}[self.phase])
+        elif self.phase == "release":
+            if self.phase_steps >= self.GRIP_STEPS:
+                self._next("retreat")
+        elif self.phase == "retreat":
+            goal = eef + np.array([0, 0, 0.05])
+            if self.phase_steps >= 10:
+                self._next("done")
+        action = np.zeros(libero_sim.ACTION_DIM)
+        action[:3] = (goal - eef) * self.GAIN
+        action[3:6] = _orientation_error(self.orientation, quat) * self.ROT_GAIN
+        action[6] = grip
+        return np.clip(action, -1.0, 1.0)
