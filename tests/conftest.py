@@ -62,3 +62,34 @@ def cache_digest(path: Path) -> dict[str, str]:
             data = json.dumps(meta, sort_keys=True).encode()
         digest[rel] = hashlib.sha256(data).hexdigest()
     return digest
+
+
+@pytest.fixture(scope="session")
+def long_dataset(synthetic_dataset):
+    """60 frames, mirrored storage: long enough (15 shards of 4) to interrupt a build part-way."""
+    return synthetic_dataset(ImageTransform.FLIP_X, episodes=2, frames=30)
+
+
+@pytest.fixture(scope="session")
+def long_reference(long_dataset, tmp_path_factory):
+    """An uninterrupted local build of `long_dataset` and its digest."""
+    root, profile = long_dataset
+    out = tmp_path_factory.mktemp("reference") / "cache"
+    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet")
+    return out, cache_digest(out)
+
+
+def start_build(root: Path, profile: Path, out: Path, *extra: str) -> subprocess.Popen:
+    args = [*CLI, "build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", *extra]
+    return subprocess.Popen(list(map(str, args)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+
+
+def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 180) -> None:
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        done_dir = out / "shard_done" / "c"
+        if done_dir.is_dir() and len(list(done_dir.iterdir())) >= at_least:
+            return
+        time.sleep(0.005)

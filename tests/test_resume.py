@@ -3,46 +3,25 @@ byte; a shard marked done is never one with bad content; a second concurrent bui
 
 from __future__ import annotations
 
-import os
 import random
 import signal
-import subprocess
-import sys
 import time
 
 import pytest
 
-from cache_schemas.camera import ImageTransform
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
-from conftest import CLI, REPO, cache_digest, run_cli
+from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
 
 
 @pytest.fixture(scope="module")
-def dataset(synthetic_dataset):
-    return synthetic_dataset(ImageTransform.FLIP_X, episodes=2, frames=30)
+def dataset(long_dataset):
+    return long_dataset
 
 
 @pytest.fixture(scope="module")
-def reference(dataset, tmp_path_factory):
-    root, profile = dataset
-    out = tmp_path_factory.mktemp("reference") / "cache"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet")
-    return out, cache_digest(out)
-
-
-def _start(root, profile, out) -> subprocess.Popen:
-    args = [*CLI, "build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet"]
-    return subprocess.Popen(list(map(str, args)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-
-
-def _wait_for_done_shards(out, proc, at_least: int, timeout: float = 120) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        done_dir = out / "shard_done" / "c"
-        if done_dir.is_dir() and len(list(done_dir.iterdir())) >= at_least:
-            return
-        time.sleep(0.005)
+def reference(long_reference):
+    return long_reference
 
 
 def _assert_done_shards_are_good(out, ref_digest) -> None:
@@ -60,10 +39,10 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(trial, dataset, reference
     root, profile = dataset
     ref_out, ref_digest = reference
     out = tmp_path / "cache"
-    proc = _start(root, profile, out)
+    proc = start_build(root, profile, out)
     rng = random.Random(trial)
     # Trial 0 kills as soon as one shard is done; the others at a random moment after that.
-    _wait_for_done_shards(out, proc, at_least=1)
+    wait_for_done_shards(out, proc, at_least=1)
     time.sleep(rng.uniform(0, 0.4) if trial else 0)
     proc.send_signal(signal.SIGKILL)
     proc.wait()
@@ -81,9 +60,9 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(trial, dataset, reference
 def test_second_build_on_the_same_cache_is_refused(dataset, tmp_path):
     root, profile = dataset
     out = tmp_path / "cache"
-    first = _start(root, profile, out)
+    first = start_build(root, profile, out)
     try:
-        _wait_for_done_shards(out, first, at_least=1)
+        wait_for_done_shards(out, first, at_least=1)
         # Freeze the first build mid-way (it keeps its lock), so the second surely meets it running.
         first.send_signal(signal.SIGSTOP)
         assert first.poll() is None, "first build ended before the second could start"

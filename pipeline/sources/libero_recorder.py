@@ -103,16 +103,30 @@ class EpisodeSpec:
     init_index: int
 
 
-def pick_place_goal(suite: str, task_id: int) -> tuple[str, str] | None:
-    """(object to pick, object to place it on or in) when the task is one pick-and-place, else None.
+@dataclass(frozen=True)
+class PickPlaceGoal:
+    relation: str  # "on" or "in"
+    picked: str  # object to pick
+    target: str  # object or fixture to put it on or in
+    region: str | None  # the target's containment-region site for "in", else None
+
+
+def pick_place_goal(suite: str, task_id: int) -> PickPlaceGoal | None:
+    """The task's goal when it is one pick-and-place, else None.
 
     A goal region such as "basket_1_contain_region" belongs to the object whose name prefixes it.
     """
     goal = libero_sim.goal_predicates(suite, task_id)
     if len(goal) != 1 or len(goal[0]) != 3 or goal[0][0] not in ("on", "in"):
         return None
-    _, picked, target = goal[0]
-    return libero_sim.entity_of(suite, task_id, picked), libero_sim.entity_of(suite, task_id, target)
+    relation, picked, target = goal[0]
+    owner = libero_sim.entity_of(suite, task_id, target)
+    return PickPlaceGoal(
+        relation=relation,
+        picked=libero_sim.entity_of(suite, task_id, picked),
+        target=owner,
+        region=target if target != owner else None,
+    )
 
 
 def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[EpisodeSpec]:
@@ -146,24 +160,25 @@ def _orientation_error(target: np.ndarray, current_quat: np.ndarray) -> np.ndarr
 class ScriptedPickPlace:
     """Pick one object and put it on or into another, from ground-truth geometry.
 
-    Phases: above the grasp point, down to it, close, lift, carry above the target, lower until
-    the object's bottom is just above the target's top, open, retreat. Actions are delta-position
-    OSC commands (LIBERO scales 1.0 to 5 cm) clipped to [-1, 1]; the orientation is held at its
-    start value, so the fingers stay along the world y axis where LIBERO's Panda starts.
+    Phases: above the grasp point, down to it, close, lift, carry above the target, lower, open,
+    retreat. Actions are delta-position OSC commands (LIBERO scales 1.0 to 5 cm) clipped to
+    [-1, 1]; the orientation is held at its start value, so the fingers stay along the world y
+    axis, where LIBERO's Panda starts. Geometry comes from the objects' rendered vertices.
     """
 
     HOVER = 0.10  # metres above the grasp point before descending
-    CLEARANCE = 0.06  # metres between the carried object's bottom and everything it passes over
-    RELEASE_GAP = 0.02  # metres between the object's bottom and the target's top when releasing
+    CLEARANCE = 0.06  # metres between the carried object's bottom and the target's top
+    RELEASE_GAP = 0.02  # metres between the object's bottom and what it is put on, at release
     WIDE = 0.09  # objects wider than this along the finger axis are grasped at the rim
+    RIM_INSET = 0.015  # metres from the outer rim to the grasp point of a wide object
     GAIN = 1.0 / 0.05  # position error to action: 1.0 commands LIBERO's full 5 cm step
-    ROT_GAIN = 1.0 / 0.5
+    ROT_GAIN = 1.0 / 0.5  # rotation error to action: 1.0 commands LIBERO's full 0.5 rad step
     GRIP_STEPS = 15  # steps the fingers need to close or open
+    MAX_PHASE_STEPS = 60  # a motion that has not converged by then is given up as blocked
 
-    def __init__(self, env: OffScreenRenderEnv, picked: str, target: str) -> None:
+    def __init__(self, env: OffScreenRenderEnv, goal: PickPlaceGoal) -> None:
         self.env = env
-        self.picked = picked
-        self.target = target
+        self.goal = goal
         self.phase = "approach"
         self.phase_steps = 0
         self.orientation: np.ndarray | None = None
@@ -178,25 +193,49 @@ class ScriptedPickPlace:
         points = libero_sim.object_vertices(self.env, name)
         return points.min(axis=0), points.max(axis=0)
 
-    def _grasp_point(self, eef: np.ndarray) -> np.ndarray:
-        lo, hi = self._bounds(self.picked)
-        centre = (lo + hi) / 2
-        half_y = (hi[1] - lo[1]) / 2
-        if 2 * half_y > self.WIDE:
-            # Too wide for the fingers: straddle the rim on the side nearer the gripper.
-            side = 1.0 if eef[1] > centre[1] else -1.0
-            return np.array([centre[0], centre[1] + side * (half_y - 0.015), hi[2] - 0.02])
-        height = hi[2] - lo[2]
-        return np.array([centre[0], centre[1], hi[2] - min(0.035, height / 2)])
+    def _grasp_candidates(self) -> list[np.ndarray]:
+        """Grasp points, most central first: along a narrow object's length, or at either end of
+        a wide object's rim along the finger axis (the fingers straddle the wall)."""
+        lo, hi = self._bounds(self.goal.picked)
+        centre, half = (lo + hi) / 2, (hi - lo) / 2
+        if 2 * half[1] > self.WIDE:
+            rim = half[1] - self.RIM_INSET
+            return [np.array([centre[0], centre[1] + side * rim, hi[2] - 0.02]) for side in (-1.0, 1.0)]
+        z = hi[2] - min(0.035, half[2])
+        slide = max(0.0, half[0] - 0.015)
+        return [np.array([centre[0] + t * slide, centre[1], z]) for t in (0.0, -0.5, 0.5, -1.0, 1.0)]
 
-    def _target_heights(self) -> tuple[float, float]:
-        """(eef height to carry at, eef height to release at) for the grasped object."""
-        _, target_hi = self._bounds(self.target)
-        release = target_hi[2] + self.RELEASE_GAP + self.hold_offset
-        return release + self.CLEARANCE, release
+    def _collisions(self, grasp: np.ndarray, eef: np.ndarray, gripper: np.ndarray) -> int:
+        """How many gripper points would sit inside another entity's bounding box at `grasp`."""
+        moved = gripper - eef + grasp
+        hits = 0
+        for name in libero_sim.entity_names(self.env):
+            if name != self.goal.picked:
+                lo, hi = self._bounds(name)
+                hits += int(np.all((moved > lo - 0.005) & (moved < hi + 0.005), axis=1).sum())
+        return hits
+
+    def _grasp_point(self, eef: np.ndarray) -> np.ndarray:
+        gripper = libero_sim.gripper_vertices(self.env)
+        candidates = self._grasp_candidates()
+        return min(candidates, key=lambda c: self._collisions(c, eef, gripper))
+
+    def _place_heights(self) -> tuple[np.ndarray, float, float]:
+        """(xy above the target, eef height to carry at, eef height to release at)."""
+        lo, hi = self._bounds(self.goal.target)
+        carry = hi[2] + self.CLEARANCE + self.hold_offset
+        if self.goal.region is not None:
+            # "in": lower into the containment region rather than dropping from above its rim.
+            lo, region_hi = libero_sim.site_bounds(self.env, self.goal.region)
+            hi = np.maximum(lo, region_hi)
+        release = (lo[2] if self.goal.region is not None else hi[2]) + self.RELEASE_GAP + self.hold_offset
+        return (lo[:2] + hi[:2]) / 2, carry, release
 
     def _next(self, phase: str) -> None:
         self.phase, self.phase_steps = phase, 0
+
+    def _reached(self, goal: np.ndarray, eef: np.ndarray, tolerance: float) -> bool:
+        return bool(np.linalg.norm(goal - eef) < tolerance or self.phase_steps > self.MAX_PHASE_STEPS)
 
     def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
         from robosuite.utils.transform_utils import quat2mat
@@ -206,33 +245,35 @@ class ScriptedPickPlace:
             self.orientation = quat2mat(quat)
         self.phase_steps += 1
         goal, grip = eef, _OPEN
-        if self.phase in ("approach", "descend"):
+        if self.phase == "approach":
             self.grasp = self._grasp_point(eef)
-            goal = self.grasp + (np.array([0, 0, self.HOVER]) if self.phase == "approach" else 0)
-            if np.linalg.norm(goal - eef) < (0.01 if self.phase == "approach" else 0.006) or self.phase_steps > 60:
-                self._next("descend" if self.phase == "approach" else "close")
+            goal = self.grasp + np.array([0.0, 0.0, self.HOVER])
+            if self._reached(goal, eef, 0.01):
+                self._next("descend")
+        elif self.phase == "descend":
+            goal = self.grasp
+            if self._reached(goal, eef, 0.006):
+                self._next("close")
         elif self.phase == "close":
             goal, grip = self.grasp, _CLOSE
             if self.phase_steps >= self.GRIP_STEPS:
-                self.hold_offset = eef[2] - self._bounds(self.picked)[0][2]
+                self.hold_offset = eef[2] - self._bounds(self.goal.picked)[0][2]
                 self._next("lift")
         elif self.phase in ("lift", "carry", "lower"):
             grip = _CLOSE
-            carry, release = self._target_heights()
-            lo, hi = self._bounds(self.target)
-            above_target = np.array([(lo[0] + hi[0]) / 2, (lo[1] + hi[1]) / 2, carry])
+            above, carry, release = self._place_heights()
             goal = {
                 "lift": np.array([eef[0], eef[1], max(carry, self.grasp[2] + self.HOVER)]),
-                "carry": above_target,
-                "lower": np.array([above_target[0], above_target[1], release]),
+                "carry": np.array([above[0], above[1], carry]),
+                "lower": np.array([above[0], above[1], release]),
             }[self.phase]
-            if np.linalg.norm(goal - eef) < 0.015 or self.phase_steps > 80:
+            if self._reached(goal, eef, 0.015):
                 self._next({"lift": "carry", "carry": "lower", "lower": "release"}[self.phase])
         elif self.phase == "release":
             if self.phase_steps >= self.GRIP_STEPS:
                 self._next("retreat")
         elif self.phase == "retreat":
-            goal = eef + np.array([0, 0, 0.05])
+            goal = eef + np.array([0.0, 0.0, 0.05])
             if self.phase_steps >= 10:
                 self._next("done")
         action = np.zeros(libero_sim.ACTION_DIM)

@@ -251,22 +251,35 @@ def robot_state(obs: dict[str, np.ndarray]) -> np.ndarray:
     ).astype(np.float32)
 
 
-def object_geom_ids(env: OffScreenRenderEnv, name: str) -> np.ndarray:
-    """Geoms the cameras render for a LIBERO object or fixture (its body subtree, visible groups)."""
+def body_geom_ids(env: OffScreenRenderEnv, body: str, rendered_only: bool = True) -> np.ndarray:
+    """Geoms of a body's subtree; with `rendered_only`, those the cameras draw (visible group,
+    alpha > 0), else all of them (collision geoms included)."""
     import mujoco
 
-    inner = env.env
-    entity = {**inner.objects_dict, **inner.fixtures_dict}[name]
     model = env.sim.model._model
-    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, entity.root_body)
+    root = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, body)
     in_subtree = np.zeros(model.nbody, dtype=bool)
     in_subtree[root] = True
-    for body in range(root + 1, model.nbody):  # MuJoCo orders bodies so parents come first
-        in_subtree[body] = in_subtree[model.body_parentid[body]]
-    visible_groups = np.asarray(env.sim._render_context_offscreen.vopt.geomgroup, dtype=bool)
-    group = np.clip(model.geom_group, 0, len(visible_groups) - 1)
-    rendered = visible_groups[group] & (model.geom_rgba[:, 3] > 0)
-    return np.flatnonzero(in_subtree[model.geom_bodyid] & rendered)
+    for child in range(root + 1, model.nbody):  # MuJoCo orders bodies so parents come first
+        in_subtree[child] = in_subtree[model.body_parentid[child]]
+    selected = in_subtree[model.geom_bodyid]
+    if rendered_only:
+        visible_groups = np.asarray(env.sim._render_context_offscreen.vopt.geomgroup, dtype=bool)
+        group = np.clip(model.geom_group, 0, len(visible_groups) - 1)
+        selected &= visible_groups[group] & (model.geom_rgba[:, 3] > 0)
+    return np.flatnonzero(selected)
+
+
+def entity_names(env: OffScreenRenderEnv) -> list[str]:
+    """The LIBERO objects and fixtures of the env's task."""
+    return [*env.env.objects_dict, *env.env.fixtures_dict]
+
+
+def object_geom_ids(env: OffScreenRenderEnv, name: str) -> np.ndarray:
+    """Geoms the cameras render for a LIBERO object or fixture."""
+    inner = env.env
+    entity = {**inner.objects_dict, **inner.fixtures_dict}[name]
+    return body_geom_ids(env, entity.root_body)
 
 
 def geom_vertices(env: OffScreenRenderEnv, geom_ids: np.ndarray) -> np.ndarray:
@@ -295,6 +308,20 @@ def geom_vertices(env: OffScreenRenderEnv, geom_ids: np.ndarray) -> np.ndarray:
 def object_vertices(env: OffScreenRenderEnv, name: str) -> np.ndarray:
     """(N, 3) world points spanning a LIBERO object's rendered shape, at the current state."""
     return geom_vertices(env, object_geom_ids(env, name))
+
+
+def gripper_vertices(env: OffScreenRenderEnv) -> np.ndarray:
+    """(N, 3) world points spanning the gripper's collision shape (hand and fingers)."""
+    return geom_vertices(env, body_geom_ids(env, env.env.robots[0].gripper.root_body, rendered_only=False))
+
+
+def site_bounds(env: OffScreenRenderEnv, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """World (low, high) corners of a box site such as a LIBERO containment region, as LIBERO's own
+    `in_box` test computes them."""
+    site = env.sim.model.site_name2id(name)
+    half = np.abs(env.sim.data.site_xmat[site].reshape(3, 3) @ env.sim.model.site_size[site])
+    centre = env.sim.data.site_xpos[site]
+    return centre - half, centre + half
 
 
 def segmentation(env: OffScreenRenderEnv, camera: str, size: int) -> np.ndarray:

@@ -1,0 +1,45 @@
+"""The Ray executor on a real local Ray instance: the same cache as a local build, byte for byte,
+also when a worker process is killed mid-build."""
+
+from __future__ import annotations
+
+import signal
+import time
+
+import psutil
+
+from cache_schemas.format import open_cache
+from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
+
+
+def test_ray_build_equals_local_build(long_dataset, long_reference, tmp_path):
+    root, profile = long_dataset
+    out = tmp_path / "cache"
+    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--executor", "ray", "--workers", "2")
+    assert cache_digest(out) == long_reference[1]
+
+
+def _shard_actor_processes() -> list[psutil.Process]:
+    found = []
+    for proc in psutil.process_iter(["cmdline"]):
+        cmdline = " ".join(proc.info["cmdline"] or [])
+        if cmdline.startswith("ray::_ShardActor"):
+            found.append(proc)
+    return found
+
+
+def test_killed_worker_is_replaced_and_its_shard_retried(long_dataset, long_reference, tmp_path):
+    root, profile = long_dataset
+    out = tmp_path / "cache"
+    build = start_build(root, profile, out, "--executor", "ray", "--workers", "2")
+    wait_for_done_shards(out, build, at_least=1)
+    assert build.poll() is None, "build ended before a worker could be killed"
+    victims = _shard_actor_processes()
+    assert victims, "no Ray shard worker process found"
+    victims[0].send_signal(signal.SIGKILL)
+    killed_at = time.monotonic()
+    _, stderr = build.communicate(timeout=600)
+    assert build.returncode == 0, stderr.decode()[-2000:]
+    assert time.monotonic() > killed_at
+    assert open_cache(out).is_complete()
+    assert cache_digest(out) == long_reference[1]
