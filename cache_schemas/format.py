@@ -34,8 +34,8 @@ warnings.filterwarnings("ignore", message=rf"Object at {re.escape(LOCK_FILE)} is
 
 # blosc-zstd with byte shuffle: float16 targets are smooth in space (rays exactly so), which byte
 # shuffling turns into long runs; uint8 images compress slightly better without shuffle (FACTS.md).
-_FLOAT_CODEC = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
-_IMAGE_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle")
+FLOAT_CODEC = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
+IMAGE_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle")
 
 
 @dataclass(frozen=True)
@@ -51,15 +51,15 @@ def array_specs(num_views: int, with_rgb: bool) -> list[ArraySpec]:
     v, r = num_views, RESOLUTION
     specs = [
         # One frame, all views, per inner chunk: a training sample reads exactly one chunk.
-        ArraySpec("targets", "float16", (v, len(CHANNELS), r, r), _FLOAT_CODEC, 1),
-        ArraySpec("K", "float32", (v, 3, 3), _FLOAT_CODEC, None),
-        ArraySpec("c2w", "float32", (v, 4, 4), _FLOAT_CODEC, None),
-        ArraySpec("valid", "bool", (v,), _FLOAT_CODEC, None),
-        ArraySpec("episode_index", "int64", (), _FLOAT_CODEC, None),
-        ArraySpec("frame_index", "int64", (), _FLOAT_CODEC, None),
+        ArraySpec("targets", "float16", (v, len(CHANNELS), r, r), FLOAT_CODEC, 1),
+        ArraySpec("K", "float32", (v, 3, 3), FLOAT_CODEC, None),
+        ArraySpec("c2w", "float32", (v, 4, 4), FLOAT_CODEC, None),
+        ArraySpec("valid", "bool", (v,), FLOAT_CODEC, None),
+        ArraySpec("episode_index", "int64", (), FLOAT_CODEC, None),
+        ArraySpec("frame_index", "int64", (), FLOAT_CODEC, None),
     ]
     if with_rgb:
-        specs.append(ArraySpec("rgb", "uint8", (v, 3, r, r), _IMAGE_CODEC, 1))
+        specs.append(ArraySpec("rgb", "uint8", (v, 3, r, r), IMAGE_CODEC, 1))
     return specs
 
 

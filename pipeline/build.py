@@ -7,6 +7,7 @@ config alone, so a Ray worker constructs its own from the same config as the loc
 
 from __future__ import annotations
 
+import json
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,7 @@ class BuildConfig:
     teacher: str = "sim_depth"
     checkpoint: Path | None = None
     random_init: bool = False
+    teacher_size: str = "full"  # pi3x configuration with --random-init
     device: str = "cpu"
     teacher_batch_size: int = 16
     output_transform: str = "none"
@@ -45,7 +47,14 @@ class BuildConfig:
         return LeRobotSource(self.dataset_root, self.profile, repo_id=self.repo_id)
 
     def make_teacher(self) -> Teacher:
-        return build_teacher(self.teacher, checkpoint=self.checkpoint, random_init=self.random_init, device=self.device, batch_size=self.teacher_batch_size)
+        return build_teacher(
+            self.teacher,
+            checkpoint=self.checkpoint,
+            random_init=self.random_init,
+            size=self.teacher_size,
+            device=self.device,
+            batch_size=self.teacher_batch_size,
+        )
 
 
 @dataclass
@@ -115,8 +124,8 @@ def _check_same_build(cache: Cache, config: BuildConfig, teacher: Teacher) -> No
     """A resumed build must produce what the first one started: same teacher, layout and options."""
     a = cache.attrs
     mismatches = []
-    if a["teacher"]["name"] != teacher.info.name or a["teacher"]["checkpoint_sha256"] != teacher.info.checkpoint_sha256:
-        mismatches.append(f"teacher {a['teacher']['name']} (built) vs {teacher.info.name}")
+    if a["teacher"] != json.loads(json.dumps(teacher.info.as_attrs())):
+        mismatches.append(f"teacher {a['teacher']['name']} (sha256 {a['teacher']['checkpoint_sha256']}) vs {teacher.info.name} (sha256 {teacher.info.checkpoint_sha256}) or its configuration")
     if a["shard_size"] != config.shard_size:
         mismatches.append(f"shard size {a['shard_size']} vs {config.shard_size}")
     if a["cameras"] != [c.name for c in config.profile.cameras]:

@@ -61,6 +61,7 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Cache folder to create or resume.")
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None, help="Teacher checkpoint (pi3x: model.safetensors).")
 @click.option("--random-init", is_flag=True, help="pi3x with random weights (tests and benchmarks only; the cache says so).")
+@click.option("--teacher-size", default="full", show_default=True, type=click.Choice(["full", "tiny"]), help="pi3x configuration with --random-init (tiny: for tests).")
 @click.option("--profile", "profile_file", type=click.Path(path_type=Path), default=None, help="Dataset profile JSON (cameras, transforms, calibration).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
 @click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
@@ -74,7 +75,7 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
+def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from pipeline.audit import audit_cache, format_report
     from pipeline.build import BuildConfig, prepare_cache
@@ -84,7 +85,7 @@ def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random
 
     root, profile = resolve_dataset(dataset, profile_file, cameras.split(",") if cameras else None)
     config = BuildConfig(
-        dataset_root=root, profile=profile, out=out, teacher=teacher, checkpoint=checkpoint, random_init=random_init,
+        dataset_root=root, profile=profile, out=out, teacher=teacher, checkpoint=checkpoint, random_init=random_init, teacher_size=teacher_size,
         device=device, teacher_batch_size=batch_size, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb,
     )
     t0 = time.perf_counter()

@@ -281,3 +281,99 @@ class ScriptedPickPlace:
         action[3:6] = _orientation_error(self.orientation, quat) * self.ROT_GAIN
         action[6] = grip
         return np.clip(action, -1.0, 1.0)
+
+
+def start_episode(env: OffScreenRenderEnv, spec: EpisodeSpec, seed: int) -> dict[str, np.ndarray]:
+    """Reset to the spec's packaged init state and let it settle; returns the first observation."""
+    env.seed(seed)
+    env.reset()
+    obs = env.set_init_state(libero_sim.init_states(spec.suite, spec.task_id)[spec.init_index])
+    idle = np.zeros(libero_sim.ACTION_DIM)
+    idle[-1] = _OPEN
+    for _ in range(SETTLE_STEPS):
+        obs, _, _, _ = env.step(idle)
+    return obs
+
+
+@dataclass(frozen=True)
+class Step:
+    obs: dict[str, np.ndarray]  # observation before the action
+    sim_state: np.ndarray  # flattened MuJoCo state the observation was rendered from
+    action: np.ndarray  # (7,) action taken from it
+
+
+def scripted_episode(
+    env: OffScreenRenderEnv, goal: PickPlaceGoal, obs: dict[str, np.ndarray], max_steps: int
+) -> Iterator[Step]:
+    """Run the scripted policy from `obs`, one Step per control step, until the task succeeds,
+    the script ends, or `max_steps`. The simulator still holds a step's state while it is being
+    consumed (read its cameras then); afterwards `env.check_success()` tells the outcome."""
+    policy = ScriptedPickPlace(env, goal)
+    for _ in range(max_steps):
+        action = policy(obs)
+        yield Step(obs=obs, sim_state=env.get_sim_state(), action=action)
+        obs, _, _, _ = env.step(action)
+        if env.check_success() or policy.done:
+            return
+
+
+def record_libero(
+    root: Path,
+    episodes: int,
+    suites: Sequence[str] = ("libero_object", "libero_spatial"),
+    max_steps: int = 220,
+    size: int = 256,
+    seed: int = 0,
+    repo_id: str = "g3vla/libero_sim",
+    progress: bool = True,
+) -> Path:
+    """Record `episodes` scripted pick-and-place episodes into a new LeRobot dataset at `root`.
+
+    Tasks and init states cycle deterministically from `seed` (see `episode_schedule`); every
+    episode is kept, successful or not (the geometry is valid either way), and the success rate is
+    logged. Returns `root`.
+    """
+    root = Path(root)
+    schedule = episode_schedule(suites, episodes, seed)
+    env: OffScreenRenderEnv | None = None
+    current: tuple[str, int] | None = None
+    successes = 0
+    try:
+        with partial_dataset(root, repo_id, size) as dataset:
+            bar = tqdm(schedule, desc="episodes", unit="ep", disable=not progress)
+            for k, spec in enumerate(bar):
+                t0 = time.perf_counter()
+                if current != (spec.suite, spec.task_id):
+                    if env is not None:
+                        env.close()
+                    env, current = libero_sim.make_env(spec.suite, spec.task_id, size), (spec.suite, spec.task_id)
+                t1 = time.perf_counter()
+                obs = start_episode(env, spec, seed)
+                t2 = time.perf_counter()
+                task = libero_sim.task_language(spec.suite, spec.task_id)
+                goal = pick_place_goal(spec.suite, spec.task_id)
+                n_frames = 0
+                for step in tqdm(
+                    scripted_episode(env, goal, obs, max_steps),
+                    desc="steps", total=max_steps, unit="step", leave=False, disable=not progress,
+                ):
+                    frames = libero_sim.camera_frames(env, step.obs)
+                    dataset.add_frame(dataset_frame(frames, libero_sim.robot_state(step.obs), step.action, task))
+                    n_frames += 1
+                success = env.check_success()
+                t3 = time.perf_counter()
+                dataset.save_episode()
+                t4 = time.perf_counter()
+                successes += success
+                bar.set_postfix(success=f"{successes}/{k + 1}")
+                log.info(
+                    "episode %d %s task %d init %d: %d frames, success %s; env %.1f s, reset %.1f s, "
+                    "steps %.1f s (%.0f ms/step), save %.1f s",
+                    k, spec.suite, spec.task_id, spec.init_index, n_frames, success,
+                    t1 - t0, t2 - t1, t3 - t2, 1000 * (t3 - t2) / max(n_frames, 1), t4 - t3,
+                )
+    finally:
+        if env is not None:
+            env.close()
+    log.info("recorded %d episodes into %s; scripted policy succeeded in %d", episodes, root, successes)
+    return root

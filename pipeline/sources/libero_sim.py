@@ -147,6 +147,22 @@ def init_states(suite: str, task_id: int) -> np.ndarray:
     return np.asarray(_suite(suite).get_task_init_states(task_id))
 
 
+PACKAGED_SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10", "libero_90")
+
+
+def packaged_task(bddl_file_name: str) -> tuple[str, int] | None:
+    """(suite, task_id) of the packaged task whose BDDL file a path names (by its last two parts,
+    suite folder and file name, since demonstration files carry their authors' absolute paths)."""
+    path = Path(bddl_file_name)
+    suite = path.parent.name
+    if suite not in PACKAGED_SUITES:
+        return None
+    for task_id in range(num_tasks(suite)):
+        if bddl_path(suite, task_id).name == path.name:
+            return suite, task_id
+    return None
+
+
 def bddl_path(suite: str, task_id: int) -> Path:
     task = _suite(suite).get_task(task_id)
     return Path(_libero().get_libero_path("bddl_files")) / task.problem_folder / task.bddl_file
@@ -179,6 +195,11 @@ def entity_of(suite: str, task_id: int, name: str) -> str:
 
 def make_env(suite: str, task_id: int, size: int = 256) -> OffScreenRenderEnv:
     """An offscreen LIBERO env for one packaged task, both cameras rendering RGB and depth."""
+    return make_env_from_bddl(bddl_path(suite, task_id), size)
+
+
+def make_env_from_bddl(bddl: Path, size: int = 256) -> OffScreenRenderEnv:
+    """An offscreen LIBERO env for a BDDL task file, both cameras rendering RGB and depth."""
     import robosuite.macros
 
     _libero()
@@ -191,7 +212,7 @@ def make_env(suite: str, task_id: int, size: int = 256) -> OffScreenRenderEnv:
     from libero.libero.envs import OffScreenRenderEnv
 
     return OffScreenRenderEnv(
-        bddl_file_name=str(bddl_path(suite, task_id)),
+        bddl_file_name=str(bddl),
         camera_names=list(CAMERAS.values()),
         camera_heights=size,
         camera_widths=size,
