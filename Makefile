@@ -9,10 +9,11 @@ dataset ?= libero
 teacher ?= sim_depth
 episodes ?= 2
 checkpoint ?=
+teacher_size ?= full
 out ?= caches/$(notdir $(dataset))-$(teacher)
 cache ?= caches/libero-sim_depth
 train_out ?= runs/$(notdir $(cache))
-TEACHER_ARGS := $(if $(checkpoint),--checkpoint $(checkpoint),$(if $(filter pi3x,$(teacher)),--random-init,))
+TEACHER_ARGS := $(if $(checkpoint),--checkpoint $(checkpoint),$(if $(filter pi3x,$(teacher)),--random-init --teacher-size $(teacher_size),))
 
 # Python 3.12: python3.12 on PATH (a pyenv shim that has no 3.12 active fails its check), else any
 # pyenv-installed 3.12.
@@ -52,4 +53,5 @@ test: setup
 	@$(PY) -m pytest -q tests
 
 bench: setup
-	@$(PY) -m benchmarks.run_all
+	@$(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null
+	@$(PY) -m benchmarks.run_all --dataset libero

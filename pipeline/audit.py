@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 
 from cache_schemas.format import Cache
+from cache_schemas.gate import gate_mask
 
 _PERCENTILES = (1, 5, 50, 95, 99)
 
@@ -46,7 +47,7 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
     counted = np.zeros(len(cache.cameras))
     for r in rows:
         t = targets[int(r)].astype(np.float32)  # (V, 4, H, W)
-        gate = 1.0 / (1.0 + np.exp(-t[:, 3])) > tau
+        gate = gate_mask(t[:, 3], tau)
         for v, cam in enumerate(cache.cameras):
             counted[v] += gate[v].size
             passed[v] += gate[v].sum()

@@ -8,6 +8,7 @@ import pytest
 
 from cache_schemas.camera import ImageTransform, project
 from cache_schemas.format import open_cache
+from cache_schemas.gate import gate_mask
 from conftest import run_cli
 from pipeline.consistency import cross_view_agreement
 from synthetic_scene import SPHERE_CENTRE
@@ -48,7 +49,7 @@ def test_cached_views_agree_across_cameras(built):
     for row in range(cache.num_frames):
         t = cache.array("targets")[row].astype(np.float32)
         K, c2w = cache.array("K")[row], cache.array("c2w")[row]
-        gate = 1 / (1 + np.exp(-t[:, 3])) > tau
+        gate = gate_mask(t[:, 3], tau)
         for a, b in ((0, 1), (1, 0)):
             agreement = cross_view_agreement(t[a], gate[a], c2w[a], t[b], gate[b], K[b], c2w[b])
             assert agreement.consistent, (row, a, b, agreement)

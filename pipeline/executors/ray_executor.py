@@ -44,7 +44,7 @@ def run_ray(
     if started_here:
         ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
-        return _run(ray, config, cache, shards, workers, num_gpus_per_worker, progress)
+        return run_with_actors(ray, config, cache, shards, workers, num_gpus_per_worker, progress)
     finally:
         if started_here:
             ray.shutdown()
@@ -59,7 +59,7 @@ def _num_workers(ray, workers: int | None, num_gpus_per_worker: float) -> int:
     return max(1, int(resources.get("CPU", 1)))
 
 
-def _run(ray, config: BuildConfig, cache: Cache, shards: list[int], workers: int | None, num_gpus_per_worker: float, progress: bool) -> StageTimes:
+def run_with_actors(ray, config: BuildConfig, cache: Cache, shards: list[int], workers: int | None, num_gpus_per_worker: float, progress: bool) -> StageTimes:
     times = StageTimes()
     if not shards:
         return times

@@ -1,0 +1,55 @@
+"""Ray executor scaling: a CPU-bound simulator-depth build with 2 Ray workers against 1, each on a
+fresh cache, in one Ray session started once (its start-up is not part of either figure; actor
+start-up, which opens the dataset, is).
+
+    python -m benchmarks.bench_ray --dataset libero [--json out.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from pipeline.build import BuildConfig, prepare_cache
+from pipeline.datasets import resolve_dataset
+from pipeline.executors import ray_executor
+
+
+def timed_build(ray, root: Path, profile, out: Path, workers: int, shard_size: int) -> float:
+    config = BuildConfig(dataset_root=root, profile=profile, out=out, shard_size=shard_size)
+    cache = prepare_cache(config, config.make_source(), config.make_teacher())
+    t0 = time.perf_counter()
+    times = ray_executor.run_with_actors(ray, config, cache, list(range(cache.num_shards)), workers, 0.0, progress=False)
+    return times.frames / (time.perf_counter() - t0)
+
+
+def scaling(root: Path, profile, shard_size: int = 16) -> dict:
+    import ray
+
+    ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        with tempfile.TemporaryDirectory() as tmp:
+            one = timed_build(ray, root, profile, Path(tmp) / "w1", 1, shard_size)
+            two = timed_build(ray, root, profile, Path(tmp) / "w2", 2, shard_size)
+    finally:
+        ray.shutdown()
+    return {"frames_per_s_1_worker": one, "frames_per_s_2_workers": two, "ratio": two / one, "shard_size": shard_size}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default="libero")
+    parser.add_argument("--json", type=Path, default=None)
+    args = parser.parse_args()
+    root, profile = resolve_dataset(args.dataset)
+    result = {"dataset": str(root), "ray": scaling(root, profile)}
+    print(json.dumps(result, indent=2))
+    if args.json:
+        args.json.write_text(json.dumps(result, indent=2))
+
+
+if __name__ == "__main__":
+    main()

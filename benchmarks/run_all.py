@@ -1,0 +1,88 @@
+"""`make bench`: every benchmark, each in its own process, then one table as markdown and JSON.
+
+Each figure is a ratio measured side by side in one run, so machine noise hits both sides alike.
+The JSON lands in benchmarks/results.json (override with --json).
+
+    python -m benchmarks.run_all [--dataset libero] [--json PATH] [--only build,ray,...]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+# name -> (module, extra arguments); each module accepts --json PATH and --dataset where relevant.
+BENCHMARKS: dict[str, tuple[str, list[str]]] = {
+    "build": ("benchmarks.bench_build", ["--dataset", "{dataset}"]),
+    "ray": ("benchmarks.bench_ray", ["--dataset", "{dataset}"]),
+    "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
+    "train_step": ("benchmarks.bench_train_step", []),
+    "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
+}
+
+
+def run(name: str, dataset: str, tmp: Path) -> dict:
+    module, extra = BENCHMARKS[name]
+    out = tmp / f"{name}.json"
+    args = [sys.executable, "-m", module, *[a.format(dataset=dataset) for a in extra], "--json", str(out)]
+    print(f"== {name}: {' '.join(args[1:])}", file=sys.stderr, flush=True)
+    proc = subprocess.run(args, stdout=subprocess.DEVNULL)
+    if proc.returncode != 0:
+        return {"error": f"exit status {proc.returncode}"}
+    return json.loads(out.read_text())
+
+
+def rows(results: dict) -> list[tuple[str, str, str]]:
+    """(figure, measured, how) rows of the table."""
+    out = []
+
+    def get(*keys):
+        node = results
+        for k in keys:
+            if not isinstance(node, dict) or k not in node:
+                return None
+            node = node[k]
+        return node
+
+    def add(figure, value, how, fmt="{:.2f}"):
+        out.append((figure, "n/a" if value is None else fmt.format(value), how))
+
+    add("build / decode-only frames/s", get("build", "throughput", "ratio"), "sim_depth build vs decoding the same videos, alternating, same process")
+    add("build frames/s", get("build", "throughput", "build_frames_per_s"), "local executor, 2 cameras", "{:.1f}")
+    add("cache bytes / float32 targets", get("build", "size", "ratio"), "stored `targets` bytes per view-frame vs 4 x 4 x 224 x 224", "{:.3f}")
+    for ch, v in (get("build", "size", "per_channel_ratio_vs_float32") or {}).items():
+        add(f"  channel {ch} / float32", v, "that channel alone, cache codec, sampled frames", "{:.3f}")
+    add("peak RSS 4x / 1x frames", get("build", "memory", "ratio"), "fresh process per build; dataset aggregated 4x with lerobot")
+    add("Ray 2 workers / 1 worker", get("ray", "ray", "ratio"), "CPU-bound sim_depth build, one Ray session")
+    add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
+    add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
+    return out
+
+
+def markdown(table: list[tuple[str, str, str]]) -> str:
+    lines = ["| figure | measured | how |", "|---|---|---|"]
+    lines += [f"| {a} | {b} | {c} |" for a, b, c in table]
+    return "\n".join(lines)
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--dataset", default="libero")
+    parser.add_argument("--json", type=Path, default=Path("benchmarks/results.json"))
+    parser.add_argument("--only", default=",".join(BENCHMARKS))
+    args = parser.parse_args()
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name in args.only.split(","):
+            results[name] = run(name, args.dataset, Path(tmp))
+    args.json.write_text(json.dumps(results, indent=2))
+    print(markdown(rows(results)))
+    print(f"\nJSON: {args.json}")
+
+
+if __name__ == "__main__":
+    main()

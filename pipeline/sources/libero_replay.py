@@ -1,0 +1,112 @@
+"""Re-render LIBERO demonstrations (robomimic/LIBERO hdf5) into a LeRobot v3 dataset with depth and
+calibration, in the same layout as `libero_recorder`.
+
+The demonstration files hold flattened MuJoCo states and actions per step (`data/demo_k/states`,
+`data/demo_k/actions`) and the task in the attributes of `data`: `bddl_file_name` and
+`bddl_file_content` (both layouts), `problem_info` (JSON with `language_instruction`), and
+`env_args` (JSON with `bddl_file`, written by LIBERO's scripts/create_dataset.py) or `env_info`
+(the raw collection layout of scripts/collect_demonstration.py). Each recorded state is set in the
+simulator and both cameras are rendered from it; nothing is re-simulated, so the frames show
+exactly the demonstrated states whatever the physics version.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import re
+import tempfile
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from pipeline.sources import libero_sim
+from pipeline.sources.libero_recorder import dataset_frame, partial_dataset
+
+log = logging.getLogger(__name__)
+
+
+def _text(value: Any) -> str:
+    return value.decode() if isinstance(value, bytes) else str(value)
+
+
+def demo_task(attrs: Mapping[str, Any], scratch: Path) -> tuple[Path, str]:
+    """(BDDL file to build the env from, task instruction) for a demonstration file's `data` attributes.
+
+    A packaged task is found by its file name (the stored path is the demo author's); otherwise
+    the stored BDDL text is written under `scratch`. The instruction is LIBERO's file-name
+    language for packaged tasks, as the LIBERO datasets write it, else the BDDL's own.
+    """
+    name = _text(attrs["bddl_file_name"]) if "bddl_file_name" in attrs else ""
+    if not name and "env_args" in attrs:
+        name = json.loads(_text(attrs["env_args"]))["bddl_file"]
+    packaged = libero_sim.packaged_task(name) if name else None
+    if packaged is not None:
+        return libero_sim.bddl_path(*packaged), libero_sim.task_language(*packaged)
+    content = _text(attrs.get("bddl_file_content", ""))
+    if "(define" not in content:
+        raise ValueError(f"demonstration task {name!r} is not a packaged LIBERO task and the file holds no BDDL text")
+    bddl = scratch / (Path(name).name or "task.bddl")
+    bddl.write_text(content)
+    language = json.loads(_text(attrs["problem_info"]))["language_instruction"] if "problem_info" in attrs else ""
+    return bddl, language or Path(name).stem.replace("_", " ")
+
+
+def _demo_keys(data: Any, demos: Sequence[str] | None) -> list[str]:
+    """Demo groups in numeric order (demo_2 before demo_10), or the chosen ones as given."""
+    if demos is not None:
+        return list(demos)
+    keys = [k for k in data.keys() if re.fullmatch(r"demo_\d+", k)]
+    return sorted(keys, key=lambda k: int(k.split("_")[1]))
+
+
+def replay_libero_demos(
+    hdf5_path: Path | Sequence[Path],
+    root: Path,
+    size: int = 256,
+    repo_id: str = "g3vla/libero_replay",
+    demos: Sequence[str] | None = None,
+    progress: bool = True,
+) -> Path:
+    """Render every demonstration of one or more LIBERO hdf5 files into a new dataset at `root`.
+
+    One episode per demo, one frame per recorded state: the cameras rendered at that state, the
+    robot state read from it, and the action recorded with it. `demos` picks demo groups by name
+    (applied to every file). Returns `root`.
+    """
+    import h5py
+
+    paths = [Path(hdf5_path)] if isinstance(hdf5_path, (str, Path)) else [Path(p) for p in hdf5_path]
+    with tempfile.TemporaryDirectory(prefix="g3vla-bddl-") as scratch, partial_dataset(
+        Path(root), repo_id, size
+    ) as dataset:
+        for path in paths:
+            with h5py.File(path, "r") as f:
+                data = f["data"]
+                bddl, task = demo_task(data.attrs, Path(scratch))
+                t0 = time.perf_counter()
+                env = libero_sim.make_env_from_bddl(bddl, size)
+                try:
+                    env.reset()  # builds the simulator once; every frame then sets its full state
+                    log.info("%s: env creation and reset %.1f s", path.name, time.perf_counter() - t0)
+                    for key in tqdm(_demo_keys(data, demos), desc=path.name, unit="demo", disable=not progress):
+                        _replay_demo(env, data[key], task, dataset, progress)
+                finally:
+                    env.close()
+    return Path(root)
+
+
+def _replay_demo(env: Any, demo: Any, task: str, dataset: Any, progress: bool) -> None:
+    """One demo group as one episode: every recorded state rendered, with its recorded action."""
+    states, actions = np.asarray(demo["states"]), np.asarray(demo["actions"])
+    if len(states) != len(actions):
+        raise ValueError(f"{demo.name} has {len(states)} states but {len(actions)} actions")
+    for state, action in tqdm(zip(states, actions), desc=demo.name, total=len(states), leave=False, disable=not progress):
+        obs = env.regenerate_obs_from_state(state)
+        frames = libero_sim.camera_frames(env, obs)
+        dataset.add_frame(dataset_frame(frames, libero_sim.robot_state(obs), action, task))
+    dataset.save_episode()
