@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import torch
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.errors import CacheError
@@ -145,6 +146,10 @@ class ShardWorker:
         self.config = config
         self.source = config.make_source()
         self.teacher = config.make_teacher()
+        if not self.teacher.uses_torch:
+            # lerobot's decoder makes small torch copies per frame; with torch's intra-op pool on
+            # every core they contend with the teacher's thread and ran ~30x slower here (measured).
+            torch.set_num_threads(1)
         self.cache = cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
         self.output_transform = ImageTransform.parse(config.output_transform)
 

@@ -19,6 +19,7 @@ class SimDepthTeacher:
     """
 
     needs_depth = True
+    uses_torch = False
 
     def __init__(self) -> None:
         self.info = TeacherInfo(
@@ -32,14 +33,20 @@ class SimDepthTeacher:
     def predict(self, batch: TeacherBatch) -> np.ndarray:
         if batch.depth is None:
             raise ValueError("sim_depth needs depth")
-        b, h, w = batch.depth.shape
-        out = np.empty((b, 4, h, w), dtype=np.float32)
-        for i in range(b):
-            out[i, :2] = ray_map(batch.K[i], h, w)
         depth = batch.depth
-        ok = np.isfinite(depth) & (depth > 0)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            out[:, 2] = np.where(ok, np.log(np.where(ok, depth, 1.0)), 0.0)
+        b, h, w = depth.shape
+        out = np.empty((b, 4, h, w), dtype=np.float32)
+        rays: dict[bytes, np.ndarray] = {}  # intrinsics rarely change between frames
+        for i in range(b):
+            key = batch.K[i].tobytes()
+            if key not in rays:
+                rays[key] = ray_map(batch.K[i], h, w)
+            out[i, :2] = rays[key]
+        ok = np.isfinite(depth)
+        np.greater(depth, 0, out=ok, where=ok)
+        log_z = out[:, 2]
+        log_z[...] = 0.0
+        np.log(depth, out=log_z, where=ok)
         ok &= batch.valid[:, None, None]
-        out[:, 3] = np.where(ok, VALID_LOGIT, INVALID_LOGIT)
+        out[:, 3] = np.where(ok, np.float32(VALID_LOGIT), np.float32(INVALID_LOGIT))
         return out

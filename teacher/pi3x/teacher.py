@@ -28,6 +28,7 @@ INVALID_CONF_LOGIT = -30.0
 
 class Pi3XTeacher:
     needs_depth = False
+    uses_torch = True
 
     def __init__(
         self,

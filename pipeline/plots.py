@@ -1,0 +1,99 @@
+"""Figures of `g3vla-cache compare`: the cache-wide histogram of median-depth log-ratios, and one
+frame's ground-truth and teacher depth maps with their residual.
+
+Figures are built on `matplotlib.figure.Figure` directly (no pyplot), which renders with the Agg
+canvas and leaves the process-wide backend and figure registry alone.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from matplotlib import colormaps
+from matplotlib.axes import Axes
+from matplotlib.colors import Colormap
+from matplotlib.figure import Figure
+
+# Pixels outside a map's gate are NaN and drawn in this colour.
+_UNGATED = "0.85"
+_DPI = 100
+
+
+@dataclass(frozen=True)
+class FramePanel:
+    """One camera of one frame, ready to draw. Maps are (H, W) float arrays."""
+
+    camera: str
+    gt_log_z: np.ndarray  # NaN outside the ground truth's gate
+    teacher_log_z: np.ndarray  # shifted by -log_ratio; NaN outside the teacher's gate
+    residual: np.ndarray  # normalised teacher minus normalised GT; NaN outside the joint gate
+    log_ratio: float  # NaN when no pixel is gated in both
+    si_error: float  # NaN when undefined
+
+
+def plot_log_ratio_histograms(log_ratios: dict[str, np.ndarray], path: Path) -> None:
+    """One histogram per camera of the per-frame log-ratios (NaN entries are left out)."""
+    fig = Figure(figsize=(4.2 * len(log_ratios), 3.4), layout="constrained")
+    axes = fig.subplots(1, len(log_ratios), squeeze=False)[0]
+    for ax, (camera, values) in zip(axes, log_ratios.items(), strict=True):
+        values = values[np.isfinite(values)]
+        ax.set_title(f"{camera}: {values.size} frames")
+        ax.set_xlabel("log(teacher median depth / GT median depth)")
+        ax.set_ylabel("frames")
+        if values.size == 0:
+            _say(ax, "no frame with pixels gated in both")
+            continue
+        ax.hist(values, bins=int(np.clip(values.size // 4, 10, 60)), color="tab:blue")
+        median = float(np.median(values))
+        ax.axvline(median, color="k", linestyle="--", label=f"median {median:+.3f} (x{np.exp(median):.3g})")
+        ax.legend(loc="upper right", fontsize="small")
+    fig.suptitle("Teacher vs ground truth: median-depth log-ratio per frame")
+    fig.savefig(path, dpi=_DPI)
+
+
+def plot_frame(panels: list[FramePanel], index: int, path: Path) -> None:
+    """Per camera (rows): GT log z and shifted teacher log z on one colour scale, and the residual."""
+    fig = Figure(figsize=(12.5, 3.6 * len(panels)), layout="constrained")
+    axes = fig.subplots(len(panels), 3, squeeze=False)
+    for row, panel in zip(axes, panels, strict=True):
+        _plot_depths(fig, row[0], row[1], panel)
+        _plot_residual(fig, row[2], panel)
+    fig.suptitle(f"frame {index}: depth on one colour scale per camera; grey = not gated")
+    fig.savefig(path, dpi=_DPI)
+
+
+def _plot_depths(fig: Figure, ax_gt: Axes, ax_teacher: Axes, panel: FramePanel) -> None:
+    both = np.concatenate([m[np.isfinite(m)] for m in (panel.gt_log_z, panel.teacher_log_z)])
+    # Percentiles rather than min/max, so a few far pixels do not flatten the whole map.
+    vmin, vmax = np.percentile(both, [1, 99]) if both.size else (0.0, 1.0)
+    for ax, image, title in (
+        (ax_gt, panel.gt_log_z, f"{panel.camera}: GT log z"),
+        (ax_teacher, panel.teacher_log_z, f"{panel.camera}: teacher log z - r  (r = {panel.log_ratio:+.3f})"),
+    ):
+        im = ax.imshow(image, cmap=_with_bad("viridis"), vmin=vmin, vmax=vmax, interpolation="nearest")
+        ax.set_title(title, fontsize="medium")
+        ax.set_axis_off()
+    fig.colorbar(im, ax=[ax_gt, ax_teacher], shrink=0.9, label="log z")
+
+
+def _plot_residual(fig: Figure, ax: Axes, panel: FramePanel) -> None:
+    finite = np.abs(panel.residual[np.isfinite(panel.residual)])
+    limit = float(np.percentile(finite, 99)) if finite.size else 0.0
+    im = ax.imshow(panel.residual, cmap=_with_bad("RdBu_r"), vmin=-(limit or 1.0), vmax=limit or 1.0, interpolation="nearest")
+    ax.set_title(f"{panel.camera}: residual after normalisation (SI error {panel.si_error:.3f})", fontsize="medium")
+    ax.set_axis_off()
+    if not finite.size:
+        _say(ax, "no pixel gated in both" if np.isnan(panel.log_ratio) else "undefined: a map is flat")
+    fig.colorbar(im, ax=ax, shrink=0.9, label="teacher - GT (in MADs)")
+
+
+def _with_bad(name: str) -> Colormap:
+    cmap = colormaps[name].copy()
+    cmap.set_bad(_UNGATED)
+    return cmap
+
+
+def _say(ax: Axes, text: str) -> None:
+    ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes)

@@ -1,0 +1,160 @@
+"""The LIBERO recorder against the real simulator: one short scripted episode, reopened through
+LeRobot's own dataset class."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero")
+pytest.importorskip("lerobot")
+
+from pipeline.sources import libero_recorder, libero_sim  # noqa: E402
+
+SIZE = 128  # small renders keep the test cheap on a CPU; the camera math is size-independent
+STEPS = 30
+REPO_ID = "g3vla/test_libero_sim"
+# Vertical fields of view of LIBERO's cameras (the arena and robot XML files).
+FOVY_DEG = {"agentview": 45.0, "wrist": 75.0}
+
+
+@pytest.fixture(scope="session")
+def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
+    """A one-episode recording and the exact frames handed to LeRobot (spied on the way in)."""
+    root = tmp_path_factory.mktemp("libero_recorder") / "libero_sim"
+    frames: list[dict] = []
+    original = libero_recorder.dataset_frame
+
+    def spy(*args, **kwargs):
+        frame = original(*args, **kwargs)
+        frames.append({k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in frame.items()})
+        return frame
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(libero_recorder, "dataset_frame", spy)
+        out = libero_recorder.record_libero(
+            root, episodes=1, suites=("libero_object",), max_steps=STEPS, size=SIZE, seed=0, progress=False
+        )
+    assert out == root
+    return root, frames
+
+
+@pytest.fixture(scope="session")
+def dataset(recording: tuple[Path, list[dict]]):
+    from lerobot.datasets import LeRobotDataset
+
+    root, _ = recording
+    return LeRobotDataset(REPO_ID, root=root, video_backend="pyav", depth_output_unit="m")
+
+
+def test_layout_and_features(recording: tuple[Path, list[dict]]) -> None:
+    root, frames = recording
+    assert root.is_dir() and not root.with_name(root.name + ".partial").exists()
+    info = json.loads((root / "meta" / "info.json").read_text())
+    assert info["fps"] == libero_recorder.FPS == 20
+    assert info["total_episodes"] == 1 and info["total_frames"] == len(frames) == STEPS
+    features = info["features"]
+    for camera in ("agentview", "wrist"):
+        rgb, depth = features[f"observation.images.{camera}"], features[f"observation.depth.{camera}"]
+        assert rgb["dtype"] == "video" and tuple(rgb["shape"]) == (SIZE, SIZE, 3)
+        assert depth["dtype"] == "video" and tuple(depth["shape"]) == (SIZE, SIZE, 1)
+        assert depth["info"]["is_depth_map"] is True and depth["info"]["depth_unit"] == "m"
+        assert tuple(features[f"observation.calib.{camera}.intrinsics"]["shape"]) == (9,)
+        assert tuple(features[f"observation.calib.{camera}.extrinsics"]["shape"]) == (16,)
+    assert tuple(features["observation.state"]["shape"]) == (8,)
+    assert tuple(features["action"]["shape"]) == (7,)
+
+
+def test_frames_round_trip(recording: tuple[Path, list[dict]], dataset) -> None:
+    _, frames = recording
+    spec = libero_recorder.episode_schedule(("libero_object",), 1, seed=0)[0]
+    assert len(dataset) == len(frames)
+    assert dataset.meta.depth_keys == ["observation.depth.agentview", "observation.depth.wrist"]
+    for i in (0, len(frames) // 2, len(frames) - 1):
+        item, sent = dataset[i], frames[i]
+        assert item["task"] == sent["task"] == libero_sim.task_language(spec.suite, spec.task_id)
+        np.testing.assert_array_equal(item["observation.state"].numpy(), sent["observation.state"])
+        np.testing.assert_array_equal(item["action"].numpy(), sent["action"])
+        for camera in ("agentview", "wrist"):
+            rgb = item[f"observation.images.{camera}"].numpy().transpose(1, 2, 0) * 255.0
+            assert rgb.shape == (SIZE, SIZE, 3)
+            assert np.abs(rgb - sent[f"observation.images.{camera}"]).mean() < 6.0  # lossy AV1
+            for kind in ("intrinsics", "extrinsics"):
+                key = f"observation.calib.{camera}.{kind}"
+                np.testing.assert_array_equal(item[key].numpy(), sent[key])
+
+
+def test_depth_decodes_to_metres_within_quantisation(recording: tuple[Path, list[dict]], dataset) -> None:
+    _, frames = recording
+    for camera in ("agentview", "wrist"):
+        key = f"observation.depth.{camera}"
+        info = dataset.meta.features[key]["info"]
+        lo, hi, shift = info["video.depth_min"], info["video.depth_max"], info["video.shift"]
+        assert info["video.use_log"] is True
+        log_step = (math.log(hi + shift) - math.log(lo + shift)) / 4095  # 12-bit codes
+        for i in (0, len(frames) - 1):
+            sent = frames[i][key][..., 0].astype(np.float64)
+            got = dataset[i][key].numpy()[0].astype(np.float64)
+            assert got.shape == (SIZE, SIZE)
+            # Half a quantum of log(z + shift), mapped back to metres at each pixel's depth.
+            allowed = (sent + shift) * (math.exp(log_step / 2) - 1) + 1e-5
+            assert np.all(np.abs(got - sent) <= allowed), np.abs(got - sent).max()
+            assert 0.01 < sent.min() and sent.max() < 10.0  # inside the quantiser's range
+
+
+def test_calibration(recording: tuple[Path, list[dict]]) -> None:
+    _, frames = recording
+    for camera in ("agentview", "wrist"):
+        Ks = np.stack([f[f"observation.calib.{camera}.intrinsics"] for f in frames]).reshape(-1, 3, 3)
+        f_expected = 0.5 * SIZE / math.tan(math.radians(FOVY_DEG[camera]) / 2)
+        np.testing.assert_allclose(Ks[:, 0, 0], f_expected, rtol=1e-6)
+        np.testing.assert_allclose(Ks[:, 1, 1], f_expected, rtol=1e-6)
+        np.testing.assert_allclose(Ks[:, :2, 2], SIZE / 2)  # +0.5 pixel-centre convention
+        poses = np.stack([f[f"observation.calib.{camera}.extrinsics"] for f in frames]).reshape(-1, 4, 4)
+        R = poses[:, :3, :3].astype(np.float64)
+        np.testing.assert_allclose(R @ R.transpose(0, 2, 1), np.broadcast_to(np.eye(3), R.shape), atol=1e-5)
+        np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
+        np.testing.assert_array_equal(poses[:, 3], np.broadcast_to([0, 0, 0, 1], (len(poses), 4)))
+        assert np.all(R[:, 2, 2] < -0.3)  # OpenCV z (viewing direction) points down at the scene
+    agent = np.stack([f["observation.calib.agentview.extrinsics"] for f in frames])
+    wrist = np.stack([f["observation.calib.wrist.extrinsics"] for f in frames])
+    assert np.ptp(agent, axis=0).max() == 0  # fixed camera
+    assert np.ptp(wrist[:, [3, 7, 11]], axis=0).max() > 0.02  # the wrist camera moves with the arm
+
+
+def test_existing_root_is_refused(tmp_path: Path) -> None:
+    (tmp_path / "ds").mkdir()
+    with pytest.raises(FileExistsError):
+        with libero_recorder.partial_dataset(tmp_path / "ds", REPO_ID, SIZE):
+            pass
+
+
+def test_interrupted_recording_leaves_no_finished_folder(tmp_path: Path) -> None:
+    root = tmp_path / "ds"
+    with pytest.raises(KeyboardInterrupt):
+        with libero_recorder.partial_dataset(root, REPO_ID, SIZE):
+            raise KeyboardInterrupt
+    assert not root.exists() and (tmp_path / "ds.partial").is_dir()
+
+
+def test_schedule_is_deterministic_and_cycles() -> None:
+    suites = ("libero_object", "libero_spatial")
+    a = libero_recorder.episode_schedule(suites, 25, seed=3)
+    assert a == libero_recorder.episode_schedule(suites, 25, seed=3)
+    assert a != libero_recorder.episode_schedule(suites, 25, seed=4)
+    first_pass = {(s.suite, s.task_id) for s in a[:20]}
+    assert len(first_pass) == 20  # every task once before any repeats
+    assert (a[20].suite, a[20].task_id) == (a[0].suite, a[0].task_id)
+    assert a[20].init_index == (a[0].init_index + 1) % len(libero_sim.init_states(a[0].suite, a[0].task_id))
+
+
+def test_pick_place_goals() -> None:
+    goal = libero_recorder.pick_place_goal("libero_object", 0)
+    assert goal == libero_recorder.PickPlaceGoal("in", "alphabet_soup_1", "basket_1", "basket_1_contain_region")
+    goal = libero_recorder.pick_place_goal("libero_spatial", 0)
+    assert goal == libero_recorder.PickPlaceGoal("on", "akita_black_bowl_1", "plate_1", None)
+    assert libero_recorder.pick_place_goal("libero_goal", 0) is None  # "open the drawer"

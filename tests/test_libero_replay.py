@@ -1,0 +1,108 @@
+"""Replaying LIBERO hdf5 demonstrations: the test writes its own demo file in LIBERO's layout from a
+short scripted episode, replays it, and compares with what the episode itself observed."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero")
+pytest.importorskip("lerobot")
+h5py = pytest.importorskip("h5py")
+
+from pipeline.sources import libero_recorder, libero_replay, libero_sim  # noqa: E402
+
+SIZE = 128
+STEPS = 20
+SUITE, TASK_ID = "libero_object", 0
+REPO_ID = "g3vla/test_libero_replay"
+
+
+def write_demo_file(path: Path, bddl: Path, language: str, states: np.ndarray, actions: np.ndarray) -> None:
+    """One demo in the layout of LIBERO's scripts/create_dataset.py output, with the author's
+    machine's absolute BDDL path (as the released files have)."""
+    foreign_bddl = f"/home/someone/LIBERO/libero/libero/bddl_files/{bddl.parent.name}/{bddl.name}"
+    env_args = {"type": 1, "env_name": "Libero_Floor_Manipulation", "problem_name": "libero_floor_manipulation",
+                "bddl_file": foreign_bddl, "env_kwargs": {"control_freq": 20}}
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        data.attrs["env_name"] = env_args["env_name"]
+        data.attrs["problem_info"] = json.dumps({"problem_name": env_args["problem_name"], "domain_name": "robosuite",
+                                                 "language_instruction": language})
+        data.attrs["macros_image_convention"] = "opengl"
+        data.attrs["bddl_file_name"] = foreign_bddl
+        data.attrs["bddl_file_content"] = bddl.read_text()
+        data.attrs["env_args"] = json.dumps(env_args)
+        data.attrs["num_demos"] = 1
+        data.attrs["total"] = len(states)
+        demo = data.create_group("demo_0")
+        demo.create_dataset("states", data=states)
+        demo.create_dataset("actions", data=actions)
+        demo.attrs["num_samples"] = len(states)
+        demo.attrs["init_state"] = states[0]
+
+
+@pytest.fixture(scope="session")
+def episode(tmp_path_factory: pytest.TempPathFactory) -> dict:
+    """A short scripted episode: its simulator states, actions, and what its cameras saw."""
+    env = libero_sim.make_env(SUITE, TASK_ID, SIZE)
+    try:
+        spec = libero_recorder.EpisodeSpec(SUITE, TASK_ID, init_index=0)
+        obs = libero_recorder.start_episode(env, spec, seed=0)
+        goal = libero_recorder.pick_place_goal(SUITE, TASK_ID)
+        rows = []
+        for step in libero_recorder.scripted_episode(env, goal, obs, max_steps=STEPS):
+            frames = libero_sim.camera_frames(env, step.obs)
+            rows.append((step.sim_state, step.action, libero_sim.robot_state(step.obs), frames))
+    finally:
+        env.close()
+    folder = tmp_path_factory.mktemp("libero_replay")
+    states = np.stack([r[0] for r in rows])
+    actions = np.stack([r[1] for r in rows])
+    demo = folder / "demo.hdf5"
+    write_demo_file(demo, libero_sim.bddl_path(SUITE, TASK_ID), "the BDDL's own wording", states, actions)
+    root = libero_replay.replay_libero_demos(demo, folder / "replayed", size=SIZE, repo_id=REPO_ID, progress=False)
+    return {"root": root, "actions": actions, "robot_states": np.stack([r[2] for r in rows]),
+            "frames": [r[3] for r in rows]}
+
+
+def test_replay_matches_the_recorded_episode(episode: dict) -> None:
+    from lerobot.datasets import LeRobotDataset
+
+    ds = LeRobotDataset(REPO_ID, root=episode["root"], video_backend="pyav", depth_output_unit="m")
+    assert ds.meta.total_episodes == 1 and len(ds) == STEPS
+    assert set(ds.meta.features) >= set(libero_recorder.dataset_features(SIZE))
+    for i in range(0, STEPS, 6):
+        item = ds[i]
+        # A packaged task gets LIBERO's file-name instruction, as the LIBERO datasets write it.
+        assert item["task"] == libero_sim.task_language(SUITE, TASK_ID)
+        np.testing.assert_allclose(item["observation.state"].numpy(), episode["robot_states"][i], atol=1e-6)
+        np.testing.assert_array_equal(item["action"].numpy(), episode["actions"][i].astype(np.float32))
+        for camera, seen in episode["frames"][i].items():
+            rgb = item[f"observation.images.{camera}"].numpy().transpose(1, 2, 0) * 255.0
+            assert np.abs(rgb - seen.rgb).mean() < 6.0  # lossy video of the same render
+            depth = item[f"observation.depth.{camera}"].numpy()[0]
+            assert np.abs(depth - seen.depth).max() < 2e-3  # 12-bit log quantisation, <= 0.7 mm here
+            np.testing.assert_allclose(
+                item[f"observation.calib.{camera}.extrinsics"].numpy().reshape(4, 4), seen.c2w, atol=1e-5
+            )
+            np.testing.assert_allclose(item[f"observation.calib.{camera}.intrinsics"].numpy().reshape(3, 3), seen.K)
+
+
+def test_packaged_task_found_from_a_foreign_path() -> None:
+    name = "/data/x/bddl_files/libero_spatial/" + libero_sim.bddl_path("libero_spatial", 3).name
+    assert libero_sim.packaged_task(name) == ("libero_spatial", 3)
+    assert libero_sim.packaged_task("/data/x/bddl_files/my_suite/task.bddl") is None
+
+
+def test_unpackaged_task_uses_the_stored_bddl(tmp_path: Path) -> None:
+    content = libero_sim.bddl_path(SUITE, TASK_ID).read_text()
+    attrs = {"bddl_file_name": "/elsewhere/custom/my_task.bddl", "bddl_file_content": content,
+             "problem_info": json.dumps({"language_instruction": "put it there"})}
+    bddl, language = libero_replay.demo_task(attrs, tmp_path)
+    assert bddl.read_text() == content and language == "put it there"
+    with pytest.raises(ValueError, match="no BDDL text"):
+        libero_replay.demo_task({"bddl_file_name": "/elsewhere/custom/my_task.bddl"}, tmp_path)
