@@ -60,6 +60,8 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("Ray 2 workers / 1 worker", get("ray", "ray", "ratio"), "CPU-bound sim_depth build, one Ray session")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
+    for row in get("pi3x", "rows") or []:
+        add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
     return out
 
 

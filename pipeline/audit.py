@@ -12,8 +12,10 @@ import numpy as np
 
 from cache_schemas.format import Cache
 from cache_schemas.gate import gate_mask
+from pipeline.consistency import Agreement, cross_view_agreement
 
 _PERCENTILES = (1, 5, 50, 95, 99)
+_AGREEMENT_FRAMES = 16
 
 
 def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -> dict[str, Any]:
@@ -45,14 +47,30 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
     log_z = {c: [] for c in cache.cameras}
     passed = np.zeros(len(cache.cameras))
     counted = np.zeros(len(cache.cameras))
-    for r in rows:
+    depth_is_metric = a["conventions"]["depth_kind"] == "planar_z_metres"
+    pairs = [(i, j) for i in range(len(cache.cameras)) for j in range(len(cache.cameras)) if i != j]
+    agreements: dict[tuple[int, int], list[Agreement]] = {p: [] for p in pairs}
+    for k, r in enumerate(rows):
         t = targets[int(r)].astype(np.float32)  # (V, 4, H, W)
-        gate = gate_mask(t[:, 3], tau)
+        gate = gate_mask(t[:, 3], tau) & valid[k][:, None, None]
         for v, cam in enumerate(cache.cameras):
             counted[v] += gate[v].size
             passed[v] += gate[v].sum()
             log_z[cam].append(t[v, 2][gate[v]])
-    depth_is_metric = a["conventions"]["depth_kind"] == "planar_z_metres"
+        # Cross-view agreement needs metric depth (rule 5); on a subsample, it is the costly part.
+        if depth_is_metric and k % max(1, len(rows) // _AGREEMENT_FRAMES) == 0:
+            for i, j in pairs:
+                agreements[(i, j)].append(cross_view_agreement(t[i], gate[i], c2w[k, i], t[j], gate[j], K[k, j], c2w[k, j]))
+    report["cross_view"] = {
+        f"{cache.cameras[i]}->{cache.cameras[j]}": {
+            "frames": len(found),
+            "agree": float(np.mean([x.agree for x in found])),
+            "nearer": float(np.mean([x.nearer for x in found])),
+            "consistent_frames": float(np.mean([x.consistent for x in found])),
+        }
+        for (i, j), found in agreements.items()
+        if found
+    }
     for v, cam in enumerate(cache.cameras):
         z = np.concatenate(log_z[cam]) if log_z[cam] else np.zeros(0)
         centres = c2w[:, v, :3, 3]
@@ -113,4 +131,9 @@ def format_report(report: dict[str, Any]) -> str:
         lines.append(f"  K       fx {k['fx']['min']:.2f}..{k['fx']['max']:.2f}  fy {k['fy']['min']:.2f}..{k['fy']['max']:.2f}  cx {k['cx']['min']:.2f}..{k['cx']['max']:.2f}  cy {k['cy']['min']:.2f}..{k['cy']['max']:.2f}")
         p = e["pose"]
         lines.append(f"  pose    centre {p['centre_min']} .. {p['centre_max']}  det R {p['det_R']}  handedness {p['handedness']:+d}")
+    for pair, e in report.get("cross_view", {}).items():
+        lines.append(
+            f"cross-view {pair}: {100 * e['agree']:.1f}% of points agree within 2%, {100 * e['nearer']:.2f}% in free space; "
+            f"{100 * e['consistent_frames']:.0f}% of {e['frames']} frames consistent"
+        )
     return "\n".join(lines)

@@ -15,6 +15,7 @@ from matplotlib import colormaps
 from matplotlib.axes import Axes
 from matplotlib.colors import Colormap
 from matplotlib.figure import Figure
+from matplotlib.ticker import MaxNLocator
 
 # Pixels outside a map's gate are NaN and drawn in this colour.
 _UNGATED = "0.85"
@@ -48,7 +49,9 @@ def plot_log_ratio_histograms(log_ratios: dict[str, np.ndarray], path: Path) -> 
         ax.hist(values, bins=int(np.clip(values.size // 4, 10, 60)), color="tab:blue")
         median = float(np.median(values))
         ax.axvline(median, color="k", linestyle="--", label=f"median {median:+.3f} (x{np.exp(median):.3g})")
-        ax.legend(loc="upper right", fontsize="small")
+        ax.legend(loc="best", fontsize="small")
+        ax.xaxis.set_major_locator(MaxNLocator(5))
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
     fig.suptitle("Teacher vs ground truth: median-depth log-ratio per frame")
     fig.savefig(path, dpi=_DPI)
 

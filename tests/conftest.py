@@ -93,3 +93,22 @@ def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeo
         if done_dir.is_dir() and len(list(done_dir.iterdir())) >= at_least:
             return
         time.sleep(0.005)
+
+
+@pytest.fixture(scope="session")
+def libero_dataset(tmp_path_factory) -> Path:
+    """Two short episodes recorded in the real LIBERO simulator (one libero_object and one
+    libero_spatial task), in the recorder's LeRobot v3 layout."""
+    from pipeline.sources.libero_recorder import record_libero
+
+    root = tmp_path_factory.mktemp("libero") / "dataset"
+    record_libero(root, episodes=2, max_steps=24, progress=False)
+    return root
+
+
+@pytest.fixture(scope="session")
+def libero_cache(libero_dataset, tmp_path_factory) -> Path:
+    """A simulator-depth cache of `libero_dataset`, built through the CLI."""
+    out = tmp_path_factory.mktemp("libero_cache") / "cache"
+    run_cli("build", "--dataset", libero_dataset, "--out", out, "--shard-size", "16", "--quiet")
+    return out

@@ -1,0 +1,39 @@
+"""Losses: the gated distillation loss (paper eqs 5-6) and the flow-matching action loss.
+
+    m = valid view  and  sigmoid(c) > tau                                     (eq. 5, the gate)
+    L_distill = sum m (0.5 ||q_hat - q||^2 + (d_hat - d)^2) / (sum m + eps)   (eq. 6)
+
+The sums run over every view and pixel of the batch: a masked mean over all supervised pixels, so
+for one sample it is exactly eq. 6 and a batch weighs every supervised pixel equally. Gated-out
+pixels are selected away (not multiplied by zero), so non-finite targets there cannot leak in.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+
+def gated_distillation_loss(pred: Tensor, target: Tensor, valid: Tensor, tau: float = 0.1, eps: float = 1e-6) -> Tensor:
+    """pred (B, V, 3, H, W): ray_x, ray_y, log_z; target (B, V, 4, H, W) in the cache's channel order
+    (ray_x, ray_y, log_z, conf_logit); valid (B, V) bool. Returns a scalar tensor."""
+    if pred.shape[2] != 3 or target.shape[2] != 4 or pred.shape[:2] != target.shape[:2] or pred.shape[3:] != target.shape[3:]:
+        raise ValueError(f"pred {tuple(pred.shape)} / target {tuple(target.shape)}: expected (B, V, 3, H, W) and (B, V, 4, H, W)")
+    if valid.shape != pred.shape[:2]:
+        raise ValueError(f"valid {tuple(valid.shape)} does not match (B, V) = {tuple(pred.shape[:2])}")
+    pred = pred.float()
+    target = target.to(pred.device, torch.float32)
+    gate = (torch.sigmoid(target[:, :, 3]) > tau) & valid.to(pred.device, torch.bool)[:, :, None, None]  # (B, V, H, W)
+    per_pixel = 0.5 * (pred[:, :, :2] - target[:, :, :2]).square().sum(dim=2) + (pred[:, :, 2] - target[:, :, 2]).square()
+    per_pixel = torch.where(gate, per_pixel, torch.zeros((), device=pred.device))
+    return per_pixel.sum() / (gate.sum() + eps)
+
+
+def flow_matching_loss(velocity: Tensor, noise: Tensor, actions: Tensor, is_pad: Tensor | None = None) -> Tensor:
+    """pi0's objective: the network predicts u = noise - actions at x_t = t noise + (1 - t) actions.
+    Mean squared error over chunk steps and action dimensions, padded steps excluded."""
+    err = (velocity.float() - (noise - actions).float()).square().mean(dim=-1)  # (B, T)
+    if is_pad is None:
+        return err.mean()
+    keep = (~is_pad).float()
+    return (err * keep).sum() / keep.sum().clamp_min(1.0)
