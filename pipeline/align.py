@@ -18,7 +18,7 @@ from tqdm import tqdm
 from cache_schemas.errors import CacheError
 from cache_schemas.format import Cache, array_specs, create_cache, open_cache
 from pipeline.compare import LOG_Z, check_comparable, gated_log_depth, map_log_ratios
-from pipeline.writer import _fsync_shard_object
+from pipeline.writer import write_shard_arrays
 
 METHOD = "per-frame-camera median log-ratio"
 # A map with no pixel gated in both caches has no measurable scale: it is left as it is.
@@ -45,7 +45,7 @@ def align_cache(teacher: Cache, gt: Cache, out: Path, progress: bool = False) ->
         start, stop = aligned.shard_bounds(shard)
         values = {name: teacher.array(name)[start:stop] for name in names}
         values["targets"] = shifted_targets(teacher, gt, start, stop, values["targets"], values["valid"])
-        _write_shard(aligned, shard, values)
+        write_shard_arrays(aligned, shard, values)
     return out
 
 
@@ -79,12 +79,3 @@ def shifted_targets(teacher: Cache, gt: Cache, start: int, stop: int, targets: n
     out[:, :, LOG_Z] = (log_z - shift[..., None, None]).astype(np.float16)
     return out
 
-
-def _write_shard(cache: Cache, shard: int, values: dict[str, np.ndarray]) -> None:
-    """The writer's protocol: write every array of the shard, make it durable, then mark it done."""
-    start, stop = cache.shard_bounds(shard)
-    for name, value in values.items():
-        cache.array(name)[start:stop] = value
-        _fsync_shard_object(cache, name, shard)
-    cache.array("shard_done")[shard] = 1
-    _fsync_shard_object(cache, "shard_done", shard)

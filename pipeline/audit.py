@@ -12,6 +12,7 @@ import numpy as np
 
 from cache_schemas.format import Cache
 from cache_schemas.gate import gate_mask
+from pipeline.sampling import spread_rows
 from pipeline.consistency import Agreement, cross_view_agreement
 
 _PERCENTILES = (1, 5, 50, 95, 99)
@@ -97,9 +98,7 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
 
 def _sample_rows(cache: Cache, done: np.ndarray, max_frames: int) -> np.ndarray:
     rows = np.concatenate([np.arange(*cache.shard_bounds(s)) for s in np.flatnonzero(done)]) if done.any() else np.zeros(0, int)
-    if len(rows) > max_frames:
-        rows = rows[np.linspace(0, len(rows) - 1, max_frames).round().astype(int)]
-    return rows
+    return spread_rows(rows, max_frames)
 
 
 def _percentiles(x: np.ndarray) -> dict[str, float] | None:

@@ -132,5 +132,37 @@ def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None
     click.echo(json.dumps(report, indent=2) if as_json else format_report(report))
 
 
+@main.command()
+@click.argument("teacher_cache", type=click.Path(path_type=Path))
+@click.argument("gt_cache", type=click.Path(path_type=Path))
+@click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Report folder: report.json and PNG plots.")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--frame", default=None, type=int, help="Global index of the frame to plot (default: the worst).")
+@click.option("--max-frames", default=None, type=int, help="Compare this many frames spread over the cache (default: all).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def compare(teacher_cache: Path, gt_cache: Path, out: Path, as_json: bool, frame: int | None, max_frames: int | None, quiet: bool) -> None:
+    """Teacher depth against ground truth: median-depth log-ratios, scale-invariant error, gate rates, plots."""
+    from cache_schemas.format import open_cache
+    from pipeline.compare import compare_caches, format_comparison
+
+    report = compare_caches(open_cache(teacher_cache), open_cache(gt_cache), frame=frame, out_dir=out, max_frames=max_frames, progress=not quiet)
+    click.echo(json.dumps(report, indent=2) if as_json else format_comparison(report))
+
+
+@main.command()
+@click.argument("teacher_cache", type=click.Path(path_type=Path))
+@click.option("--to", "gt_cache", type=click.Path(path_type=Path), required=True, help="Ground-truth cache of the same dataset.")
+@click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Aligned cache folder to create (must not exist).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def align(teacher_cache: Path, gt_cache: Path, out: Path, quiet: bool) -> None:
+    """A diagnostic copy of a teacher cache, its log z shifted per frame and camera to the ground truth's median depth."""
+    from cache_schemas.format import open_cache
+    from pipeline.align import align_cache
+
+    click.echo(str(align_cache(open_cache(teacher_cache), open_cache(gt_cache), out, progress=not quiet)))
+
+
 if __name__ == "__main__":
     main()

@@ -34,6 +34,7 @@ from tqdm import tqdm
 from cache_schemas.errors import CacheError
 from cache_schemas.format import CHANNELS, RESOLUTION, Cache
 from cache_schemas.gate import gate_mask
+from pipeline.sampling import spread_rows
 from pipeline.plots import FramePanel, plot_frame, plot_log_ratio_histograms
 
 LOG_Z = CHANNELS.index("log_z")
@@ -105,6 +106,7 @@ class FrameComparison:
 
 
 def compare_frame(teacher_log_z: np.ndarray, teacher_gate: np.ndarray, gt_log_z: np.ndarray, gt_gate: np.ndarray) -> FrameComparison:
+    """The numbers of one frame, from both caches' log z and gates (V, H, W)."""
     joint = teacher_gate & gt_gate
     si = [scale_invariant_error(t[m], g[m]) for t, g, m in zip(teacher_log_z, gt_log_z, joint, strict=True)]
     return FrameComparison(
@@ -112,6 +114,31 @@ def compare_frame(teacher_log_z: np.ndarray, teacher_gate: np.ndarray, gt_log_z:
         si_error=np.array(si),
         passed=np.stack([teacher_gate.sum((1, 2)), gt_gate.sum((1, 2)), joint.sum((1, 2))]),
     )
+
+
+def frame_panels(cameras: list[str], teacher_log_z: np.ndarray, teacher_gate: np.ndarray, gt_log_z: np.ndarray, gt_gate: np.ndarray) -> list[FramePanel]:
+    """The drawable maps of one frame; the teacher is shifted by -r, as `align` does, so both maps
+    share one colour scale."""
+    result = compare_frame(teacher_log_z, teacher_gate, gt_log_z, gt_gate)
+    panels = []
+    for c, cam in enumerate(cameras):
+        joint = teacher_gate[c] & gt_gate[c]
+        shift = 0.0 if np.isnan(result.log_ratio[c]) else result.log_ratio[c]
+        residual = np.full(joint.shape, np.nan)
+        values = normalised_residual(teacher_log_z[c][joint], gt_log_z[c][joint])
+        if values is not None:
+            residual[joint] = values
+        panels.append(
+            FramePanel(
+                camera=cam,
+                gt_log_z=np.where(gt_gate[c], gt_log_z[c], np.nan),
+                teacher_log_z=np.where(teacher_gate[c], teacher_log_z[c] - shift, np.nan),
+                residual=residual,
+                log_ratio=float(result.log_ratio[c]),
+                si_error=float(result.si_error[c]),
+            )
+        )
+    return panels
 
 
 class _FrameReader:
@@ -136,7 +163,7 @@ def compare_caches(teacher: Cache, gt: Cache, frame: int | None = None, out_dir:
     check_comparable(teacher, gt)
     if frame is not None and not 0 <= frame < teacher.num_frames:
         raise CacheError(f"frame {frame} is out of range for caches of {teacher.num_frames} frames")
-    rows = _rows(teacher.num_frames, max_frames)
+    rows = spread_rows(np.arange(teacher.num_frames), max_frames)
     readers = _FrameReader(teacher), _FrameReader(gt)
     v = len(teacher.cameras)
     log_ratio, si_error = np.full((len(rows), v), np.nan), np.full((len(rows), v), np.nan)
@@ -145,18 +172,13 @@ def compare_caches(teacher: Cache, gt: Cache, frame: int | None = None, out_dir:
         result = compare_frame(*readers[0].read(int(row)), *readers[1].read(int(row)))
         log_ratio[k], si_error[k] = result.log_ratio, result.si_error
         passed += result.passed
-    order = _rank(log_ratio)
+    scores = _frame_scores(log_ratio)
+    order = _rank(scores)
     plot_row = int(rows[order[0]]) if frame is None else frame
-    report = _report(teacher, gt, rows, order, log_ratio, si_error, passed / (len(rows) * RESOLUTION**2), plot_row)
+    report = _report(teacher, gt, rows, order, scores, log_ratio, si_error, passed / (len(rows) * RESOLUTION**2), plot_row)
     if out_dir is not None:
         _write_outputs(report, readers, teacher.cameras, log_ratio, out_dir)
     return report
-
-
-def _rows(num_frames: int, max_frames: int | None) -> np.ndarray:
-    if max_frames is None or max_frames >= num_frames:
-        return np.arange(num_frames)
-    return np.unique(np.linspace(0, num_frames - 1, max_frames).round().astype(int))
 
 
 def _frame_scores(log_ratio: np.ndarray) -> np.ndarray:
@@ -166,15 +188,13 @@ def _frame_scores(log_ratio: np.ndarray) -> np.ndarray:
     return np.divide(total, count, out=np.full(len(count), np.nan), where=count > 0)
 
 
-def _rank(log_ratio: np.ndarray) -> np.ndarray:
+def _rank(scores: np.ndarray) -> np.ndarray:
     """Positions of the frames, worst score first; frames with no score last; ties by row."""
-    scores = _frame_scores(log_ratio)
     return np.argsort(-np.where(np.isnan(scores), -np.inf, scores), kind="stable")
 
 
-def _report(teacher: Cache, gt: Cache, rows: np.ndarray, order: np.ndarray, log_ratio: np.ndarray, si_error: np.ndarray, pass_rate: np.ndarray, plot_row: int) -> dict[str, Any]:
+def _report(teacher: Cache, gt: Cache, rows: np.ndarray, order: np.ndarray, scores: np.ndarray, log_ratio: np.ndarray, si_error: np.ndarray, pass_rate: np.ndarray, plot_row: int) -> dict[str, Any]:
     cameras = teacher.cameras
-    scores = _frame_scores(log_ratio)
     per_camera = {
         cam: {
             "gate_pass_rate": {"teacher": float(pass_rate[0, c]), "gt": float(pass_rate[1, c]), "both": float(pass_rate[2, c])},
@@ -234,31 +254,6 @@ def _write_outputs(report: dict[str, Any], readers: tuple[_FrameReader, _FrameRe
     plot_frame(frame_panels(cameras, *readers[0].read(row), *readers[1].read(row)), row, out_dir / frame_file)
     report["plots"] = [HISTOGRAM_FILE, frame_file]
     (out_dir / REPORT_FILE).write_text(json.dumps(report, indent=2))
-
-
-def frame_panels(cameras: list[str], teacher_log_z: np.ndarray, teacher_gate: np.ndarray, gt_log_z: np.ndarray, gt_gate: np.ndarray) -> list[FramePanel]:
-    """The drawable maps of one frame; the teacher is shifted by -r, as `align` does, so both maps
-    share one colour scale."""
-    result = compare_frame(teacher_log_z, teacher_gate, gt_log_z, gt_gate)
-    panels = []
-    for c, cam in enumerate(cameras):
-        joint = teacher_gate[c] & gt_gate[c]
-        shift = 0.0 if np.isnan(result.log_ratio[c]) else result.log_ratio[c]
-        residual = np.full(joint.shape, np.nan)
-        values = normalised_residual(teacher_log_z[c][joint], gt_log_z[c][joint])
-        if values is not None:
-            residual[joint] = values
-        panels.append(
-            FramePanel(
-                camera=cam,
-                gt_log_z=np.where(gt_gate[c], gt_log_z[c], np.nan),
-                teacher_log_z=np.where(teacher_gate[c], teacher_log_z[c] - shift, np.nan),
-                residual=residual,
-                log_ratio=float(result.log_ratio[c]),
-                si_error=float(result.si_error[c]),
-            )
-        )
-    return panels
 
 
 def format_comparison(report: dict[str, Any]) -> str:

@@ -73,7 +73,7 @@ def _plot_depths(fig: Figure, ax_gt: Axes, ax_teacher: Axes, panel: FramePanel) 
     vmin, vmax = np.percentile(both, [1, 99]) if both.size else (0.0, 1.0)
     for ax, image, title in (
         (ax_gt, panel.gt_log_z, f"{panel.camera}: GT log z"),
-        (ax_teacher, panel.teacher_log_z, f"{panel.camera}: teacher log z - r  (r = {panel.log_ratio:+.3f})"),
+        (ax_teacher, panel.teacher_log_z, f"{panel.camera}: teacher log z - r  (r = {_number(panel.log_ratio, '+.3f')})"),
     ):
         im = ax.imshow(image, cmap=_with_bad("viridis"), vmin=vmin, vmax=vmax, interpolation="nearest")
         ax.set_title(title, fontsize="medium")
@@ -84,8 +84,9 @@ def _plot_depths(fig: Figure, ax_gt: Axes, ax_teacher: Axes, panel: FramePanel) 
 def _plot_residual(fig: Figure, ax: Axes, panel: FramePanel) -> None:
     finite = np.abs(panel.residual[np.isfinite(panel.residual)])
     limit = float(np.percentile(finite, 99)) if finite.size else 0.0
-    im = ax.imshow(panel.residual, cmap=_with_bad("RdBu_r"), vmin=-(limit or 1.0), vmax=limit or 1.0, interpolation="nearest")
-    ax.set_title(f"{panel.camera}: residual after normalisation (SI error {panel.si_error:.3f})", fontsize="medium")
+    limit = limit if limit > 0 else 1.0  # an empty or all-zero residual still needs a colour range
+    im = ax.imshow(panel.residual, cmap=_with_bad("RdBu_r"), vmin=-limit, vmax=limit, interpolation="nearest")
+    ax.set_title(f"{panel.camera}: residual after normalisation (SI error {_number(panel.si_error, '.3f')})", fontsize="medium")
     ax.set_axis_off()
     if not finite.size:
         _say(ax, "no pixel gated in both" if np.isnan(panel.log_ratio) else "undefined: a map is flat")
@@ -93,10 +94,12 @@ def _plot_residual(fig: Figure, ax: Axes, panel: FramePanel) -> None:
 
 
 def _with_bad(name: str) -> Colormap:
-    cmap = colormaps[name].copy()
-    cmap.set_bad(_UNGATED)
-    return cmap
+    return colormaps[name].with_extremes(bad=_UNGATED)
 
 
 def _say(ax: Axes, text: str) -> None:
     ax.text(0.5, 0.5, text, ha="center", va="center", transform=ax.transAxes)
+
+
+def _number(x: float, spec: str) -> str:
+    return "n/a" if np.isnan(x) else format(x, spec)

@@ -34,6 +34,12 @@ def write_shard(cache: Cache, shard: int, batch: FrameBatch, frames: ConvertedBa
     }
     if cache.attrs["has_rgb"]:
         values["rgb"] = np.ascontiguousarray(frames.rgb.transpose(0, 1, 4, 2, 3))
+    write_shard_arrays(cache, shard, values)
+
+
+def write_shard_arrays(cache: Cache, shard: int, values: dict[str, np.ndarray]) -> None:
+    """The writer's protocol: write every array of the shard, make it durable, then mark it done."""
+    start, stop = cache.shard_bounds(shard)
     for name, value in values.items():
         cache.array(name)[start:stop] = value
     for name in values:

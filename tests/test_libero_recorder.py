@@ -158,3 +158,20 @@ def test_pick_place_goals() -> None:
     goal = libero_recorder.pick_place_goal("libero_spatial", 0)
     assert goal == libero_recorder.PickPlaceGoal("on", "akita_black_bowl_1", "plate_1", None)
     assert libero_recorder.pick_place_goal("libero_goal", 0) is None  # "open the drawer"
+
+
+def test_wrist_pose_is_sampled_with_the_robot_state(recording: tuple[Path, list[dict]]) -> None:
+    """The wrist camera is bolted to the hand, so its pose in the recorded eef frame is constant.
+    A pose read from the simulator after env.step instead of sampled with the observation drifts
+    by the motion of the substeps in between (0.1-1 mm at the script's speeds)."""
+    from robosuite.utils.transform_utils import axisangle2quat, quat2mat
+
+    _, frames = recording
+    offsets = []
+    for f in frames:
+        state = f["observation.state"].astype(np.float64)
+        R_eef = quat2mat(axisangle2quat(state[3:6]))
+        c2w = f["observation.calib.wrist.extrinsics"].reshape(4, 4).astype(np.float64)
+        offsets.append(np.concatenate([R_eef.T @ (c2w[:3, 3] - state[:3]), (R_eef.T @ c2w[:3, :3]).ravel()]))
+    assert np.ptp(np.stack(offsets), axis=0).max() < 2e-5
+    assert np.ptp([f["observation.state"][:3] for f in frames], axis=0).max() > 0.02  # the arm did move

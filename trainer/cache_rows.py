@@ -154,8 +154,5 @@ class CacheRows:
     def _read_zarr(self, rows: np.ndarray) -> np.ndarray:
         if len(rows) == 0:
             return np.empty((0, *self.frame_shape), dtype=self.dtype)
-        order = np.argsort(rows, kind="stable")
-        data = self._array().oindex[rows[order]]
-        out = np.empty_like(data)
-        out[order] = data
-        return out
+        unique, inverse = np.unique(rows, return_inverse=True)  # zarr wants sorted, distinct rows
+        return self._array().oindex[unique][inverse]

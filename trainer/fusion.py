@@ -25,6 +25,7 @@ from trainer.rope import Rope2D
 
 @dataclass(frozen=True)
 class GeometryConfig:
+    enabled: bool = True  # False: no geometric module at all (tokens pass through; benchmarks)
     ray_embedding: bool = True
     prope: bool = True
     heads: int = 8
@@ -37,10 +38,10 @@ class GeometricModule(nn.Module):
     def __init__(self, dim: int, config: GeometryConfig, grid: int = 16, image_size: int = 224):
         super().__init__()
         self.config, self.grid, self.image_size = config, grid, image_size
-        self.ray_embedding = RayEmbedding(dim, grid, image_size) if config.ray_embedding else None
+        self.ray_embedding = RayEmbedding(dim, grid, image_size) if config.enabled and config.ray_embedding else None
         kw = dict(mlp_ratio=config.mlp_ratio, qk_norm=config.qk_norm, layerscale=config.layerscale)
-        self.frame_block = Block(dim, config.heads, **kw)
-        self.global_block = Block(dim, config.heads, **kw)
+        self.frame_block = Block(dim, config.heads, **kw) if config.enabled else None
+        self.global_block = Block(dim, config.heads, **kw) if config.enabled else None
         self.head_dim = dim // config.heads
         self.frame_rope = Rope2D(self.head_dim, grid)
 
@@ -49,6 +50,8 @@ class GeometricModule(nn.Module):
         keep = valid[:, :, None, None]
         K, c2w = placeholder_cameras(K.float(), c2w.float(), valid, self.image_size, self.image_size)
         x = torch.where(keep, tokens, torch.zeros((), dtype=tokens.dtype, device=tokens.device))
+        if not self.config.enabled:
+            return x
         if self.ray_embedding is not None:
             x = self.ray_embedding(x, K)
         x = self.frame_block(x.reshape(b * v, n, d), pos=self.frame_rope).reshape(b, v * n, d)

@@ -72,19 +72,24 @@ class Attention(nn.Module):
 
 
 class Block(nn.Module):
-    """Pre-norm transformer block: x + ls(attn(norm(x))), then x + ls(mlp(norm(x)))."""
+    """Pre-norm transformer block: x + ls(attn(norm(x))), then x + ls(mlp(norm(x))).
+    `mlp_ratio` 0 makes it an attention layer alone."""
 
     def __init__(self, dim: int, heads: int, mlp_ratio: float = 4.0, qk_norm: bool = False, layerscale: float | None = None):
         super().__init__()
         self.norm1 = nn.LayerNorm(dim)
         self.attn = Attention(dim, heads, qk_norm=qk_norm)
         self.ls1 = LayerScale(dim, layerscale) if layerscale is not None else nn.Identity()
-        self.norm2 = nn.LayerNorm(dim)
-        self.mlp = Mlp(dim, mlp_ratio)
-        self.ls2 = LayerScale(dim, layerscale) if layerscale is not None else nn.Identity()
+        self.mlp = None
+        if mlp_ratio > 0:
+            self.norm2 = nn.LayerNorm(dim)
+            self.mlp = Mlp(dim, mlp_ratio)
+            self.ls2 = LayerScale(dim, layerscale) if layerscale is not None else nn.Identity()
 
     def forward(self, x: Tensor, mask: Tensor | None = None, pos: PositionalTransform | None = None) -> Tensor:
         x = x + self.ls1(self.attn(self.norm1(x), mask=mask, pos=pos))
+        if self.mlp is None:
+            return x
         return x + self.ls2(self.mlp(self.norm2(x)))
 
 

@@ -106,11 +106,12 @@ class LeRobotSource:
         if len(index) != self.num_frames or not np.array_equal(index, np.arange(self.num_frames)):
             raise DatasetError(f"{self.root}: frame rows are not the global indices 0..{self.num_frames - 1} in order")
 
-    def check_calibration(self) -> None:
-        """Validate the calibration of every frame up front (cheap: a few columns), so that a bad K
-        or pose fails the build before any shard is written."""
+    def check_calibration(self, block: int = 8192) -> None:
+        """Validate the calibration of every frame up front (cheap: a few columns, read in blocks so
+        memory does not grow with the dataset), so a bad K or pose fails before any shard is written."""
         for cam in self.profile.cameras:
-            self._calibration(cam, 0, self.num_frames)
+            for start in range(0, self.num_frames, block):
+                self._calibration(cam, start, min(start + block, self.num_frames))
 
     def read(self, start: int, stop: int, with_depth: bool) -> FrameBatch:
         """Frames [start, stop) of every profile camera."""

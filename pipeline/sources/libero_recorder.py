@@ -220,16 +220,22 @@ class ScriptedPickPlace:
         candidates = self._grasp_candidates()
         return min(candidates, key=lambda c: self._collisions(c, eef, gripper))
 
-    def _place_heights(self) -> tuple[np.ndarray, float, float]:
-        """(xy above the target, eef height to carry at, eef height to release at)."""
-        lo, hi = self._bounds(self.goal.target)
+    def _place(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, float, float]:
+        """(eef xy that puts the picked object's origin over the place point, eef height to carry
+        at, eef height to release at). LIBERO's "on" wants the two objects' origins within 3 cm,
+        "in" wants the picked origin inside the region box."""
+        _, hi = self._bounds(self.goal.target)
         carry = hi[2] + self.CLEARANCE + self.hold_offset
-        if self.goal.region is not None:
-            # "in": lower into the containment region rather than dropping from above its rim.
+        if self.goal.region is None:
+            place = obs[f"{self.goal.target}_pos"][:2]
+            release = hi[2] + self.RELEASE_GAP + self.hold_offset
+        else:
+            # Lower into the containment region rather than dropping from above its rim.
             lo, region_hi = libero_sim.site_bounds(self.env, self.goal.region)
-            hi = np.maximum(lo, region_hi)
-        release = (lo[2] if self.goal.region is not None else hi[2]) + self.RELEASE_GAP + self.hold_offset
-        return (lo[:2] + hi[:2]) / 2, carry, release
+            place = (lo[:2] + region_hi[:2]) / 2
+            release = lo[2] + self.RELEASE_GAP + self.hold_offset
+        grip_offset = obs["robot0_eef_pos"][:2] - obs[f"{self.goal.picked}_pos"][:2]
+        return place + grip_offset, carry, release
 
     def _next(self, phase: str) -> None:
         self.phase, self.phase_steps = phase, 0
@@ -261,7 +267,7 @@ class ScriptedPickPlace:
                 self._next("lift")
         elif self.phase in ("lift", "carry", "lower"):
             grip = _CLOSE
-            above, carry, release = self._place_heights()
+            above, carry, release = self._place(obs)
             goal = {
                 "lift": np.array([eef[0], eef[1], max(carry, self.grasp[2] + self.HOVER)]),
                 "carry": np.array([above[0], above[1], carry]),

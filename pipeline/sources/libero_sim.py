@@ -211,7 +211,7 @@ def make_env_from_bddl(bddl: Path, size: int = 256) -> OffScreenRenderEnv:
         )
     from libero.libero.envs import OffScreenRenderEnv
 
-    return OffScreenRenderEnv(
+    env = OffScreenRenderEnv(
         bddl_file_name=str(bddl),
         camera_names=list(CAMERAS.values()),
         camera_heights=size,
@@ -219,6 +219,29 @@ def make_env_from_bddl(bddl: Path, size: int = 256) -> OffScreenRenderEnv:
         camera_depths=True,
         control_freq=CONTROL_FREQ_HZ,
     )
+    _observe_camera_poses(env)
+    return env
+
+
+def _observe_camera_poses(env: OffScreenRenderEnv) -> None:
+    """Add a `<camera>_c2w` observation, sampled together with the images.
+
+    robosuite samples observations once per control step at a substep fixed by its timers' phase
+    (here the 24th of 25), not at the end of the step, so a pose read from the simulator after
+    env.step would belong to a later instant than the image and the robot state. An observable
+    is sampled with the others, and survives resets (robosuite re-binds sensors, not observables).
+    """
+    from robosuite.utils.camera_utils import get_camera_extrinsic_matrix
+    from robosuite.utils.observables import Observable, sensor
+
+    inner = env.env
+    for sim_camera in CAMERAS.values():
+
+        @sensor(modality="image")  # grouped with the images, so never concatenated into a state
+        def pose(obs_cache: dict, camera: str = sim_camera) -> np.ndarray:
+            return get_camera_extrinsic_matrix(inner.sim, camera)  # inner.sim is replaced on hard reset
+
+        inner.add_observable(Observable(name=f"{sim_camera}_c2w", sensor=pose, sampling_rate=inner.control_freq))
 
 
 @dataclass(frozen=True)
@@ -237,16 +260,8 @@ def pinhole_from_raw(raw: np.ndarray) -> np.ndarray:
 
 
 def camera_frames(env: OffScreenRenderEnv, obs: dict[str, np.ndarray]) -> dict[str, CameraFrame]:
-    """Both cameras of an observation, keyed by dataset camera name.
-
-    Must be called before the simulator moves again: the poses are read from the live simulator
-    state, which is the state the observation was rendered from.
-    """
-    from robosuite.utils.camera_utils import (
-        get_camera_extrinsic_matrix,
-        get_camera_intrinsic_matrix,
-        get_real_depth_map,
-    )
+    """Both cameras of an observation of an env from `make_env`, keyed by dataset camera name."""
+    from robosuite.utils.camera_utils import get_camera_intrinsic_matrix, get_real_depth_map
 
     sim = env.sim
     frames = {}
@@ -258,7 +273,7 @@ def camera_frames(env: OffScreenRenderEnv, obs: dict[str, np.ndarray]) -> dict[s
             rgb=rgb,
             depth=pinhole_from_raw(depth).astype(np.float32),
             K=np.asarray(get_camera_intrinsic_matrix(sim, sim_camera, h, w), dtype=np.float64),
-            c2w=np.asarray(get_camera_extrinsic_matrix(sim, sim_camera), dtype=np.float64),
+            c2w=np.asarray(obs[f"{sim_camera}_c2w"], dtype=np.float64),
         )
     return frames
 

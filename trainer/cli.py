@@ -1,0 +1,75 @@
+"""`g3vla-train`: train a policy on a teacher cache under action + gated distillation loss.
+
+Every user-facing failure is a one-line `error: ...` on stderr and exit status 1.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import click
+
+from cache_schemas.errors import G3VLAError
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--cache", "cache", type=click.Path(path_type=Path), required=True, help="Teacher cache (built by g3vla-cache build).")
+@click.option("--policy", type=click.Choice(["small", "pi0"]), default=None, help="Policy (default: the recipe's; small without --recipe).")
+@click.option("--recipe", "recipe_file", type=click.Path(path_type=Path), default=None, help="Recipe JSON (default: trainer/recipes/small_cpu.json, or paper.json for pi0).")
+@click.option("--stage1-steps", type=click.IntRange(min=0), default=None, help="Steps of stage 1 (geometry only).")
+@click.option("--stage2-steps", type=click.IntRange(min=0), default=None, help="Steps of stage 2 (all parameters).")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Run folder (default: runs/<cache name>).")
+@click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
+@click.option("--no-ray", is_flag=True, help="Ablation: no ray embedding.")
+@click.option("--no-prope", is_flag=True, help="Ablation: cross-view attention without PRoPE's camera matrices.")
+@click.option("--one-stage", is_flag=True, help="Ablation: skip stage 1; train all parameters from the start.")
+@click.option("--pretrained", type=click.Path(path_type=Path), default=None, help="pi0: a LeRobot PI0 checkpoint folder (config.json, model.safetensors).")
+@click.option("--dataset", type=click.Path(path_type=Path), default=None, help="The cache's LeRobot dataset, if it moved from where the cache says.")
+@click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Override the recipe's batch size.")
+@click.option("--workers", type=click.IntRange(min=0), default=None, help="DataLoader workers (default: the recipe's).")
+@click.option("--seed", type=int, default=None, help="Override the recipe's seed.")
+@click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:N.")
+@click.option("--allow-incomplete", is_flag=True, help="Train on the finished shards of an incomplete cache.")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+def main(cache: Path, policy: str | None, recipe_file: Path | None, stage1_steps: int | None, stage2_steps: int | None, out: Path | None,
+         resume: bool, no_ray: bool, no_prope: bool, one_stage: bool, pretrained: Path | None, dataset: Path | None,
+         batch_size: int | None, workers: int | None, seed: int | None, device: str, allow_incomplete: bool, quiet: bool) -> None:
+    """Train under lambda_act L_act + lambda_distill L_distill with the two-stage curriculum; writes
+    checkpoints, metrics.jsonl and loss.png to --out."""
+    try:
+        result = _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no_ray, no_prope, one_stage, pretrained, dataset,
+                      batch_size, workers, seed, device, allow_incomplete, quiet)
+    except G3VLAError as exc:
+        click.echo(f"error: {exc}", err=True)
+        sys.exit(1)
+    first, last = (result.records[0], result.records[-1]) if result.records else ({}, {})
+    if result.records:
+        click.echo(
+            f"trained {result.steps} steps in {result.seconds:.1f} s; loss {first['loss']:.4f} -> {last['loss']:.4f} "
+            f"(distill {first['loss_distill']:.4f} -> {last['loss_distill']:.4f}, act {first['loss_act']:.4f} -> {last['loss_act']:.4f})",
+            err=True,
+        )
+    click.echo(str(result.out))
+
+
+def _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no_ray, no_prope, one_stage, pretrained, dataset,
+         batch_size, workers, seed, device, allow_incomplete, quiet):
+    from trainer.recipe import DEFAULT_RECIPE, load_recipe, with_overrides
+    from trainer.train import RunConfig, train
+
+    recipe = load_recipe(recipe_file if recipe_file is not None else DEFAULT_RECIPE[policy or "small"])
+    if pretrained is not None and (policy or recipe.policy) != "pi0":
+        raise G3VLAError("--pretrained is for --policy pi0")
+    recipe = with_overrides(
+        recipe, policy=policy, stage1_steps=stage1_steps, stage2_steps=stage2_steps, no_ray=no_ray, no_prope=no_prope,
+        one_stage=one_stage, batch_size=batch_size, workers=workers, seed=seed, pretrained=pretrained,
+    )
+    out = out if out is not None else Path("runs") / Path(cache).name
+    run = RunConfig(cache=Path(cache), out=Path(out), recipe=recipe, dataset=dataset, resume=resume, device=device,
+                    allow_incomplete=allow_incomplete, progress=not quiet)
+    return train(run)
+
+
+if __name__ == "__main__":
+    main()

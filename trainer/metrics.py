@@ -1,0 +1,58 @@
+"""The run's metrics: OUT/metrics.jsonl (one JSON object per logged step) and OUT/loss.png.
+
+Each record has at least step (optimiser steps done, counted across stages), stage (1-based),
+loss, loss_act, loss_distill and lr. A resumed run first drops the records after its checkpoint,
+so the file reads as one uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+
+class MetricsLog:
+    def __init__(self, path: Path, keep_until: int | None = None):
+        """`keep_until`: keep the records with step <= keep_until (resume); None starts afresh."""
+        self.path = Path(path)
+        records = read_metrics(self.path) if keep_until is not None else []
+        self.records = [r for r in records if r["step"] <= (keep_until or 0)]
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self.path.write_text("".join(json.dumps(r) + "\n" for r in self.records))
+
+    def log(self, record: dict) -> None:
+        self.records.append(record)
+        with self.path.open("a") as f:
+            f.write(json.dumps(record) + "\n")
+
+
+def read_metrics(path: Path) -> list[dict]:
+    path = Path(path)
+    if not path.is_file():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def plot_losses(records: list[dict], path: Path, title: str = "") -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.6))
+    steps = [r["step"] for r in records]
+    for ax, key in zip(axes, ("loss", "loss_act", "loss_distill"), strict=True):
+        ax.plot(steps, [r[key] for r in records], lw=1.2)
+        ax.set_title(key)
+        ax.set_xlabel("step")
+        if records and all(r[key] > 0 for r in records):
+            ax.set_yscale("log")
+        for a, b in zip(records, records[1:], strict=False):
+            if b["stage"] != a["stage"]:
+                ax.axvline(a["step"], color="grey", ls="--", lw=0.8)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)

@@ -1,0 +1,143 @@
+"""`small`: a compact pi0-like policy that trains on a CPU.
+
+Vision: a ViT with patch 14 on 224 x 224 (16 x 16 tokens per view), learned positions, pre-norm
+blocks. Action expert: pi0's flow matching (x_t = t noise + (1 - t) actions, target u = noise -
+actions, t ~ Beta(1.5, 1) * 0.999 + 0.001 with lerobot's own sampler, sinusoidal time embedding
+mixed with the noisy actions by an MLP); its tokens are a state token and the action chunk, which
+attend to each other (the state token only to itself, as in pi0) and cross-attend to the prefix:
+the fused image tokens of the valid views and the task text.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor, nn
+
+from trainer.data import DataSpec
+from trainer.fusion import GeometricModule, GeometryConfig
+from trainer.layers import Block, CrossBlock
+from trainer.losses import flow_matching_loss
+from trainer.point_head import PointHead, PointHeadConfig
+from trainer.policies.base import G3Policy, images_to_unit_range
+from trainer.text import ByteTokenizer
+
+# pi0's flow-matching constants (lerobot PI0Config defaults).
+TIME_ALPHA, TIME_BETA, TIME_SCALE, TIME_OFFSET = 1.5, 1.0, 0.999, 0.001
+MIN_PERIOD, MAX_PERIOD = 4e-3, 4.0
+
+
+@dataclass(frozen=True)
+class SmallConfig:
+    width: int = 128
+    depth: int = 4
+    heads: int = 4
+    expert_width: int = 128
+    expert_depth: int = 3
+    expert_heads: int = 4
+    text_length: int = 48
+    patch: int = 14
+
+
+class ViT(nn.Module):
+    def __init__(self, width: int, depth: int, heads: int, patch: int, image_size: int):
+        super().__init__()
+        self.grid = image_size // patch
+        self.patch_embed = nn.Conv2d(3, width, kernel_size=patch, stride=patch)
+        self.pos = nn.Parameter(torch.randn(self.grid * self.grid, width) * 0.02)
+        self.blocks = nn.ModuleList(Block(width, heads) for _ in range(depth))
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, 3, H, W) in [-1, 1] -> (B, N, width)
+        x = self.patch_embed(x).flatten(2).transpose(1, 2) + self.pos
+        for block in self.blocks:
+            x = block(x)
+        return self.norm(x)
+
+
+class FlowExpert(nn.Module):
+    def __init__(self, spec: DataSpec, context_dim: int, cfg: SmallConfig, vocab: int):
+        super().__init__()
+        w = cfg.expert_width
+        self.image_in = nn.Linear(context_dim, w)
+        self.view_embed = nn.Parameter(torch.randn(spec.num_views, 1, w) * 0.02)
+        self.text_embed = nn.Embedding(vocab, w)
+        self.text_pos = nn.Parameter(torch.randn(cfg.text_length, w) * 0.02)
+        self.state_in = nn.Linear(spec.state_dim, w)
+        self.action_in = nn.Linear(spec.action_dim, w)
+        self.time_mlp_in = nn.Linear(2 * w, w)
+        self.time_mlp_out = nn.Linear(w, w)
+        self.action_pos = nn.Parameter(torch.randn(spec.chunk_size, w) * 0.02)
+        self.blocks = nn.ModuleList(CrossBlock(w, cfg.expert_heads, w) for _ in range(cfg.expert_depth))
+        self.norm = nn.LayerNorm(w)
+        self.action_out = nn.Linear(w, spec.action_dim)
+        # pi0's suffix mask: the state token sees itself; action tokens see the state and each other.
+        t = spec.chunk_size
+        mask = torch.ones(1 + t, 1 + t, dtype=torch.bool)
+        mask[0, 1:] = False
+        self.register_buffer("suffix_mask", mask, persistent=False)
+
+    def context(self, fused: Tensor, valid: Tensor, tokens: Tensor, token_mask: Tensor) -> tuple[Tensor, Tensor]:
+        b, v, n, _ = fused.shape
+        images = (self.image_in(fused) + self.view_embed).reshape(b, v * n, -1)
+        text = self.text_embed(tokens) + self.text_pos[: tokens.shape[1]]
+        mask = torch.cat([valid.repeat_interleave(n, dim=1), token_mask], dim=1)
+        mask = mask | ~mask.any(dim=1, keepdim=True)  # nothing valid at all: attend to everything, stay finite
+        return torch.cat([images, text], dim=1), mask[:, None, None, :]
+
+    def velocity(self, context: Tensor, context_mask: Tensor, state: Tensor, x_t: Tensor, time: Tensor) -> Tensor:
+        from lerobot.policies.common.vla_utils import create_sinusoidal_pos_embedding
+
+        w = self.action_in.out_features
+        temb = create_sinusoidal_pos_embedding(time, w, min_period=MIN_PERIOD, max_period=MAX_PERIOD, device=time.device).to(x_t.dtype)
+        a = self.action_in(x_t)
+        a = self.time_mlp_out(torch.nn.functional.silu(self.time_mlp_in(torch.cat([a, temb[:, None].expand_as(a)], dim=-1))))
+        x = torch.cat([self.state_in(state)[:, None], a + self.action_pos], dim=1)
+        for block in self.blocks:
+            x = block(x, context, self_mask=self.suffix_mask, context_mask=context_mask)
+        return self.action_out(self.norm(x[:, 1:]))
+
+
+class SmallPolicy(G3Policy):
+    name = "small"
+
+    def __init__(self, spec: DataSpec, config: SmallConfig, geometry: GeometryConfig, point_head: PointHeadConfig):
+        super().__init__()
+        self.spec, self.config = spec, config
+        self.num_views = spec.num_views
+        self.tokenizer = ByteTokenizer(config.text_length)
+        self.vision = ViT(config.width, config.depth, config.heads, config.patch, spec.image_size)
+        grid = self.vision.grid
+        self.geometry = GeometricModule(config.width, geometry, grid, spec.image_size)
+        self.point_head = PointHead(config.width, point_head, grid, spec.image_size)
+        self.expert = FlowExpert(spec, config.width, config, ByteTokenizer.vocab_size)
+
+    def encode_views(self, rgb: Tensor) -> Tensor:
+        b, v = rgb.shape[:2]
+        tokens = self.vision(images_to_unit_range(rgb.flatten(0, 1)))
+        return tokens.reshape(b, v, *tokens.shape[1:])
+
+    def action_loss(self, fused: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        from lerobot.policies.common.flow_matching import sample_noise, sample_time_beta
+
+        actions = batch["actions"]
+        noise = sample_noise(actions.shape, actions.device)
+        time = sample_time_beta(actions.shape[0], actions.device, alpha=TIME_ALPHA, beta=TIME_BETA, scale=TIME_SCALE, offset=TIME_OFFSET)
+        x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
+        context, mask = self.expert.context(fused, batch["valid"], batch["tokens"], batch["token_mask"])
+        velocity = self.expert.velocity(context, mask, batch["state"], x_t, time)
+        return flow_matching_loss(velocity, noise, actions, batch.get("action_is_pad"))
+
+    @torch.no_grad()
+    def predict_action_chunk(self, batch: dict[str, Tensor], num_steps: int = 10) -> Tensor:
+        """Euler integration of the velocity field from t = 1 (noise) to t = 0 (normalised actions)."""
+        fused = self.geometry(self.encode_views(batch["rgb"]), batch["K"], batch["c2w"], batch["valid"])
+        context, mask = self.expert.context(fused, batch["valid"], batch["tokens"], batch["token_mask"])
+        b = fused.shape[0]
+        x = torch.randn(b, self.spec.chunk_size, self.spec.action_dim, device=fused.device)
+        dt = -1.0 / num_steps
+        for k in range(num_steps):
+            t = torch.full((b,), 1.0 + k * dt, device=fused.device)
+            x = x + dt * self.expert.velocity(context, mask, batch["state"], x, t)
+        return x

@@ -1,0 +1,97 @@
+"""Frames decoded from a LeRobot dataset's videos, for caches built without `rgb`.
+
+Each camera of the cache names its video feature and transforms in the cache attributes (the
+profile the pipeline built with, and the conventions). A frame is found as the pipeline finds it:
+the episode's `from_timestamp` in its video file plus the row's `timestamp`, decoded with lerobot's
+`decode_video_frames`, then converted with `cache_schemas.frames.convert_view`, the one conversion
+the pipeline also uses, so the trainer sees the image the teacher saw (DESIGN.md, "Data flow").
+K and c2w always come from the cache; only the image is taken from the conversion here.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from cache_schemas.camera import ImageTransform
+from cache_schemas.errors import DatasetError
+from cache_schemas.frames import convert_view
+
+_TOLERANCE_S = 1e-4  # LeRobotDataset's default
+
+
+@dataclass(frozen=True)
+class CameraVideo:
+    name: str
+    rgb_key: str
+    stored_from_pinhole: ImageTransform
+    output_transform: ImageTransform
+
+
+def cameras_from_attrs(attrs: dict) -> list[CameraVideo]:
+    profile = {c["name"]: c for c in attrs["dataset"]["profile"]["cameras"]}
+    conventions = attrs["conventions"]["cameras"]
+    out = []
+    for name in attrs["cameras"]:
+        cam, conv = profile[name], conventions[name]
+        out.append(
+            CameraVideo(
+                name=name,
+                rgb_key=cam["rgb_key"],
+                stored_from_pinhole=ImageTransform.parse(cam["stored_from_pinhole"]),
+                output_transform=ImageTransform.parse(conv["output_transform"]),
+            )
+        )
+    return out
+
+
+class VideoFrames:
+    """`read(rows)` -> (n, V, 3, size, size) uint8 frames of the given global indices."""
+
+    def __init__(self, root: Path, meta, cameras: list[CameraVideo], episode_index: np.ndarray, timestamp: np.ndarray, size: int, backend: str = "pyav"):
+        self.root = Path(root)
+        self.cameras = cameras
+        self.size = size
+        self.backend = backend
+        self.episode_index = episode_index
+        self.timestamp = timestamp
+        # Per camera and episode: (video file, offset of the episode in it). Plain data, so the object
+        # pickles cheaply into DataLoader workers.
+        self.videos: dict[tuple[int, int], tuple[Path, float]] = {}
+        for ep in np.unique(episode_index).tolist():
+            ep_meta = meta.episodes[int(ep)]
+            for c, cam in enumerate(cameras):
+                if cam.rgb_key not in meta.video_keys:
+                    raise DatasetError(f"camera '{cam.name}': '{cam.rgb_key}' is not a video feature of {self.root}")
+                path = self.root / meta.get_video_file_path(int(ep), cam.rgb_key)
+                self.videos[(c, int(ep))] = (path, float(ep_meta[f"videos/{cam.rgb_key}/from_timestamp"]))
+
+    def read(self, rows: np.ndarray) -> np.ndarray:
+        from lerobot.datasets.video_utils import decode_video_frames
+
+        rows = np.asarray(rows, dtype=np.int64)
+        out = np.empty((len(rows), len(self.cameras), 3, self.size, self.size), np.uint8)
+        # One decode call per (camera, episode): lerobot seeks once and decodes forward in order.
+        for c, cam in enumerate(self.cameras):
+            for ep in np.unique(self.episode_index[rows]).tolist():
+                sel = np.flatnonzero(self.episode_index[rows] == ep)
+                path, start = self.videos[(c, ep)]
+                ts = [start + float(self.timestamp[rows[k]]) for k in sel]
+                try:
+                    frames = decode_video_frames(path, ts, _TOLERANCE_S, self.backend, return_uint8=True).numpy()
+                except Exception as exc:
+                    raise DatasetError(f"cannot decode {path}: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}") from None
+                if frames.shape[0] != len(ts):
+                    raise DatasetError(f"{path}: decoded {frames.shape[0]} frames, expected {len(ts)}")
+                for k, frame in zip(sel, frames, strict=True):
+                    out[k, c] = self._convert(frame.transpose(1, 2, 0), cam)
+        return out
+
+    def _convert(self, rgb: np.ndarray, cam: CameraVideo) -> np.ndarray:
+        h, w = rgb.shape[:2]
+        # The camera passed here is nominal: the cache's K and c2w are the ones training uses.
+        K = np.array([[float(w), 0.0, w / 2], [0.0, float(h), h / 2], [0.0, 0.0, 1.0]])
+        view = convert_view(rgb, None, K, np.eye(4), cam.stored_from_pinhole, cam.output_transform, self.size)
+        return view.rgb.transpose(2, 0, 1)
