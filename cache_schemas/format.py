@@ -32,10 +32,12 @@ ATTRS_KEY = "g3vla_cache"
 LOCK_FILE = ".build.lock"
 warnings.filterwarnings("ignore", message=rf"Object at {re.escape(LOCK_FILE)} is not recognized")
 
-# blosc-zstd with byte shuffle: float16 targets are smooth in space (rays exactly so), which byte
-# shuffling turns into long runs; uint8 images compress slightly better without shuffle (FACTS.md).
-FLOAT_CODEC = BloscCodec(cname="zstd", clevel=5, shuffle="shuffle")
-IMAGE_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle="noshuffle")
+# Chosen by measurement on recorded LIBERO frames (2 views, per frame; see benchmarks/bench_build.py):
+# targets, float16, smooth in space (rays exactly so): blosc-zstd 3 with byte shuffle stores 2.4% of
+# float16 (1.1 ms to encode), zstd 5 stores 2.2% but takes 3.6 ms. RGB compresses poorly whatever the
+# codec (zstd 3: 70%, lz4: 91%); lz4 decodes in 0.08 ms against 0.46, which is what training pays.
+FLOAT_CODEC = BloscCodec(cname="zstd", clevel=3, shuffle="shuffle")
+IMAGE_CODEC = BloscCodec(cname="lz4", clevel=5, shuffle="noshuffle")
 
 
 @dataclass(frozen=True)
@@ -108,7 +110,14 @@ def create_cache(
             fill_value=0,
         )
     # One chunk per element, so marking shard s done rewrites only its own tiny object.
-    root.create_array("shard_done", shape=(num_shards(num_frames, shard_size),), dtype="uint8", chunks=(1,), fill_value=0, compressors=None)
+    root.create_array(
+        "shard_done",
+        shape=(num_shards(num_frames, shard_size),),
+        dtype="uint8",
+        chunks=(1,),
+        fill_value=0,
+        compressors=None,
+    )
     full_attrs = {
         "schema": SCHEMA_NAME,
         "version": SCHEMA_VERSION,
@@ -151,7 +160,10 @@ class Cache:
         return num_shards(self.num_frames, self.shard_size)
 
     def array(self, name: str) -> zarr.Array:
-        return self.group[name]  # type: ignore[return-value]
+        # Store every chunk, even one equal to the fill value: no per-chunk comparison on the write
+        # path, and a written shard always has its object on disk to fsync. (A runtime setting of
+        # the handle, not of the stored metadata.)
+        return self.group[name].with_config({"write_empty_chunks": True})  # type: ignore[union-attr]
 
     def done_mask(self) -> np.ndarray:
         return self.array("shard_done")[:] == 1

@@ -146,8 +146,8 @@ def test_schedule_is_deterministic_and_cycles() -> None:
     a = libero_recorder.episode_schedule(suites, 25, seed=3)
     assert a == libero_recorder.episode_schedule(suites, 25, seed=3)
     assert a != libero_recorder.episode_schedule(suites, 25, seed=4)
-    first_pass = {(s.suite, s.task_id) for s in a[:20]}
-    assert len(first_pass) == 20  # every task once before any repeats
+    assert [s.suite for s in a[:4]] == ["libero_object", "libero_spatial"] * 2  # suites take turns
+    assert len({(s.suite, s.task_id) for s in a[:20]}) == 20  # every task once before any repeats
     assert (a[20].suite, a[20].task_id) == (a[0].suite, a[0].task_id)
     assert a[20].init_index == (a[0].init_index + 1) % len(libero_sim.init_states(a[0].suite, a[0].task_id))
 

@@ -136,7 +136,7 @@ def test_unconverted_camera_misses(scene: dict, camera: str, variant: ImageTrans
         K, c2w = scale_intrinsics(frame.K, STORED / RENDER, STORED / RENDER), frame.c2w  # flip ignored
     errors = box_errors(scene, camera, variant, K, c2w)
     if not errors:
-        pytest.skip("no object fully in view with the wrong camera")
+        pytest.skip("no object of this scene is fully in this camera's view")
     assert max(errors.values()) > 4 * TOLERANCE_PX, errors
 
 

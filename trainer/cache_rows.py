@@ -4,6 +4,7 @@ A cache array (cache_schemas/format.py) is sharded by S frames with one frame pe
 `bytes` + `blosc`, with the shard index (offset, length per chunk; little-endian uint64; crc32c) at
 the end of each shard file. Reading one row through zarr costs ~2-5 ms, almost all per-call
 overhead; here a row is one `pread` of its chunk and one blosc decode into the output batch.
+Blosc's own threads are turned off: on a busy 2-core machine they made a decode 4x slower.
 
 The fast path is taken only for the exact layout above, and only after it has read back row 0 the
 same as zarr does; anything else (another codec chain, a zarr change) falls back to zarr's
@@ -68,6 +69,9 @@ class CacheRows:
         self._indices: dict[int, np.ndarray | None] = {}
         self._zarr: zarr.Array | None = None
         self._pid = os.getpid()
+        import numcodecs.blosc
+
+        numcodecs.blosc.use_threads = False
         if self._layout is not None and not self._agrees_with_zarr():
             self._layout = None
 
@@ -80,13 +84,16 @@ class CacheRows:
         state["_zarr"] = None
         return state
 
-    def read(self, rows: np.ndarray | list[int]) -> np.ndarray:
+    def read(self, rows: np.ndarray | list[int], out: np.ndarray | None = None) -> np.ndarray:
+        """Rows into `out` ((n, *frame_shape), C-contiguous) or a new array."""
         rows = np.asarray(rows, dtype=np.int64)
         if rows.size and (rows.min() < 0 or rows.max() >= self.shape[0]):
             raise IndexError(f"rows out of range for an array of {self.shape[0]} frames")
+        if out is None:
+            out = np.empty((len(rows), *self.frame_shape), dtype=self.dtype)
         if self._layout is None:
-            return self._read_zarr(rows)
-        out = np.empty((len(rows), *self.frame_shape), dtype=self.dtype)
+            out[...] = self._read_zarr(rows)
+            return out
         for k, row in enumerate(rows):
             self._read_fast(int(row), out[k])
         return out

@@ -30,16 +30,17 @@ from cache_schemas.errors import G3VLAError
 @click.option("--workers", type=click.IntRange(min=0), default=None, help="DataLoader workers (default: the recipe's).")
 @click.option("--seed", type=int, default=None, help="Override the recipe's seed.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:N.")
+@click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads on a CPU (default: cores minus loader workers).")
 @click.option("--allow-incomplete", is_flag=True, help="Train on the finished shards of an incomplete cache.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 def main(cache: Path, policy: str | None, recipe_file: Path | None, stage1_steps: int | None, stage2_steps: int | None, out: Path | None,
          resume: bool, no_ray: bool, no_prope: bool, one_stage: bool, pretrained: Path | None, dataset: Path | None,
-         batch_size: int | None, workers: int | None, seed: int | None, device: str, allow_incomplete: bool, quiet: bool) -> None:
+         batch_size: int | None, workers: int | None, seed: int | None, device: str, threads: int | None, allow_incomplete: bool, quiet: bool) -> None:
     """Train under lambda_act L_act + lambda_distill L_distill with the two-stage curriculum; writes
     checkpoints, metrics.jsonl and loss.png to --out."""
     try:
         result = _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no_ray, no_prope, one_stage, pretrained, dataset,
-                      batch_size, workers, seed, device, allow_incomplete, quiet)
+                      batch_size, workers, seed, device, threads, allow_incomplete, quiet)
     except G3VLAError as exc:
         click.echo(f"error: {exc}", err=True)
         sys.exit(1)
@@ -54,7 +55,7 @@ def main(cache: Path, policy: str | None, recipe_file: Path | None, stage1_steps
 
 
 def _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no_ray, no_prope, one_stage, pretrained, dataset,
-         batch_size, workers, seed, device, allow_incomplete, quiet):
+         batch_size, workers, seed, device, threads, allow_incomplete, quiet):
     from trainer.recipe import DEFAULT_RECIPE, load_recipe, with_overrides
     from trainer.train import RunConfig, train
 
@@ -67,7 +68,7 @@ def _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no
     )
     out = out if out is not None else Path("runs") / Path(cache).name
     run = RunConfig(cache=Path(cache), out=Path(out), recipe=recipe, dataset=dataset, resume=resume, device=device,
-                    allow_incomplete=allow_incomplete, progress=not quiet)
+                    allow_incomplete=allow_incomplete, progress=not quiet, threads=threads)
     return train(run)
 
 

@@ -155,10 +155,16 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         end = self.episode_end[rows][:, None]
         action_is_pad = steps >= end
         steps = np.minimum(steps, end - 1)
+        n, v, size = len(rows), self.spec.num_views, self.spec.image_size
+        rgb = _batch_tensor((n, v, 3, size, size), torch.uint8)
+        if self.rgb is not None:
+            self.rgb.read(rows, out=rgb.numpy())
+        else:
+            rgb.numpy()[...] = self.video.read(rows)
+        targets = _batch_tensor((n, *self.targets.frame_shape), torch.float16)
+        self.targets.read(rows, out=targets.numpy())
         batch = {
             "index": rows,
-            "rgb": self.rgb.read(rows) if self.rgb is not None else self.video.read(rows),
-            "targets": self.targets.read(rows),
             "K": self.K[rows],
             "c2w": self.c2w[rows],
             "valid": self.valid[rows],
@@ -168,7 +174,17 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         }
         if self.tokenizer is not None:
             batch["tokens"], batch["token_mask"] = self.tokenizer(list(self.task[rows]))
-        return {k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}
+        return {"rgb": rgb, "targets": targets, **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}}
+
+
+def _batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
+    """An uninitialised tensor; in a DataLoader worker, allocated in shared memory as torch's own
+    collate does, so handing the batch to the main process copies nothing."""
+    if torch.utils.data.get_worker_info() is None:
+        return torch.empty(shape, dtype=dtype)
+    numel = int(np.prod(shape))
+    storage = torch.empty(0, dtype=dtype)._typed_storage()._new_shared(numel, device="cpu")
+    return torch.empty(0, dtype=dtype).new(storage).resize_(shape)
 
 
 def _open_lerobot(root: Path, repo_id: str | None, video_backend: str):

@@ -31,7 +31,7 @@ class GeometryConfig:
     heads: int = 8
     mlp_ratio: float = 4.0
     layerscale: float = 0.01
-    qk_norm: bool = True
+    qk_norm: bool = False
 
 
 class GeometricModule(nn.Module):

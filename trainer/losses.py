@@ -5,7 +5,8 @@
 
 The sums run over every view and pixel of the batch: a masked mean over all supervised pixels, so
 for one sample it is exactly eq. 6 and a batch weighs every supervised pixel equally. Gated-out
-pixels are selected away (not multiplied by zero), so non-finite targets there cannot leak in.
+pixels are selected away (not multiplied by zero), so non-finite targets there cannot leak into the
+loss or its gradient.
 """
 
 from __future__ import annotations
@@ -24,8 +25,10 @@ def gated_distillation_loss(pred: Tensor, target: Tensor, valid: Tensor, tau: fl
     pred = pred.float()
     target = target.to(pred.device, torch.float32)
     gate = (torch.sigmoid(target[:, :, 3]) > tau) & valid.to(pred.device, torch.bool)[:, :, None, None]  # (B, V, H, W)
-    per_pixel = 0.5 * (pred[:, :, :2] - target[:, :, :2]).square().sum(dim=2) + (pred[:, :, 2] - target[:, :, 2]).square()
-    per_pixel = torch.where(gate, per_pixel, torch.zeros((), device=pred.device))
+    # Select before squaring: the gradient of a squared non-finite target would be NaN even where
+    # the selection drops it.
+    err = torch.where(gate[:, :, None], pred - target[:, :, :3], torch.zeros((), device=pred.device))
+    per_pixel = 0.5 * err[:, :, :2].square().sum(dim=2) + err[:, :, 2].square()
     return per_pixel.sum() / (gate.sum() + eps)
 
 

@@ -18,7 +18,7 @@ from functools import lru_cache
 import torch
 from torch import Tensor
 
-from trainer.rope import apply_rope, patch_positions, rope_angles
+from trainer.rope import SectionRope, patch_positions
 
 
 def normalise_intrinsics(K: Tensor, width: int, height: int) -> Tensor:
@@ -80,11 +80,10 @@ def projection_matrices(K: Tensor, c2w: Tensor, width: int, height: int) -> tupl
 
 
 @lru_cache(maxsize=16)
-def _rope_tables(grid: int, dim: int, views: int, device: torch.device) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    ys, xs = patch_positions(grid, device)
-    cx, sx = rope_angles(xs.repeat(views), dim)
-    cy, sy = rope_angles(ys.repeat(views), dim)
-    return cx, sx, cy, sy
+def _rope(grid: int, width: int, views: int, device: torch.device) -> SectionRope:
+    """Patch-column then patch-row rotation for `views` views' tokens, view-major."""
+    ys, xs = patch_positions(grid)
+    return SectionRope([xs.repeat(views), ys.repeat(views)], width).to(device)
 
 
 def _apply_blocks(x: Tensor, M: Tensor) -> Tensor:
@@ -113,14 +112,12 @@ class PRoPE:
         if use_cameras:
             K, c2w = placeholder_cameras(K.float(), c2w.float(), valid, image_size, image_size)
             self.P, self.P_inv = projection_matrices(K, c2w, image_size, image_size)
-        self.cx, self.sx, self.cy, self.sy = _rope_tables(grid, self.d_rope, self.views, K.device)
+        self.rope = _rope(grid, self.d_rope, self.views, K.device)
 
     def _apply(self, t: Tensor, M: Tensor | None, inverse: bool) -> Tensor:
-        a, b = self.d_proj, self.d_proj + self.d_rope
+        a = self.d_proj
         proj = _apply_blocks(t[..., :a], M) if M is not None else t[..., :a]
-        rx = apply_rope(t[..., a:b], self.cx, self.sx, inverse=inverse)
-        ry = apply_rope(t[..., b:], self.cy, self.sy, inverse=inverse)
-        return torch.cat([proj, rx, ry], dim=-1)
+        return torch.cat([proj, self.rope(t[..., a:], inverse=inverse)], dim=-1)
 
     def on_q(self, q: Tensor) -> Tensor:
         return self._apply(q, self.P.transpose(-1, -2) if self.use_cameras else None, inverse=False)

@@ -10,6 +10,7 @@ of a step is a function of (seed, global step) too, so a resumed run repeats an 
 from __future__ import annotations
 
 import contextlib
+import os
 import sys
 import time
 from dataclasses import dataclass
@@ -49,6 +50,7 @@ class RunConfig:
     allow_incomplete: bool = False
     progress: bool = True
     stop_after: int | None = None  # stop once this many steps are done (an interruption, for tests)
+    threads: int | None = None  # torch threads on a CPU; None: the cores not taken by loader workers
 
 
 @dataclass(frozen=True)
@@ -71,6 +73,10 @@ def train(run: RunConfig) -> RunResult:
     t_start = time.perf_counter()
     recipe = run.recipe
     device = resolve_device(run.device)
+    if device.type == "cpu":
+        # More compute threads than free cores makes OpenMP wait at every barrier (ten times slower
+        # here with 2 threads beside one loader worker on 2 cores).
+        torch.set_num_threads(run.threads or max(1, len(os.sched_getaffinity(0)) - recipe.workers))
 
     # 1. Data: the cache joined with its LeRobot dataset (every consistency check happens here).
     data = CacheTrainingDataset(run.cache, chunk_size=recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete)

@@ -130,23 +130,24 @@ def pick_place_goal(suite: str, task_id: int) -> PickPlaceGoal | None:
 
 
 def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[EpisodeSpec]:
-    """Which task and init state each episode uses: the supported tasks of all suites in a
-    seeded order, cycled; each pass over the tasks moves on to the next init state."""
-    tasks = [
-        (suite, task_id)
-        for suite in suites
-        for task_id in range(libero_sim.num_tasks(suite))
-        if pick_place_goal(suite, task_id) is not None
-    ]
-    if not tasks:
-        raise ValueError(f"no pick-and-place task in suites {list(suites)}")
-    order = np.random.default_rng(seed).permutation(len(tasks))
-    first_init = int(np.random.default_rng(seed).integers(1 << 16))
+    """Which task and init state each episode uses: the suites take turns, each cycling through
+    its pick-and-place tasks in a seeded order; each pass over a suite's tasks moves on to the
+    next init state. So even two episodes cover two suites."""
+    rng = np.random.default_rng(seed)
+    per_suite = []
+    for suite in suites:
+        tasks = [t for t in range(libero_sim.num_tasks(suite)) if pick_place_goal(suite, t) is not None]
+        if not tasks:
+            raise ValueError(f"{suite} has no pick-and-place task")
+        per_suite.append([tasks[i] for i in rng.permutation(len(tasks))])
+    first_init = int(rng.integers(1 << 16))
     specs = []
     for k in range(episodes):
-        suite, task_id = tasks[order[k % len(tasks)]]
+        suite, tasks = suites[k % len(suites)], per_suite[k % len(suites)]
+        turn = k // len(suites)
+        task_id = tasks[turn % len(tasks)]
         n_init = len(libero_sim.init_states(suite, task_id))
-        specs.append(EpisodeSpec(suite, task_id, (first_init + k // len(tasks)) % n_init))
+        specs.append(EpisodeSpec(suite, task_id, (first_init + turn // len(tasks)) % n_init))
     return specs
 
 
@@ -175,6 +176,7 @@ class ScriptedPickPlace:
     ROT_GAIN = 1.0 / 0.5  # rotation error to action: 1.0 commands LIBERO's full 0.5 rad step
     GRIP_STEPS = 15  # steps the fingers need to close or open
     MAX_PHASE_STEPS = 60  # a motion that has not converged by then is given up as blocked
+    MISSED_GRASP = 0.0015  # metres from a finger's closed stop below which it holds nothing
 
     def __init__(self, env: OffScreenRenderEnv, goal: PickPlaceGoal) -> None:
         self.env = env
@@ -184,6 +186,8 @@ class ScriptedPickPlace:
         self.orientation: np.ndarray | None = None
         self.grasp: np.ndarray | None = None
         self.hold_offset = 0.0  # eef height above the picked object's bottom once grasped
+        self.carry_z = self.release_z = 0.0
+        self.place_xy: np.ndarray | None = None
 
     @property
     def done(self) -> bool:
@@ -205,37 +209,37 @@ class ScriptedPickPlace:
         slide = max(0.0, half[0] - 0.015)
         return [np.array([centre[0] + t * slide, centre[1], z]) for t in (0.0, -0.5, 0.5, -1.0, 1.0)]
 
-    def _collisions(self, grasp: np.ndarray, eef: np.ndarray, gripper: np.ndarray) -> int:
-        """How many gripper points would sit inside another entity's bounding box at `grasp`."""
-        moved = gripper - eef + grasp
-        hits = 0
-        for name in libero_sim.entity_names(self.env):
-            if name != self.goal.picked:
-                lo, hi = self._bounds(name)
-                hits += int(np.all((moved > lo - 0.005) & (moved < hi + 0.005), axis=1).sum())
-        return hits
-
     def _grasp_point(self, eef: np.ndarray) -> np.ndarray:
-        gripper = libero_sim.gripper_vertices(self.env)
-        candidates = self._grasp_candidates()
-        return min(candidates, key=lambda c: self._collisions(c, eef, gripper))
+        """The candidate grasp where the gripper would overlap other things least."""
+        gripper = libero_sim.gripper_vertices(self.env) - eef
+        obstacles = [self._bounds(n) for n in libero_sim.entity_names(self.env) if n != self.goal.picked]
 
-    def _place(self, obs: dict[str, np.ndarray]) -> tuple[np.ndarray, float, float]:
-        """(eef xy that puts the picked object's origin over the place point, eef height to carry
-        at, eef height to release at). LIBERO's "on" wants the two objects' origins within 3 cm,
-        "in" wants the picked origin inside the region box."""
+        def overlap(grasp: np.ndarray) -> int:
+            moved = gripper + grasp
+            return sum(int(np.all((moved > lo - 0.005) & (moved < hi + 0.005), axis=1).sum()) for lo, hi in obstacles)
+
+        return min(self._grasp_candidates(), key=overlap)
+
+    def _plan_place(self, eef: np.ndarray) -> None:
+        """Where to carry and release the grasped object: heights for the eef, and the point over
+        which the object's origin must go (LIBERO's "on" wants the two origins within 3 cm, "in"
+        wants the picked origin inside the region box)."""
+        self.hold_offset = eef[2] - self._bounds(self.goal.picked)[0][2]
         _, hi = self._bounds(self.goal.target)
-        carry = hi[2] + self.CLEARANCE + self.hold_offset
+        self.carry_z = hi[2] + self.CLEARANCE + self.hold_offset
         if self.goal.region is None:
-            place = obs[f"{self.goal.target}_pos"][:2]
-            release = hi[2] + self.RELEASE_GAP + self.hold_offset
+            self.place_xy = None  # the target's origin, read from each observation
+            self.release_z = hi[2] + self.RELEASE_GAP + self.hold_offset
         else:
             # Lower into the containment region rather than dropping from above its rim.
             lo, region_hi = libero_sim.site_bounds(self.env, self.goal.region)
-            place = (lo[:2] + region_hi[:2]) / 2
-            release = lo[2] + self.RELEASE_GAP + self.hold_offset
-        grip_offset = obs["robot0_eef_pos"][:2] - obs[f"{self.goal.picked}_pos"][:2]
-        return place + grip_offset, carry, release
+            self.place_xy = (lo[:2] + region_hi[:2]) / 2
+            self.release_z = lo[2] + self.RELEASE_GAP + self.hold_offset
+
+    def _above_place(self, obs: dict[str, np.ndarray]) -> np.ndarray:
+        """eef xy that puts the held object's origin over the place point."""
+        place = obs[f"{self.goal.target}_pos"][:2] if self.place_xy is None else self.place_xy
+        return place + obs["robot0_eef_pos"][:2] - obs[f"{self.goal.picked}_pos"][:2]
 
     def _next(self, phase: str) -> None:
         self.phase, self.phase_steps = phase, 0
@@ -252,7 +256,8 @@ class ScriptedPickPlace:
         self.phase_steps += 1
         goal, grip = eef, _OPEN
         if self.phase == "approach":
-            self.grasp = self._grasp_point(eef)
+            if self.grasp is None:  # nothing has touched the object yet, so plan once
+                self.grasp = self._grasp_point(eef)
             goal = self.grasp + np.array([0.0, 0.0, self.HOVER])
             if self._reached(goal, eef, 0.01):
                 self._next("descend")
@@ -263,15 +268,18 @@ class ScriptedPickPlace:
         elif self.phase == "close":
             goal, grip = self.grasp, _CLOSE
             if self.phase_steps >= self.GRIP_STEPS:
-                self.hold_offset = eef[2] - self._bounds(self.goal.picked)[0][2]
-                self._next("lift")
+                self._plan_place(eef)
+                # A finger that closed all the way holds nothing (the other may be stuck on
+                # something); carrying on would only wave the arm around.
+                left, right = obs["robot0_gripper_qpos"]
+                self._next("lift" if min(left, -right) > self.MISSED_GRASP else "retreat")
         elif self.phase in ("lift", "carry", "lower"):
             grip = _CLOSE
-            above, carry, release = self._place(obs)
+            above = self._above_place(obs)
             goal = {
-                "lift": np.array([eef[0], eef[1], max(carry, self.grasp[2] + self.HOVER)]),
-                "carry": np.array([above[0], above[1], carry]),
-                "lower": np.array([above[0], above[1], release]),
+                "lift": np.array([eef[0], eef[1], max(self.carry_z, self.grasp[2] + self.HOVER)]),
+                "carry": np.array([above[0], above[1], self.carry_z]),
+                "lower": np.array([above[0], above[1], self.release_z]),
             }[self.phase]
             if self._reached(goal, eef, 0.015):
                 self._next({"lift": "carry", "carry": "lower", "lower": "release"}[self.phase])

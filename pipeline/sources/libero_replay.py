@@ -19,13 +19,18 @@ import tempfile
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
 from pipeline.sources import libero_sim
 from pipeline.sources.libero_recorder import dataset_frame, partial_dataset
+
+if TYPE_CHECKING:
+    import h5py
+    from lerobot.datasets import LeRobotDataset
+    from libero.libero.envs import OffScreenRenderEnv
 
 log = logging.getLogger(__name__)
 
@@ -56,7 +61,7 @@ def demo_task(attrs: Mapping[str, Any], scratch: Path) -> tuple[Path, str]:
     return bddl, language or Path(name).stem.replace("_", " ")
 
 
-def _demo_keys(data: Any, demos: Sequence[str] | None) -> list[str]:
+def _demo_keys(data: h5py.Group, demos: Sequence[str] | None) -> list[str]:
     """Demo groups in numeric order (demo_2 before demo_10), or the chosen ones as given."""
     if demos is not None:
         return list(demos)
@@ -100,12 +105,21 @@ def replay_libero_demos(
     return Path(root)
 
 
-def _replay_demo(env: Any, demo: Any, task: str, dataset: Any, progress: bool) -> None:
+def _replay_demo(
+    env: OffScreenRenderEnv, demo: h5py.Group, task: str, dataset: LeRobotDataset, progress: bool
+) -> None:
     """One demo group as one episode: every recorded state rendered, with its recorded action."""
     states, actions = np.asarray(demo["states"]), np.asarray(demo["actions"])
     if len(states) != len(actions):
         raise ValueError(f"{demo.name} has {len(states)} states but {len(actions)} actions")
-    for state, action in tqdm(zip(states, actions), desc=demo.name, total=len(states), leave=False, disable=not progress):
+    expected = env.get_sim_state().size
+    if states.shape[1] != expected:
+        raise ValueError(
+            f"{demo.name} stores MuJoCo states of size {states.shape[1]}, but this LIBERO/robosuite "
+            f"builds the task with size {expected}: the demonstrations come from another model version"
+        )
+    steps = tqdm(zip(states, actions), desc=demo.name, total=len(states), leave=False, disable=not progress)
+    for state, action in steps:
         obs = env.regenerate_obs_from_state(state)
         frames = libero_sim.camera_frames(env, obs)
         dataset.add_frame(dataset_frame(frames, libero_sim.robot_state(obs), action, task))

@@ -43,7 +43,8 @@ def _configure_process() -> None:
     """Runs on import: these must be in place before MuJoCo, PyOpenGL or LIBERO is first imported
     anywhere in the process. A user's explicit renderer choice (e.g. osmesa) wins."""
     os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):  # PyOpenGL must load the same GL platform
+        os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     _write_libero_config()
 
 

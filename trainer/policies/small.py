@@ -1,11 +1,13 @@
 """`small`: a compact pi0-like policy that trains on a CPU.
 
 Vision: a ViT with patch 14 on 224 x 224 (16 x 16 tokens per view), learned positions, pre-norm
-blocks. Action expert: pi0's flow matching (x_t = t noise + (1 - t) actions, target u = noise -
+blocks. Prefix: as pi0's PaliGemma does with its image and text tokens, a transformer over the
+fused image tokens of the valid views and the task text (bidirectional, padding masked). Action
+expert: pi0's flow matching (x_t = t noise + (1 - t) actions, target u = noise -
 actions, t ~ Beta(1.5, 1) * 0.999 + 0.001 with lerobot's own sampler, sinusoidal time embedding
 mixed with the noisy actions by an MLP); its tokens are a state token and the action chunk, which
-attend to each other (the state token only to itself, as in pi0) and cross-attend to the prefix:
-the fused image tokens of the valid views and the task text.
+attend to each other (the state token only to itself, as in pi0) and cross-attend to the prefix's
+output.
 """
 
 from __future__ import annotations
@@ -30,10 +32,11 @@ MIN_PERIOD, MAX_PERIOD = 4e-3, 4.0
 
 @dataclass(frozen=True)
 class SmallConfig:
-    width: int = 128
-    depth: int = 4
+    width: int = 96
+    depth: int = 6
     heads: int = 4
-    expert_width: int = 128
+    prefix_depth: int = 4
+    expert_width: int = 96
     expert_depth: int = 3
     expert_heads: int = 4
     text_length: int = 48
@@ -56,14 +59,35 @@ class ViT(nn.Module):
         return self.norm(x)
 
 
+class Prefix(nn.Module):
+    """Image tokens of every view plus the task text, through `depth` bidirectional blocks."""
+
+    def __init__(self, spec: DataSpec, width: int, cfg: SmallConfig, vocab: int):
+        super().__init__()
+        self.view_embed = nn.Parameter(torch.randn(spec.num_views, 1, width) * 0.02)
+        self.text_embed = nn.Embedding(vocab, width)
+        self.text_pos = nn.Parameter(torch.randn(cfg.text_length, width) * 0.02)
+        self.blocks = nn.ModuleList(Block(width, cfg.heads) for _ in range(cfg.prefix_depth))
+        self.norm = nn.LayerNorm(width)
+
+    def forward(self, fused: Tensor, valid: Tensor, tokens: Tensor, token_mask: Tensor) -> tuple[Tensor, Tensor]:
+        """-> prefix tokens (B, V*N + L, width) and their key mask (B, 1, 1, V*N + L)."""
+        b, v, n, _ = fused.shape
+        images = (fused + self.view_embed).reshape(b, v * n, -1)
+        text = self.text_embed(tokens) + self.text_pos[: tokens.shape[1]]
+        mask = torch.cat([valid.repeat_interleave(n, dim=1), token_mask], dim=1)
+        mask = (mask | ~mask.any(dim=1, keepdim=True))[:, None, None, :]  # nothing valid: attend to all, stay finite
+        x = torch.cat([images, text], dim=1)
+        for block in self.blocks:
+            x = block(x, mask=mask)
+        return self.norm(x), mask
+
+
 class FlowExpert(nn.Module):
-    def __init__(self, spec: DataSpec, context_dim: int, cfg: SmallConfig, vocab: int):
+    def __init__(self, spec: DataSpec, context_dim: int, cfg: SmallConfig):
         super().__init__()
         w = cfg.expert_width
-        self.image_in = nn.Linear(context_dim, w)
-        self.view_embed = nn.Parameter(torch.randn(spec.num_views, 1, w) * 0.02)
-        self.text_embed = nn.Embedding(vocab, w)
-        self.text_pos = nn.Parameter(torch.randn(cfg.text_length, w) * 0.02)
+        self.context_in = nn.Linear(context_dim, w)
         self.state_in = nn.Linear(spec.state_dim, w)
         self.action_in = nn.Linear(spec.action_dim, w)
         self.time_mlp_in = nn.Linear(2 * w, w)
@@ -78,14 +102,6 @@ class FlowExpert(nn.Module):
         mask[0, 1:] = False
         self.register_buffer("suffix_mask", mask, persistent=False)
 
-    def context(self, fused: Tensor, valid: Tensor, tokens: Tensor, token_mask: Tensor) -> tuple[Tensor, Tensor]:
-        b, v, n, _ = fused.shape
-        images = (self.image_in(fused) + self.view_embed).reshape(b, v * n, -1)
-        text = self.text_embed(tokens) + self.text_pos[: tokens.shape[1]]
-        mask = torch.cat([valid.repeat_interleave(n, dim=1), token_mask], dim=1)
-        mask = mask | ~mask.any(dim=1, keepdim=True)  # nothing valid at all: attend to everything, stay finite
-        return torch.cat([images, text], dim=1), mask[:, None, None, :]
-
     def velocity(self, context: Tensor, context_mask: Tensor, state: Tensor, x_t: Tensor, time: Tensor) -> Tensor:
         from lerobot.policies.common.vla_utils import create_sinusoidal_pos_embedding
 
@@ -94,6 +110,7 @@ class FlowExpert(nn.Module):
         a = self.action_in(x_t)
         a = self.time_mlp_out(torch.nn.functional.silu(self.time_mlp_in(torch.cat([a, temb[:, None].expand_as(a)], dim=-1))))
         x = torch.cat([self.state_in(state)[:, None], a + self.action_pos], dim=1)
+        context = self.context_in(context)
         for block in self.blocks:
             x = block(x, context, self_mask=self.suffix_mask, context_mask=context_mask)
         return self.action_out(self.norm(x[:, 1:]))
@@ -111,7 +128,8 @@ class SmallPolicy(G3Policy):
         grid = self.vision.grid
         self.geometry = GeometricModule(config.width, geometry, grid, spec.image_size)
         self.point_head = PointHead(config.width, point_head, grid, spec.image_size)
-        self.expert = FlowExpert(spec, config.width, config, ByteTokenizer.vocab_size)
+        self.prefix = Prefix(spec, config.width, config, ByteTokenizer.vocab_size)
+        self.expert = FlowExpert(spec, config.width, config)
 
     def encode_views(self, rgb: Tensor) -> Tensor:
         b, v = rgb.shape[:2]
@@ -125,7 +143,7 @@ class SmallPolicy(G3Policy):
         noise = sample_noise(actions.shape, actions.device)
         time = sample_time_beta(actions.shape[0], actions.device, alpha=TIME_ALPHA, beta=TIME_BETA, scale=TIME_SCALE, offset=TIME_OFFSET)
         x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
-        context, mask = self.expert.context(fused, batch["valid"], batch["tokens"], batch["token_mask"])
+        context, mask = self.prefix(fused, batch["valid"], batch["tokens"], batch["token_mask"])
         velocity = self.expert.velocity(context, mask, batch["state"], x_t, time)
         return flow_matching_loss(velocity, noise, actions, batch.get("action_is_pad"))
 
@@ -133,7 +151,7 @@ class SmallPolicy(G3Policy):
     def predict_action_chunk(self, batch: dict[str, Tensor], num_steps: int = 10) -> Tensor:
         """Euler integration of the velocity field from t = 1 (noise) to t = 0 (normalised actions)."""
         fused = self.geometry(self.encode_views(batch["rgb"]), batch["K"], batch["c2w"], batch["valid"])
-        context, mask = self.expert.context(fused, batch["valid"], batch["tokens"], batch["token_mask"])
+        context, mask = self.prefix(fused, batch["valid"], batch["tokens"], batch["token_mask"])
         b = fused.shape[0]
         x = torch.randn(b, self.spec.chunk_size, self.spec.action_dim, device=fused.device)
         dt = -1.0 / num_steps

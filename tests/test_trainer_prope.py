@@ -1,0 +1,152 @@
+"""PRoPE and the fusion it sits in: world-frame invariance, camera permutation, padded views.
+
+The fusion module is tested with every weight random and LayerScale 1, so that the ray embedding
+and both attention layers act at full strength (at initialisation they are nearly the identity,
+which would make the invariances hold trivially).
+"""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from trainer.fusion import GeometricModule, GeometryConfig
+from trainer.layers import Attention
+from trainer.prope import PRoPE
+
+GRID, SIZE, DIM, HEADS = 4, 56, 32, 2  # 4 x 4 patches of 14 pixels; head width 16
+
+
+def rotation(axis: torch.Tensor, angle: float) -> torch.Tensor:
+    axis = axis / axis.norm()
+    k = torch.tensor([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]], dtype=torch.float64)
+    return torch.eye(3, dtype=torch.float64) + math.sin(angle) * k + (1 - math.cos(angle)) * k @ k
+
+
+def rigid(seed: int) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    T = torch.eye(4, dtype=torch.float64)
+    T[:3, :3] = rotation(torch.randn(3, generator=g, dtype=torch.float64), float(torch.rand(1, generator=g)) * 3)
+    T[:3, 3] = torch.randn(3, generator=g, dtype=torch.float64)
+    return T
+
+
+def cameras(b: int, v: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    K = torch.zeros(b, v, 3, 3, dtype=torch.float64)
+    K[..., 0, 0] = SIZE * (0.7 + 0.4 * torch.rand(b, v, generator=g, dtype=torch.float64))
+    K[..., 1, 1] = SIZE * (0.7 + 0.4 * torch.rand(b, v, generator=g, dtype=torch.float64))
+    K[..., 0, 2] = SIZE * (0.4 + 0.2 * torch.rand(b, v, generator=g, dtype=torch.float64))
+    K[..., 1, 2] = SIZE * (0.4 + 0.2 * torch.rand(b, v, generator=g, dtype=torch.float64))
+    K[..., 2, 2] = 1
+    c2w = torch.stack([torch.stack([rigid(seed * 100 + 10 * i + j) for j in range(v)]) for i in range(b)])
+    c2w[0, -1, :3, 0] *= -1  # one mirrored camera (det R = -1), as a flipped stored image has
+    return K.float(), c2w.float()
+
+
+def full_strength_fusion(config: GeometryConfig = GeometryConfig(heads=HEADS, mlp_ratio=2.0)) -> GeometricModule:
+    torch.manual_seed(0)
+    m = GeometricModule(DIM, config, grid=GRID, image_size=SIZE).double()
+    with torch.no_grad():
+        for name, p in m.named_parameters():
+            if name.endswith("gamma"):
+                p.fill_(1.0)
+            elif "ray_embedding" in name:
+                p.normal_(0, 0.2)
+    return m.eval()
+
+
+def tokens(b: int, v: int, seed: int = 1) -> torch.Tensor:
+    return torch.randn(b, v, GRID * GRID, DIM, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+
+
+def fuse(m, x, K, c2w, valid=None):
+    valid = torch.ones(x.shape[:2], dtype=torch.bool) if valid is None else valid
+    with torch.no_grad():
+        return m(x, K.double(), c2w.double(), valid)
+
+
+def test_moving_every_camera_by_one_rigid_transform_changes_nothing():
+    m = full_strength_fusion()
+    x = tokens(2, 3)
+    K, c2w = cameras(2, 3)
+    out = fuse(m, x, K, c2w)
+    for seed in range(3):
+        G = rigid(1000 + seed)
+        moved = fuse(m, x, K, G.float() @ c2w)
+        torch.testing.assert_close(moved, out, rtol=1e-6, atol=1e-7)
+
+
+def test_the_invariance_is_not_vacuous():
+    """Moving one camera alone, or scaling the scene, does change the output."""
+    m = full_strength_fusion()
+    x = tokens(1, 2)
+    K, c2w = cameras(1, 2)
+    out = fuse(m, x, K, c2w)
+    one = c2w.clone()
+    one[0, 1] = rigid(7).float() @ one[0, 1]
+    assert (fuse(m, x, K, one) - out).abs().max() > 1e-3
+    scaled = c2w.clone()
+    scaled[..., :3, 3] *= 3.0
+    assert (fuse(m, x, K, scaled) - out).abs().max() > 1e-3
+
+
+def test_permuting_cameras_with_their_tokens_permutes_the_output():
+    m = full_strength_fusion()
+    x = tokens(2, 3)
+    K, c2w = cameras(2, 3)
+    valid = torch.tensor([[True, True, True], [True, False, True]])
+    out = fuse(m, x, K, c2w, valid)
+    perm = torch.tensor([2, 0, 1])
+    permuted = fuse(m, x[:, perm], K[:, perm], c2w[:, perm], valid[:, perm])
+    torch.testing.assert_close(permuted, out[:, perm], rtol=1e-6, atol=1e-7)
+
+
+def test_a_padded_view_does_not_change_the_valid_outputs():
+    m = full_strength_fusion()
+    x = tokens(1, 2)
+    K, c2w = cameras(1, 2)
+    alone = fuse(m, x, K, c2w)
+    # The same two views plus a padded slot holding garbage: zero intrinsics (as an unwritten cache
+    # row has), a non-rigid pose and huge tokens.
+    x3 = torch.cat([x[:, :1], 1e3 * tokens(1, 1, seed=9), x[:, 1:]], dim=1)
+    K3 = torch.cat([K[:, :1], torch.zeros(1, 1, 3, 3), K[:, 1:]], dim=1)
+    c2w3 = torch.cat([c2w[:, :1], 5 * torch.rand(1, 1, 4, 4), c2w[:, 1:]], dim=1)
+    valid = torch.tensor([[True, False, True]])
+    out = fuse(m, x3, K3, c2w3, valid)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out[:, [0, 2]], alone, rtol=1e-6, atol=1e-7)
+    assert (out[:, 1] == 0).all()
+
+
+def test_with_one_camera_the_projective_part_cancels():
+    """Attention over a single view's tokens does not depend on that view's camera."""
+    torch.manual_seed(0)
+    attn = Attention(DIM, HEADS).double()
+    x = tokens(1, 1)[:, 0]
+    outs = []
+    for seed in range(3):
+        K, c2w = cameras(1, 1, seed=seed)
+        pos = PRoPE(K.double(), c2w.double(), None, grid=GRID, head_dim=DIM // HEADS, image_size=SIZE)
+        with torch.no_grad():
+            outs.append(attn(x, pos=pos))
+    torch.testing.assert_close(outs[1], outs[0])
+    torch.testing.assert_close(outs[2], outs[0])
+
+
+def test_no_prope_ablation_ignores_the_cameras():
+    m = full_strength_fusion(GeometryConfig(heads=HEADS, mlp_ratio=2.0, prope=False, ray_embedding=False))
+    x = tokens(1, 2)
+    K, c2w = cameras(1, 2)
+    out = fuse(m, x, K, c2w)
+    other = c2w.clone()
+    other[0, 1] = rigid(11).float() @ other[0, 1]
+    torch.testing.assert_close(fuse(m, x, K, other), out)
+
+
+def test_head_width_must_split_into_projective_and_rotary_parts():
+    K, c2w = cameras(1, 1)
+    with pytest.raises(ValueError, match="divisible by 8"):
+        PRoPE(K, c2w, None, grid=GRID, head_dim=12, image_size=SIZE)
