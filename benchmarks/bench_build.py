@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 
 from cache_schemas.format import CHANNELS, FLOAT_CODEC, open_cache
-from pipeline.build import BuildConfig, ShardWorker, prepare_cache
+from pipeline.build import BuildConfig, ShardWorker, StageTimes, prepare_cache
 from pipeline.datasets import resolve_dataset
 from pipeline.executors.local import run_local
 
@@ -42,7 +42,7 @@ def _decode_only(root: Path, profile, cache_path: Path) -> float:
     frames = 0
     t0 = time.perf_counter()
     for shard in range(worker.cache.num_shards):
-        frames += len(worker.read(shard).index)
+        frames += len(worker.read(shard, StageTimes()).index)
     return frames / (time.perf_counter() - t0)
 
 

@@ -153,30 +153,39 @@ class ShardWorker:
         self.cache = cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
         self.output_transform = ImageTransform.parse(config.output_transform)
 
-    def read(self, shard: int) -> FrameBatch:
-        start, stop = self.cache.shard_bounds(shard)
-        return self.source.read(start, stop, with_depth=self.teacher.needs_depth)
+    # The three stages of a shard; the local executor runs them in three threads, one shard apart,
+    # so decoding, the teacher and compression overlap (and a GPU teacher never waits on a write).
 
-    def finish(self, shard: int, batch: FrameBatch, times: StageTimes) -> None:
-        """Convert, run the teacher, write and mark shard `shard` done."""
+    def read(self, shard: int, times: StageTimes) -> FrameBatch:
+        t0 = time.perf_counter()
+        start, stop = self.cache.shard_bounds(shard)
+        batch = self.source.read(start, stop, with_depth=self.teacher.needs_depth)
+        times.read += time.perf_counter() - t0
+        return batch
+
+    def compute(self, batch: FrameBatch, times: StageTimes) -> tuple[ConvertedBatch, np.ndarray]:
+        """Convert to the cache's frames and run the teacher."""
         t0 = time.perf_counter()
         frames = convert_batch(batch, self.config.profile, self.output_transform, RESOLUTION)
         t1 = time.perf_counter()
         targets = self._targets(frames)
-        t2 = time.perf_counter()
-        write_shard(self.cache, shard, batch, frames, targets)
-        t3 = time.perf_counter()
         times.convert += t1 - t0
-        times.teacher += t2 - t1
-        times.write += t3 - t2
+        times.teacher += time.perf_counter() - t1
+        return frames, targets
+
+    def write(self, shard: int, batch: FrameBatch, frames: ConvertedBatch, targets: np.ndarray, times: StageTimes) -> None:
+        """Write shard `shard` and mark it done."""
+        t0 = time.perf_counter()
+        write_shard(self.cache, shard, batch, frames, targets)
+        times.write += time.perf_counter() - t0
         times.frames += len(batch.index)
 
     def run(self, shard: int) -> StageTimes:
+        """All three stages of one shard, in this thread."""
         times = StageTimes()
-        t0 = time.perf_counter()
-        batch = self.read(shard)
-        times.read += time.perf_counter() - t0
-        self.finish(shard, batch, times)
+        batch = self.read(shard, times)
+        frames, targets = self.compute(batch, times)
+        self.write(shard, batch, frames, targets, times)
         return times
 
     def _targets(self, frames: ConvertedBatch) -> np.ndarray:

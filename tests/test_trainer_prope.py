@@ -150,3 +150,13 @@ def test_head_width_must_split_into_projective_and_rotary_parts():
     K, c2w = cameras(1, 1)
     with pytest.raises(ValueError, match="divisible by 8"):
         PRoPE(K, c2w, None, grid=GRID, head_dim=12, image_size=SIZE)
+
+
+def test_output_transform_undoes_the_value_transform_token_by_token():
+    """A token attending only to itself gets its own value back: P_i P_i^-1 = I, and the output's
+    rotation is the inverse of the value's."""
+    K, c2w = cameras(2, 3)
+    pos = PRoPE(K, c2w, None, grid=GRID, head_dim=16, image_size=SIZE)
+    v = torch.randn(2, HEADS, 3 * GRID * GRID, 16)
+    torch.testing.assert_close(pos.on_o(pos.on_v(v)), v, rtol=1e-4, atol=1e-5)
+    assert (pos.on_v(v) - v).abs().max() > 1e-2  # the transform itself is not the identity

@@ -1,15 +1,18 @@
-"""Local executor: one process; the next shard is decoded in a thread while this one is converted,
-run through the teacher and written (video decoding releases the GIL)."""
+"""Local executor: one process, three stages in three threads, one shard apart.
+
+While shard k is converted and run through the teacher, shard k + 1 is decoded and shard k - 1 is
+compressed and written (video decoding, blosc compression and torch kernels release the GIL).
+Each queue holds one shard, so memory stays at about three shards whatever the dataset's size.
+"""
 
 from __future__ import annotations
 
-import time
 from concurrent.futures import Future, ThreadPoolExecutor
 
 from tqdm import tqdm
 
-from pipeline.build import BuildConfig, ShardWorker, StageTimes
 from cache_schemas.format import Cache
+from pipeline.build import BuildConfig, ShardWorker, StageTimes
 
 
 def run_local(config: BuildConfig, cache: Cache, shards: list[int], progress: bool = True) -> StageTimes:
@@ -18,23 +21,23 @@ def run_local(config: BuildConfig, cache: Cache, shards: list[int], progress: bo
     if not shards:
         return times
     bar = tqdm(total=sum(_len(cache, s) for s in shards), unit="frame", desc="build", disable=not progress)
-    with ThreadPoolExecutor(max_workers=1, thread_name_prefix="decode") as pool:
-        pending: Future = pool.submit(_timed_read, worker, shards[0])
+    with ThreadPoolExecutor(1, thread_name_prefix="decode") as reader, ThreadPoolExecutor(1, thread_name_prefix="write") as writer:
+        next_batch: Future = reader.submit(worker.read, shards[0], times)
+        last_write: Future | None = None
         for k, shard in enumerate(shards):
-            batch, read_s = pending.result()
+            batch = next_batch.result()
             if k + 1 < len(shards):
-                pending = pool.submit(_timed_read, worker, shards[k + 1])
-            times.read += read_s
-            worker.finish(shard, batch, times)
-            bar.update(len(batch.index))
+                next_batch = reader.submit(worker.read, shards[k + 1], times)
+            frames, targets = worker.compute(batch, times)
+            if last_write is not None:
+                last_write.result()  # re-raises a failed write; keeps at most one shard queued
+                bar.update(last_frames)
+            last_write = writer.submit(worker.write, shard, batch, frames, targets, times)
+            last_frames = len(batch.index)
+        last_write.result()
+        bar.update(last_frames)
     bar.close()
     return times
-
-
-def _timed_read(worker: ShardWorker, shard: int):
-    t0 = time.perf_counter()
-    batch = worker.read(shard)
-    return batch, time.perf_counter() - t0
 
 
 def _len(cache: Cache, shard: int) -> int:
