@@ -96,7 +96,12 @@ def test_sim_agreement_holds_under_every_storage(stored, sim_frames):
     assert np.mean([a.consistent for a in results]) >= 0.8, results
 
 
-@pytest.mark.parametrize("name", list(MUTATIONS))
+# robosuite's cameras are centred (cx = W / 2), so W - cx = cx: a missing cx/cy update on a flip is
+# invisible on LIBERO data. Those two are caught on the analytic scene's off-centre cameras.
+SIM_MUTATIONS = [name for name in MUTATIONS if "cx update" not in name and "cy update" not in name]
+
+
+@pytest.mark.parametrize("name", SIM_MUTATIONS)
 def test_sim_agreement_fails_when_one_update_is_left_out(name, sim_frames, monkeypatch):
     attr, broken, stored = MUTATIONS[name]
     monkeypatch.setattr(frames_module, attr, broken)

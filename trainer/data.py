@@ -103,7 +103,13 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         if len(cols["index"]) != n or not np.array_equal(cols["index"], np.arange(n)):
             raise CacheError(f"{self.cache_path} has {n} rows but {self.dataset_root} has {len(cols['index'])} frames in another order")
         self.episode_index = cols["episode_index"].astype(np.int64)
-        if not (np.array_equal(cache.array("episode_index")[:], self.episode_index) and np.array_equal(cache.array("frame_index")[:], cols["frame_index"])):
+        done = cache.done_mask()
+        self.rows = np.concatenate([np.arange(*cache.shard_bounds(int(s))) for s in np.flatnonzero(done)]) if done.any() else np.empty(0, np.int64)
+        if len(self.rows) == 0:
+            raise CacheError(f"{self.cache_path} has no finished shard to train on")
+        written = self.rows  # rows of unfinished shards hold fill values
+        if not (np.array_equal(cache.array("episode_index")[:][written], self.episode_index[written])
+                and np.array_equal(cache.array("frame_index")[:][written], cols["frame_index"][written])):
             raise CacheError(f"the rows of {self.cache_path} are not the frames of {self.dataset_root} (episode or frame index differs)")
 
         # LeRobot side, normalised with the dataset's own statistics (LeRobot's MEAN_STD).
@@ -128,10 +134,6 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
                 self.dataset_root, meta, cameras_from_attrs(self.attrs), self.episode_index, cols["timestamp"], int(self.attrs["resolution"]), video_backend
             )
         self.tau = float(self.attrs.get("gate_tau", 0.1))
-        done = cache.done_mask()
-        self.rows = np.concatenate([np.arange(*cache.shard_bounds(int(s))) for s in np.flatnonzero(done)]) if done.any() else np.empty(0, np.int64)
-        if len(self.rows) == 0:
-            raise CacheError(f"{self.cache_path} has no finished shard to train on")
         self.spec = DataSpec(
             cameras=tuple(cache.cameras),
             state_dim=int(self.state.shape[1]),

@@ -7,7 +7,11 @@
          (--no-prope keeps the block and its patch RoPE, without the camera matrices)
     fused tokens (B, V, N, D); invalid views are masked out as keys and their outputs zeroed.
 
-Residual branches carry LayerScale, so a pretrained encoder's tokens pass nearly unchanged at step 0.
+Each of the two is a pre-norm residual attention layer; `mlp_ratio` > 0 adds an MLP and makes it a
+full transformer block. Both recipes use attention layers alone (mlp_ratio 0): the DESIGN names
+attention layers, and the MLPs would add a third to the module's cost for the small policy (see
+benchmarks/bench_train_step.py). Residual branches carry LayerScale (0.01), so a pretrained
+encoder's tokens pass nearly unchanged at step 0.
 """
 
 from __future__ import annotations

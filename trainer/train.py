@@ -132,14 +132,13 @@ def train(run: RunConfig) -> RunResult:
             global_step += 1
 
             now = time.perf_counter()
-            if global_step % recipe.log_every == 0 or k == stage.steps - 1:
-                metrics.log({
-                    "step": global_step, "stage": si + 1, "stage_step": k + 1, "loss": loss.item(), "loss_act": loss_act.item(),
-                    "loss_distill": loss_distill.item(), "lr": lr, "grad_norm": grad_norm.item(), "step_time_s": round(now - t_last, 4),
-                })
+            if global_step % recipe.log_every == 0 or k == stage.steps - 1:  # .item() waits for the device: only here
+                record = {"step": global_step, "stage": si + 1, "stage_step": k + 1, "loss": loss.item(), "loss_act": loss_act.item(),
+                          "loss_distill": loss_distill.item(), "lr": lr, "grad_norm": grad_norm.item(), "step_time_s": round(now - t_last, 4)}
+                metrics.log(record)
+                bar.set_postfix(loss=f"{record['loss']:.4f}", act=f"{record['loss_act']:.4f}", distill=f"{record['loss_distill']:.4f}", refresh=False)
             t_last = now
             bar.update(1)
-            bar.set_postfix(loss=f"{loss.item():.4f}", act=f"{loss_act.item():.4f}", distill=f"{loss_distill.item():.4f}", refresh=False)
             stage_done = k == stage.steps - 1
             if stage_done or global_step % recipe.checkpoint_every == 0:
                 path = save_checkpoint(
@@ -161,7 +160,7 @@ def train(run: RunConfig) -> RunResult:
          "stats": {k: {s: v.tolist() for s, v in st.items()} for k, st in data.stats.items()}},
     )
     if metrics.records:
-        plot_losses(metrics.records, run.out / "loss.png", title=f"{recipe.name}: {recipe.policy} on {Path(run.cache).name}")
+        plot_losses(metrics.records, run.out / "loss.png", title=f"{recipe.name}: {recipe.policy} on {'/'.join(Path(run.cache).resolve().parts[-2:])}")
     return RunResult(run.out, global_step, True, metrics.records, time.perf_counter() - t_start)
 
 
