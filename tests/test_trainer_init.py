@@ -77,3 +77,13 @@ def test_stage_1_freezes_everything_but_geometry_and_stage_2_moves_it(trainer_ca
     no_signal = {"expert.state_in.weight"}
     unmoved = [k for k in others if k not in no_signal and torch.equal(after2[k], after1[k])]
     assert unmoved == [], f"stage 2 left parameters unchanged: {unmoved[:5]}"
+
+
+def test_ray_embedding_equals_the_convolution_of_the_ray_map():
+    emb = RayEmbedding(24).double()
+    torch.nn.init.normal_(emb.proj.weight)
+    torch.nn.init.normal_(emb.proj.bias)
+    K = _K(2, 3).double()
+    K[1, 2, 0, 2], K[0, 1, 1, 1] = 150.0, 120.0
+    closed_form = emb(torch.zeros(2, 3, 256, 24, dtype=torch.float64), K)
+    torch.testing.assert_close(closed_form, emb.convolve(K).double(), rtol=1e-5, atol=1e-4)

@@ -51,25 +51,24 @@ class GeometricModule(nn.Module):
 
     def forward(self, tokens: Tensor, K: Tensor, c2w: Tensor, valid: Tensor) -> Tensor:
         b, v, n, d = tokens.shape
+        padded = not bool(valid.all())
         keep = valid[:, :, None, None]
         K, c2w = placeholder_cameras(K.float(), c2w.float(), valid, self.image_size, self.image_size)
-        x = torch.where(keep, tokens, torch.zeros((), dtype=tokens.dtype, device=tokens.device))
+        x = torch.where(keep, tokens, torch.zeros((), dtype=tokens.dtype, device=tokens.device)) if padded else tokens
         if not self.config.enabled:
             return x
         if self.ray_embedding is not None:
             x = self.ray_embedding(x, K)
         x = self.frame_block(x.reshape(b * v, n, d), pos=self.frame_rope).reshape(b, v * n, d)
         prope = PRoPE(K, c2w, valid, grid=self.grid, head_dim=self.head_dim, image_size=self.image_size, use_cameras=self.config.prope)
-        x = self.global_block(x, mask=cross_view_mask(valid, n), pos=prope)
+        x = self.global_block(x, mask=cross_view_mask(valid, n) if padded else None, pos=prope)
         x = x.reshape(b, v, n, d)
-        return torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device))
+        return torch.where(keep, x, torch.zeros((), dtype=x.dtype, device=x.device)) if padded else x
 
 
 def cross_view_mask(valid: Tensor, tokens_per_view: int) -> Tensor | None:
     """(B, 1, V*N, V*N) True where query i may attend key j: j's view is valid, or i and j share a
-    view (so a padded view's queries still have keys and stay finite). None when every view is valid."""
-    if bool(valid.all()):
-        return None
+    view (so a padded view's queries still have keys and stay finite)."""
     b, v = valid.shape
     key_ok = valid.repeat_interleave(tokens_per_view, dim=1)  # (B, S)
     view_of = torch.arange(v, device=valid.device).repeat_interleave(tokens_per_view)

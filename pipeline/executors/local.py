@@ -24,6 +24,7 @@ def run_local(config: BuildConfig, cache: Cache, shards: list[int], progress: bo
     with ThreadPoolExecutor(1, thread_name_prefix="decode") as reader, ThreadPoolExecutor(1, thread_name_prefix="write") as writer:
         next_batch: Future = reader.submit(worker.read, shards[0], times)
         last_write: Future | None = None
+        last_frames = 0
         for k, shard in enumerate(shards):
             batch = next_batch.result()
             if k + 1 < len(shards):

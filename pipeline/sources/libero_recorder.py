@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import os
 import shutil
 import time
 from collections.abc import Iterator, Sequence
@@ -22,6 +23,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from pipeline.sources import libero_sim
+from pipeline.sources.libero_scripted_policy import GRIPPER_OPEN, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -33,7 +35,6 @@ FPS = libero_sim.CONTROL_FREQ_HZ
 # LIBERO's init states are not at rest (objects float or sink into the floor by centimetres);
 # like LeRobot's LIBERO env, step no-op actions before the first recorded frame.
 SETTLE_STEPS = 10
-_OPEN, _CLOSE = -1.0, 1.0
 
 
 def dataset_features(size: int) -> dict[str, dict]:
@@ -80,8 +81,15 @@ def dataset_frame(
 def partial_dataset(root: Path, repo_id: str, size: int) -> Iterator[LeRobotDataset]:
     """A LeRobot dataset written under `<root>.partial` and renamed to `root` once finalized, so an
     interrupted recording never leaves a folder that looks finished."""
+    import av.logging
+    from lerobot.configs.video import DepthEncoderConfig
     from lerobot.datasets import LeRobotDataset
 
+    # FFmpeg, x265 and SVT-AV1 report every encoded file on stderr, burying the progress bars.
+    av.logging.set_level(av.logging.ERROR)
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
+    depth_encoder = DepthEncoderConfig()
+    depth_encoder.extra_options["x265-params"] += ":log-level=error"
     root = Path(root)
     if root.exists():
         raise FileExistsError(f"{root} exists; the recorder writes a new dataset only")
@@ -89,7 +97,7 @@ def partial_dataset(root: Path, repo_id: str, size: int) -> Iterator[LeRobotData
     shutil.rmtree(partial, ignore_errors=True)  # left by an interrupted run; never resumed
     root.parent.mkdir(parents=True, exist_ok=True)
     dataset = LeRobotDataset.create(
-        repo_id, FPS, dataset_features(size), root=partial, use_videos=True, video_backend="pyav"
+        repo_id, FPS, dataset_features(size), root=partial, use_videos=True, video_backend="pyav", depth_encoder=depth_encoder
     )
     yield dataset
     dataset.finalize()
@@ -101,32 +109,6 @@ class EpisodeSpec:
     suite: str
     task_id: int
     init_index: int
-
-
-@dataclass(frozen=True)
-class PickPlaceGoal:
-    relation: str  # "on" or "in"
-    picked: str  # object to pick
-    target: str  # object or fixture to put it on or in
-    region: str | None  # the target's containment-region site for "in", else None
-
-
-def pick_place_goal(suite: str, task_id: int) -> PickPlaceGoal | None:
-    """The task's goal when it is one pick-and-place, else None.
-
-    A goal region such as "basket_1_contain_region" belongs to the object whose name prefixes it.
-    """
-    goal = libero_sim.goal_predicates(suite, task_id)
-    if len(goal) != 1 or len(goal[0]) != 3 or goal[0][0] not in ("on", "in"):
-        return None
-    relation, picked, target = goal[0]
-    owner = libero_sim.entity_of(suite, task_id, target)
-    return PickPlaceGoal(
-        relation=relation,
-        picked=libero_sim.entity_of(suite, task_id, picked),
-        target=owner,
-        region=target if target != owner else None,
-    )
 
 
 def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[EpisodeSpec]:
@@ -151,159 +133,13 @@ def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[Ep
     return specs
 
 
-def _orientation_error(target: np.ndarray, current_quat: np.ndarray) -> np.ndarray:
-    """World-frame axis-angle rotating the current eef orientation onto `target` (3x3)."""
-    from robosuite.utils.transform_utils import mat2quat, quat2axisangle, quat2mat
-
-    return quat2axisangle(mat2quat(target @ quat2mat(current_quat).T))
-
-
-class ScriptedPickPlace:
-    """Pick one object and put it on or into another, from ground-truth geometry.
-
-    Phases: above the grasp point, down to it, close, lift, carry above the target, lower, open,
-    retreat. Actions are delta-position OSC commands (LIBERO scales 1.0 to 5 cm) clipped to
-    [-1, 1]; the orientation is held at its start value, so the fingers stay along the world y
-    axis, where LIBERO's Panda starts. Geometry comes from the objects' rendered vertices.
-    """
-
-    HOVER = 0.10  # metres above the grasp point before descending
-    CLEARANCE = 0.06  # metres between the carried object's bottom and the target's top
-    RELEASE_GAP = 0.02  # metres between the object's bottom and what it is put on, at release
-    WIDE = 0.09  # objects wider than this along the finger axis are grasped at the rim
-    RIM_INSET = 0.015  # metres from the outer rim to the grasp point of a wide object
-    GAIN = 1.0 / 0.05  # position error to action: 1.0 commands LIBERO's full 5 cm step
-    ROT_GAIN = 1.0 / 0.5  # rotation error to action: 1.0 commands LIBERO's full 0.5 rad step
-    GRIP_STEPS = 15  # steps the fingers need to close or open
-    MAX_PHASE_STEPS = 60  # a motion that has not converged by then is given up as blocked
-    MISSED_GRASP = 0.0015  # metres from a finger's closed stop below which it holds nothing
-
-    def __init__(self, env: OffScreenRenderEnv, goal: PickPlaceGoal) -> None:
-        self.env = env
-        self.goal = goal
-        self.phase = "approach"
-        self.phase_steps = 0
-        self.orientation: np.ndarray | None = None
-        self.grasp: np.ndarray | None = None
-        self.hold_offset = 0.0  # eef height above the picked object's bottom once grasped
-        self.carry_z = self.release_z = 0.0
-        self.place_xy: np.ndarray | None = None
-
-    @property
-    def done(self) -> bool:
-        return self.phase == "done"
-
-    def _bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        points = libero_sim.object_vertices(self.env, name)
-        return points.min(axis=0), points.max(axis=0)
-
-    def _grasp_candidates(self) -> list[np.ndarray]:
-        """Grasp points, most central first: along a narrow object's length, or at either end of
-        a wide object's rim along the finger axis (the fingers straddle the wall)."""
-        lo, hi = self._bounds(self.goal.picked)
-        centre, half = (lo + hi) / 2, (hi - lo) / 2
-        if 2 * half[1] > self.WIDE:
-            rim = half[1] - self.RIM_INSET
-            return [np.array([centre[0], centre[1] + side * rim, hi[2] - 0.02]) for side in (-1.0, 1.0)]
-        z = hi[2] - min(0.035, half[2])
-        slide = max(0.0, half[0] - 0.015)
-        return [np.array([centre[0] + t * slide, centre[1], z]) for t in (0.0, -0.5, 0.5, -1.0, 1.0)]
-
-    def _grasp_point(self, eef: np.ndarray) -> np.ndarray:
-        """The candidate grasp where the gripper would overlap other things least."""
-        gripper = libero_sim.gripper_vertices(self.env) - eef
-        obstacles = [self._bounds(n) for n in libero_sim.entity_names(self.env) if n != self.goal.picked]
-
-        def overlap(grasp: np.ndarray) -> int:
-            moved = gripper + grasp
-            return sum(int(np.all((moved > lo - 0.005) & (moved < hi + 0.005), axis=1).sum()) for lo, hi in obstacles)
-
-        return min(self._grasp_candidates(), key=overlap)
-
-    def _plan_place(self, eef: np.ndarray) -> None:
-        """Where to carry and release the grasped object: heights for the eef, and the point over
-        which the object's origin must go (LIBERO's "on" wants the two origins within 3 cm, "in"
-        wants the picked origin inside the region box)."""
-        self.hold_offset = eef[2] - self._bounds(self.goal.picked)[0][2]
-        _, hi = self._bounds(self.goal.target)
-        self.carry_z = hi[2] + self.CLEARANCE + self.hold_offset
-        if self.goal.region is None:
-            self.place_xy = None  # the target's origin, read from each observation
-            self.release_z = hi[2] + self.RELEASE_GAP + self.hold_offset
-        else:
-            # Lower into the containment region rather than dropping from above its rim.
-            lo, region_hi = libero_sim.site_bounds(self.env, self.goal.region)
-            self.place_xy = (lo[:2] + region_hi[:2]) / 2
-            self.release_z = lo[2] + self.RELEASE_GAP + self.hold_offset
-
-    def _above_place(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        """eef xy that puts the held object's origin over the place point."""
-        place = obs[f"{self.goal.target}_pos"][:2] if self.place_xy is None else self.place_xy
-        return place + obs["robot0_eef_pos"][:2] - obs[f"{self.goal.picked}_pos"][:2]
-
-    def _next(self, phase: str) -> None:
-        self.phase, self.phase_steps = phase, 0
-
-    def _reached(self, goal: np.ndarray, eef: np.ndarray, tolerance: float) -> bool:
-        return bool(np.linalg.norm(goal - eef) < tolerance or self.phase_steps > self.MAX_PHASE_STEPS)
-
-    def __call__(self, obs: dict[str, np.ndarray]) -> np.ndarray:
-        from robosuite.utils.transform_utils import quat2mat
-
-        eef, quat = obs["robot0_eef_pos"], obs["robot0_eef_quat"]
-        if self.orientation is None:
-            self.orientation = quat2mat(quat)
-        self.phase_steps += 1
-        goal, grip = eef, _OPEN
-        if self.phase == "approach":
-            if self.grasp is None:  # nothing has touched the object yet, so plan once
-                self.grasp = self._grasp_point(eef)
-            goal = self.grasp + np.array([0.0, 0.0, self.HOVER])
-            if self._reached(goal, eef, 0.01):
-                self._next("descend")
-        elif self.phase == "descend":
-            goal = self.grasp
-            if self._reached(goal, eef, 0.006):
-                self._next("close")
-        elif self.phase == "close":
-            goal, grip = self.grasp, _CLOSE
-            if self.phase_steps >= self.GRIP_STEPS:
-                self._plan_place(eef)
-                # A finger that closed all the way holds nothing (the other may be stuck on
-                # something); carrying on would only wave the arm around.
-                left, right = obs["robot0_gripper_qpos"]
-                self._next("lift" if min(left, -right) > self.MISSED_GRASP else "retreat")
-        elif self.phase in ("lift", "carry", "lower"):
-            grip = _CLOSE
-            above = self._above_place(obs)
-            goal = {
-                "lift": np.array([eef[0], eef[1], max(self.carry_z, self.grasp[2] + self.HOVER)]),
-                "carry": np.array([above[0], above[1], self.carry_z]),
-                "lower": np.array([above[0], above[1], self.release_z]),
-            }[self.phase]
-            if self._reached(goal, eef, 0.015):
-                self._next({"lift": "carry", "carry": "lower", "lower": "release"}[self.phase])
-        elif self.phase == "release":
-            if self.phase_steps >= self.GRIP_STEPS:
-                self._next("retreat")
-        elif self.phase == "retreat":
-            goal = eef + np.array([0.0, 0.0, 0.05])
-            if self.phase_steps >= 10:
-                self._next("done")
-        action = np.zeros(libero_sim.ACTION_DIM)
-        action[:3] = (goal - eef) * self.GAIN
-        action[3:6] = _orientation_error(self.orientation, quat) * self.ROT_GAIN
-        action[6] = grip
-        return np.clip(action, -1.0, 1.0)
-
-
 def start_episode(env: OffScreenRenderEnv, spec: EpisodeSpec, seed: int) -> dict[str, np.ndarray]:
     """Reset to the spec's packaged init state and let it settle; returns the first observation."""
     env.seed(seed)
     env.reset()
     obs = env.set_init_state(libero_sim.init_states(spec.suite, spec.task_id)[spec.init_index])
     idle = np.zeros(libero_sim.ACTION_DIM)
-    idle[-1] = _OPEN
+    idle[-1] = GRIPPER_OPEN
     for _ in range(SETTLE_STEPS):
         obs, _, _, _ = env.step(idle)
     return obs

@@ -34,11 +34,11 @@ MIN_PERIOD, MAX_PERIOD = 4e-3, 4.0
 class SmallConfig:
     width: int = 96
     depth: int = 6
-    heads: int = 4
+    heads: int = 3
     prefix_depth: int = 4
     expert_width: int = 96
-    expert_depth: int = 3
-    expert_heads: int = 4
+    expert_depth: int = 4
+    expert_heads: int = 3
     text_length: int = 48
     patch: int = 14
 
