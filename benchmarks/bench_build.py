@@ -90,20 +90,24 @@ def _encode(chunk: np.ndarray) -> bytes:
     return numcodecs.Blosc(cname=cfg["cname"], clevel=cfg["clevel"], shuffle=numcodecs.Blosc.SHUFFLE).encode(chunk)
 
 
+# Peak RSS before the build (imports: torch, lerobot) and at its end; ru_maxrss is KiB on Linux.
 _RSS_CHILD = """
 import resource, sys
 from pathlib import Path
 from benchmarks.bench_build import _fresh_build
 from pipeline.datasets import resolve_dataset
 root, profile = resolve_dataset(sys.argv[1])
+before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
 _fresh_build(root, profile, Path(sys.argv[2]))
-print(resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
+print(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
 """
 
 
-def _peak_rss_mib(dataset: str, out: Path) -> float:
+def _peak_rss_mib(dataset: str, out: Path) -> tuple[float, float]:
+    """(peak RSS after imports, peak RSS of the whole build) in MiB, in a fresh process."""
     proc = subprocess.run([sys.executable, "-c", _RSS_CHILD, dataset, str(out)], capture_output=True, text=True, check=True)
-    return int(proc.stdout.strip().splitlines()[-1]) / 1024  # ru_maxrss is KiB on Linux
+    before, peak = proc.stdout.strip().splitlines()[-1].split()
+    return int(before) / 1024, int(peak) / 1024
 
 
 def memory(root: Path, copies: int = 4) -> dict:
@@ -112,10 +116,18 @@ def memory(root: Path, copies: int = 4) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         big = Path(tmp) / "aggregated"
         aggregate_datasets(repo_ids=[f"local/copy{k}" for k in range(copies)], aggr_repo_id="local/aggregated", roots=[root] * copies, aggr_root=big)
-        one = _peak_rss_mib(str(root), Path(tmp) / "c1")
-        many = _peak_rss_mib(str(big), Path(tmp) / "c4")
-        frames = open_cache(Path(tmp) / "c1").num_frames
-    return {"peak_rss_mib_1x": one, f"peak_rss_mib_{copies}x": many, "ratio": many / one, "frames_1x": frames, "copies": copies}
+        base_1, one = _peak_rss_mib(str(root), Path(tmp) / "c1")
+        base_n, many = _peak_rss_mib(str(big), Path(tmp) / "c4")
+        frames = (open_cache(Path(tmp) / "c1").num_frames, open_cache(Path(tmp) / "c4").num_frames)
+    return {
+        "peak_rss_mib_1x": one,
+        f"peak_rss_mib_{copies}x": many,
+        "ratio": many / one,
+        "build_growth_mib_1x": one - base_1,
+        f"build_growth_mib_{copies}x": many - base_n,
+        "frames": frames,
+        "copies": copies,
+    }
 
 
 def main() -> None:

@@ -33,7 +33,6 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
 import torch
 
 from trainer.data import CacheTrainingDataset, batch_rows
@@ -146,8 +145,8 @@ def main(argv: list[str] | None = None) -> dict:
             totals = {"cache": [0, 0.0, 0.0], "lerobot": [0, 0.0, 0.0]}
             for r in range(args.rounds):
                 batches = [batch_rows(data.rows, args.batch_size, args.seed, r * (per_round + 1) + k).tolist() for k in range(per_round + 1)]
-                for name, make in (("cache", lambda b: cache_loader(data, b, workers)), ("lerobot", lambda b: lerobot_loader(ds, b, workers))):
-                    n, wall, cpu = timed(make(batches), len(batches))
+                for name, loader in (("cache", cache_loader(data, batches, workers)), ("lerobot", lerobot_loader(ds, batches, workers))):
+                    n, wall, cpu = timed(loader, len(batches))
                     for i, x in enumerate((n, wall, cpu)):
                         totals[name][i] += x
             per_worker = max(1, workers)

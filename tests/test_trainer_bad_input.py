@@ -7,9 +7,15 @@ import shutil
 
 import pytest
 from click.testing import CliRunner
+from test_trainer_support import build_cache, copy_cache, set_cache_attrs, tiny_recipe, write_recipe
 
-from test_trainer_support import copy_cache, set_cache_attrs, tiny_recipe, trainer_cache, write_recipe  # noqa: F401 -- fixture
 from trainer.cli import main
+
+
+@pytest.fixture(scope="module")
+def trainer_cache(tmp_path_factory, synthetic_dataset):
+    """The synthetic dataset's cache (built once per session)."""
+    return build_cache(tmp_path_factory, synthetic_dataset)
 
 
 def _train(tmp_path, cache, *extra, recipe: dict | None = None) -> tuple[int, str]:

@@ -7,12 +7,19 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
+from test_trainer_support import build_cache
 
 from cache_schemas.format import open_cache
-from test_trainer_support import build_cache, trainer_cache  # noqa: F401 -- fixture
 from trainer.cache_rows import CacheRows
 from trainer.data import CacheTrainingDataset, batch_rows, make_loader
 from trainer.text import ByteTokenizer
+
+
+@pytest.fixture(scope="module")
+def trainer_cache(tmp_path_factory, synthetic_dataset):
+    """The synthetic dataset's cache (built once per session)."""
+    return build_cache(tmp_path_factory, synthetic_dataset)
+
 
 CHUNK = 4
 
@@ -91,3 +98,17 @@ def test_loader_workers_deliver_the_same_batches(data):
     a = [b["index"] for b in make_loader(data, batch_size=4, seed=1, start=2, stop=5, workers=0)]
     b = [b["index"] for b in make_loader(data, batch_size=4, seed=1, start=2, stop=5, workers=1)]
     assert len(a) == 3 and all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+
+
+def test_the_trainer_imports_neither_the_pipeline_nor_a_teacher():
+    """DESIGN.md: both sides speak only through cache_schemas."""
+    import subprocess
+    import sys
+
+    code = (
+        "import sys, trainer.cli, trainer.train, trainer.policies.small, trainer.policies.pi0, trainer.video_frames\n"
+        "bad = sorted(m for m in sys.modules if m.split('.')[0] in ('pipeline', 'teacher'))\n"
+        "assert not bad, bad\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=False)
+    assert proc.returncode == 0, proc.stderr[-2000:]

@@ -4,15 +4,23 @@ moves them)."""
 
 from __future__ import annotations
 
+import pytest
 import torch
 from safetensors.torch import load_file
+from test_trainer_support import build_cache, run, tiny_recipe
 
-from test_trainer_support import run, tiny_recipe, trainer_cache  # noqa: F401 -- fixture
 from trainer.data import DataSpec
 from trainer.point_head import PointHead, PointHeadConfig
 from trainer.policies import build_policy
 from trainer.ray_embedding import RayEmbedding, ray_map
 from trainer.recipe import recipe_from_dict
+
+
+@pytest.fixture(scope="module")
+def trainer_cache(tmp_path_factory, synthetic_dataset):
+    """The synthetic dataset's cache (built once per session)."""
+    return build_cache(tmp_path_factory, synthetic_dataset)
+
 
 SPEC = DataSpec(cameras=("front", "side"), state_dim=8, action_dim=7, chunk_size=4, image_size=224, fps=10)
 

@@ -46,7 +46,8 @@ def cameras(b: int, v: int, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:
     return K.float(), c2w.float()
 
 
-def full_strength_fusion(config: GeometryConfig = GeometryConfig(heads=HEADS, mlp_ratio=2.0)) -> GeometricModule:
+def full_strength_fusion(config: GeometryConfig | None = None) -> GeometricModule:
+    config = config or GeometryConfig(heads=HEADS, mlp_ratio=2.0)
     torch.manual_seed(0)
     m = GeometricModule(DIM, config, grid=GRID, image_size=SIZE).double()
     with torch.no_grad():

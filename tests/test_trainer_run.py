@@ -12,12 +12,18 @@ import torch
 from click.testing import CliRunner
 from safetensors import safe_open
 from safetensors.torch import load_file
+from test_trainer_support import build_cache, run, tiny_recipe, write_recipe
 
-from test_trainer_support import run, tiny_recipe, trainer_cache, write_recipe  # noqa: F401 -- fixture
 from trainer.cli import main
 from trainer.data import DataSpec
 from trainer.policies import build_policy
 from trainer.recipe import recipe_from_dict, with_overrides
+
+
+@pytest.fixture(scope="module")
+def trainer_cache(tmp_path_factory, synthetic_dataset):
+    """The synthetic dataset's cache (built once per session)."""
+    return build_cache(tmp_path_factory, synthetic_dataset)
 
 
 def _cache(request, which: str):

@@ -8,7 +8,6 @@ import json
 import shutil
 from pathlib import Path
 
-import pytest
 from click.testing import CliRunner
 
 from cache_schemas.camera import ImageTransform
@@ -95,7 +94,3 @@ def write_recipe(path: Path, recipe: dict) -> Path:
     path.write_text(json.dumps(recipe))
     return path
 
-
-@pytest.fixture(scope="session")
-def trainer_cache(tmp_path_factory, synthetic_dataset) -> Path:
-    return build_cache(tmp_path_factory, synthetic_dataset)

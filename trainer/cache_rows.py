@@ -147,7 +147,7 @@ class CacheRows:
             mine = np.empty(self.frame_shape, dtype=self.dtype)
             self._read_fast(0, mine)
             return bool(np.array_equal(mine, self._array()[0], equal_nan=mine.dtype.kind == "f"))
-        except Exception:  # any surprise in the layout: use zarr
+        except Exception:  # noqa: BLE001 -- any surprise in the layout: use zarr
             return False
 
     # -- the zarr path ----------------------------------------------------------------------------

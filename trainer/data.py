@@ -196,7 +196,7 @@ def _open_lerobot(root: Path, repo_id: str | None, video_backend: str):
     try:
         # download_videos=False and every file on disk: nothing is fetched.
         return LeRobotDataset(repo_id or f"local/{root.name}", root=root, download_videos=False, video_backend=video_backend)
-    except Exception as exc:
+    except Exception as exc:  # noqa: BLE001 -- whatever LeRobot raises becomes one line for the user
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise DatasetError(f"cannot open the LeRobot dataset at {root}: {type(exc).__name__}: {first}") from None
 

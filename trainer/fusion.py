@@ -43,7 +43,7 @@ class GeometricModule(nn.Module):
         super().__init__()
         self.config, self.grid, self.image_size = config, grid, image_size
         self.ray_embedding = RayEmbedding(dim, grid, image_size) if config.enabled and config.ray_embedding else None
-        kw = dict(mlp_ratio=config.mlp_ratio, qk_norm=config.qk_norm, layerscale=config.layerscale)
+        kw = {"mlp_ratio": config.mlp_ratio, "qk_norm": config.qk_norm, "layerscale": config.layerscale}
         self.frame_block = Block(dim, config.heads, **kw) if config.enabled else None
         self.global_block = Block(dim, config.heads, **kw) if config.enabled else None
         self.head_dim = dim // config.heads
@@ -69,7 +69,7 @@ class GeometricModule(nn.Module):
 def cross_view_mask(valid: Tensor, tokens_per_view: int) -> Tensor | None:
     """(B, 1, V*N, V*N) True where query i may attend key j: j's view is valid, or i and j share a
     view (so a padded view's queries still have keys and stay finite)."""
-    b, v = valid.shape
+    v = valid.shape[1]
     key_ok = valid.repeat_interleave(tokens_per_view, dim=1)  # (B, S)
     view_of = torch.arange(v, device=valid.device).repeat_interleave(tokens_per_view)
     same_view = view_of[:, None] == view_of[None, :]

@@ -7,6 +7,7 @@ so the file reads as one uninterrupted run.
 
 from __future__ import annotations
 
+import itertools
 import json
 from pathlib import Path
 
@@ -47,7 +48,7 @@ def plot_losses(records: list[dict], path: Path, title: str = "") -> None:
         ax.set_xlabel("step")
         if records and all(r[key] > 0 for r in records):
             ax.set_yscale("log")
-        for a, b in zip(records, records[1:], strict=False):
+        for a, b in itertools.pairwise(records):
             if b["stage"] != a["stage"]:
                 ax.axvline(a["step"], color="grey", ls="--", lw=0.8)
         ax.grid(alpha=0.3)

@@ -34,7 +34,7 @@ class HFTokenizer:
 
         try:
             self.tokenizer = AutoTokenizer.from_pretrained(str(name_or_path), local_files_only=True)
-        except Exception as exc:
+        except Exception as exc:  # noqa: BLE001 -- transformers raises many types for a missing tokenizer
             raise G3VLAError(
                 f"cannot load the tokenizer '{name_or_path}' from local files ({type(exc).__name__}); "
                 "put the PaliGemma tokenizer files beside the pi0 checkpoint or in the Hugging Face cache"

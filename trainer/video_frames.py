@@ -81,7 +81,7 @@ class VideoFrames:
                 ts = [start + float(self.timestamp[rows[k]]) for k in sel]
                 try:
                     frames = decode_video_frames(path, ts, _TOLERANCE_S, self.backend, return_uint8=True).numpy()
-                except Exception as exc:
+                except Exception as exc:  # noqa: BLE001 -- any decoder failure becomes one line for the user
                     raise DatasetError(f"cannot decode {path}: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}") from None
                 if frames.shape[0] != len(ts):
                     raise DatasetError(f"{path}: decoded {frames.shape[0]} frames, expected {len(ts)}")

@@ -130,7 +130,7 @@ class PI0G3Policy(G3Policy):
                 raise G3VLAError(f"--pretrained {path}: expected a LeRobot PI0 folder with config.json and model.safetensors")
             try:
                 config = PreTrainedConfig.from_pretrained(str(path), local_files_only=True)
-            except Exception as exc:
+            except Exception as exc:  # noqa: BLE001 -- any parse failure is the user's file
                 raise G3VLAError(f"--pretrained {path}: cannot read config.json ({type(exc).__name__})") from None
             if getattr(config, "type", None) != "pi0":
                 raise G3VLAError(f"--pretrained {path} holds a '{getattr(config, 'type', '?')}' policy, not pi0")
