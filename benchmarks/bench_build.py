@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from benchmarks.report import write_json
 from cache_schemas.format import CHANNELS, FLOAT_CODEC, open_cache
 from pipeline.build import BuildConfig, ShardWorker, StageTimes, prepare_cache
 from pipeline.datasets import resolve_dataset
@@ -144,8 +145,7 @@ def main() -> None:
     if not args.skip_memory:
         result["memory"] = memory(root)
     print(json.dumps(result, indent=2))
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2))
+    write_json(args.json, result)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,6 @@ a lower bound on the work done.
 from __future__ import annotations
 
 import argparse
-import json
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +20,7 @@ import torch
 from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.utils.flop_counter import FlopCounterMode
 
+from benchmarks.report import write_json
 from teacher.pi3x import Pi3XConfig, Pi3XNet, Pi3XTeacher
 
 SIZE = 224
@@ -110,9 +110,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         peak = f"{row['fraction_of_peak']:.1%}" if "fraction_of_peak" in row else "n/a"
         print(f"| {row['batch_size']} | {row['seconds_per_batch']:.3f} | {row['frames_per_s']:.2f} "
               f"| {row['tflops']:.3f} | {peak} |")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+    write_json(args.json, result)
     return result
 
 

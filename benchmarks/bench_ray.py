@@ -13,6 +13,7 @@ import tempfile
 import time
 from pathlib import Path
 
+from benchmarks.report import write_json
 from pipeline.build import BuildConfig, prepare_cache
 from pipeline.datasets import resolve_dataset
 from pipeline.executors import ray_executor
@@ -47,8 +48,7 @@ def main() -> None:
     root, profile = resolve_dataset(args.dataset)
     result = {"dataset": str(root), "ray": scaling(root, profile)}
     print(json.dumps(result, indent=2))
-    if args.json:
-        args.json.write_text(json.dumps(result, indent=2))
+    write_json(args.json, result)
 
 
 if __name__ == "__main__":

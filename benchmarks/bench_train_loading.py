@@ -26,7 +26,6 @@ batch is not timed (worker start-up); the figure is the timed samples over the t
 from __future__ import annotations
 
 import argparse
-import json
 import subprocess
 import sys
 import tempfile
@@ -35,6 +34,7 @@ from pathlib import Path
 
 import torch
 
+from benchmarks.report import write_json
 from trainer.data import CacheTrainingDataset, batch_rows
 from trainer.text import ByteTokenizer
 
@@ -176,9 +176,7 @@ def main(argv: list[str] | None = None) -> dict:
     for r in rows:
         print(f"| {r['workers']} | {r['cache_samples_per_s']:.0f} | {r['lerobot_samples_per_s']:.0f} | {r['ratio']:.1f}x "
               f"| {r['cache_samples_per_cpu_s']:.0f} / {r['lerobot_samples_per_cpu_s']:.0f} | {r['ratio_cpu']:.1f}x |")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+    write_json(args.json, result)
     return result
 
 

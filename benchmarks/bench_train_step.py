@@ -18,13 +18,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import json
 import statistics
 import time
 from pathlib import Path
 
 import torch
 
+from benchmarks.report import write_json
 from trainer.data import DataSpec
 from trainer.losses import gated_distillation_loss
 from trainer.policies import build_policy
@@ -139,9 +139,7 @@ def main(argv: list[str] | None = None) -> dict:
     ms = {n: f"{1e3 * med[n]['cpu_s']:.0f} / {1e3 * med[n]['wall_s']:.0f}" for n in med}
     print(f"| {ms['plain']} | {ms['geometry']} | {result['ratio']:.3f} / {result['ratio_wall']:.3f} | {ms['full']} "
           f"| {result['ratio_full']:.3f} / {result['ratio_full_wall']:.3f} |")
-    if args.json:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=2))
+    write_json(args.json, result)
     return result
 
 

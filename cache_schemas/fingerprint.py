@@ -24,3 +24,13 @@ def dataset_fingerprint(root: Path, camera_keys: list[str]) -> str:
     for key in camera_keys:
         h.update(key.encode())
     return h.hexdigest()
+
+
+def profile_feature_keys(profile: dict) -> list[str]:
+    """The features a profile's cameras use, in the order the fingerprint hashes them. `profile` is
+    the profile as stored in the cache attributes (dataset.profile), so the pipeline and the
+    trainer derive the same keys from the same data."""
+    keys: list[str] = []
+    for cam in profile["cameras"]:
+        keys += [cam[k] for k in ("rgb_key", "depth_key", "intrinsics_key", "extrinsics_key") if cam.get(k)]
+    return keys

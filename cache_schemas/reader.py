@@ -1,20 +1,19 @@
-"""Random access to a cache by LeRobot global index, for training.
+"""Random access to a cache by LeRobot global index, one frame at a time.
 
 The small per-frame arrays (K, c2w, valid, indices: 100 bytes a view) are read once into memory;
-a sample then costs two chunk reads (targets, rgb), one inner chunk each. The Zarr group is opened
-lazily in each process, so a reader can be handed to DataLoader workers.
+a frame then costs two chunk reads (targets, rgb) through `CacheRows`. Safe to hand to DataLoader
+workers (CacheRows reopens its files per process).
 """
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import zarr
 
 from cache_schemas.format import open_cache
+from cache_schemas.rows import CacheRows
 
 
 @dataclass(frozen=True)
@@ -41,37 +40,22 @@ class CacheReader:
         self.valid = cache.array("valid")[:]
         self.episode_index = cache.array("episode_index")[:]
         self.frame_index = cache.array("frame_index")[:]
-        self._arrays: dict[str, zarr.Array] | None = None
-        self._pid = os.getpid()
+        self._targets = CacheRows(self.path / "targets")
+        self._rgb = CacheRows(self.path / "rgb") if self.has_rgb else None
 
     def __len__(self) -> int:
         return len(self.episode_index)
 
-    def _opened(self) -> dict[str, zarr.Array]:
-        # Array handles are looked up once (each group lookup reads metadata from disk), and again in
-        # a forked DataLoader worker, which must not share the parent's handles.
-        if self._arrays is None or self._pid != os.getpid():
-            cache = open_cache(self.path, require_complete=False)
-            self._arrays = {name: cache.array(name) for name in ("targets", "rgb") if name in cache.group}
-            self._pid = os.getpid()
-        return self._arrays
-
-    def __getstate__(self) -> dict:
-        state = self.__dict__.copy()
-        state["_arrays"] = None
-        return state
-
     def __getitem__(self, index: int) -> CacheFrame:
         if not 0 <= index < len(self):
             raise IndexError(f"index {index} out of range for a cache of {len(self)} frames")
-        arrays = self._opened()
         return CacheFrame(
             index=index,
             episode_index=int(self.episode_index[index]),
             frame_index=int(self.frame_index[index]),
-            targets=arrays["targets"][index].astype(np.float32),
+            targets=self._targets.read([index])[0].astype(np.float32),
             K=self.K[index],
             c2w=self.c2w[index],
             valid=self.valid[index],
-            rgb=arrays["rgb"][index] if self.has_rgb else None,
+            rgb=self._rgb.read([index])[0] if self._rgb is not None else None,
         )

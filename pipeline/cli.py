@@ -77,11 +77,11 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @_user_errors
 def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
+    from cache_schemas.format import open_cache
     from pipeline.audit import audit_cache, format_report
     from pipeline.build import BuildConfig, prepare_cache
     from pipeline.datasets import resolve_dataset
     from pipeline.lock import build_lock
-    from cache_schemas.format import open_cache
 
     root, profile = resolve_dataset(dataset, profile_file, cameras.split(",") if cameras else None)
     config = BuildConfig(
@@ -125,8 +125,8 @@ def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random
 @_user_errors
 def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None:
     """What a cache holds, and how trustworthy it is."""
-    from pipeline.audit import audit_cache, format_report
     from cache_schemas.format import open_cache
+    from pipeline.audit import audit_cache, format_report
 
     report = audit_cache(open_cache(path, require_complete=False), tau=tau, max_frames=max_frames)
     click.echo(json.dumps(report, indent=2) if as_json else format_report(report))

@@ -115,6 +115,16 @@ def test_corrupt_video_file(tmp_path, dataset):
     assert not cache.done_mask().any(), "a shard whose video could not be decoded was marked done"
 
 
+def test_truncated_video_file(tmp_path, dataset):
+    root = tmp_path / "dataset"
+    shutil.copytree(dataset[0], root)
+    video = next((root / "videos" / "observation.depth.front").rglob("*.mp4"))
+    video.write_bytes(video.read_bytes()[: video.stat().st_size // 3])
+    out = tmp_path / "c"
+    _assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", out), "observation.depth.front")
+    assert not open_cache(out, require_complete=False).done_mask().any()
+
+
 def test_truncated_parquet(tmp_path, dataset):
     root = tmp_path / "dataset"
     shutil.copytree(dataset[0], root)

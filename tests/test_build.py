@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from conftest import run_cli
+from synthetic_scene import SPHERE_CENTRE
 
 from cache_schemas.camera import ImageTransform, project
 from cache_schemas.format import open_cache
 from cache_schemas.gate import gate_mask
-from conftest import run_cli
 from pipeline.consistency import cross_view_agreement
-from synthetic_scene import SPHERE_CENTRE
 
 T = ImageTransform
 
@@ -72,3 +72,19 @@ def test_cache_size_is_within_a_quarter_of_float32_targets(built):
     stored = sum(f.stat().st_size for f in (out / "targets").rglob("*") if f.is_file())
     raw = cache.num_frames * len(cache.cameras) * 4 * 224 * 224 * 4
     assert stored / raw < 0.25, stored / raw
+
+
+def test_reader_returns_a_frame_by_global_index(built):
+    from cache_schemas.reader import CacheReader
+
+    _, out, _ = built
+    cache = open_cache(out)
+    reader = CacheReader(out)
+    assert len(reader) == cache.num_frames
+    frame = reader[7]
+    assert (frame.episode_index, frame.frame_index) == (int(cache.array("episode_index")[7]), int(cache.array("frame_index")[7]))
+    np.testing.assert_array_equal(frame.targets, cache.array("targets")[7].astype(np.float32))
+    np.testing.assert_array_equal(frame.rgb, cache.array("rgb")[7])
+    np.testing.assert_array_equal(frame.K, cache.array("K")[7])
+    with pytest.raises(IndexError):
+        reader[cache.num_frames]

@@ -8,13 +8,13 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from synthetic_scene import SPHERE_CENTRE, default_cameras, render
 
 import cache_schemas.frames as frames_module
 from cache_schemas import camera
 from cache_schemas.camera import ImageTransform, project, ray_map, transform_image
 from cache_schemas.frames import convert_view
 from pipeline.consistency import cross_view_agreement
-from synthetic_scene import SPHERE_CENTRE, default_cameras, render
 from teacher.base import TeacherBatch
 from teacher.sim_depth import SimDepthTeacher
 

@@ -11,12 +11,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from conftest import run_cli
 from matplotlib.image import imread
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.errors import CacheError
 from cache_schemas.format import ATTRS_KEY, LOCK_FILE, Cache, open_cache
-from conftest import run_cli
 from pipeline.align import align_cache
 from pipeline.compare import compare_caches, format_comparison
 

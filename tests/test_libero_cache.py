@@ -8,6 +8,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from test_camera_contract import MUTATIONS
 
 import cache_schemas.frames as frames_module
 from cache_schemas.camera import ImageTransform, transform_image
@@ -19,7 +20,6 @@ from pipeline.datasets import resolve_dataset
 from pipeline.sources.lerobot_source import LeRobotSource
 from teacher.base import TeacherBatch
 from teacher.sim_depth import SimDepthTeacher
-from test_camera_contract import MUTATIONS
 
 
 def test_cache_rows_align_with_the_dataset(libero_dataset, libero_cache):

@@ -7,9 +7,9 @@ import signal
 import time
 
 import psutil
+from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
 
 from cache_schemas.format import open_cache
-from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
 
 
 def test_ray_build_equals_local_build(long_dataset, long_reference, tmp_path):

@@ -8,10 +8,10 @@ import signal
 import time
 
 import pytest
+from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
-from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
 
 
 @pytest.fixture(scope="module")

@@ -10,7 +10,7 @@ import torch
 from test_trainer_support import build_cache
 
 from cache_schemas.format import open_cache
-from trainer.cache_rows import CacheRows
+from cache_schemas.rows import CacheRows
 from trainer.data import CacheTrainingDataset, batch_rows, make_loader
 from trainer.text import ByteTokenizer
 

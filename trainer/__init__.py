@@ -11,7 +11,6 @@ and trains a policy (`small`, or LeRobot's PI0) under lambda_act L_act + lambda_
     fusion.py          the geometric module: ray embedding, frame attention, cross-view PRoPE attention
     point_head.py      the training-only dense point head
     losses.py          gated distillation loss (paper eqs 5-6) and the flow-matching action loss
-    cache_rows.py      fast random row reads of the sharded cache arrays
     video_frames.py    frames decoded from the LeRobot videos, converted as the pipeline does
     data.py            the training dataset (cache rows + LeRobot state, action chunk, task) and loader
     text.py            task-text tokenizers

@@ -14,7 +14,7 @@ lerobot's own `LeRobotDataset(download_videos=False)` and its `hf_dataset` colum
 the frames are decoded and converted as the pipeline does (video_frames.py).
 
 Batches are read whole (`__getitems__`), so a DataLoader worker reads a batch in one call; the
-big arrays go through cache_rows.py. The batch order is a function of (seed, global step) alone,
+big arrays go through cache_schemas/rows.py. The batch order is a function of (seed, global step) alone,
 which is what makes `--resume` exact.
 """
 
@@ -29,9 +29,9 @@ import numpy as np
 import torch
 
 from cache_schemas.errors import CacheError, DatasetError
-from cache_schemas.fingerprint import dataset_fingerprint
+from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
 from cache_schemas.format import RESOLUTION, open_cache
-from trainer.cache_rows import CacheRows
+from cache_schemas.rows import CacheRows
 from trainer.video_frames import VideoFrames, cameras_from_attrs
 
 STATE_KEY = "observation.state"
@@ -57,15 +57,6 @@ class DataSpec:
         return len(self.cameras)
 
 
-def camera_keys(profile: dict) -> list[str]:
-    """The dataset features the cache's cameras use, in the order the fingerprint hashes them
-    (the pipeline's LeRobotSource.camera_keys)."""
-    keys: list[str] = []
-    for cam in profile["cameras"]:
-        keys += [cam[k] for k in ("rgb_key", "depth_key", "intrinsics_key", "extrinsics_key") if cam.get(k)]
-    return keys
-
-
 class CacheTrainingDataset(torch.utils.data.Dataset):
     def __init__(
         self,
@@ -84,7 +75,7 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         if not (self.dataset_root / "meta" / "info.json").is_file():
             hint = "" if dataset_root is not None else " (pass --dataset PATH if it has moved)"
             raise DatasetError(f"the dataset of cache {self.cache_path} is missing: no LeRobot dataset at {self.dataset_root}{hint}")
-        now = dataset_fingerprint(self.dataset_root, camera_keys(ds_attrs["profile"]))
+        now = dataset_fingerprint(self.dataset_root, profile_feature_keys(ds_attrs["profile"]))
         if now != ds_attrs["fingerprint"]:
             raise CacheError(
                 f"the dataset at {self.dataset_root} is not the one cache {self.cache_path} was built from, or it has changed since "

@@ -1,10 +1,9 @@
 """Frames decoded from a LeRobot dataset's videos, for caches built without `rgb`.
 
 Each camera of the cache names its video feature and transforms in the cache attributes (the
-profile the pipeline built with, and the conventions). A frame is found as the pipeline finds it:
-the episode's `from_timestamp` in its video file plus the row's `timestamp`, decoded with lerobot's
-`decode_video_frames`, then converted with `cache_schemas.frames.convert_view`, the one conversion
-the pipeline also uses, so the trainer sees the image the teacher saw (DESIGN.md, "Data flow").
+profile the pipeline built with, and the conventions). Frames are found and decoded by
+`cache_schemas.video` and converted by `cache_schemas.frames.convert_view`, the functions the
+pipeline uses too, so the trainer sees the image the teacher saw (DESIGN.md, "Data flow").
 K and c2w always come from the cache; only the image is taken from the conversion here.
 """
 
@@ -16,10 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from cache_schemas.camera import ImageTransform
-from cache_schemas.errors import DatasetError
 from cache_schemas.frames import convert_view
-
-_TOLERANCE_S = 1e-4  # LeRobotDataset's default
+from cache_schemas.video import decode_episode_frames, episode_video
 
 
 @dataclass(frozen=True)
@@ -61,16 +58,10 @@ class VideoFrames:
         # pickles cheaply into DataLoader workers.
         self.videos: dict[tuple[int, int], tuple[Path, float]] = {}
         for ep in np.unique(episode_index).tolist():
-            ep_meta = meta.episodes[int(ep)]
             for c, cam in enumerate(cameras):
-                if cam.rgb_key not in meta.video_keys:
-                    raise DatasetError(f"camera '{cam.name}': '{cam.rgb_key}' is not a video feature of {self.root}")
-                path = self.root / meta.get_video_file_path(int(ep), cam.rgb_key)
-                self.videos[(c, int(ep))] = (path, float(ep_meta[f"videos/{cam.rgb_key}/from_timestamp"]))
+                self.videos[(c, int(ep))] = episode_video(self.root, meta, int(ep), cam.rgb_key)
 
     def read(self, rows: np.ndarray) -> np.ndarray:
-        from lerobot.datasets.video_utils import decode_video_frames
-
         rows = np.asarray(rows, dtype=np.int64)
         out = np.empty((len(rows), len(self.cameras), 3, self.size, self.size), np.uint8)
         # One decode call per (camera, episode): lerobot seeks once and decodes forward in order.
@@ -78,15 +69,9 @@ class VideoFrames:
             for ep in np.unique(self.episode_index[rows]).tolist():
                 sel = np.flatnonzero(self.episode_index[rows] == ep)
                 path, start = self.videos[(c, ep)]
-                ts = [start + float(self.timestamp[rows[k]]) for k in sel]
-                try:
-                    frames = decode_video_frames(path, ts, _TOLERANCE_S, self.backend, return_uint8=True).numpy()
-                except Exception as exc:  # noqa: BLE001 -- any decoder failure becomes one line for the user
-                    raise DatasetError(f"cannot decode {path}: {type(exc).__name__}: {str(exc).strip().splitlines()[0] if str(exc).strip() else ''}") from None
-                if frames.shape[0] != len(ts):
-                    raise DatasetError(f"{path}: decoded {frames.shape[0]} frames, expected {len(ts)}")
+                frames = decode_episode_frames(path, start, self.timestamp[rows[sel]], self.backend)
                 for k, frame in zip(sel, frames, strict=True):
-                    out[k, c] = self._convert(frame.transpose(1, 2, 0), cam)
+                    out[k, c] = self._convert(frame, cam)
         return out
 
     def _convert(self, rgb: np.ndarray, cam: CameraVideo) -> np.ndarray:

@@ -14,10 +14,9 @@ from pathlib import Path
 import numpy as np
 
 from cache_schemas.errors import DatasetError
-from cache_schemas.fingerprint import dataset_fingerprint
+from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
+from cache_schemas.video import decode_episode_frames, episode_video
 from pipeline.sources.profiles import CameraProfile, DatasetProfile
-
-_TOLERANCE_S = 1e-4  # LeRobotDataset's default frame-timestamp tolerance
 
 
 @dataclass(frozen=True)
@@ -80,14 +79,8 @@ class LeRobotSource:
     def fps(self) -> int:
         return int(self.meta.fps)
 
-    def camera_keys(self) -> list[str]:
-        keys: list[str] = []
-        for cam in self.profile.cameras:
-            keys += [k for k in (cam.rgb_key, cam.depth_key, cam.intrinsics_key, cam.extrinsics_key) if k]
-        return keys
-
     def fingerprint(self) -> str:
-        return dataset_fingerprint(self.root, self.camera_keys())
+        return dataset_fingerprint(self.root, profile_feature_keys(self.profile.as_attrs()))
 
     def describe(self) -> dict:
         return {
@@ -150,34 +143,12 @@ class LeRobotSource:
 
     def _decode(self, key: str, rows: dict, depth: bool) -> np.ndarray:
         """Decode `key` for the rows, one in-order pass per episode segment."""
-        from lerobot.configs.video import DEPTH_QMAX, DepthEncoderConfig
-        from lerobot.datasets.depth_utils import dequantize_depth
-        from lerobot.datasets.video_utils import decode_video_frames
-
         episodes = rows["episode_index"]
-        timestamps = rows["timestamp"]
+        depth_info = (self.meta.features[key].get("info") or {}) if depth else None
         parts = []
-        for ep in _runs(episodes):
-            ep_meta = self.meta.episodes[int(episodes[ep.start])]
-            path = self.root / self.meta.get_video_file_path(int(episodes[ep.start]), key)
-            ts = [float(ep_meta[f"videos/{key}/from_timestamp"] + t) for t in timestamps[ep]]
-            try:
-                frames = decode_video_frames(path, ts, _TOLERANCE_S, self.video_backend, return_uint8=not depth, is_depth=depth)
-            except Exception as exc:
-                raise DatasetError(f"cannot decode {path.relative_to(self.root)}: {type(exc).__name__}: {_first_line(exc)}") from None
-            if frames.shape[0] != len(ts):
-                raise DatasetError(f"{path.relative_to(self.root)}: decoded {frames.shape[0]} frames, expected {len(ts)}")
-            if depth:
-                enc = DepthEncoderConfig.from_video_info(self.meta.features[key].get("info"))
-                metres = dequantize_depth(frames, depth_min=enc.depth_min, depth_max=enc.depth_max, shift=enc.shift, use_log=enc.use_log, output_unit="m")
-                d = metres.numpy()[:, 0].astype(np.float32)
-                # The quantiser clamps to [depth_min, depth_max]: its end codes mean "no depth here"
-                # (the far clip or a hole), never a surface at exactly that distance.
-                q = frames.numpy()[:, 0]
-                d[(q <= 0) | (q >= DEPTH_QMAX)] = np.nan
-                parts.append(d)
-            else:
-                parts.append(frames.numpy().transpose(0, 2, 3, 1))
+        for run in _runs(episodes):
+            path, start = episode_video(self.root, self.meta, int(episodes[run.start]), key)
+            parts.append(decode_episode_frames(path, start, rows["timestamp"][run], self.video_backend, depth_info))
         return np.ascontiguousarray(np.concatenate(parts))
 
 
@@ -186,11 +157,6 @@ def _runs(values: np.ndarray) -> list[slice]:
     edges = np.flatnonzero(np.diff(values)) + 1
     bounds = [0, *edges.tolist(), len(values)]
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-
-
-def _first_line(exc: BaseException) -> str:
-    text = str(exc).strip()
-    return text.splitlines()[0] if text else ""
 
 
 logging.getLogger("lerobot").setLevel(logging.WARNING)
