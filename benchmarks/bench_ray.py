@@ -1,6 +1,6 @@
 """Ray executor scaling: a CPU-bound simulator-depth build with 2 Ray workers against 1, each on a
-fresh cache, in one Ray session started once (its start-up is not part of either figure; actor
-start-up, which opens the dataset, is).
+fresh cache, in one Ray session started once. Frames/s count the shard phase only: Ray's and the
+actors' start-up (each opens the dataset and builds its teacher) are reported apart.
 
     python -m benchmarks.bench_ray --dataset libero [--json out.json]
 """
@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-import time
 from pathlib import Path
 
 from benchmarks.report import write_json
@@ -19,12 +18,12 @@ from pipeline.datasets import resolve_dataset
 from pipeline.executors import ray_executor
 
 
-def timed_build(ray, root: Path, profile, out: Path, workers: int, shard_size: int) -> float:
+def timed_build(ray, root: Path, profile, out: Path, workers: int, shard_size: int) -> tuple[float, float]:
+    """(frames/s of the shard phase, start-up seconds)."""
     config = BuildConfig(dataset_root=root, profile=profile, out=out, shard_size=shard_size)
     cache = prepare_cache(config, config.make_source(), config.make_teacher())
-    t0 = time.perf_counter()
     times = ray_executor.run_with_actors(ray, config, cache, list(range(cache.num_shards)), workers, 0.0, progress=False)
-    return times.frames / (time.perf_counter() - t0)
+    return times.frames / times.extra["shards_s"], times.extra["startup_s"]
 
 
 def scaling(root: Path, profile, shard_size: int = 16) -> dict:
@@ -33,11 +32,18 @@ def scaling(root: Path, profile, shard_size: int = 16) -> dict:
     ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            one = timed_build(ray, root, profile, Path(tmp) / "w1", 1, shard_size)
-            two = timed_build(ray, root, profile, Path(tmp) / "w2", 2, shard_size)
+            one, start_one = timed_build(ray, root, profile, Path(tmp) / "w1", 1, shard_size)
+            two, start_two = timed_build(ray, root, profile, Path(tmp) / "w2", 2, shard_size)
     finally:
         ray.shutdown()
-    return {"frames_per_s_1_worker": one, "frames_per_s_2_workers": two, "ratio": two / one, "shard_size": shard_size}
+    return {
+        "frames_per_s_1_worker": one,
+        "frames_per_s_2_workers": two,
+        "ratio": two / one,
+        "startup_s_1_worker": start_one,
+        "startup_s_2_workers": start_two,
+        "shard_size": shard_size,
+    }
 
 
 def main() -> None:

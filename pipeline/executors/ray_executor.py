@@ -9,6 +9,7 @@ shard writes the same bytes). Without --address a local Ray instance is started.
 from __future__ import annotations
 
 import os
+import time
 from collections import deque
 
 from tqdm import tqdm
@@ -24,6 +25,9 @@ class _ShardActor:
     def __init__(self, config: BuildConfig):
         os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per actor; torch would take all
         self.worker = ShardWorker(config)
+
+    def ready(self) -> bool:
+        return True
 
     def run(self, shard: int) -> tuple[int, StageTimes]:
         return shard, self.worker.run(shard)
@@ -65,7 +69,11 @@ def run_with_actors(ray, config: BuildConfig, cache: Cache, shards: list[int], w
         return times
     n = min(_num_workers(ray, workers, num_gpus_per_worker), len(shards))
     actor_cls = ray.remote(num_cpus=1, num_gpus=num_gpus_per_worker, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_ShardActor)
+    t0 = time.perf_counter()
     actors = [actor_cls.remote(config) for _ in range(n)]
+    # Start-up (each actor opens the dataset and builds its teacher) is timed apart from the shards.
+    ray.get([actor.ready.remote() for actor in actors])
+    times.extra["startup_s"] = time.perf_counter() - t0
     queue = deque(shards)
     in_flight = {}
     for actor in actors:
@@ -89,4 +97,5 @@ def run_with_actors(ray, config: BuildConfig, cache: Cache, shards: list[int], w
         bar.close()
         for actor in actors:
             ray.kill(actor)
+    times.extra["shards_s"] = time.perf_counter() - t0 - times.extra["startup_s"]
     return times
