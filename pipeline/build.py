@@ -142,10 +142,12 @@ def _check_same_build(cache: Cache, config: BuildConfig, teacher: Teacher) -> No
 class ShardWorker:
     """Everything one process needs to turn shard numbers into written, done shards."""
 
-    def __init__(self, config: BuildConfig, cache: Cache | None = None):
+    def __init__(self, config: BuildConfig, cache: Cache | None = None, source: LeRobotSource | None = None, teacher: Teacher | None = None):
+        """Builds what is not given from `config`; the CLI passes the source and teacher it already
+        opened to prepare the cache, so a 1B-parameter teacher is loaded once."""
         self.config = config
-        self.source = config.make_source()
-        self.teacher = config.make_teacher()
+        self.source = source if source is not None else config.make_source()
+        self.teacher = teacher if teacher is not None else config.make_teacher()
         if not self.teacher.uses_torch:
             # lerobot's decoder makes small torch copies per frame; with torch's intra-op pool on
             # every core they contend with the teacher's thread and ran ~30x slower here (measured).

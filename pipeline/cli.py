@@ -103,9 +103,10 @@ def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random
 
             times = run_ray(config, cache, todo, address=address, workers=workers, num_gpus_per_worker=num_gpus_per_worker, progress=not quiet)
         else:
+            from pipeline.build import ShardWorker
             from pipeline.executors.local import run_local
 
-            times = run_local(config, cache, todo, progress=not quiet)
+            times = run_local(ShardWorker(config, cache, source=source, teacher=teacher_obj), todo, progress=not quiet)
         elapsed = time.perf_counter() - t1
     if times.frames:
         click.echo(

@@ -12,11 +12,11 @@ from concurrent.futures import Future, ThreadPoolExecutor
 from tqdm import tqdm
 
 from cache_schemas.format import Cache
-from pipeline.build import BuildConfig, ShardWorker, StageTimes
+from pipeline.build import ShardWorker, StageTimes
 
 
-def run_local(config: BuildConfig, cache: Cache, shards: list[int], progress: bool = True) -> StageTimes:
-    worker = ShardWorker(config, cache)
+def run_local(worker: ShardWorker, shards: list[int], progress: bool = True) -> StageTimes:
+    cache = worker.cache
     times = StageTimes()
     if not shards:
         return times
