@@ -112,3 +112,12 @@ def libero_cache(libero_dataset, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("libero_cache") / "cache"
     run_cli("build", "--dataset", libero_dataset, "--out", out, "--shard-size", "16", "--quiet")
     return out
+
+
+def assert_one_line_error(code: int, stderr: str, *needles: str) -> None:
+    """A user error: exit status 1 and exactly one `error: ...` line naming the problem."""
+    assert code == 1, stderr
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), stderr
+    for needle in needles:
+        assert needle in lines[0], lines[0]

@@ -9,6 +9,7 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
+from conftest import assert_one_line_error
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import open_cache
@@ -27,14 +28,6 @@ def _build(*args) -> tuple[int, str]:
     return result.exit_code, result.stderr
 
 
-def _assert_one_line_error(code: int, stderr: str, *needles: str) -> None:
-    assert code == 1, stderr
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-
-
 def _profile(tmp_path, dataset, **camera_changes) -> str:
     data = json.loads(dataset[1].read_text())
     data["cameras"][0].update(camera_changes)
@@ -44,51 +37,51 @@ def _profile(tmp_path, dataset, **camera_changes) -> str:
 
 
 def test_unknown_dataset_name(tmp_path):
-    _assert_one_line_error(*_build("--dataset", "no_such_dataset", "--out", tmp_path / "c"), "unknown dataset 'no_such_dataset'")
+    assert_one_line_error(*_build("--dataset", "no_such_dataset", "--out", tmp_path / "c"), "unknown dataset 'no_such_dataset'")
     assert not (tmp_path / "c").exists()
 
 
 def test_missing_camera_key(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, rgb_key="observation.images.nope")
-    _assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "observation.images.nope", "not in the dataset")
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "observation.images.nope", "not in the dataset")
     assert not (tmp_path / "c").exists()
 
 
 def test_unknown_camera_name(tmp_path, dataset):
-    _assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top")
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top")
 
 
 def test_missing_calibration(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, intrinsics_key=None)
-    _assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "camera 'front' has no intrinsics")
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "camera 'front' has no intrinsics")
     assert not (tmp_path / "c").exists()
 
 
 def test_non_finite_intrinsics(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, intrinsics_key=None, fixed_K=[[np.nan, 0, 64], [0, 100, 64], [0, 0, 1]])
-    _assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "non-finite")
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "non-finite")
 
 
 def test_singular_intrinsics(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, intrinsics_key=None, fixed_K=[[0, 0, 64], [0, 100, 64], [0, 0, 1]])
-    _assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "fx > 0")
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "fx > 0")
 
 
 def test_pose_that_is_not_rigid(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, extrinsics_key=None, fixed_c2w=(2 * np.eye(4) - np.diag([0, 0, 0, 1])).tolist())
-    _assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "not a rigid transform")
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "not a rigid transform")
 
 
 def test_unknown_transform_name(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, stored_from_pinhole="rot90")
     code, stderr = _build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c")
-    _assert_one_line_error(code, stderr, "rot90")
+    assert_one_line_error(code, stderr, "rot90")
 
 
 def test_output_path_that_is_a_file(tmp_path, dataset):
     out = tmp_path / "c"
     out.write_text("not a cache")
-    _assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--out", out), "is a file")
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--out", out), "is a file")
     assert out.read_text() == "not a cache"
 
 
@@ -98,7 +91,7 @@ def test_cache_built_from_another_dataset(tmp_path, dataset, synthetic_dataset):
     code, stderr = _build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)
     assert code == 0, stderr
     before = (out / "zarr.json").read_bytes()
-    _assert_one_line_error(*_build("--dataset", other_root, "--profile", other_profile, "--out", out), "built from another dataset")
+    assert_one_line_error(*_build("--dataset", other_root, "--profile", other_profile, "--out", out), "built from another dataset")
     assert (out / "zarr.json").read_bytes() == before
     assert open_cache(out).is_complete()
 
@@ -110,7 +103,7 @@ def test_corrupt_video_file(tmp_path, dataset):
     data = video.read_bytes()
     video.write_bytes(data[:100] + bytes(len(data) - 100))  # header kept, every frame zeroed
     out = tmp_path / "c"
-    _assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", out), "cannot decode", "observation.images.side")
+    assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", out), "cannot decode", "observation.images.side")
     cache = open_cache(out, require_complete=False)
     assert not cache.done_mask().any(), "a shard whose video could not be decoded was marked done"
 
@@ -121,7 +114,7 @@ def test_truncated_video_file(tmp_path, dataset):
     video = next((root / "videos" / "observation.depth.front").rglob("*.mp4"))
     video.write_bytes(video.read_bytes()[: video.stat().st_size // 3])
     out = tmp_path / "c"
-    _assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", out), "observation.depth.front")
+    assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", out), "observation.depth.front")
     assert not open_cache(out, require_complete=False).done_mask().any()
 
 
@@ -130,7 +123,7 @@ def test_truncated_parquet(tmp_path, dataset):
     shutil.copytree(dataset[0], root)
     parquet = next((root / "data").rglob("*.parquet"))
     parquet.write_bytes(parquet.read_bytes()[:200])
-    _assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", tmp_path / "c"), "cannot open LeRobot dataset")
+    assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", tmp_path / "c"), "cannot open LeRobot dataset")
     assert not (tmp_path / "c").exists()
 
 
@@ -141,12 +134,12 @@ def test_cache_of_another_schema_version(tmp_path, dataset):
     meta["attributes"]["g3vla_cache"]["version"] = 2
     (out / "zarr.json").write_text(json.dumps(meta))
     result = CliRunner().invoke(main, ["audit", str(out)])
-    _assert_one_line_error(result.exit_code, result.stderr, "schema version 2")
+    assert_one_line_error(result.exit_code, result.stderr, "schema version 2")
 
 
 def test_audit_of_a_path_that_is_no_cache(tmp_path):
     result = CliRunner().invoke(main, ["audit", str(tmp_path)])
-    _assert_one_line_error(result.exit_code, result.stderr, "not a Zarr v3 group")
+    assert_one_line_error(result.exit_code, result.stderr, "not a Zarr v3 group")
 
 
 def test_non_finite_and_zero_depth_are_gated_off_not_a_crash():

@@ -7,6 +7,7 @@ import shutil
 
 import pytest
 from click.testing import CliRunner
+from conftest import assert_one_line_error
 from test_trainer_support import build_cache, copy_cache, set_cache_attrs, tiny_recipe, write_recipe
 
 from trainer.cli import main
@@ -25,16 +26,8 @@ def _train(tmp_path, cache, *extra, recipe: dict | None = None) -> tuple[int, st
     return result.exit_code, result.stderr
 
 
-def _assert_one_line_error(code: int, stderr: str, *needles: str) -> None:
-    assert code == 1, stderr
-    lines = stderr.strip().splitlines()
-    assert len(lines) == 1 and lines[0].startswith("error: "), stderr
-    for needle in needles:
-        assert needle in lines[0], lines[0]
-
-
 def test_no_cache_at_the_path(tmp_path):
-    _assert_one_line_error(*_train(tmp_path, tmp_path / "nothing"), "no cache at")
+    assert_one_line_error(*_train(tmp_path, tmp_path / "nothing"), "no cache at")
 
 
 def test_incomplete_cache(trainer_cache, tmp_path):
@@ -44,7 +37,7 @@ def test_incomplete_cache(trainer_cache, tmp_path):
     zarr.open_array(zarr.storage.LocalStore(cache / "shard_done"), mode="r+")[1] = 0
     for name in ("episode_index", "frame_index"):  # shard 1 (rows 4-7) as if never written
         zarr.open_array(zarr.storage.LocalStore(cache / name), mode="r+")[4:8] = 0
-    _assert_one_line_error(*_train(tmp_path, cache), "incomplete", "1 of 3 shards")
+    assert_one_line_error(*_train(tmp_path, cache), "incomplete", "1 of 3 shards")
     # Asked to, it trains on the finished shards.
     code, stderr = _train(tmp_path, cache, "--allow-incomplete")
     assert code == 0, stderr
@@ -53,7 +46,7 @@ def test_incomplete_cache(trainer_cache, tmp_path):
 def test_dataset_missing(trainer_cache, tmp_path):
     cache = copy_cache(trainer_cache, tmp_path / "cache")
     set_cache_attrs(cache, root=str(tmp_path / "gone"))
-    _assert_one_line_error(*_train(tmp_path, cache), "dataset of cache", "is missing", "--dataset")
+    assert_one_line_error(*_train(tmp_path, cache), "dataset of cache", "is missing", "--dataset")
     assert not (tmp_path / "gone").exists()  # nothing created in its place (LeRobot would mkdir it)
 
 
@@ -66,7 +59,7 @@ def test_dataset_changed(trainer_cache, tmp_path):
     info["fps"] = info["fps"] + 1  # a changed dataset
     (moved / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     set_cache_attrs(cache, root=str(moved))
-    _assert_one_line_error(*_train(tmp_path, cache), "not the one cache", "rebuild the cache")
+    assert_one_line_error(*_train(tmp_path, cache), "not the one cache", "rebuild the cache")
 
 
 def test_dataset_that_moved_is_found_with_dataset_option(trainer_cache, tmp_path):
@@ -79,7 +72,7 @@ def test_dataset_that_moved_is_found_with_dataset_option(trainer_cache, tmp_path
 
 
 def test_fewer_views_than_the_policy_expects(trainer_cache, tmp_path):
-    _assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(num_views=3, stage1_steps=1)), "2 camera view(s)", "fewer than", "(3)")
+    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(num_views=3, stage1_steps=1)), "2 camera view(s)", "fewer than", "(3)")
 
 
 @pytest.mark.parametrize(
@@ -87,14 +80,14 @@ def test_fewer_views_than_the_policy_expects(trainer_cache, tmp_path):
     [({"stagez": []}, "unknown key(s) stagez"), ({"policy": "big"}, "unknown policy 'big'"), ({"batch_size": 0}, "batch_size")],
 )
 def test_malformed_recipe(trainer_cache, tmp_path, change, needle):
-    _assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(**change)), needle)
+    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(**change)), needle)
 
 
 def test_pi0_without_pretrained_weights(trainer_cache, tmp_path):
-    _assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(policy="pi0")), "--pretrained")
+    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(policy="pi0")), "--pretrained")
 
 
 def test_resume_with_another_recipe(trainer_cache, tmp_path):
     code, stderr = _train(tmp_path, trainer_cache)
     assert code == 0, stderr
-    _assert_one_line_error(*_train(tmp_path, trainer_cache, "--resume", recipe=tiny_recipe(stage1_steps=1, stage2_steps=0, seed=5)), "cannot resume", "seed")
+    assert_one_line_error(*_train(tmp_path, trainer_cache, "--resume", recipe=tiny_recipe(stage1_steps=1, stage2_steps=0, seed=5)), "cannot resume", "seed")
