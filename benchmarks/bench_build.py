@@ -31,7 +31,7 @@ from pipeline.executors.local import run_local
 def _fresh_build(root: Path, profile, out: Path) -> float:
     config = BuildConfig(dataset_root=root, profile=profile, out=out)
     source, teacher = config.make_source(), config.make_teacher()
-    cache = prepare_cache(config, source, teacher)
+    cache = prepare_cache(config, source, teacher.info)
     t0 = time.perf_counter()
     times = run_local(ShardWorker(config, cache, source=source, teacher=teacher), list(range(cache.num_shards)), progress=False)
     return times.frames / (time.perf_counter() - t0)

@@ -21,7 +21,7 @@ from pipeline.executors import ray_executor
 def timed_build(ray, root: Path, profile, out: Path, workers: int, shard_size: int) -> tuple[float, float]:
     """(frames/s of the shard phase, start-up seconds)."""
     config = BuildConfig(dataset_root=root, profile=profile, out=out, shard_size=shard_size)
-    cache = prepare_cache(config, config.make_source(), config.make_teacher())
+    cache = prepare_cache(config, config.make_source(), config.describe_teacher())
     times = ray_executor.run_with_actors(ray, config, cache, list(range(cache.num_shards)), workers, 0.0, progress=False)
     return times.frames / times.extra["shards_s"], times.extra["startup_s"]
 

@@ -22,8 +22,8 @@ from pipeline.convert import ConvertedBatch, convert_batch
 from pipeline.sources.lerobot_source import FrameBatch, LeRobotSource
 from pipeline.sources.profiles import DatasetProfile
 from pipeline.writer import write_shard
-from teacher.base import Teacher, TeacherBatch
-from teacher.registry import build_teacher
+from teacher.base import Teacher, TeacherBatch, TeacherInfo
+from teacher.registry import TeacherSpec, build_teacher, describe_teacher
 
 TOOL_VERSION = "0.1.0"
 
@@ -47,15 +47,15 @@ class BuildConfig:
     def make_source(self) -> LeRobotSource:
         return LeRobotSource(self.dataset_root, self.profile, repo_id=self.repo_id)
 
+    def teacher_spec(self) -> TeacherSpec:
+        return TeacherSpec(self.teacher, self.checkpoint, self.random_init, self.teacher_size, self.device, self.teacher_batch_size)
+
     def make_teacher(self) -> Teacher:
-        return build_teacher(
-            self.teacher,
-            checkpoint=self.checkpoint,
-            random_init=self.random_init,
-            size=self.teacher_size,
-            device=self.device,
-            batch_size=self.teacher_batch_size,
-        )
+        return build_teacher(self.teacher_spec())
+
+    def describe_teacher(self) -> TeacherInfo:
+        """What the teacher will record, without loading it (for a driver whose workers load it)."""
+        return describe_teacher(self.teacher_spec())
 
 
 @dataclass
@@ -77,7 +77,7 @@ class StageTimes:
         self.frames += other.frames
 
 
-def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: Teacher) -> dict:
+def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> dict:
     out_t = ImageTransform.parse(config.output_transform)
     cameras = {}
     for cam in config.profile.cameras:
@@ -89,20 +89,20 @@ def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: Teacher) ->
             "handedness": cache_from_pinhole.handedness,
         }
     return {
-        "teacher": teacher.info.as_attrs(),
+        "teacher": teacher.as_attrs(),
         "dataset": source.describe(),
         "conventions": {
             "pixel_centre": 0.5,
             "camera_frame": "opencv",
             "pose": "camera_to_world",
-            "depth_kind": teacher.info.depth_kind,
+            "depth_kind": teacher.depth_kind,
             "cameras": cameras,
         },
         "tool_version": TOOL_VERSION,
     }
 
 
-def prepare_cache(config: BuildConfig, source: LeRobotSource, teacher: Teacher) -> Cache:
+def prepare_cache(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> Cache:
     """Create the cache, or reopen it to resume when it was started by the same build."""
     if config.out.is_file():
         raise CacheError(f"output path {config.out} is a file; give a folder path for the cache")
@@ -121,12 +121,12 @@ def prepare_cache(config: BuildConfig, source: LeRobotSource, teacher: Teacher) 
     return cache
 
 
-def _check_same_build(cache: Cache, config: BuildConfig, teacher: Teacher) -> None:
+def _check_same_build(cache: Cache, config: BuildConfig, teacher: TeacherInfo) -> None:
     """A resumed build must produce what the first one started: same teacher, layout and options."""
     a = cache.attrs
     mismatches = []
-    if a["teacher"] != json.loads(json.dumps(teacher.info.as_attrs())):
-        mismatches.append(f"teacher {a['teacher']['name']} (sha256 {a['teacher']['checkpoint_sha256']}) vs {teacher.info.name} (sha256 {teacher.info.checkpoint_sha256}) or its configuration")
+    if a["teacher"] != json.loads(json.dumps(teacher.as_attrs())):
+        mismatches.append(f"teacher {a['teacher']['name']} (sha256 {a['teacher']['checkpoint_sha256']}) vs {teacher.name} (sha256 {teacher.checkpoint_sha256}) or its configuration")
     if a["shard_size"] != config.shard_size:
         mismatches.append(f"shard size {a['shard_size']} vs {config.shard_size}")
     if a["cameras"] != [c.name for c in config.profile.cameras]:

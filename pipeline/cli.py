@@ -91,8 +91,9 @@ def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random
     t0 = time.perf_counter()
     source = config.make_source()
     source.check_calibration()
-    teacher_obj = config.make_teacher()
-    cache = prepare_cache(config, source, teacher_obj)
+    # Ray workers load their own teacher on their own devices; the driver only describes it.
+    teacher_obj = config.make_teacher() if executor == "local" else None
+    cache = prepare_cache(config, source, teacher_obj.info if teacher_obj else config.describe_teacher())
     with build_lock(out):
         todo = [int(s) for s in (~cache.done_mask()).nonzero()[0]]
         if len(todo) < cache.num_shards:

@@ -10,7 +10,8 @@ import pytest
 import torch
 from safetensors.torch import save_file
 
-from teacher.pi3x import CheckpointError, Pi3XConfig, Pi3XNet, Pi3XTeacher, load_checkpoint
+from cache_schemas.errors import TeacherError
+from teacher.pi3x import CheckpointError, Pi3XConfig, Pi3XNet, Pi3XTeacher, inspect_checkpoint, load_checkpoint
 
 TINY = Pi3XConfig.tiny()
 
@@ -128,3 +129,29 @@ def test_missing_file(tmp_path: Path) -> None:
     path = tmp_path / "absent.safetensors"
     assert f"pi3X checkpoint not found: {path}" == _error(path)
     assert issubclass(CheckpointError, ValueError)
+
+
+def test_describe_matches_the_loaded_teacher_without_loading(tmp_path: Path, official_state: dict[str, torch.Tensor]) -> None:
+    """A Ray driver records the info of the teacher its workers load, from names, shapes and the
+    file's hash alone."""
+    path = _write(tmp_path / "model.safetensors", official_state)
+    loaded = Pi3XTeacher.from_checkpoint(path, config=TINY)
+    report = inspect_checkpoint(_meta_net(), path)
+    assert report.sha256 == loaded.info.checkpoint_sha256
+    assert Pi3XTeacher.describe(TINY, report.sha256, "cpu") == loaded.info
+    assert Pi3XTeacher.describe(TINY, report.sha256, "cuda").config["compute_dtype"] == "bfloat16"
+    broken = dict(official_state)
+    broken.pop(next(k for k in broken if k.startswith("decoder.")))
+    with pytest.raises(CheckpointError, match="missing"):
+        inspect_checkpoint(_meta_net(), _write(tmp_path / "broken.safetensors", broken))
+
+
+def test_registry_describes_what_it_builds(tmp_path: Path) -> None:
+    from teacher.registry import TeacherSpec, build_teacher, describe_teacher
+
+    for spec in (TeacherSpec("sim_depth"), TeacherSpec("pi3x", random_init=True, size="tiny")):
+        assert describe_teacher(spec) == build_teacher(spec).info
+    with pytest.raises(CheckpointError, match="not found"):
+        describe_teacher(TeacherSpec("pi3x", checkpoint=tmp_path / "absent.safetensors"))
+    with pytest.raises(TeacherError, match="needs --checkpoint"):
+        describe_teacher(TeacherSpec("pi3x"))

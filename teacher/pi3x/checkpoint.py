@@ -62,13 +62,10 @@ def is_unbuilt(key: str) -> bool:
     return any(key == name or key.startswith(name + ".") for name in UNBUILT_MODULES)
 
 
-def load_checkpoint(net: Pi3XNet, path: str | Path) -> LoadReport:
-    """Fill `net` (which may live on the meta device) from a safetensors file, in fp32 on CPU.
-
-    Parameters are replaced by the loaded tensors (load_state_dict with assign=True), so a net built
-    under torch.device("meta") costs no memory before loading. Raises CheckpointError naming the
-    first problem found.
-    """
+def inspect_checkpoint(net: Pi3XNet, path: str | Path) -> LoadReport:
+    """Check that a safetensors file fits `net` (names, shapes, normalisation buffers) and hash it,
+    loading no weights: what a Ray driver needs to describe the teacher its workers will load.
+    Raises CheckpointError naming the first problem found."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"pi3X checkpoint not found: {path}")
@@ -80,18 +77,32 @@ def load_checkpoint(net: Pi3XNet, path: str | Path) -> LoadReport:
             for name, values in NORMALISATION_BUFFERS.items():
                 if name in keys:
                     _check_normalisation(path, name, f.get_tensor(name), values)
-            tensors = {name: f.get_tensor(name).to(torch.float32) for name in expected}
     except SafetensorError as err:
         raise CheckpointError(f"{path} is not a complete safetensors file: {err}") from err
-    digest = file_sha256(path)
+    return LoadReport(sha256=file_sha256(path), skipped=tuple(k for k in keys if is_unbuilt(k)))
+
+
+def load_checkpoint(net: Pi3XNet, path: str | Path) -> LoadReport:
+    """Fill `net` (which may live on the meta device) from a safetensors file, in fp32 on CPU.
+
+    Parameters are replaced by the loaded tensors (load_state_dict with assign=True), so a net built
+    under torch.device("meta") costs no memory before loading. Raises CheckpointError naming the
+    first problem found.
+    """
+    report = inspect_checkpoint(net, path)
+    path = Path(path)
+    try:
+        with safe_open(str(path), framework="pt", device="cpu") as f:
+            tensors = {name: f.get_tensor(name).to(torch.float32) for name in net.state_dict()}
+    except SafetensorError as err:
+        raise CheckpointError(f"{path} is not a complete safetensors file: {err}") from err
     net.load_state_dict(tensors, strict=True, assign=True)
-    skipped = tuple(k for k in keys if is_unbuilt(k))
     log.info(
         "loaded pi3X checkpoint %s (sha256 %s): %d tensors; skipped %d of unbuilt modules (%s)",
-        path, digest[:12], len(expected), len(skipped),
-        ", ".join(sorted({k.split(".")[0] for k in skipped})) or "none",
+        path, report.sha256[:12], len(tensors), len(report.skipped),
+        ", ".join(sorted({k.split(".")[0] for k in report.skipped})) or "none",
     )
-    return LoadReport(sha256=digest, skipped=skipped)
+    return report
 
 
 def _check_keys(

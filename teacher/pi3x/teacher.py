@@ -26,6 +26,11 @@ UPSTREAM = "yyfz/Pi3@9fa3ddb"
 INVALID_CONF_LOGIT = -30.0
 
 
+def compute_dtype(device: torch.device, dtype: torch.dtype | None) -> torch.dtype:
+    """The autocast dtype of the transformers: bf16 on CUDA, fp32 elsewhere, unless asked."""
+    return dtype or (torch.bfloat16 if device.type == "cuda" else torch.float32)
+
+
 class Pi3XTeacher:
     needs_depth = False
     uses_torch = True
@@ -42,16 +47,23 @@ class Pi3XTeacher:
         """`dtype` is the autocast dtype of the transformers; None means bf16 on CUDA, fp32
         elsewhere. Weights stay fp32 and the conv heads always run in fp32."""
         self.device = torch.device(device)
-        self.dtype = dtype or (torch.bfloat16 if self.device.type == "cuda" else torch.float32)
+        self.dtype = compute_dtype(self.device, dtype)
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1, got {batch_size}")
         self.batch_size = batch_size
         self.net = net.to(self.device).eval().requires_grad_(False)
-        self.info = TeacherInfo(
+        self.info = self.describe(net.config, checkpoint_sha256, self.device, self.dtype)
+
+    @staticmethod
+    def describe(config: Pi3XConfig, checkpoint_sha256: str | None, device: str | torch.device = "cpu", dtype: torch.dtype | None = None) -> TeacherInfo:
+        """The info of a teacher built with these arguments, without building it (a Ray driver
+        describes the teacher that its GPU workers load)."""
+        dtype = compute_dtype(torch.device(device), dtype)
+        return TeacherInfo(
             name="pi3x",
             version=f"g3vla-pi3x {IMPLEMENTATION_VERSION} ({UPSTREAM})",
             checkpoint_sha256=checkpoint_sha256,
-            config={**net.config.as_dict(), "compute_dtype": str(self.dtype).removeprefix("torch.")},
+            config={**config.as_dict(), "compute_dtype": str(dtype).removeprefix("torch.")},
             random_init=checkpoint_sha256 is None,
         )
 
