@@ -7,6 +7,7 @@ pays for opening and seeking the video per frame; FACTS.md).
 
 from __future__ import annotations
 
+import functools
 import logging
 from dataclasses import dataclass
 from pathlib import Path
@@ -79,6 +80,7 @@ class LeRobotSource:
     def fps(self) -> int:
         return int(self.meta.fps)
 
+    @functools.cache  # noqa: B019 -- one source per build; the metadata files are hashed once
     def fingerprint(self) -> str:
         return dataset_fingerprint(self.root, profile_feature_keys(self.profile.as_attrs()))
 
