@@ -25,7 +25,7 @@ from pathlib import Path
 import torch
 
 from benchmarks.report import write_json
-from trainer.data import DataSpec
+from trainer.data_spec import DataSpec
 from trainer.losses import gated_distillation_loss
 from trainer.policies import build_policy
 from trainer.recipe import DEFAULT_RECIPE, load_recipe

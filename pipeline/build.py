@@ -20,7 +20,7 @@ from cache_schemas.errors import CacheError
 from cache_schemas.format import RESOLUTION, Cache, check_fingerprint, create_cache, open_cache
 from pipeline.convert import ConvertedBatch, convert_batch
 from pipeline.sources.lerobot_source import FrameBatch, LeRobotSource
-from pipeline.sources.profiles import DatasetProfile
+from cache_schemas.profiles import DatasetProfile
 from pipeline.writer import write_shard
 from teacher.base import Teacher, TeacherBatch, TeacherInfo
 from teacher.registry import TeacherSpec, build_teacher, describe_teacher

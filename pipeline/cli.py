@@ -43,7 +43,7 @@ def main() -> None:
 def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: int, seed: int) -> None:
     """Record LIBERO episodes in the simulator into a LeRobot v3 dataset (skipped if it exists)."""
     from pipeline.datasets import embedded_root
-    from pipeline.sources.libero_recorder import record_libero
+    from libero_sim.recorder import record_libero
 
     root = out or embedded_root("libero")
     if (root / "meta" / "info.json").is_file():
@@ -78,7 +78,7 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from cache_schemas.format import open_cache
-    from pipeline.audit import audit_cache, format_report
+    from diagnostics.audit import audit_cache, format_report
     from pipeline.build import BuildConfig, prepare_cache
     from pipeline.datasets import resolve_dataset
     from pipeline.lock import build_lock
@@ -128,7 +128,7 @@ def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random
 def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None:
     """What a cache holds, and how trustworthy it is."""
     from cache_schemas.format import open_cache
-    from pipeline.audit import audit_cache, format_report
+    from diagnostics.audit import audit_cache, format_report
 
     report = audit_cache(open_cache(path, require_complete=False), tau=tau, max_frames=max_frames)
     click.echo(json.dumps(report, indent=2) if as_json else format_report(report))
@@ -146,7 +146,7 @@ def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None
 def compare(teacher_cache: Path, gt_cache: Path, out: Path, as_json: bool, frame: int | None, max_frames: int | None, quiet: bool) -> None:
     """Teacher depth against ground truth: median-depth log-ratios, scale-invariant error, gate rates, plots."""
     from cache_schemas.format import open_cache
-    from pipeline.compare import compare_caches, format_comparison
+    from diagnostics.compare import compare_caches, format_comparison
 
     report = compare_caches(open_cache(teacher_cache), open_cache(gt_cache), frame=frame, out_dir=out, max_frames=max_frames, progress=not quiet)
     click.echo(json.dumps(report, indent=2) if as_json else format_comparison(report))
@@ -161,7 +161,7 @@ def compare(teacher_cache: Path, gt_cache: Path, out: Path, as_json: bool, frame
 def align(teacher_cache: Path, gt_cache: Path, out: Path, quiet: bool) -> None:
     """A diagnostic copy of a teacher cache, its log z shifted per frame and camera to the ground truth's median depth."""
     from cache_schemas.format import open_cache
-    from pipeline.align import align_cache
+    from diagnostics.align import align_cache
 
     click.echo(str(align_cache(open_cache(teacher_cache), open_cache(gt_cache), out, progress=not quiet)))
 

@@ -10,7 +10,7 @@ from cache_schemas.camera import ImageTransform
 from cache_schemas.format import RESOLUTION
 from cache_schemas.frames import convert_view
 from pipeline.sources.lerobot_source import FrameBatch
-from pipeline.sources.profiles import DatasetProfile
+from cache_schemas.profiles import DatasetProfile
 
 
 @dataclass(frozen=True)

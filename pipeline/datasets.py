@@ -7,7 +7,7 @@ import os
 from pathlib import Path
 
 from cache_schemas.errors import DatasetError
-from pipeline.sources.profiles import DatasetProfile, load_profile, recorder_profile
+from cache_schemas.profiles import DatasetProfile, load_profile, recorder_profile
 
 # The embedded default: LIBERO episodes this project records itself in the simulator.
 EMBEDDED = ("libero",)

@@ -99,7 +99,7 @@ def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeo
 def libero_dataset(tmp_path_factory) -> Path:
     """Two short episodes recorded in the real LIBERO simulator (one libero_object and one
     libero_spatial task), in the recorder's LeRobot v3 layout."""
-    from pipeline.sources.libero_recorder import record_libero
+    from libero_sim.recorder import record_libero
 
     root = tmp_path_factory.mktemp("libero") / "dataset"
     record_libero(root, episodes=2, max_steps=24, progress=False)

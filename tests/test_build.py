@@ -11,7 +11,7 @@ from synthetic_scene import SPHERE_CENTRE
 from cache_schemas.camera import ImageTransform, project
 from cache_schemas.format import open_cache
 from cache_schemas.gate import gate_mask
-from pipeline.consistency import cross_view_agreement
+from diagnostics.consistency import cross_view_agreement
 
 T = ImageTransform
 

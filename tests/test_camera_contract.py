@@ -14,7 +14,7 @@ import cache_schemas.frames as frames_module
 from cache_schemas import camera
 from cache_schemas.camera import ImageTransform, project, ray_map, transform_image
 from cache_schemas.frames import convert_view
-from pipeline.consistency import cross_view_agreement
+from diagnostics.consistency import cross_view_agreement
 from teacher.base import TeacherBatch
 from teacher.sim_depth import SimDepthTeacher
 

@@ -17,8 +17,8 @@ from matplotlib.image import imread
 from cache_schemas.camera import ImageTransform
 from cache_schemas.errors import CacheError
 from cache_schemas.format import ATTRS_KEY, LOCK_FILE, Cache, open_cache
-from pipeline.align import align_cache
-from pipeline.compare import compare_caches, format_comparison
+from diagnostics.align import align_cache
+from diagnostics.compare import compare_caches, format_comparison
 
 LOG_Z, CONF = 2, 3
 FLAT_MAP = (5, 0)  # frame, camera whose teacher depth is made constant: SI error undefined
@@ -94,7 +94,7 @@ def times_3(derive) -> Path:
 
 
 def expected_numbers(teacher: Path, gt: Path, tau: float = 0.1) -> dict[str, np.ndarray]:
-    """The definitions of pipeline/compare.py, on whole arrays read straight through zarr."""
+    """The definitions of diagnostics/compare.py, on whole arrays read straight through zarr."""
 
     def load(path: Path) -> tuple[np.ndarray, np.ndarray]:
         group = zarr.open_group(str(path), mode="r")

@@ -15,7 +15,7 @@ from cache_schemas.camera import ImageTransform, transform_image
 from cache_schemas.format import open_cache
 from cache_schemas.gate import gate_mask
 from pipeline.cli import main
-from pipeline.consistency import cross_view_agreement
+from diagnostics.consistency import cross_view_agreement
 from pipeline.datasets import resolve_dataset
 from pipeline.sources.lerobot_source import LeRobotSource
 from teacher.base import TeacherBatch

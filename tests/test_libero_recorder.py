@@ -13,7 +13,7 @@ import pytest
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")
 
-from pipeline.sources import libero_recorder, libero_sim  # noqa: E402
+from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
 
 SIZE = 128  # small renders keep the test cheap on a CPU; the camera math is size-independent
 STEPS = 30
@@ -76,7 +76,7 @@ def test_frames_round_trip(recording: tuple[Path, list[dict]], dataset) -> None:
     assert dataset.meta.depth_keys == ["observation.depth.agentview", "observation.depth.wrist"]
     for i in (0, len(frames) // 2, len(frames) - 1):
         item, sent = dataset[i], frames[i]
-        assert item["task"] == sent["task"] == libero_sim.task_language(spec.suite, spec.task_id)
+        assert item["task"] == sent["task"] == simulator.task_language(spec.suite, spec.task_id)
         np.testing.assert_array_equal(item["observation.state"].numpy(), sent["observation.state"])
         np.testing.assert_array_equal(item["action"].numpy(), sent["action"])
         for camera in ("agentview", "wrist"):
@@ -149,7 +149,7 @@ def test_schedule_is_deterministic_and_cycles() -> None:
     assert [s.suite for s in a[:4]] == ["libero_object", "libero_spatial"] * 2  # suites take turns
     assert len({(s.suite, s.task_id) for s in a[:20]}) == 20  # every task once before any repeats
     assert (a[20].suite, a[20].task_id) == (a[0].suite, a[0].task_id)
-    assert a[20].init_index == (a[0].init_index + 1) % len(libero_sim.init_states(a[0].suite, a[0].task_id))
+    assert a[20].init_index == (a[0].init_index + 1) % len(simulator.init_states(a[0].suite, a[0].task_id))
 
 
 def test_pick_place_goals() -> None:

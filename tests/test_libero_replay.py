@@ -13,7 +13,7 @@ pytest.importorskip("libero")
 pytest.importorskip("lerobot")
 h5py = pytest.importorskip("h5py")
 
-from pipeline.sources import libero_recorder, libero_replay, libero_sim  # noqa: E402
+from libero_sim import recorder as libero_recorder, replay as libero_replay, simulator  # noqa: E402
 
 SIZE = 128
 STEPS = 20
@@ -48,22 +48,22 @@ def write_demo_file(path: Path, bddl: Path, language: str, states: np.ndarray, a
 @pytest.fixture(scope="session")
 def episode(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """A short scripted episode: its simulator states, actions, and what its cameras saw."""
-    env = libero_sim.make_env(SUITE, TASK_ID, SIZE)
+    env = simulator.make_env(SUITE, TASK_ID, SIZE)
     try:
         spec = libero_recorder.EpisodeSpec(SUITE, TASK_ID, init_index=0)
         obs = libero_recorder.start_episode(env, spec, seed=0)
         goal = libero_recorder.pick_place_goal(SUITE, TASK_ID)
         rows = []
         for step in libero_recorder.scripted_episode(env, goal, obs, max_steps=STEPS):
-            frames = libero_sim.camera_frames(env, step.obs)
-            rows.append((step.sim_state, step.action, libero_sim.robot_state(step.obs), frames))
+            frames = simulator.camera_frames(env, step.obs)
+            rows.append((step.sim_state, step.action, simulator.robot_state(step.obs), frames))
     finally:
         env.close()
     folder = tmp_path_factory.mktemp("libero_replay")
     states = np.stack([r[0] for r in rows])
     actions = np.stack([r[1] for r in rows])
     demo = folder / "demo.hdf5"
-    write_demo_file(demo, libero_sim.bddl_path(SUITE, TASK_ID), "the BDDL's own wording", states, actions)
+    write_demo_file(demo, simulator.bddl_path(SUITE, TASK_ID), "the BDDL's own wording", states, actions)
     root = libero_replay.replay_libero_demos(demo, folder / "replayed", size=SIZE, repo_id=REPO_ID, progress=False)
     return {"root": root, "actions": actions, "robot_states": np.stack([r[2] for r in rows]),
             "frames": [r[3] for r in rows]}
@@ -78,7 +78,7 @@ def test_replay_matches_the_recorded_episode(episode: dict) -> None:
     for i in range(0, STEPS, 6):
         item = ds[i]
         # A packaged task gets LIBERO's file-name instruction, as the LIBERO datasets write it.
-        assert item["task"] == libero_sim.task_language(SUITE, TASK_ID)
+        assert item["task"] == simulator.task_language(SUITE, TASK_ID)
         # robosuite samples a step's observation at its 24th of 25 physics substeps (and body poses
         # lag mj_step's integration by one more), while the stored state is the one at the step's
         # end; a replayed state is rendered from exactly that state. Recorded and replayed frames
@@ -97,13 +97,13 @@ def test_replay_matches_the_recorded_episode(episode: dict) -> None:
 
 
 def test_packaged_task_found_from_a_foreign_path() -> None:
-    name = "/data/x/bddl_files/libero_spatial/" + libero_sim.bddl_path("libero_spatial", 3).name
-    assert libero_sim.packaged_task(name) == ("libero_spatial", 3)
-    assert libero_sim.packaged_task("/data/x/bddl_files/my_suite/task.bddl") is None
+    name = "/data/x/bddl_files/libero_spatial/" + simulator.bddl_path("libero_spatial", 3).name
+    assert simulator.packaged_task(name) == ("libero_spatial", 3)
+    assert simulator.packaged_task("/data/x/bddl_files/my_suite/task.bddl") is None
 
 
 def test_unpackaged_task_uses_the_stored_bddl(tmp_path: Path) -> None:
-    content = libero_sim.bddl_path(SUITE, TASK_ID).read_text()
+    content = simulator.bddl_path(SUITE, TASK_ID).read_text()
     attrs = {"bddl_file_name": "/elsewhere/custom/my_task.bddl", "bddl_file_content": content,
              "problem_info": json.dumps({"language_instruction": "put it there"})}
     bddl, language = libero_replay.demo_task(attrs, tmp_path)

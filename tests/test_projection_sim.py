@@ -23,7 +23,7 @@ pytest.importorskip("libero")
 
 from cache_schemas.camera import ImageTransform, backproject, project, resize_nearest, scale_intrinsics, transform_image  # noqa: E402
 from cache_schemas.frames import convert_view  # noqa: E402
-from pipeline.sources import libero_sim  # noqa: E402
+from libero_sim import simulator  # noqa: E402
 
 RENDER = 256  # the dataset's image size
 STORED = 224  # the cache's image size
@@ -37,16 +37,16 @@ MIN_OBJECTS = {("libero_object", 0): {"agentview": 7, "wrist": 2}, ("libero_spat
 @pytest.fixture(scope="module", params=SCENES, ids=[f"{s}-{t}" for s, t in SCENES])
 def scene(request: pytest.FixtureRequest) -> Iterator[dict]:
     suite, task_id = request.param
-    env = libero_sim.make_env(suite, task_id, RENDER)
+    env = simulator.make_env(suite, task_id, RENDER)
     try:
         env.reset()
-        obs = env.set_init_state(libero_sim.init_states(suite, task_id)[0])
-        frames = libero_sim.camera_frames(env, obs)
+        obs = env.set_init_state(simulator.init_states(suite, task_id)[0])
+        frames = simulator.camera_frames(env, obs)
         silhouettes = {
             camera: {name: isolated_silhouette(env, camera, name) for name in mesh_objects(env)}
-            for camera in libero_sim.CAMERAS
+            for camera in simulator.CAMERAS
         }
-        vertices = {name: libero_sim.object_vertices(env, name) for name in mesh_objects(env)}
+        vertices = {name: simulator.object_vertices(env, name) for name in mesh_objects(env)}
         yield {"frames": frames, "silhouettes": silhouettes, "vertices": vertices, "min_objects": MIN_OBJECTS[request.param]}
     finally:
         env.close()
@@ -60,20 +60,20 @@ def mesh_objects(env) -> list[str]:
     return [
         name
         for name in env.env.objects_dict
-        if np.all(model.geom_type[libero_sim.object_geom_ids(env, name)] == mujoco.mjtGeom.mjGEOM_MESH)
+        if np.all(model.geom_type[simulator.object_geom_ids(env, name)] == mujoco.mjtGeom.mjGEOM_MESH)
     ]
 
 
 def isolated_silhouette(env, camera: str, name: str) -> np.ndarray:
     """(RENDER, RENDER) bool pinhole-upright mask of an object rendered with all else hidden."""
     model = env.sim.model._model
-    keep = libero_sim.object_geom_ids(env, name)
+    keep = simulator.object_geom_ids(env, name)
     saved = model.geom_rgba.copy()
     try:
         hidden = np.ones(model.ngeom, dtype=bool)
         hidden[keep] = False
         model.geom_rgba[hidden, 3] = 0.0  # MuJoCo skips fully transparent geoms
-        return np.isin(libero_sim.segmentation(env, camera, RENDER), keep)
+        return np.isin(simulator.segmentation(env, camera, RENDER), keep)
     finally:
         model.geom_rgba[:] = saved
 
@@ -92,7 +92,7 @@ def projected_box(K: np.ndarray, c2w: np.ndarray, points: np.ndarray) -> tuple[n
     return box, in_view
 
 
-def stored_view(frame: libero_sim.CameraFrame, variant: ImageTransform):
+def stored_view(frame: simulator.CameraFrame, variant: ImageTransform):
     """The frame as a dataset storing `variant` of the pinhole view has it, converted to the cache."""
     return convert_view(
         transform_image(frame.rgb, variant),
@@ -116,7 +116,7 @@ def box_errors(scene: dict, camera: str, variant: ImageTransform, K: np.ndarray,
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
-@pytest.mark.parametrize("camera", list(libero_sim.CAMERAS))
+@pytest.mark.parametrize("camera", list(simulator.CAMERAS))
 def test_projected_vertices_match_segmentation(scene: dict, camera: str, variant: ImageTransform) -> None:
     view = stored_view(scene["frames"][camera], variant)
     errors = box_errors(scene, camera, variant, view.K, view.c2w)
@@ -125,7 +125,7 @@ def test_projected_vertices_match_segmentation(scene: dict, camera: str, variant
 
 
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
-@pytest.mark.parametrize("camera", list(libero_sim.CAMERAS))
+@pytest.mark.parametrize("camera", list(simulator.CAMERAS))
 def test_unconverted_camera_misses(scene: dict, camera: str, variant: ImageTransform) -> None:
     """The check has teeth: a K not rescaled to 224, or a flip applied to the image but not to
     K and c2w, misses by far more than the tolerance."""

@@ -9,7 +9,7 @@ import torch
 from safetensors.torch import load_file
 from test_trainer_support import build_cache, run, tiny_recipe
 
-from trainer.data import DataSpec
+from trainer.data_spec import DataSpec
 from trainer.point_head import PointHead, PointHeadConfig
 from trainer.policies import build_policy
 from trainer.ray_embedding import RayEmbedding, ray_map

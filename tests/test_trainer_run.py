@@ -15,7 +15,7 @@ from safetensors.torch import load_file
 from test_trainer_support import build_cache, run, tiny_recipe, write_recipe
 
 from trainer.cli import main
-from trainer.data import DataSpec
+from trainer.data_spec import DataSpec
 from trainer.policies import build_policy
 from trainer.recipe import recipe_from_dict, with_overrides
 

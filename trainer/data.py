@@ -22,7 +22,6 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -32,6 +31,7 @@ from cache_schemas.errors import CacheError, DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
 from cache_schemas.format import RESOLUTION, open_cache
 from cache_schemas.rows import CacheRows
+from trainer.data_spec import DataSpec
 from trainer.video_frames import VideoFrames, cameras_from_attrs
 
 STATE_KEY = "observation.state"
@@ -39,22 +39,6 @@ ACTION_KEY = "action"
 _NORM_EPS = 1e-8  # LeRobot's MEAN_STD normalisation: (x - mean) / (std + eps)
 
 Tokenizer = Callable[[list[str]], tuple[np.ndarray, np.ndarray]]
-
-
-@dataclass(frozen=True)
-class DataSpec:
-    """What a policy needs to know about the data it trains on."""
-
-    cameras: tuple[str, ...]
-    state_dim: int
-    action_dim: int
-    chunk_size: int
-    image_size: int
-    fps: int
-
-    @property
-    def num_views(self) -> int:
-        return len(self.cameras)
 
 
 class CacheTrainingDataset(torch.utils.data.Dataset):

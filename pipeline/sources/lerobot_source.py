@@ -17,7 +17,7 @@ import numpy as np
 from cache_schemas.errors import DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
 from cache_schemas.video import decode_episode_frames, episode_video
-from pipeline.sources.profiles import CameraProfile, DatasetProfile
+from cache_schemas.profiles import CameraProfile, DatasetProfile
 
 
 @dataclass(frozen=True)

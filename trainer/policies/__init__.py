@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from cache_schemas.errors import G3VLAError
-from trainer.data import DataSpec
+from trainer.data_spec import DataSpec
 from trainer.policies.base import G3Policy, PolicyOutput
 
 __all__ = ["G3Policy", "PolicyOutput", "build_policy"]

@@ -27,7 +27,7 @@ import torch
 from torch import Tensor
 
 from cache_schemas.errors import G3VLAError
-from trainer.data import DataSpec
+from trainer.data_spec import DataSpec
 from trainer.fusion import GeometricModule, GeometryConfig
 from trainer.point_head import PointHead, PointHeadConfig
 from trainer.policies.base import G3Policy, images_to_unit_range, padded

@@ -17,7 +17,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
-from trainer.data import DataSpec
+from trainer.data_spec import DataSpec
 from trainer.fusion import GeometricModule, GeometryConfig
 from trainer.layers import Block, CrossBlock
 from trainer.losses import flow_matching_loss

@@ -2,7 +2,7 @@
 median depth (`g3vla-cache align`).
 
 log z' = log z - r, with r the median-depth log-ratio of the map to the ground truth over the
-pixels gated in both (pipeline.compare). What remains after this shift is the teacher's error in
+pixels gated in both (diagnostics.compare). What remains after this shift is the teacher's error in
 depth *shape*, separated from its (non-metric) scale. Everything else is copied unchanged, in the
 teacher cache's format and shard layout.
 """
@@ -17,8 +17,8 @@ from tqdm import tqdm
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import Cache, array_specs, create_cache, open_cache
-from pipeline.compare import LOG_Z, check_comparable, gated_log_depth, map_log_ratios
-from pipeline.writer import write_shard_arrays
+from diagnostics.compare import LOG_Z, check_comparable, gated_log_depth, map_log_ratios
+from cache_schemas.shard_writes import write_shard_arrays
 
 METHOD = "per-frame-camera median log-ratio"
 # A map with no pixel gated in both caches has no measurable scale: it is left as it is.

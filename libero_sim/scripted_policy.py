@@ -7,7 +7,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
-from pipeline.sources import libero_sim
+from libero_sim import simulator
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
@@ -28,14 +28,14 @@ def pick_place_goal(suite: str, task_id: int) -> PickPlaceGoal | None:
 
     A goal region such as "basket_1_contain_region" belongs to the object whose name prefixes it.
     """
-    goal = libero_sim.goal_predicates(suite, task_id)
+    goal = simulator.goal_predicates(suite, task_id)
     if len(goal) != 1 or len(goal[0]) != 3 or goal[0][0] not in ("on", "in"):
         return None
     relation, picked, target = goal[0]
-    owner = libero_sim.entity_of(suite, task_id, target)
+    owner = simulator.entity_of(suite, task_id, target)
     return PickPlaceGoal(
         relation=relation,
-        picked=libero_sim.entity_of(suite, task_id, picked),
+        picked=simulator.entity_of(suite, task_id, picked),
         target=owner,
         region=target if target != owner else None,
     )
@@ -84,7 +84,7 @@ class ScriptedPickPlace:
         return self.phase == "done"
 
     def _bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        points = libero_sim.object_vertices(self.env, name)
+        points = simulator.object_vertices(self.env, name)
         return points.min(axis=0), points.max(axis=0)
 
     def _grasp_candidates(self) -> list[np.ndarray]:
@@ -101,8 +101,8 @@ class ScriptedPickPlace:
 
     def _grasp_point(self, eef: np.ndarray) -> np.ndarray:
         """The candidate grasp where the gripper would overlap other things least."""
-        gripper = libero_sim.gripper_vertices(self.env) - eef
-        obstacles = [self._bounds(n) for n in libero_sim.entity_names(self.env) if n != self.goal.picked]
+        gripper = simulator.gripper_vertices(self.env) - eef
+        obstacles = [self._bounds(n) for n in simulator.entity_names(self.env) if n != self.goal.picked]
 
         def overlap(grasp: np.ndarray) -> int:
             moved = gripper + grasp
@@ -122,7 +122,7 @@ class ScriptedPickPlace:
             self.release_z = hi[2] + self.RELEASE_GAP + self.hold_offset
         else:
             # Lower into the containment region rather than dropping from above its rim.
-            lo, region_hi = libero_sim.site_bounds(self.env, self.goal.region)
+            lo, region_hi = simulator.site_bounds(self.env, self.goal.region)
             self.place_xy = (lo[:2] + region_hi[:2]) / 2
             self.release_z = lo[2] + self.RELEASE_GAP + self.hold_offset
 
@@ -180,7 +180,7 @@ class ScriptedPickPlace:
             goal = eef + np.array([0.0, 0.0, 0.05])
             if self.phase_steps >= 10:
                 self._next("done")
-        action = np.zeros(libero_sim.ACTION_DIM)
+        action = np.zeros(simulator.ACTION_DIM)
         action[:3] = (goal - eef) * self.GAIN
         action[3:6] = _orientation_error(self.orientation, quat) * self.ROT_GAIN
         action[6] = grip

@@ -15,7 +15,7 @@ import numpy as np
 from cache_schemas.camera import ImageTransform, check_intrinsics, check_pose, gl_to_cv_pose, integer_centre_to_half
 from cache_schemas.errors import DatasetError
 
-# Feature-key layout written by the LIBERO recorder (pipeline/sources/libero_recorder.py).
+# Feature-key layout written by the LIBERO recorder (libero_sim/recorder.py).
 RECORDER_RGB_KEY = "observation.images.{camera}"
 RECORDER_DEPTH_KEY = "observation.depth.{camera}"
 RECORDER_INTRINSICS_KEY = "observation.calib.{camera}.intrinsics"

@@ -39,17 +39,18 @@ ACTION_DIM = 7  # OSC_POSE delta position 3, delta axis-angle 3, gripper (-1 ope
 CONTROL_FREQ_HZ = 20  # LIBERO's control frequency: one env.step is 1/20 s
 
 
-def _configure_process() -> None:
-    """Runs on import: these must be in place before MuJoCo, PyOpenGL or LIBERO is first imported
-    anywhere in the process. A user's explicit renderer choice (e.g. osmesa) wins."""
+def _configure_renderer() -> None:
+    """Runs on import (it sets two environment variables and writes nothing): they must be in place
+    before MuJoCo or PyOpenGL is first imported anywhere in the process. A user's explicit renderer
+    choice (e.g. osmesa) wins."""
     os.environ.setdefault("MUJOCO_GL", "egl")
     if os.environ["MUJOCO_GL"] in ("egl", "osmesa"):  # PyOpenGL must load the same GL platform
         os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
-    _write_libero_config()
 
 
 def _write_libero_config() -> None:
-    """Point LIBERO_CONFIG_PATH at a private folder holding a config we write ourselves.
+    """Point LIBERO_CONFIG_PATH at a private folder holding a config we write ourselves (on first
+    use of the simulator, never on import).
 
     LIBERO reads (and on first import creates, prompting when run on a terminal) a config.yaml with
     its data paths. One we rewrite on every run never goes stale when the venv moves and never
@@ -77,7 +78,7 @@ def _write_libero_config() -> None:
     os.environ["LIBERO_CONFIG_PATH"] = str(folder)
 
 
-_configure_process()
+_configure_renderer()
 
 
 def assets_dir() -> Path:
@@ -115,7 +116,8 @@ def _is_installed(distribution: str) -> bool:
 
 @functools.cache
 def _libero() -> Any:
-    """Import LIBERO once, with its meshes and textures found in `assets_dir()`."""
+    """Import LIBERO once, with its config written and its meshes and textures found in `assets_dir()`."""
+    _write_libero_config()  # LIBERO reads its config when first imported
     import libero.libero as libero_root
 
     # get_assets_path() returns this cache when it exists, instead of downloading from a hub.

@@ -34,8 +34,8 @@ from tqdm import tqdm
 from cache_schemas.errors import CacheError
 from cache_schemas.format import CHANNELS, RESOLUTION, Cache
 from cache_schemas.gate import gate_mask
-from pipeline.plots import FramePanel, plot_frame, plot_log_ratio_histograms
-from pipeline.sampling import spread_rows
+from diagnostics.plots import FramePanel, plot_frame, plot_log_ratio_histograms
+from diagnostics.sampling import spread_rows
 
 LOG_Z = CHANNELS.index("log_z")
 CONF_LOGIT = CHANNELS.index("conf_logit")

@@ -12,8 +12,8 @@ import numpy as np
 
 from cache_schemas.format import Cache
 from cache_schemas.gate import gate_mask
-from pipeline.consistency import Agreement, cross_view_agreement
-from pipeline.sampling import spread_rows
+from diagnostics.consistency import Agreement, cross_view_agreement
+from diagnostics.sampling import spread_rows
 
 _PERCENTILES = (1, 5, 50, 95, 99)
 _AGREEMENT_FRAMES = 16

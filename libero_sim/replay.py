@@ -24,8 +24,8 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from tqdm.auto import tqdm
 
-from pipeline.sources import libero_sim
-from pipeline.sources.libero_recorder import dataset_frame, partial_dataset
+from libero_sim import simulator
+from libero_sim.recorder import dataset_frame, partial_dataset
 
 if TYPE_CHECKING:
     import h5py
@@ -49,9 +49,9 @@ def demo_task(attrs: Mapping[str, Any], scratch: Path) -> tuple[Path, str]:
     name = _text(attrs["bddl_file_name"]) if "bddl_file_name" in attrs else ""
     if not name and "env_args" in attrs:
         name = json.loads(_text(attrs["env_args"]))["bddl_file"]
-    packaged = libero_sim.packaged_task(name) if name else None
+    packaged = simulator.packaged_task(name) if name else None
     if packaged is not None:
-        return libero_sim.bddl_path(*packaged), libero_sim.task_language(*packaged)
+        return simulator.bddl_path(*packaged), simulator.task_language(*packaged)
     content = _text(attrs.get("bddl_file_content", ""))
     if "(define" not in content:
         raise ValueError(f"demonstration task {name!r} is not a packaged LIBERO task and the file holds no BDDL text")
@@ -94,7 +94,7 @@ def replay_libero_demos(
                 data = f["data"]
                 bddl, task = demo_task(data.attrs, Path(scratch))
                 t0 = time.perf_counter()
-                env = libero_sim.make_env_from_bddl(bddl, size)
+                env = simulator.make_env_from_bddl(bddl, size)
                 try:
                     env.reset()  # builds the simulator once; every frame then sets its full state
                     log.info("%s: env creation and reset %.1f s", path.name, time.perf_counter() - t0)
@@ -121,6 +121,6 @@ def _replay_demo(
     steps = tqdm(zip(states, actions), desc=demo.name, total=len(states), leave=False, disable=not progress)
     for state, action in steps:
         obs = env.regenerate_obs_from_state(state)
-        frames = libero_sim.camera_frames(env, obs)
-        dataset.add_frame(dataset_frame(frames, libero_sim.robot_state(obs), action, task))
+        frames = simulator.camera_frames(env, obs)
+        dataset.add_frame(dataset_frame(frames, simulator.robot_state(obs), action, task))
     dataset.save_episode()

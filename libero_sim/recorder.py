@@ -22,8 +22,8 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm.auto import tqdm
 
-from pipeline.sources import libero_sim
-from pipeline.sources.libero_scripted_policy import GRIPPER_OPEN, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
+from libero_sim import simulator
+from libero_sim.scripted_policy import GRIPPER_OPEN, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -31,7 +31,7 @@ if TYPE_CHECKING:
 
 log = logging.getLogger(__name__)
 
-FPS = libero_sim.CONTROL_FREQ_HZ
+FPS = simulator.CONTROL_FREQ_HZ
 # LIBERO's init states are not at rest (objects float or sink into the floor by centimetres);
 # like LeRobot's LIBERO env, step no-op actions before the first recorded frame.
 SETTLE_STEPS = 10
@@ -40,7 +40,7 @@ SETTLE_STEPS = 10
 def dataset_features(size: int) -> dict[str, dict]:
     """The LeRobot features of a LIBERO recording (keys are the dataset contract of this source)."""
     features: dict[str, dict] = {}
-    for camera in libero_sim.CAMERAS:
+    for camera in simulator.CAMERAS:
         features[f"observation.images.{camera}"] = {
             "dtype": "video",
             "shape": (size, size, 3),
@@ -56,13 +56,13 @@ def dataset_features(size: int) -> dict[str, dict]:
         # "image" would be taken for an image.
         features[f"observation.calib.{camera}.intrinsics"] = {"dtype": "float32", "shape": (9,), "names": None}
         features[f"observation.calib.{camera}.extrinsics"] = {"dtype": "float32", "shape": (16,), "names": None}
-    features["observation.state"] = {"dtype": "float32", "shape": (libero_sim.STATE_DIM,), "names": None}
-    features["action"] = {"dtype": "float32", "shape": (libero_sim.ACTION_DIM,), "names": None}
+    features["observation.state"] = {"dtype": "float32", "shape": (simulator.STATE_DIM,), "names": None}
+    features["action"] = {"dtype": "float32", "shape": (simulator.ACTION_DIM,), "names": None}
     return features
 
 
 def dataset_frame(
-    frames: dict[str, libero_sim.CameraFrame], state: np.ndarray, action: np.ndarray, task: str
+    frames: dict[str, simulator.CameraFrame], state: np.ndarray, action: np.ndarray, task: str
 ) -> dict[str, object]:
     """One `add_frame` dict from the cameras and robot state of a step and the action taken."""
     frame: dict[str, object] = {}
@@ -118,7 +118,7 @@ def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[Ep
     rng = np.random.default_rng(seed)
     per_suite = []
     for suite in suites:
-        tasks = [t for t in range(libero_sim.num_tasks(suite)) if pick_place_goal(suite, t) is not None]
+        tasks = [t for t in range(simulator.num_tasks(suite)) if pick_place_goal(suite, t) is not None]
         if not tasks:
             raise ValueError(f"{suite} has no pick-and-place task")
         per_suite.append([tasks[i] for i in rng.permutation(len(tasks))])
@@ -128,7 +128,7 @@ def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[Ep
         suite, tasks = suites[k % len(suites)], per_suite[k % len(suites)]
         turn = k // len(suites)
         task_id = tasks[turn % len(tasks)]
-        n_init = len(libero_sim.init_states(suite, task_id))
+        n_init = len(simulator.init_states(suite, task_id))
         specs.append(EpisodeSpec(suite, task_id, (first_init + turn // len(tasks)) % n_init))
     return specs
 
@@ -137,8 +137,8 @@ def start_episode(env: OffScreenRenderEnv, spec: EpisodeSpec, seed: int) -> dict
     """Reset to the spec's packaged init state and let it settle; returns the first observation."""
     env.seed(seed)
     env.reset()
-    obs = env.set_init_state(libero_sim.init_states(spec.suite, spec.task_id)[spec.init_index])
-    idle = np.zeros(libero_sim.ACTION_DIM)
+    obs = env.set_init_state(simulator.init_states(spec.suite, spec.task_id)[spec.init_index])
+    idle = np.zeros(simulator.ACTION_DIM)
     idle[-1] = GRIPPER_OPEN
     for _ in range(SETTLE_STEPS):
         obs, _, _, _ = env.step(idle)
@@ -196,19 +196,19 @@ def record_libero(
                 if current != (spec.suite, spec.task_id):
                     if env is not None:
                         env.close()
-                    env, current = libero_sim.make_env(spec.suite, spec.task_id, size), (spec.suite, spec.task_id)
+                    env, current = simulator.make_env(spec.suite, spec.task_id, size), (spec.suite, spec.task_id)
                 t1 = time.perf_counter()
                 obs = start_episode(env, spec, seed)
                 t2 = time.perf_counter()
-                task = libero_sim.task_language(spec.suite, spec.task_id)
+                task = simulator.task_language(spec.suite, spec.task_id)
                 goal = pick_place_goal(spec.suite, spec.task_id)
                 n_frames = 0
                 for step in tqdm(
                     scripted_episode(env, goal, obs, max_steps),
                     desc="steps", total=max_steps, unit="step", leave=False, disable=not progress,
                 ):
-                    frames = libero_sim.camera_frames(env, step.obs)
-                    dataset.add_frame(dataset_frame(frames, libero_sim.robot_state(step.obs), step.action, task))
+                    frames = simulator.camera_frames(env, step.obs)
+                    dataset.add_frame(dataset_frame(frames, simulator.robot_state(step.obs), step.action, task))
                     n_frames += 1
                 success = env.check_success()
                 t3 = time.perf_counter()

@@ -1,0 +1,65 @@
+"""A client of the policy server, speaking the same protocol as openpi_client's
+WebsocketClientPolicy: connect, read the metadata frame, then one binary request and one reply per
+`infer`. A text reply is the server's one-line error and raises `PolicyServerError`."""
+
+from __future__ import annotations
+
+import time
+from typing import Any
+
+from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
+from websockets.sync.client import ClientConnection, connect
+
+from serving import codec
+
+
+class PolicyServerError(RuntimeError):
+    """The server answered with an error, refused the connection, or went away."""
+
+
+class PolicyClient:
+    """`PolicyClient(url)` waits up to `connect_timeout_s` for the server to accept, then holds one
+    connection: `.metadata` is the server's metadata map, `.infer(obs)` returns the reply map."""
+
+    def __init__(self, url: str, api_key: str | None = None, connect_timeout_s: float = 60.0, reply_timeout_s: float | None = 300.0):
+        self.url = url if url.startswith(("ws://", "wss://")) else f"ws://{url}"
+        self.reply_timeout_s = reply_timeout_s
+        headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
+        self._ws = self._connect(headers, connect_timeout_s)
+        first = self._ws.recv(timeout=reply_timeout_s)
+        if isinstance(first, str):
+            raise PolicyServerError(f"{self.url}: {first}")
+        self.metadata: dict[str, Any] = codec.unpackb(first)
+
+    def _connect(self, headers: dict | None, timeout_s: float) -> ClientConnection:
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                return connect(self.url, additional_headers=headers, compression=None, max_size=None, open_timeout=10)
+            except InvalidStatus as exc:  # the server answered and said no (e.g. 401): final
+                raise PolicyServerError(f"{self.url} refused the connection: HTTP {exc.response.status_code}") from None
+            except (OSError, TimeoutError, InvalidHandshake) as exc:
+                if time.monotonic() >= deadline:
+                    raise PolicyServerError(f"no policy server at {self.url} after {timeout_s:.0f} s ({type(exc).__name__})") from None
+                time.sleep(0.2)
+
+    def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
+        try:
+            self._ws.send(codec.packb(observation))
+            reply = self._ws.recv(timeout=self.reply_timeout_s)
+        except ConnectionClosed as exc:
+            raise PolicyServerError(f"the policy server at {self.url} closed the connection ({exc.rcvd.code if exc.rcvd else 'no close frame'})") from None
+        except TimeoutError:
+            raise PolicyServerError(f"the policy server at {self.url} sent no reply within {self.reply_timeout_s} s") from None
+        if isinstance(reply, str):
+            raise PolicyServerError(reply)
+        return codec.unpackb(reply)
+
+    def close(self) -> None:
+        self._ws.close()
+
+    def __enter__(self) -> PolicyClient:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
