@@ -1,28 +1,21 @@
-"""A cache build as data (`BuildConfig`), its preparation, and the shard function every executor runs.
+"""A cache build as data (`BuildConfig`) and the cache's preparation (create, or reopen to resume).
 
-The shard is the unit of work: read its frames, convert, run the teacher, write, mark done.
-`ShardWorker` holds what one process needs (source, teacher, open cache) and is built from the
-config alone, so a Ray worker constructs its own from the same config as the local executor.
+The steps that turn shards into written shards are in pipeline/steps.py; the executors that run
+them over the shards left to do are in pipeline/executors/.
 """
 
 from __future__ import annotations
 
 import json
-import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-
-import numpy as np
-import torch
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.errors import CacheError
-from cache_schemas.format import RESOLUTION, Cache, check_fingerprint, create_cache, open_cache
-from pipeline.convert import ConvertedBatch, convert_batch
-from pipeline.sources.lerobot_source import FrameBatch, LeRobotSource
+from cache_schemas.format import Cache, check_fingerprint, create_cache, open_cache
+from pipeline.sources.lerobot_source import LeRobotSource
 from cache_schemas.profiles import DatasetProfile
-from pipeline.writer import write_shard
-from teacher.base import Teacher, TeacherBatch, TeacherInfo
+from teacher.base import Teacher, TeacherInfo
 from teacher.registry import TeacherSpec, build_teacher, describe_teacher
 
 TOOL_VERSION = "0.1.0"
@@ -56,25 +49,6 @@ class BuildConfig:
     def describe_teacher(self) -> TeacherInfo:
         """What the teacher will record, without loading it (for a driver whose workers load it)."""
         return describe_teacher(self.teacher_spec())
-
-
-@dataclass
-class StageTimes:
-    """Seconds spent per stage, summed over shards (for the build report)."""
-
-    read: float = 0.0
-    convert: float = 0.0
-    teacher: float = 0.0
-    write: float = 0.0
-    frames: int = 0
-    extra: dict[str, float] = field(default_factory=dict)
-
-    def add(self, other: StageTimes) -> None:
-        self.read += other.read
-        self.convert += other.convert
-        self.teacher += other.teacher
-        self.write += other.write
-        self.frames += other.frames
 
 
 def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> dict:
@@ -137,66 +111,3 @@ def _check_same_build(cache: Cache, config: BuildConfig, teacher: TeacherInfo) -
         mismatches.append("output transform differs")
     if mismatches:
         raise CacheError(f"{cache.path} was started by a different build ({'; '.join(mismatches)}); use a new output path")
-
-
-class ShardWorker:
-    """Everything one process needs to turn shard numbers into written, done shards."""
-
-    def __init__(self, config: BuildConfig, cache: Cache | None = None, source: LeRobotSource | None = None, teacher: Teacher | None = None):
-        """Builds what is not given from `config`; the CLI passes the source and teacher it already
-        opened to prepare the cache, so a 1B-parameter teacher is loaded once."""
-        self.config = config
-        self.source = source if source is not None else config.make_source()
-        self.teacher = teacher if teacher is not None else config.make_teacher()
-        if not self.teacher.uses_torch:
-            # lerobot's decoder makes small torch copies per frame; with torch's intra-op pool on
-            # every core they contend with the teacher's thread and ran ~30x slower here (measured).
-            torch.set_num_threads(1)
-        self.cache = cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
-        self.output_transform = ImageTransform.parse(config.output_transform)
-
-    # The three stages of a shard; the local executor runs them in three threads, one shard apart,
-    # so decoding, the teacher and compression overlap (and a GPU teacher never waits on a write).
-
-    def read(self, shard: int, times: StageTimes) -> FrameBatch:
-        t0 = time.perf_counter()
-        start, stop = self.cache.shard_bounds(shard)
-        batch = self.source.read(start, stop, with_depth=self.teacher.needs_depth)
-        times.read += time.perf_counter() - t0
-        return batch
-
-    def compute(self, batch: FrameBatch, times: StageTimes) -> tuple[ConvertedBatch, np.ndarray]:
-        """Convert to the cache's frames and run the teacher."""
-        t0 = time.perf_counter()
-        frames = convert_batch(batch, self.config.profile, self.output_transform, RESOLUTION)
-        t1 = time.perf_counter()
-        targets = self._targets(frames)
-        times.convert += t1 - t0
-        times.teacher += time.perf_counter() - t1
-        return frames, targets
-
-    def write(self, shard: int, batch: FrameBatch, frames: ConvertedBatch, targets: np.ndarray, times: StageTimes) -> None:
-        """Write shard `shard` and mark it done."""
-        t0 = time.perf_counter()
-        write_shard(self.cache, shard, batch, frames, targets)
-        times.write += time.perf_counter() - t0
-        times.frames += len(batch.index)
-
-    def run(self, shard: int) -> StageTimes:
-        """All three stages of one shard, in this thread."""
-        times = StageTimes()
-        batch = self.read(shard, times)
-        frames, targets = self.compute(batch, times)
-        self.write(shard, batch, frames, targets, times)
-        return times
-
-    def _targets(self, frames: ConvertedBatch) -> np.ndarray:
-        n, v = frames.valid.shape
-        flat = TeacherBatch(
-            rgb=frames.rgb.reshape(n * v, *frames.rgb.shape[2:]),
-            K=frames.K.reshape(n * v, 3, 3),
-            depth=None if frames.depth is None else frames.depth.reshape(n * v, *frames.depth.shape[2:]),
-            valid=frames.valid.reshape(n * v),
-        )
-        out = self.teacher.predict(flat)
-        return out.reshape(n, v, *out.shape[1:])

@@ -68,54 +68,29 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--shard-size", default=64, show_default=True)
 @click.option("--no-rgb", is_flag=True, help="Do not store the frames the teacher saw.")
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--batch-size", default=16, show_default=True, help="Teacher batch size.")
-@click.option("--executor", default="local", type=click.Choice(["local", "ray"]), show_default=True)
+@click.option("--batch-size", default=None, type=int, help="Teacher batch size in view-frames (default: the largest that fits a GPU, found by probing; 16 on the CPU).")
+@click.option("--executor", default="local", type=click.Choice(["local", "ray"]), show_default=True, help="local: stage processes on this machine; ray: a Ray cluster.")
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
-@click.option("--workers", default=None, type=int, help="Ray workers (default: one per GPU, else one per CPU).")
+@click.option("--workers", default=None, type=click.IntRange(min=1), help="CPU worker processes (local; default one per core) or Ray workers (default: one per GPU, else one per CPU).")
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
+def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int | None, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
-    from cache_schemas.format import open_cache
-    from diagnostics.audit import audit_cache, format_report
-    from pipeline.build import BuildConfig, prepare_cache
+    from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
-    from pipeline.lock import build_lock
+    from pipeline.executors.base import make_executor
 
     root, profile = resolve_dataset(dataset, profile_file, cameras.split(",") if cameras else None)
     config = BuildConfig(
         dataset_root=root, profile=profile, out=out, teacher=teacher, checkpoint=checkpoint, random_init=random_init, teacher_size=teacher_size,
-        device=device, teacher_batch_size=batch_size, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb,
+        device=device, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb,
     )
-    t0 = time.perf_counter()
-    source = config.make_source()
-    source.check_calibration()
-    # Ray workers load their own teacher on their own devices; the driver only describes it.
-    teacher_obj = config.make_teacher() if executor == "local" else None
-    cache = prepare_cache(config, source, teacher_obj.info if teacher_obj else config.describe_teacher())
-    with build_lock(out):
-        todo = [int(s) for s in (~cache.done_mask()).nonzero()[0]]
-        if len(todo) < cache.num_shards:
-            click.echo(f"resuming: {cache.num_shards - len(todo)} of {cache.num_shards} shards already done", err=True)
-        t1 = time.perf_counter()
-        if executor == "ray":
-            from pipeline.executors.ray_executor import run_ray
-
-            times = run_ray(config, cache, todo, address=address, workers=workers, num_gpus_per_worker=num_gpus_per_worker, progress=not quiet)
-        else:
-            from pipeline.build import ShardWorker
-            from pipeline.executors.local import run_local
-
-            times = run_local(ShardWorker(config, cache, source=source, teacher=teacher_obj), todo, progress=not quiet)
-        elapsed = time.perf_counter() - t1
-    if times.frames:
-        click.echo(
-            f"built {times.frames} frames in {elapsed:.1f} s ({times.frames / elapsed:.1f} frames/s; setup {t1 - t0:.1f} s); "
-            f"stage seconds: read {times.read:.1f}, convert {times.convert:.1f}, teacher {times.teacher:.1f}, write {times.write:.1f}",
-            err=True,
-        )
-    click.echo(format_report(audit_cache(open_cache(out))), err=True)
+    runner = make_executor(executor, config, workers=workers, batch_size=batch_size, progress=not quiet, address=address, num_gpus_per_worker=num_gpus_per_worker)
+    report = runner.build()
+    if report.frames:
+        click.echo(report.summary(), err=True)
+    click.echo(report.audit, err=True)
     click.echo(str(out))
 
 

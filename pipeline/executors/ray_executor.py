@@ -1,6 +1,7 @@
-"""Ray executor: the same shard function as the local executor, run by a pool of Ray actors.
+"""Ray executor: the steps of pipeline/steps.py, each shard's three in one Ray actor, over a pool.
 
-One actor holds one teacher replica (one per GPU, or one per CPU without GPUs). Shards are handed
+One actor holds one teacher replica (one per GPU, or one per CPU without GPUs), with its batch size
+chosen for its device as the local executor's teacher process does. Shards are handed
 out dynamically: each actor gets the next shard when it returns one. An actor whose process dies is
 restarted by Ray and the shard it was running is retried (shard writes are idempotent: a retried
 shard writes the same bytes). Without --address a local Ray instance is started.
@@ -15,43 +16,56 @@ from collections import deque
 from tqdm import tqdm
 
 from cache_schemas.errors import G3VLAError
-from cache_schemas.format import Cache
-from pipeline.build import BuildConfig, ShardWorker, StageTimes
+from pipeline.build import BuildConfig
+from pipeline.executors.base import PipelineExecutor
+from pipeline.executors.teacher_batch import choose_batch_size
+from pipeline.steps import ReadStep, StageTimes, TeacherStep, WriteStep
 
 MAX_RESTARTS = 3
 
 
 class _ShardActor:
-    def __init__(self, config: BuildConfig):
+    def __init__(self, config: BuildConfig, batch_size: int | None):
         os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per actor; torch would take all
-        self.worker = ShardWorker(config)
+        self.read, self.write = ReadStep(config), WriteStep(config)
+        self.batching = choose_batch_size(config, lambda c: c.make_teacher(), batch_size)
+        self.teacher = TeacherStep(self.batching.teacher)
+        if not self.batching.teacher.uses_torch:
+            import torch
+
+            torch.set_num_threads(1)  # lerobot's decoder's torch copies contend with a pool on every core
 
     def ready(self) -> bool:
         return True
 
     def run(self, shard: int) -> tuple[int, StageTimes]:
-        return shard, self.worker.run(shard)
+        item = self.read(shard, self.batching.teacher.needs_depth)
+        t0 = time.perf_counter()
+        targets = self.batching.predict(self.teacher, item.teacher_batch())
+        item.times.teacher += time.perf_counter() - t0
+        return shard, self.write(item, targets)
 
 
-def run_ray(
-    config: BuildConfig,
-    cache: Cache,
-    shards: list[int],
-    address: str | None = None,
-    workers: int | None = None,
-    num_gpus_per_worker: float = 0.0,
-    progress: bool = True,
-) -> StageTimes:
-    import ray
+class RayExecutor(PipelineExecutor):
+    """A pool of Ray actors, each running whole shards (without --address, a local Ray instance)."""
 
-    started_here = not ray.is_initialized()
-    if started_here:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-    try:
-        return run_with_actors(ray, config, cache, shards, workers, num_gpus_per_worker, progress)
-    finally:
+    name = "ray"
+
+    def __init__(self, config: BuildConfig, workers: int | None = None, batch_size: int | None = None, progress: bool = True, address: str | None = None, num_gpus_per_worker: float = 0.0):
+        super().__init__(config, progress)
+        self.workers, self.batch_size, self.address, self.num_gpus_per_worker = workers, batch_size, address, num_gpus_per_worker
+
+    def run(self, shards: list[int]) -> StageTimes:
+        import ray
+
+        started_here = not ray.is_initialized()
         if started_here:
-            ray.shutdown()
+            ray.init(address=self.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        try:
+            return run_with_actors(ray, self.config, shards, self.workers, self.num_gpus_per_worker, self.progress, self.batch_size)
+        finally:
+            if started_here:
+                ray.shutdown()
 
 
 def _num_workers(ray, workers: int | None, num_gpus_per_worker: float) -> int:
@@ -63,14 +77,14 @@ def _num_workers(ray, workers: int | None, num_gpus_per_worker: float) -> int:
     return max(1, int(resources.get("CPU", 1)))
 
 
-def run_with_actors(ray, config: BuildConfig, cache: Cache, shards: list[int], workers: int | None, num_gpus_per_worker: float, progress: bool) -> StageTimes:
+def run_with_actors(ray, config: BuildConfig, shards: list[int], workers: int | None, num_gpus_per_worker: float, progress: bool, batch_size: int | None = None) -> StageTimes:
     times = StageTimes()
     if not shards:
         return times
     n = min(_num_workers(ray, workers, num_gpus_per_worker), len(shards))
     actor_cls = ray.remote(num_cpus=1, num_gpus=num_gpus_per_worker, max_restarts=MAX_RESTARTS, max_task_retries=MAX_RESTARTS)(_ShardActor)
     t0 = time.perf_counter()
-    actors = [actor_cls.remote(config) for _ in range(n)]
+    actors = [actor_cls.remote(config, batch_size) for _ in range(n)]
     # Start-up (each actor opens the dataset and builds its teacher) is timed apart from the shards.
     ray.get([actor.ready.remote() for actor in actors])
     times.extra["startup_s"] = time.perf_counter() - t0
