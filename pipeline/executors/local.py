@@ -17,6 +17,8 @@ dies, so a killed build leaves no writer behind.
 
 from __future__ import annotations
 
+import ctypes
+import dataclasses
 import multiprocessing as mp
 import os
 import queue
@@ -33,6 +35,7 @@ from tqdm import tqdm
 from cache_schemas.errors import G3VLAError
 from pipeline.build import BuildConfig
 from pipeline.executors.base import PipelineExecutor, shard_rows
+from pipeline.executors.slots import SlotLayout, Slots
 from pipeline.executors.teacher_batch import TeacherBatching, choose_batch_size
 from pipeline.steps import ReadStep, ShardFrames, StageTimes, TeacherStep, WriteStep, concat_batches, slice_batch
 from teacher.base import Teacher, TeacherBatch
@@ -54,9 +57,29 @@ class _Channels:
     """The queues between the stages (all bounded by the flow: see the module docstring)."""
 
     tasks: mp.Queue  # (shard, with_depth), then one None per worker
-    to_teacher: mp.Queue  # ("frames", worker, shard, TeacherBatch) | ("finished", worker)
-    results: list[mp.Queue]  # per worker: (shard, targets, teacher seconds)
+    to_teacher: mp.Queue  # ("frames", worker, shard, _SlotFrames) | ("finished", worker)
+    results: list[mp.Queue]  # per worker: (shard, teacher seconds); the targets are in its slot
     events: mp.Queue  # to the parent
+    layout: SlotLayout
+    slot_names: list[str]  # MAX_IN_FLIGHT per worker: worker w owns slots w * MAX_IN_FLIGHT + k
+
+    def slots(self) -> Slots:
+        return Slots.attach(self.layout, self.slot_names)
+
+
+@dataclass(frozen=True)
+class _SlotFrames:
+    """A shard's teacher input: frames and depth in a slot, the small arrays here."""
+
+    slot: int
+    rows: int
+    K: np.ndarray
+    valid: np.ndarray
+    has_depth: bool
+
+    def batch(self, slots: Slots) -> TeacherBatch:
+        depth = slots.array(self.slot, "depth", self.rows) if self.has_depth else None
+        return TeacherBatch(rgb=slots.array(self.slot, "rgb", self.rows), K=self.K, depth=depth, valid=self.valid)
 
 
 @dataclass
@@ -93,13 +116,15 @@ class LocalExecutor(PipelineExecutor):
         self.batch_size = batch_size
         self.teacher_factory = teacher_factory
         self.teacher_stats: TeacherStats | None = None
+        self.peak_in_flight = 0  # the most shards read and not yet written at one time
 
     def run(self, shards: list[int]) -> StageTimes:
         ctx = mp.get_context("forkserver")
         # The server imports these once; every stage process is forked from it, already warm.
         ctx.set_forkserver_preload(["pipeline.executors.local", "lerobot.datasets", "torch"])
         workers = min(self.workers, len(shards))
-        ch = _Channels(ctx.Queue(), ctx.Queue(maxsize=workers), [ctx.Queue() for _ in range(workers)], ctx.Queue())
+        slots = Slots.create(SlotLayout(self.config.shard_size, len(self.config.profile.cameras)), workers * MAX_IN_FLIGHT)
+        ch = _Channels(ctx.Queue(), ctx.Queue(maxsize=workers), [ctx.Queue() for _ in range(workers)], ctx.Queue(), slots.layout, slots.names)
         procs = {"teacher": ctx.Process(target=_teacher_main, args=(self.config, self.teacher_factory, self.batch_size, workers, ch), name="teacher", daemon=True)}
         for w in range(workers):
             procs[f"worker-{w}"] = ctx.Process(target=_worker_main, args=(self.config, w, ch), name=f"worker-{w}", daemon=True)
@@ -114,9 +139,11 @@ class LocalExecutor(PipelineExecutor):
         finally:
             bar.close()
             _stop(procs, ch)
+            slots.close()
 
     def _supervise(self, shards: list[int], workers: int, procs: dict[str, mp.Process], ch: _Channels, bar: tqdm) -> StageTimes:
         times, left = StageTimes(), set(shards)
+        in_flight = 0  # shards read and not yet written
         t0 = time.perf_counter()
         while left or self.teacher_stats is None:
             try:
@@ -127,14 +154,19 @@ class LocalExecutor(PipelineExecutor):
             kind = event[0]
             if kind == "teacher_ready":
                 _, needs_depth, batch, startup_s = event
-                self.log(f"teacher batch: {batch.size} view-frames ({batch.reason}); teacher start-up {startup_s:.1f} s")
+                if batch.probed:
+                    self.log(f"teacher batch size: {batch.size} view-frames ({batch.reason}); teacher start-up {startup_s:.1f} s")
                 times.extra["startup_s"] = time.perf_counter() - t0
                 for shard in shards:
                     ch.tasks.put((shard, needs_depth))
                 for _ in range(workers):
                     ch.tasks.put(None)
+            elif kind == "read":
+                in_flight += 1
+                self.peak_in_flight = max(self.peak_in_flight, in_flight)
             elif kind == "done":
                 _, shard, shard_times = event
+                in_flight -= 1
                 left.discard(shard)
                 times.add(shard_times)
                 bar.update(shard_times.frames)
@@ -176,7 +208,8 @@ def _teacher_main(config: BuildConfig, factory: Callable[[BuildConfig], Teacher]
 
 
 def _run_stage(main: Callable[..., None], ch: _Channels, *args) -> None:
-    """Every stage process: die with the parent; report a failure to it as an event."""
+    """Every stage process: named, dies with the parent, reports a failure to it as an event."""
+    _name_process(f"g3vla-{mp.current_process().name}")
     _die_with_parent()
     # Locks that libraries create in here (tqdm's) would be registered with the parent's resource
     # tracker under forkserver, and reported leaked when this process is killed: create them as a
@@ -189,6 +222,14 @@ def _run_stage(main: Callable[..., None], ch: _Channels, *args) -> None:
         ch.events.close()
         ch.events.join_thread()
         os._exit(1)
+
+
+def _name_process(name: str) -> None:
+    """The name `ps`, `top` and /proc/PID/comm show (Linux; 15 characters)."""
+    try:
+        ctypes.CDLL(None).prctl(15, name.encode()[:15], 0, 0, 0)  # PR_SET_NAME
+    except (OSError, AttributeError):
+        pass
 
 
 def _die_with_parent() -> None:
@@ -216,18 +257,20 @@ def _worker(config: BuildConfig, worker: int, ch: _Channels) -> None:
     # lerobot's decoder makes small torch copies per frame; torch's intra-op pool on every core made
     # them contend with the other stages (measured ~30x slower); one process is one core here.
     torch.set_num_threads(1)
-    read, write = ReadStep(config), WriteStep(config)
-    pending: dict[int, ShardFrames] = {}
+    read, write, slots = ReadStep(config), WriteStep(config), ch.slots()
+    free = [worker * MAX_IN_FLIGHT + k for k in range(MAX_IN_FLIGHT)]
+    pending: dict[int, tuple[ShardFrames, int]] = {}
     more = True
 
-    def finish(result: tuple[int, np.ndarray, float]) -> None:
-        shard, targets, teacher_s = result
-        item = pending.pop(shard)
+    def finish(result: tuple[int, float]) -> None:
+        shard, teacher_s = result
+        item, slot = pending.pop(shard)
         item.times.teacher += teacher_s
-        ch.events.put(("done", shard, write(item, targets)))
+        ch.events.put(("done", shard, write(item, slots.array(slot, "targets", item.num_rows))))
+        free.append(slot)
 
     while more or pending:
-        if pending and (len(pending) >= MAX_IN_FLIGHT or not more):
+        if not free or (pending and not more):
             finish(ch.results[worker].get())
             continue
         try:
@@ -241,9 +284,18 @@ def _worker(config: BuildConfig, worker: int, ch: _Channels) -> None:
             ch.to_teacher.put(("finished", worker))
             continue
         shard, with_depth = task
-        item = read(shard, with_depth)
-        pending[shard] = item
-        ch.to_teacher.put(("frames", worker, shard, item.teacher_batch()))  # blocks while the teacher is behind
+        item, slot = read(shard, with_depth), free.pop()
+        pending[shard] = (item, slot)
+        ch.events.put(("read", shard))
+        ch.to_teacher.put(("frames", worker, shard, _to_slot(item, slots, slot)))  # blocks while the teacher is behind
+
+
+def _to_slot(item: ShardFrames, slots: Slots, slot: int) -> _SlotFrames:
+    f, n = item.frames, item.num_rows
+    slots.array(slot, "rgb", n)[...] = f.rgb
+    if f.depth is not None:
+        slots.array(slot, "depth", n)[...] = f.depth
+    return _SlotFrames(slot, n, f.K, f.valid, f.depth is not None)
 
 
 @dataclass
@@ -252,9 +304,9 @@ class _Queued:
 
     worker: int
     shard: int
+    slot: int
     frames: TeacherBatch
     done_rows: int = 0
-    outputs: list[np.ndarray] = field(default_factory=list)
     seconds: float = 0.0
 
     @property
@@ -265,8 +317,8 @@ class _Queued:
 def _teacher(config: BuildConfig, factory: Callable[[BuildConfig], Teacher], batch_size: int | None, workers: int, ch: _Channels) -> None:
     t0 = time.perf_counter()
     batching: TeacherBatching = choose_batch_size(config, factory, batch_size)
-    step = TeacherStep(batching.teacher)
-    ch.events.put(("teacher_ready", batching.teacher.needs_depth, batching, time.perf_counter() - t0))
+    step, slots = TeacherStep(batching.teacher), ch.slots()
+    ch.events.put(("teacher_ready", batching.teacher.needs_depth, _without_teacher(batching), time.perf_counter() - t0))
     stats = TeacherStats()
     views = len(config.profile.cameras)
     buffer: list[_Queued] = []
@@ -287,16 +339,16 @@ def _teacher(config: BuildConfig, factory: Callable[[BuildConfig], Teacher], bat
                 continue
             started = True
             _, worker, shard, frames = message
-            buffer.append(_Queued(worker, shard, frames))
+            buffer.append(_Queued(worker, shard, frames.slot, frames.batch(slots)))
         if not buffer:
             continue
-        stats.busy_s += _run_batch(step, batching, buffer, rows_wanted, ch, stats)
+        stats.busy_s += _run_batch(step, batching, buffer, rows_wanted, ch, slots, stats)
     ch.events.put(("teacher_stats", stats))
 
 
-def _run_batch(step: TeacherStep, batching: TeacherBatching, buffer: list[_Queued], rows_wanted: int, ch: _Channels, stats: TeacherStats) -> float:
-    """Run the teacher on the next `rows_wanted` rows of the buffer (across shards); send back the
-    shards that are complete. Returns the seconds in the teacher."""
+def _run_batch(step: TeacherStep, batching: TeacherBatching, buffer: list[_Queued], rows_wanted: int, ch: _Channels, slots: Slots, stats: TeacherStats) -> float:
+    """Run the teacher on the next `rows_wanted` rows of the buffer (across shards), the targets
+    into each shard's slot; send back the shards that are complete. Returns the teacher's seconds."""
     parts, taken = [], []
     need = rows_wanted
     for q in buffer:
@@ -316,13 +368,17 @@ def _run_batch(step: TeacherStep, batching: TeacherBatching, buffer: list[_Queue
     stats.batch_sizes.append(int(batch.valid.size))
     at = 0
     for q, k in taken:
-        q.outputs.append(targets[at : at + k])
+        slots.array(q.slot, "targets", q.done_rows + k)[q.done_rows :] = targets[at : at + k]
         q.done_rows += k
         q.seconds += seconds * k / rows
         at += k
     while buffer and buffer[0].rows_left == 0:
         q = buffer.pop(0)
-        out = q.outputs[0] if len(q.outputs) == 1 else np.concatenate(q.outputs)
-        ch.results[q.worker].put((q.shard, out, q.seconds))
+        ch.results[q.worker].put((q.shard, q.seconds))
     return seconds
 
+
+
+def _without_teacher(batching: TeacherBatching) -> TeacherBatching:
+    """The batching as the parent is told of it (the teacher itself stays in its process)."""
+    return dataclasses.replace(batching, teacher=None)

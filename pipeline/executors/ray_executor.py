@@ -10,6 +10,7 @@ shard writes the same bytes). Without --address a local Ray instance is started.
 from __future__ import annotations
 
 import os
+import sys
 import time
 from collections import deque
 
@@ -29,6 +30,8 @@ class _ShardActor:
         os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per actor; torch would take all
         self.read, self.write = ReadStep(config), WriteStep(config)
         self.batching = choose_batch_size(config, lambda c: c.make_teacher(), batch_size)
+        if self.batching.probed:
+            print(f"teacher batch size: {self.batching.size} view-frames ({self.batching.reason})", file=sys.stderr, flush=True)
         self.teacher = TeacherStep(self.batching.teacher)
         if not self.batching.teacher.uses_torch:
             import torch

@@ -30,6 +30,7 @@ class TeacherBatching:
     teacher: Teacher
     size: int  # view-frames per teacher call
     reason: str
+    probed: bool = False  # a probed size is printed; a given one or the CPU's default is not
 
     def predict(self, step: TeacherStep, batch: TeacherBatch) -> np.ndarray:
         """The targets of `batch`, halving the batch size for good if the device runs out of memory."""
@@ -57,7 +58,7 @@ def choose_batch_size(config: BuildConfig, factory: Callable[[BuildConfig], Teac
     # The teacher's own chunking is set above any probe, so the batch the pipeline hands it is the one that runs.
     teacher = factory(with_teacher_batch_size(config, PROBE_MAX))
     size = probe_batch_size(TeacherStep(teacher), len(config.profile.cameras), teacher.needs_depth)
-    return TeacherBatching(teacher, size, f"largest that fits {config.device}, probed up to {PROBE_MAX}")
+    return TeacherBatching(teacher, size, f"the largest that fits {config.device}, probed up to {PROBE_MAX}", probed=True)
 
 
 def probe_batch_size(step: TeacherStep, views: int, needs_depth: bool, limit: int = PROBE_MAX) -> int:
