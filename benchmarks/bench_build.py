@@ -1,10 +1,15 @@
 """Build benchmarks, each a ratio measured side by side in one run (these machines are noisy):
 
-- throughput: a full simulator-depth build (decode, convert, teacher, write) against decoding the
-  same videos of the same shards alone, the floor of the work; runs alternate A B A B;
+- throughput: the marginal rate of a simulator-depth build (the dataset, and the dataset aggregated
+  4 times with lerobot's own aggregate_datasets: the difference of rows over the difference of
+  times, so start-up cancels) against decoding the same video files with plain PyAV (threads on,
+  every frame converted to an array), the floor of the work; A B A B;
+- teacher: the build with a fixed-rate teacher stand-in (benchmarks/standin_teacher.py, RGB only as
+  pi3X) at R view-frames/s: the fraction of time it waits for input, and the rate the CPU workers
+  feed it when it never waits; 1 against 2 CPU workers;
 - size: bytes per view-frame of the cache against float32 raw targets, in total and per channel;
-- memory: peak RSS of a build of the dataset against a build of the dataset aggregated 4 times
-  (lerobot's own aggregate_datasets), each in a fresh process.
+- memory: peak memory (the sum of PSS over the build's processes) of a build of the dataset
+  against one of the dataset aggregated 4 times, each a fresh `g3vla-cache build`.
 
     python -m benchmarks.bench_build --dataset libero [--json out.json]
 """
@@ -22,40 +27,77 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import write_json
+from benchmarks.standin_teacher import FixedRateTeacherFactory
 from cache_schemas.format import CHANNELS, FLOAT_CODEC, open_cache
-from pipeline.build import BuildConfig, ShardWorker, StageTimes, prepare_cache
+from cache_schemas.profiles import DatasetProfile
+from pipeline.build import BuildConfig
 from pipeline.datasets import resolve_dataset
-from pipeline.executors.local import run_local
+from pipeline.executors.base import BuildReport
+from pipeline.executors.local import LocalExecutor, make_teacher
+
+RATES = (100, 250, 500, 1000)
 
 
-def _fresh_build(root: Path, profile, out: Path) -> float:
-    config = BuildConfig(dataset_root=root, profile=profile, out=out)
-    source, teacher = config.make_source(), config.make_teacher()
-    cache = prepare_cache(config, source, teacher.info)
+def _build(root: Path, profile: DatasetProfile, out: Path, workers: int = 2, factory=make_teacher, batch_size: int | None = None) -> tuple[LocalExecutor, BuildReport]:
+    executor = LocalExecutor(BuildConfig(dataset_root=root, profile=profile, out=out), workers=workers, batch_size=batch_size, progress=False, teacher_factory=factory)
+    return executor, executor.build()
+
+
+def _aggregate(root: Path, big: Path, copies: int) -> Path:
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    aggregate_datasets(repo_ids=[f"local/copy{k}" for k in range(copies)], aggr_repo_id="local/aggregated", roots=[root] * copies, aggr_root=big)
+    return big
+
+
+def decode_only(root: Path, profile: DatasetProfile, with_depth: bool = True) -> float:
+    """Rows per second of plain PyAV over every video file the build reads, threads on, each frame
+    converted to an array (RGB, and 12-bit depth codes)."""
+    import av
+
+    keys = [(c.rgb_key, "rgb24") for c in profile.cameras] + ([(c.depth_key, "gray12le") for c in profile.cameras] if with_depth else [])
     t0 = time.perf_counter()
-    times = run_local(ShardWorker(config, cache, source=source, teacher=teacher), list(range(cache.num_shards)), progress=False)
-    return times.frames / (time.perf_counter() - t0)
-
-
-def _decode_only(root: Path, profile, cache_path: Path) -> float:
-    """Decode every shard's frames (RGB and depth, as the build does) and nothing else."""
-    worker = ShardWorker(BuildConfig(dataset_root=root, profile=profile, out=cache_path))
     frames = 0
-    t0 = time.perf_counter()
-    for shard in range(worker.cache.num_shards):
-        frames += len(worker.read(shard, StageTimes()).index)
-    return frames / (time.perf_counter() - t0)
+    for key, fmt in keys:
+        for path in sorted((root / "videos" / key).rglob("*.mp4")):
+            with av.open(str(path)) as container:
+                stream = container.streams.video[0]
+                stream.thread_type = "AUTO"
+                for frame in container.decode(stream):
+                    frame.to_ndarray(format=fmt)
+                    frames += 1
+    return frames / len(keys) / (time.perf_counter() - t0)
 
 
-def throughput(root: Path, profile, repeats: int = 2) -> dict:
+def throughput(root: Path, big: Path, profile: DatasetProfile, repeats: int = 2) -> dict:
     builds, decodes = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):
-            out = Path(tmp) / f"cache{k}"
-            builds.append(_fresh_build(root, profile, out))
-            decodes.append(_decode_only(root, profile, out))
+            _, small = _build(root, profile, Path(tmp) / f"s{k}")
+            _, large = _build(big, profile, Path(tmp) / f"l{k}")
+            builds.append((large.frames - small.frames) / (large.elapsed_s - small.elapsed_s))
+            decodes.append(decode_only(root, profile))
     build_fps, decode_fps = float(np.mean(builds)), float(np.mean(decodes))
-    return {"build_frames_per_s": build_fps, "decode_only_frames_per_s": decode_fps, "ratio": build_fps / decode_fps, "repeats": repeats}
+    return {"build_marginal_rows_per_s": build_fps, "decode_only_rows_per_s": decode_fps, "ratio": build_fps / decode_fps, "repeats": repeats, "workers": 2}
+
+
+def teacher_feed(big: Path, profile: DatasetProfile, batch_size: int = 32) -> dict:
+    """The stand-in's waiting fraction at each rate, and the feed rate of 1 and 2 CPU workers."""
+    result: dict = {"batch_size": batch_size, "waiting_fraction": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        for rate in RATES:
+            ex, _ = _build(big, profile, Path(tmp) / f"r{rate}", factory=FixedRateTeacherFactory(rate), batch_size=batch_size)
+            result["waiting_fraction"][str(rate)] = ex.teacher_stats.wait_fraction
+        for workers in (1, 2):
+            _, report = _build(big, profile, Path(tmp) / f"w{workers}", workers=workers, factory=FixedRateTeacherFactory(1e9), batch_size=batch_size)
+            t = report.times
+            result[f"feed_view_frames_per_s_{workers}_workers"] = t.frames * len(profile.cameras) / (report.elapsed_s - t.extra["first_read_s"])
+    result["scaling_2_over_1"] = result["feed_view_frames_per_s_2_workers"] / result["feed_view_frames_per_s_1_workers"]
+    under = [r for r in RATES if result["waiting_fraction"][str(r)] < 0.05]
+    result["highest_listed_rate_under_5pct_waiting"] = max(under) if under else None
+    # A teacher faster than the workers feed waits; 95% of the feed rate keeps it under 5%.
+    result["sustained_rate_estimate"] = 0.95 * result["feed_view_frames_per_s_2_workers"]
+    return result
 
 
 def size(cache_path: Path, sample: int = 32) -> dict:
@@ -91,59 +133,56 @@ def _encode(chunk: np.ndarray) -> bytes:
     return numcodecs.Blosc(cname=cfg["cname"], clevel=cfg["clevel"], shuffle=numcodecs.Blosc.SHUFFLE).encode(chunk)
 
 
-# Peak RSS before the build (imports: torch, lerobot) and at its end; ru_maxrss is KiB on Linux.
-_RSS_CHILD = """
-import resource, sys
-from pathlib import Path
-from benchmarks.bench_build import _fresh_build
-from pipeline.datasets import resolve_dataset
-root, profile = resolve_dataset(sys.argv[1])
-before = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-_fresh_build(root, profile, Path(sys.argv[2]))
-print(before, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss)
-"""
+def _peak_pss_mib(dataset: Path, out: Path) -> float:
+    """Peak of the summed PSS (shared pages split between their processes) of a fresh build's
+    process tree, sampled every 0.1 s."""
+    import psutil
+
+    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "build", "--dataset", str(dataset), "--out", str(out), "--quiet", "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    root, peak = psutil.Process(proc.pid), 0
+    while proc.poll() is None:
+        total = 0
+        for p in [root, *root.children(recursive=True)]:
+            try:
+                total += p.memory_full_info().pss
+            except (psutil.NoSuchProcess, psutil.AccessDenied):
+                pass
+        peak = max(peak, total)
+        time.sleep(0.1)
+    if proc.returncode != 0:
+        raise RuntimeError(f"build of {dataset} failed ({proc.returncode})")
+    return peak / 2**20
 
 
-def _peak_rss_mib(dataset: str, out: Path) -> tuple[float, float]:
-    """(peak RSS after imports, peak RSS of the whole build) in MiB, in a fresh process."""
-    proc = subprocess.run([sys.executable, "-c", _RSS_CHILD, dataset, str(out)], capture_output=True, text=True, check=True)
-    before, peak = proc.stdout.strip().splitlines()[-1].split()
-    return int(before) / 1024, int(peak) / 1024
-
-
-def memory(root: Path, copies: int = 4) -> dict:
-    from lerobot.datasets.aggregate import aggregate_datasets
-
+def memory(root: Path, big: Path, copies: int) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
-        big = Path(tmp) / "aggregated"
-        aggregate_datasets(repo_ids=[f"local/copy{k}" for k in range(copies)], aggr_repo_id="local/aggregated", roots=[root] * copies, aggr_root=big)
-        base_1, one = _peak_rss_mib(str(root), Path(tmp) / "c1")
-        base_n, many = _peak_rss_mib(str(big), Path(tmp) / "c4")
+        one = _peak_pss_mib(root, Path(tmp) / "c1")
+        many = _peak_pss_mib(big, Path(tmp) / "c4")
         frames = (open_cache(Path(tmp) / "c1").num_frames, open_cache(Path(tmp) / "c4").num_frames)
-    return {
-        "peak_rss_mib_1x": one,
-        f"peak_rss_mib_{copies}x": many,
-        "ratio": many / one,
-        "build_growth_mib_1x": one - base_1,
-        f"build_growth_mib_{copies}x": many - base_n,
-        "frames": frames,
-        "copies": copies,
-    }
+    return {"peak_pss_mib_1x": one, f"peak_pss_mib_{copies}x": many, "ratio": many / one, "frames": frames, "copies": copies}
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default="libero")
     parser.add_argument("--json", type=Path, default=None)
-    parser.add_argument("--skip-memory", action="store_true")
+    parser.add_argument("--copies", type=int, default=4)
+    parser.add_argument("--only", default="throughput,teacher,size,memory")
     args = parser.parse_args()
     root, profile = resolve_dataset(args.dataset)
-    result = {"dataset": str(root), "throughput": throughput(root, profile)}
+    only = args.only.split(",")
+    result: dict = {"dataset": str(root)}
     with tempfile.TemporaryDirectory() as tmp:
-        _fresh_build(root, profile, Path(tmp) / "cache")
-        result["size"] = size(Path(tmp) / "cache")
-    if not args.skip_memory:
-        result["memory"] = memory(root)
+        big = _aggregate(root, Path(tmp) / "aggregated", args.copies)
+        if "throughput" in only:
+            result["throughput"] = throughput(root, big, profile)
+        if "teacher" in only:
+            result["teacher"] = teacher_feed(big, profile)
+        if "size" in only:
+            _build(root, profile, Path(tmp) / "cache")
+            result["size"] = size(Path(tmp) / "cache")
+        if "memory" in only:
+            result["memory"] = memory(root, big, args.copies)
     print(json.dumps(result, indent=2))
     write_json(args.json, result)
 

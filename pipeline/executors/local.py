@@ -162,6 +162,7 @@ class LocalExecutor(PipelineExecutor):
                 for _ in range(workers):
                     ch.tasks.put(None)
             elif kind == "read":
+                times.extra.setdefault("first_read_s", time.perf_counter() - t0)
                 in_flight += 1
                 self.peak_in_flight = max(self.peak_in_flight, in_flight)
             elif kind == "done":

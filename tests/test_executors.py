@@ -1,0 +1,130 @@
+"""The stage-process executor: the same bytes as the build's steps run one shard at a time in one
+process, for 1 and 2 CPU workers and both teachers; a killed stage process is one clear error, never
+a hang, and the rerun completes the cache byte for byte; the queues bound how far readers run ahead
+of a stalled teacher."""
+
+from __future__ import annotations
+
+import signal
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+from conftest import assert_one_line_error, cache_digest, run_cli, start_build, wait_for_done_shards
+
+from cache_schemas.format import open_cache
+from cache_schemas.profiles import load_profile
+from pipeline.build import BuildConfig, prepare_cache
+from pipeline.executors.local import MAX_IN_FLIGHT, LocalExecutor
+from pipeline.steps import ReadStep, TeacherStep, WriteStep
+
+PI3X_TINY = ("--teacher", "pi3x", "--random-init", "--teacher-size", "tiny")
+
+
+def serial_build(root: Path, profile: Path, out: Path, **teacher) -> dict[str, str]:
+    """The steps run as the build ran them before the stage processes: one shard at a time, read,
+    teacher (on that shard alone), write, in this process."""
+    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=out, shard_size=4, **teacher)
+    cache = prepare_cache(config, config.make_source(), config.describe_teacher())
+    read, write = ReadStep(config, cache), WriteStep(config, cache)
+    model = config.make_teacher()
+    step = TeacherStep(model)
+    for shard in range(cache.num_shards):
+        item = read(shard, model.needs_depth)
+        write(item, step(item.teacher_batch()))
+    return cache_digest(out)
+
+
+@pytest.fixture(scope="module")
+def serial_sim(long_dataset, tmp_path_factory):
+    return serial_build(*long_dataset, tmp_path_factory.mktemp("serial") / "cache")
+
+
+@pytest.fixture(scope="module")
+def pi3x_dataset(synthetic_dataset):
+    return synthetic_dataset()
+
+
+@pytest.fixture(scope="module")
+def serial_pi3x(pi3x_dataset, tmp_path_factory):
+    out = tmp_path_factory.mktemp("serial_pi3x") / "cache"
+    return serial_build(*pi3x_dataset, out, teacher="pi3x", random_init=True, teacher_size="tiny")
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_sim_depth_equals_the_serial_build(workers, long_dataset, serial_sim, tmp_path):
+    root, profile = long_dataset
+    out = tmp_path / "cache"
+    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", str(workers))
+    assert cache_digest(out) == serial_sim
+
+
+@pytest.mark.parametrize("workers", [1, 2])
+def test_pi3x_equals_the_serial_build(workers, pi3x_dataset, serial_pi3x, tmp_path):
+    # 16 view-frames per teacher call, 8 per shard: every teacher batch spans two shards.
+    root, profile = pi3x_dataset
+    out = tmp_path / "cache"
+    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", str(workers), *PI3X_TINY)
+    assert cache_digest(out) == serial_pi3x
+
+
+def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psutil.Process:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        for child in build.children(recursive=True):
+            try:
+                if child.name() == f"g3vla-{name}":
+                    return child
+            except psutil.NoSuchProcess:
+                continue
+        time.sleep(0.05)
+    raise AssertionError(f"no stage process {name} found")
+
+
+@pytest.mark.parametrize("victim", ["worker-1", "teacher"])
+def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim, long_dataset, serial_sim, tmp_path):
+    root, profile = long_dataset
+    out = tmp_path / "cache"
+    build = start_build(root, profile, out, "--workers", "2")
+    wait_for_done_shards(out, build, at_least=1)
+    assert build.poll() is None, "the build ended before a stage process could be killed"
+    target = _stage_process(psutil.Process(build.pid), victim)
+    target.send_signal(signal.SIGKILL)
+    _, stderr = build.communicate(timeout=120)  # a hang fails here
+    assert_one_line_error(build.returncode, stderr.decode(), f"stage process {victim}", "killed by SIGKILL", "rerun")
+    assert not open_cache(out, require_complete=False).is_complete()
+    rerun = run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2")
+    assert "resuming" in rerun.stderr
+    assert cache_digest(out) == serial_sim
+
+
+@pytest.mark.parametrize("moment", [0.0, 0.5])
+def test_sigkill_of_the_whole_build_leaves_no_stage_process_and_resumes(moment, long_dataset, serial_sim, tmp_path):
+    root, profile = long_dataset
+    out = tmp_path / "cache"
+    build = start_build(root, profile, out, "--workers", "2")
+    wait_for_done_shards(out, build, at_least=1)
+    time.sleep(moment)
+    children = psutil.Process(build.pid).children(recursive=True)
+    assert children, "no stage process to outlive the build"
+    build.send_signal(signal.SIGKILL)
+    build.wait()
+    _, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, f"stage processes outlived the killed build: {alive}"
+    assert not open_cache(out, require_complete=False).is_complete(), "the build finished before it could be killed"
+    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2")
+    assert cache_digest(out) == serial_sim
+
+
+def test_a_stalled_teacher_holds_the_readers_back(long_dataset, tmp_path):
+    from benchmarks.standin_teacher import FixedRateTeacherFactory
+
+    root, profile = long_dataset
+    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4)
+    # 8 view-frames (one shard) per second: the readers could read all 15 shards long before it is done.
+    executor = LocalExecutor(config, workers=2, batch_size=8, progress=False, teacher_factory=FixedRateTeacherFactory(8.0, needs_depth=True))
+    report = executor.build()
+    assert report.num_shards == 15 and report.frames == 60
+    assert MAX_IN_FLIGHT == 2
+    assert 2 <= executor.peak_in_flight <= 4, executor.peak_in_flight  # 2 workers, 2 shards each
