@@ -8,12 +8,12 @@ PY := $(VENV)/bin/python
 dataset ?= libero
 teacher ?= sim_depth
 episodes ?= 2
-checkpoint ?=
-teacher_size ?= full
+# The teacher's own flags, as `g3vla-cache build --help` lists them, e.g.
+# teacher=pi3x teacher_args="--checkpoint model.safetensors" or teacher_args="--random-init --teacher-size tiny".
+teacher_args ?=
 out ?= caches/$(notdir $(dataset))-$(teacher)
 cache ?= caches/libero-sim_depth
 train_out ?= runs/$(notdir $(cache))
-TEACHER_ARGS := $(if $(checkpoint),--checkpoint $(checkpoint),$(if $(filter pi3x,$(teacher)),--random-init --teacher-size $(teacher_size),))
 
 # Python 3.12: python3.12 on PATH (a pyenv shim that has no 3.12 active fails its check), else any
 # pyenv-installed 3.12.
@@ -39,7 +39,7 @@ cache: setup
 	if [ "$(dataset)" = libero ]; then $(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null; fi; \
 	t1=$$(date +%s); \
 	mkdir -p $(dir $(out)); \
-	path=$$($(VENV)/bin/g3vla-cache build --dataset $(dataset) --teacher $(teacher) $(TEACHER_ARGS) --out $(out)); \
+	path=$$($(VENV)/bin/g3vla-cache build --dataset $(dataset) --teacher $(teacher) $(teacher_args) --out $(out)); \
 	t2=$$(date +%s); echo "stages: record $$(( t1 - t0 )) s, build $$(( t2 - t1 )) s" >&2; \
 	echo "$$path"
 

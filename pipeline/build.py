@@ -7,6 +7,7 @@ config alone, so a Ray worker constructs its own from the same config as the loc
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 import time
 from dataclasses import dataclass, field
@@ -25,7 +26,6 @@ from pipeline.writer import write_shard
 from teacher.base import Teacher, TeacherBatch, TeacherInfo
 from teacher.registry import TeacherSpec, build_teacher, describe_teacher
 
-TOOL_VERSION = "0.1.0"
 
 
 @dataclass(frozen=True)
@@ -33,12 +33,7 @@ class BuildConfig:
     dataset_root: Path
     profile: DatasetProfile
     out: Path
-    teacher: str = "sim_depth"
-    checkpoint: Path | None = None
-    random_init: bool = False
-    teacher_size: str = "full"  # pi3x configuration with --random-init
-    device: str = "cpu"
-    teacher_batch_size: int = 16
+    teacher: TeacherSpec = TeacherSpec("sim_depth")  # name, its own options, device and batch size
     output_transform: str = "none"
     shard_size: int = 64
     with_rgb: bool = True
@@ -47,15 +42,12 @@ class BuildConfig:
     def make_source(self) -> LeRobotSource:
         return LeRobotSource(self.dataset_root, self.profile, repo_id=self.repo_id)
 
-    def teacher_spec(self) -> TeacherSpec:
-        return TeacherSpec(self.teacher, self.checkpoint, self.random_init, self.teacher_size, self.device, self.teacher_batch_size)
-
     def make_teacher(self) -> Teacher:
-        return build_teacher(self.teacher_spec())
+        return build_teacher(self.teacher)
 
     def describe_teacher(self) -> TeacherInfo:
         """What the teacher will record, without loading it (for a driver whose workers load it)."""
-        return describe_teacher(self.teacher_spec())
+        return describe_teacher(self.teacher)
 
 
 @dataclass
@@ -98,7 +90,7 @@ def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo
             "depth_kind": teacher.depth_kind,
             "cameras": cameras,
         },
-        "tool_version": TOOL_VERSION,
+        "tool_version": importlib.metadata.version("g3vla"),
     }
 
 
@@ -191,12 +183,4 @@ class ShardWorker:
         return times
 
     def _targets(self, frames: ConvertedBatch) -> np.ndarray:
-        n, v = frames.valid.shape
-        flat = TeacherBatch(
-            rgb=frames.rgb.reshape(n * v, *frames.rgb.shape[2:]),
-            K=frames.K.reshape(n * v, 3, 3),
-            depth=None if frames.depth is None else frames.depth.reshape(n * v, *frames.depth.shape[2:]),
-            valid=frames.valid.reshape(n * v),
-        )
-        out = self.teacher.predict(flat)
-        return out.reshape(n, v, *out.shape[1:])
+        return self.teacher.predict(TeacherBatch(rgb=frames.rgb, K=frames.K, depth=frames.depth, valid=frames.valid))

@@ -55,13 +55,28 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
     click.echo(str(root))
 
 
+def _teacher_options(command):
+    """The flags every registered teacher declares (teacher/registry.py), added to `build`."""
+    from teacher.registry import all_options
+
+    kinds = {"flag": {"is_flag": True}, "path": {"type": click.Path(path_type=Path)}, "str": {}}
+    for option in reversed(all_options()):
+        extra = kinds.get(option.kind) or {"type": click.Choice(list(option.choices)), "show_default": True}
+        command = click.option(option.flag, option.name, default=option.default, help=option.help, **extra)(command)
+    return command
+
+
+def _teacher_help() -> str:
+    from teacher.registry import TEACHERS
+
+    return "Teacher: " + "; ".join(f"{p.name}: {p.description}" for p in TEACHERS.values()) + "."
+
+
 @main.command()
 @click.option("--dataset", required=True, help="'libero' (the embedded recording) or a LeRobot v3 dataset folder.")
-@click.option("--teacher", default="sim_depth", show_default=True)
+@click.option("--teacher", default="sim_depth", show_default=True, help=_teacher_help())
+@_teacher_options
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Cache folder to create or resume.")
-@click.option("--checkpoint", type=click.Path(path_type=Path), default=None, help="Teacher checkpoint (pi3x: model.safetensors).")
-@click.option("--random-init", is_flag=True, help="pi3x with random weights (tests and benchmarks only; the cache says so).")
-@click.option("--teacher-size", default="full", show_default=True, type=click.Choice(["full", "tiny"]), help="pi3x configuration with --random-init (tiny: for tests).")
 @click.option("--profile", "profile_file", type=click.Path(path_type=Path), default=None, help="Dataset profile JSON (cameras, transforms, calibration).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
 @click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
@@ -75,19 +90,19 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
+def build(dataset: str, teacher: str, out: Path, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool, **teacher_options) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from cache_schemas.format import open_cache
     from diagnostics.audit import audit_cache, format_report
     from pipeline.build import BuildConfig, prepare_cache
     from pipeline.datasets import resolve_dataset
     from pipeline.lock import build_lock
+    from teacher.base import BuildTarget
+    from teacher.registry import TeacherSpec
 
     root, profile = resolve_dataset(dataset, profile_file, cameras.split(",") if cameras else None)
-    config = BuildConfig(
-        dataset_root=root, profile=profile, out=out, teacher=teacher, checkpoint=checkpoint, random_init=random_init, teacher_size=teacher_size,
-        device=device, teacher_batch_size=batch_size, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb,
-    )
+    spec = TeacherSpec(teacher, teacher_options, BuildTarget(device=device, batch_size=batch_size))
+    config = BuildConfig(dataset_root=root, profile=profile, out=out, teacher=spec, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb)
     t0 = time.perf_counter()
     source = config.make_source()
     source.check_calibration()

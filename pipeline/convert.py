@@ -21,7 +21,13 @@ class ConvertedBatch:
     depth: np.ndarray | None  # (n, V, H, W) float32
     K: np.ndarray  # (n, V, 3, 3) float64
     c2w: np.ndarray  # (n, V, 4, 4) float64
-    valid: np.ndarray  # (n, V) bool
+
+    @property
+    def valid(self) -> np.ndarray:
+        """(n, V) bool, all true: every camera of a profile is in every frame of a LeRobot dataset,
+        so every view the pipeline converts exists. Only padded slots (the trainer's, to fit a
+        policy's view layout) are invalid."""
+        return np.ones(self.rgb.shape[:2], bool)
 
 
 def convert_batch(batch: FrameBatch, profile: DatasetProfile, output_transform: ImageTransform, size: int = RESOLUTION) -> ConvertedBatch:
@@ -46,4 +52,4 @@ def convert_batch(batch: FrameBatch, profile: DatasetProfile, output_transform: 
             rgb[i, j], K[i, j], c2w[i, j] = view.rgb, view.K, view.c2w
             if depth is not None:
                 depth[i, j] = view.depth
-    return ConvertedBatch(rgb=rgb, depth=depth, K=K, c2w=c2w, valid=np.ones((n, v), bool))
+    return ConvertedBatch(rgb=rgb, depth=depth, K=K, c2w=c2w)

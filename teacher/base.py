@@ -1,28 +1,55 @@
-"""The one interface every teacher implements (DESIGN.md, Teachers).
+"""The one interface every teacher implements (docs/design.md, "Teachers").
 
 A teacher sees frames exactly as they are stored in the cache (the stored-image rule), so its
 targets are in the stored image's virtual camera, and knows nothing of executors or caches.
+
+A teacher is handed whole frames: every camera view of each frame at once, as (B, V, ...) arrays.
+Per-view models (sim_depth, pi3X) flatten the views with `TeacherBatch.views()`; multi-view models
+(VGGT-style, which attend across the views of a frame) use the frame axis as it is.
+
+A teacher plugs in through a `TeacherPlugin`: its name, a one-line description, the options it
+declares (the `build` command turns them into flags), and two functions: `describe` (what the
+cache will record, loading no weights and touching no device: a Ray driver calls it) and `build`.
+Adding a teacher is one new folder with a `PLUGIN` and one line in teacher/registry.py.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
-# Channel order of `targets` in the cache; teachers return exactly this order.
-CHANNELS = ("ray_x", "ray_y", "log_z", "conf_logit")
+from cache_schemas.format import CHANNELS, TEACHER_DEPTH
 
 
 @dataclass(frozen=True)
 class TeacherBatch:
-    """B stored-convention frames of one camera slot or of several, flattened to a batch."""
+    """B frames of V stored-convention views each."""
 
-    rgb: np.ndarray  # (B, H, W, 3) uint8
-    K: np.ndarray  # (B, 3, 3) float64, intrinsics of the stored image
-    depth: np.ndarray | None  # (B, H, W) float32 planar depth in metres, or None
-    valid: np.ndarray  # (B,) bool: the view exists
+    rgb: np.ndarray  # (B, V, H, W, 3) uint8
+    K: np.ndarray  # (B, V, 3, 3) float64, intrinsics of the stored image
+    depth: np.ndarray | None  # (B, V, H, W) float32 planar depth in metres, or None
+    valid: np.ndarray  # (B, V) bool: the view exists
+
+    @property
+    def num_frames(self) -> int:
+        return int(self.valid.shape[0])
+
+    @property
+    def num_views(self) -> int:
+        return int(self.valid.shape[1])
+
+    def views(self) -> TeacherBatch:
+        """The same views as B * V frames of one view each (frame-major), for per-view teachers."""
+        n = self.num_frames * self.num_views
+
+        def flat(x: np.ndarray) -> np.ndarray:
+            return x.reshape(n, 1, *x.shape[2:])
+
+        return TeacherBatch(flat(self.rgb), flat(self.K), None if self.depth is None else flat(self.depth), flat(self.valid))
 
 
 @dataclass(frozen=True)
@@ -34,8 +61,8 @@ class TeacherInfo:
     checkpoint_sha256: str | None
     config: dict[str, Any]
     random_init: bool = False
-    # What log_z is the log of: metric planar depth, or a teacher's own (non-metric) local depth.
-    depth_kind: str = "teacher_log_depth"
+    # What log_z is the log of: cache_schemas.format.DEPTH_KINDS.
+    depth_kind: str = TEACHER_DEPTH
 
     def as_attrs(self) -> dict[str, Any]:
         return {
@@ -54,5 +81,58 @@ class Teacher(Protocol):
     uses_torch: bool  # a torch teacher gets torch's thread pool; others leave it to the decoder
 
     def predict(self, batch: TeacherBatch) -> np.ndarray:
-        """float32 targets (B, 4, H, W) in CHANNELS order. Invalid views may hold anything."""
+        """float32 targets (B, V, 4, H, W) in CHANNELS order. Invalid views may hold anything."""
         ...
+
+
+def per_view_targets(batch: TeacherBatch, predict_views: Callable[[TeacherBatch], np.ndarray]) -> np.ndarray:
+    """Run a per-view model over every view of `batch`: `predict_views` gets B * V one-view frames
+    and returns (B * V, 4, H, W); the result is (B, V, 4, H, W)."""
+    out = predict_views(batch.views())
+    return out.reshape(batch.num_frames, batch.num_views, len(CHANNELS), *out.shape[2:])
+
+
+@dataclass(frozen=True)
+class TeacherOption:
+    """One option a teacher declares; the `build` command offers it as `--<name with dashes>`.
+
+    `kind` is "flag" (bool, off by default), "path", "choice" (one of `choices`) or "str".
+    Two teachers may declare an option of the same name only with the same definition.
+    """
+
+    name: str
+    help: str
+    kind: str = "str"
+    default: Any = None
+    choices: tuple[str, ...] = ()
+
+    @property
+    def flag(self) -> str:
+        return "--" + self.name.replace("_", "-")
+
+    def is_set(self, value: Any) -> bool:
+        return value not in (None, False, self.default)
+
+
+@dataclass(frozen=True)
+class BuildTarget:
+    """Where and how a teacher runs: the options every teacher takes."""
+
+    device: str = "cpu"
+    batch_size: int = 16
+
+
+@dataclass(frozen=True)
+class TeacherPlugin:
+    name: str
+    description: str
+    options: tuple[TeacherOption, ...]
+    # (options, target) -> TeacherInfo, loading no weights; raises TeacherError on bad options.
+    describe: Callable[[Mapping[str, Any], BuildTarget], TeacherInfo]
+    # (options, target) -> Teacher; raises TeacherError on bad options.
+    build: Callable[[Mapping[str, Any], BuildTarget], Teacher]
+
+
+def option_path(options: Mapping[str, Any], name: str) -> Path | None:
+    value = options.get(name)
+    return None if value is None else Path(value)

@@ -1,73 +1,67 @@
-"""Teachers by name, for the CLIs: build one, or only describe it (for a Ray driver, whose workers
-build their own on their own devices)."""
+"""Teachers by name. Adding a teacher: a folder teacher/<name>/ whose package exposes `PLUGIN`
+(a teacher.base.TeacherPlugin), and one line below."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from pathlib import Path
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
 
 from cache_schemas.errors import TeacherError
-from teacher.base import Teacher, TeacherInfo
+from teacher.base import BuildTarget, Teacher, TeacherInfo, TeacherOption, TeacherPlugin
+from teacher.pi3x.plugin import PLUGIN as PI3X
+from teacher.sim_depth import PLUGIN as SIM_DEPTH
 
-TEACHERS = ("sim_depth", "pi3x")
+TEACHERS: dict[str, TeacherPlugin] = {plugin.name: plugin for plugin in (SIM_DEPTH, PI3X)}
+
+
+def all_options() -> list[TeacherOption]:
+    """Every option any teacher declares, once each (the `build` command's teacher flags)."""
+    found: dict[str, TeacherOption] = {}
+    for plugin in TEACHERS.values():
+        for option in plugin.options:
+            if found.setdefault(option.name, option) != option:
+                raise AssertionError(f"teachers declare option {option.name!r} differently")
+    return list(found.values())
+
+
+def owners(option: str) -> list[str]:
+    return [p.name for p in TEACHERS.values() if any(o.name == option for o in p.options)]
 
 
 @dataclass(frozen=True)
 class TeacherSpec:
-    """A teacher as the command line names it. `size` picks the pi3x configuration for random
-    weights ("full", or "tiny" for tests); a checkpoint always loads into the full configuration."""
+    """A teacher as the command line names it: its name, its own options, where it runs."""
 
     name: str
-    checkpoint: Path | None = None
-    random_init: bool = False
-    size: str = "full"
-    device: str = "cpu"
-    batch_size: int = 16
+    options: Mapping[str, Any] = field(default_factory=dict)
+    target: BuildTarget = BuildTarget()
 
-    def check(self) -> None:
+    @property
+    def plugin(self) -> TeacherPlugin:
         if self.name not in TEACHERS:
             raise TeacherError(f"unknown teacher {self.name!r}; expected one of {', '.join(TEACHERS)}")
-        if self.random_init and self.name != "pi3x":
-            raise TeacherError("--random-init only applies to the pi3x teacher")
-        if self.name == "pi3x" and not self.random_init and self.checkpoint is None:
-            raise TeacherError("teacher pi3x needs --checkpoint PATH (or --random-init for tests and benchmarks)")
-        if self.size not in ("full", "tiny"):
-            raise TeacherError(f"unknown pi3x size {self.size!r}; expected full or tiny")
+        return TEACHERS[self.name]
 
-    def pi3x_config(self):
-        from teacher.pi3x import Pi3XConfig
-
-        return Pi3XConfig.tiny() if self.random_init and self.size == "tiny" else Pi3XConfig.full()
+    def own_options(self) -> dict[str, Any]:
+        """This teacher's options; an option of another teacher that is set is an error."""
+        plugin = self.plugin
+        mine = {o.name for o in plugin.options}
+        for name, value in self.options.items():
+            if name in mine:
+                continue
+            option = next((o for o in all_options() if o.name == name), None)
+            if option is None:
+                raise TeacherError(f"unknown teacher option {name!r}")
+            if option.is_set(value):
+                raise TeacherError(f"{option.flag} only applies to the {' or '.join(owners(name))} teacher")
+        return {o.name: self.options.get(o.name, o.default) for o in plugin.options}
 
 
 def build_teacher(spec: TeacherSpec) -> Teacher:
-    spec.check()
-    if spec.name == "sim_depth":
-        from teacher.sim_depth import SimDepthTeacher
-
-        return SimDepthTeacher()
-    from teacher.pi3x import Pi3XTeacher
-
-    if spec.random_init:
-        return Pi3XTeacher.random_init(spec.pi3x_config(), device=spec.device, batch_size=spec.batch_size)
-    return Pi3XTeacher.from_checkpoint(spec.checkpoint, device=spec.device, batch_size=spec.batch_size)
+    return spec.plugin.build(spec.own_options(), spec.target)
 
 
 def describe_teacher(spec: TeacherSpec) -> TeacherInfo:
-    """The info `build_teacher(spec).info` would give, loading no weights and touching no device;
-    a checkpoint is still checked (names, shapes) and hashed."""
-    spec.check()
-    if spec.name == "sim_depth":
-        from teacher.sim_depth import SimDepthTeacher
-
-        return SimDepthTeacher().info
-    import torch
-
-    from teacher.pi3x import Pi3XNet, Pi3XTeacher, inspect_checkpoint
-
-    config = spec.pi3x_config()
-    sha256 = None
-    if not spec.random_init:
-        with torch.device("meta"):  # names and shapes only
-            sha256 = inspect_checkpoint(Pi3XNet(config), spec.checkpoint).sha256
-    return Pi3XTeacher.describe(config, sha256, spec.device)
+    """The info `build_teacher(spec).info` would give, loading no weights and touching no device."""
+    return spec.plugin.describe(spec.own_options(), spec.target)

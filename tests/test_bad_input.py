@@ -145,11 +145,11 @@ def test_audit_of_a_path_that_is_no_cache(tmp_path):
 def test_non_finite_and_zero_depth_are_gated_off_not_a_crash():
     depth = np.array([[[1.0, np.nan, 0.0, -1.0, np.inf, 2.0]]], np.float32)
     K = np.array([[[10.0, 0, 3], [0, 10.0, 0.5], [0, 0, 1]]])
-    out = SimDepthTeacher().predict(TeacherBatch(np.zeros((1, 1, 6, 3), np.uint8), K, depth, np.ones(1, bool)))
+    out = SimDepthTeacher().predict(TeacherBatch(np.zeros((1, 1, 1, 6, 3), np.uint8), K[None], depth[None], np.ones((1, 1), bool)))[:, 0]
     assert np.all(np.isfinite(out))
     gate = 1 / (1 + np.exp(-out[0, 3, 0])) > 0.1
     assert gate.tolist() == [True, False, False, False, False, True]
     np.testing.assert_allclose(out[0, 2, 0, [0, 5]], [0.0, np.log(2.0)], atol=1e-7)
     # An invalid view gates off everything, even valid depth.
-    out = SimDepthTeacher().predict(TeacherBatch(np.zeros((1, 1, 6, 3), np.uint8), K, depth, np.zeros(1, bool)))
+    out = SimDepthTeacher().predict(TeacherBatch(np.zeros((1, 1, 1, 6, 3), np.uint8), K[None], depth[None], np.zeros((1, 1), bool)))[:, 0]
     assert np.all(1 / (1 + np.exp(-out[0, 3])) < 0.1)

@@ -89,7 +89,7 @@ def _cache_views(stored: ImageTransform, t: float = 0.3):
     for cam in default_cameras(t=t):
         rgb, depth = render(cam)
         view = convert_view(transform_image(rgb, stored), transform_image(depth, stored), cam.K, cam.c2w, stored)
-        target = teacher.predict(TeacherBatch(view.rgb[None], view.K[None], view.depth[None], np.ones(1, bool)))[0]
+        target = teacher.predict(TeacherBatch(view.rgb[None, None], view.K[None, None], view.depth[None, None], np.ones((1, 1), bool)))[0, 0]
         out.append((target, view))
     return out
 

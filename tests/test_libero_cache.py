@@ -84,7 +84,7 @@ def _stored_agreements(batch, stored: ImageTransform) -> list:
         for cam in ("agentview", "wrist"):
             f = batch.cameras[cam]
             view = frames_module.convert_view(transform_image(f.rgb[i], stored), transform_image(f.depth[i], stored), f.K[i], f.c2w[i], stored)
-            views[cam] = (teacher.predict(TeacherBatch(view.rgb[None], view.K[None], view.depth[None], np.ones(1, bool)))[0], view)
+            views[cam] = (teacher.predict(TeacherBatch(view.rgb[None, None], view.K[None, None], view.depth[None, None], np.ones((1, 1), bool)))[0, 0], view)
         (ta, va), (tw, vw) = views["agentview"], views["wrist"]
         results.append(cross_view_agreement(tw, tw[3] > 0, vw.c2w, ta, ta[3] > 0, va.K, va.c2w))
     return results

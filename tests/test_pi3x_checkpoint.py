@@ -149,9 +149,15 @@ def test_describe_matches_the_loaded_teacher_without_loading(tmp_path: Path, off
 def test_registry_describes_what_it_builds(tmp_path: Path) -> None:
     from teacher.registry import TeacherSpec, build_teacher, describe_teacher
 
-    for spec in (TeacherSpec("sim_depth"), TeacherSpec("pi3x", random_init=True, size="tiny")):
+    for spec in (TeacherSpec("sim_depth"), TeacherSpec("pi3x", {"random_init": True, "teacher_size": "tiny"})):
         assert describe_teacher(spec) == build_teacher(spec).info
     with pytest.raises(CheckpointError, match="not found"):
-        describe_teacher(TeacherSpec("pi3x", checkpoint=tmp_path / "absent.safetensors"))
+        describe_teacher(TeacherSpec("pi3x", {"checkpoint": tmp_path / "absent.safetensors"}))
     with pytest.raises(TeacherError, match="needs --checkpoint"):
         describe_teacher(TeacherSpec("pi3x"))
+    with pytest.raises(TeacherError, match="--random-init only applies to the pi3x teacher"):
+        describe_teacher(TeacherSpec("sim_depth", {"random_init": True}))
+    with pytest.raises(TeacherError, match="not both"):
+        describe_teacher(TeacherSpec("pi3x", {"random_init": True, "checkpoint": tmp_path / "absent.safetensors"}))
+    with pytest.raises(TeacherError, match="unknown teacher 'vggt'"):
+        describe_teacher(TeacherSpec("vggt"))

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from teacher.base import CHANNELS, TeacherBatch
+from cache_schemas.format import CHANNELS
+from teacher.base import TeacherBatch
 from teacher.pi3x import Pi3XConfig, Pi3XNet, Pi3XTeacher, local_points
 from teacher.pi3x.rope import apply_rope_2d, token_positions
 
@@ -133,8 +134,10 @@ def test_teacher_predict_matches_predict_raw_and_gates_invalid_views() -> None:
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, size=(3, 112, 112, 3), dtype=np.uint8)
     valid = np.array([True, False, True])
-    batch = TeacherBatch(rgb=rgb, K=np.tile(np.eye(3), (3, 1, 1)), depth=None, valid=valid)
-    out = teacher.predict(batch)
+    # Three frames of one view, and the same three views as one frame of three views.
+    out = teacher.predict(TeacherBatch(rgb=rgb[:, None], K=np.tile(np.eye(3), (3, 1, 1, 1)), depth=None, valid=valid[:, None]))[:, 0]
+    as_views = teacher.predict(TeacherBatch(rgb=rgb[None], K=np.tile(np.eye(3), (1, 3, 1, 1)), depth=None, valid=valid[None]))[0]
+    np.testing.assert_array_equal(out, as_views)
 
     assert out.shape == (3, len(CHANNELS), 112, 112) and out.dtype == np.float32
     images = torch.from_numpy(rgb[valid]).permute(0, 3, 1, 2).float() / 255.0

@@ -12,7 +12,9 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from ..base import CHANNELS, TeacherBatch, TeacherInfo
+from cache_schemas.format import CHANNELS, CONF_LOGIT
+
+from ..base import TeacherBatch, TeacherInfo, per_view_targets
 from .checkpoint import load_checkpoint
 from .config import Pi3XConfig
 from .model import Pi3XNet
@@ -105,13 +107,17 @@ class Pi3XTeacher:
             return self.net(images).float()
 
     def predict(self, batch: TeacherBatch) -> np.ndarray:
-        rgb = batch.rgb
-        if rgb.dtype != np.uint8 or rgb.ndim != 4 or rgb.shape[-1] != 3:
-            raise ValueError(f"expected (B, H, W, 3) uint8 frames, got {rgb.dtype} {rgb.shape}")
+        """Every view on its own (N = 1 view per sequence), many views per forward pass."""
+        if batch.rgb.dtype != np.uint8 or batch.rgb.ndim != 5 or batch.rgb.shape[-1] != 3:
+            raise ValueError(f"expected (B, V, H, W, 3) uint8 frames, got {batch.rgb.dtype} {batch.rgb.shape}")
+        return per_view_targets(batch, self._predict_views)
+
+    def _predict_views(self, batch: TeacherBatch) -> np.ndarray:
+        rgb = batch.rgb[:, 0]
         count, height, width, _ = rgb.shape
         out = np.zeros((count, len(CHANNELS), height, width), dtype=np.float32)
-        out[:, CHANNELS.index("conf_logit")] = INVALID_CONF_LOGIT
-        todo = np.flatnonzero(np.asarray(batch.valid, dtype=bool))
+        out[:, CONF_LOGIT] = INVALID_CONF_LOGIT
+        todo = np.flatnonzero(np.asarray(batch.valid[:, 0], dtype=bool))
         for start in range(0, len(todo), self.batch_size):
             rows = todo[start : start + self.batch_size]
             frames = torch.from_numpy(rgb[rows]).to(self.device)  # fancy indexing copies: contiguous

@@ -1,0 +1,71 @@
+"""How the build names and configures the pi3X teacher: its options, checked, described and built.
+
+Weights come from the released checkpoint (`--checkpoint model.safetensors`); `--random-init`
+gives seeded random weights for tests and benchmarks (the cache records it and the audit warns),
+in the full configuration or, with `--teacher-size tiny`, a small one.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+from cache_schemas.errors import TeacherError
+from teacher.base import BuildTarget, TeacherInfo, TeacherOption, TeacherPlugin
+
+from .config import Pi3XConfig
+
+OPTIONS = (
+    TeacherOption("checkpoint", "pi3x: the released model.safetensors (yyfz233/Pi3X).", kind="path"),
+    TeacherOption("random_init", "pi3x with random weights (tests and benchmarks only; the cache says so).", kind="flag", default=False),
+    TeacherOption("teacher_size", "pi3x configuration with --random-init (tiny: for tests).", kind="choice", default="full", choices=("full", "tiny")),
+)
+
+
+def _config(options: Mapping[str, Any]) -> Pi3XConfig:
+    """Check the options; a checkpoint always loads into the full configuration."""
+    random_init, checkpoint = bool(options.get("random_init")), options.get("checkpoint")
+    if random_init and checkpoint is not None:
+        raise TeacherError("give either --checkpoint or --random-init for the pi3x teacher, not both")
+    if not random_init and checkpoint is None:
+        raise TeacherError("teacher pi3x needs --checkpoint PATH (or --random-init for tests and benchmarks)")
+    size = options.get("teacher_size") or "full"
+    if size != "full" and not random_init:
+        raise TeacherError("--teacher-size applies to --random-init only; a checkpoint has the full configuration")
+    return Pi3XConfig.tiny() if size == "tiny" else Pi3XConfig.full()
+
+
+def describe(options: Mapping[str, Any], target: BuildTarget) -> TeacherInfo:
+    """The info the built teacher will have, loading no weights and touching no device; a
+    checkpoint is still checked (names, shapes) and hashed."""
+    import torch
+
+    from .checkpoint import inspect_checkpoint
+    from .model import Pi3XNet
+    from .teacher import Pi3XTeacher
+
+    config = _config(options)
+    sha256 = None
+    if not options.get("random_init"):
+        with torch.device("meta"):  # names and shapes only
+            sha256 = inspect_checkpoint(Pi3XNet(config), Path(options["checkpoint"])).sha256
+    return Pi3XTeacher.describe(config, sha256, target.device)
+
+
+def build(options: Mapping[str, Any], target: BuildTarget):
+    from .teacher import Pi3XTeacher
+
+    config = _config(options)
+    if options.get("random_init"):
+        return Pi3XTeacher.random_init(config, device=target.device, batch_size=target.batch_size)
+    return Pi3XTeacher.from_checkpoint(Path(options["checkpoint"]), device=target.device, batch_size=target.batch_size)
+
+
+PLUGIN = TeacherPlugin(
+    name="pi3x",
+    description="the pi3X geometry teacher (about 1B parameters): raw local points and confidence, per view",
+    options=OPTIONS,
+    describe=describe,
+    build=build,
+)
