@@ -25,8 +25,17 @@ from cache_schemas.errors import CacheError
 SCHEMA_NAME = "g3vla_cache"
 SCHEMA_VERSION = 1
 RESOLUTION = 224
+# The channels of `targets`, in order; every component indexes them through these names.
 CHANNELS = ("ray_x", "ray_y", "log_z", "conf_logit")
+RAY_X, RAY_Y, LOG_Z, CONF_LOGIT = (CHANNELS.index(c) for c in CHANNELS)
+RAY = slice(RAY_X, RAY_Y + 1)
 DEFAULT_TAU = 0.1
+# What log_z is the log of (attribute conventions.depth_kind): metric planar depth in metres (the
+# simulator), or a teacher's own non-metric local log depth (pi3X). Only metric depth supports the
+# cross-view agreement check (camera contract rule 5).
+METRIC_DEPTH = "planar_z_metres"
+TEACHER_DEPTH = "teacher_log_depth"
+DEPTH_KINDS = (METRIC_DEPTH, TEACHER_DEPTH)
 ATTRS_KEY = "g3vla_cache"
 # A build holds an flock on this file inside the cache folder; it is not a Zarr object.
 LOCK_FILE = ".build.lock"
@@ -173,6 +182,10 @@ class Cache:
 
     def shard_bounds(self, shard: int) -> tuple[int, int]:
         return shard_bounds(shard, self.num_frames, self.shard_size)
+
+    @property
+    def depth_is_metric(self) -> bool:
+        return self.attrs["conventions"]["depth_kind"] == METRIC_DEPTH
 
 
 def open_cache(path: Path, *, mode: str = "r", require_complete: bool = True) -> Cache:

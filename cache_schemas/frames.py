@@ -18,6 +18,7 @@ from cache_schemas.camera import (
     transform_camera,
     transform_image,
 )
+from cache_schemas.format import RESOLUTION
 
 
 @dataclass(frozen=True)
@@ -37,7 +38,7 @@ def convert_view(
     c2w_pinhole: np.ndarray,
     stored_from_pinhole: ImageTransform,
     output_transform: ImageTransform = ImageTransform.NONE,
-    size: int = 224,
+    size: int = RESOLUTION,
 ) -> StoredView:
     """Convert a frame as the dataset stores it into the cache's frame.
 

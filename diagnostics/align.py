@@ -16,8 +16,8 @@ import numpy as np
 from tqdm import tqdm
 
 from cache_schemas.errors import CacheError
-from cache_schemas.format import Cache, array_specs, create_cache, open_cache
-from diagnostics.compare import LOG_Z, check_comparable, gated_log_depth, map_log_ratios
+from cache_schemas.format import LOG_Z, Cache, array_specs, create_cache, open_cache
+from diagnostics.depth_stats import check_comparable, gated_log_depth, map_log_ratios
 from cache_schemas.shard_writes import write_shard_arrays
 
 METHOD = "per-frame-camera median log-ratio"

@@ -10,7 +10,7 @@ from typing import Any
 
 import numpy as np
 
-from cache_schemas.format import Cache
+from cache_schemas.format import CONF_LOGIT, LOG_Z, Cache
 from cache_schemas.gate import gate_mask
 from diagnostics.consistency import Agreement, cross_view_agreement
 from diagnostics.sampling import spread_rows
@@ -48,16 +48,16 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
     log_z = {c: [] for c in cache.cameras}
     passed = np.zeros(len(cache.cameras))
     counted = np.zeros(len(cache.cameras))
-    depth_is_metric = a["conventions"]["depth_kind"] == "planar_z_metres"
+    depth_is_metric = cache.depth_is_metric
     pairs = [(i, j) for i in range(len(cache.cameras)) for j in range(len(cache.cameras)) if i != j]
     agreements: dict[tuple[int, int], list[Agreement]] = {p: [] for p in pairs}
     for k, r in enumerate(rows):
         t = targets[int(r)].astype(np.float32)  # (V, 4, H, W)
-        gate = gate_mask(t[:, 3], tau) & valid[k][:, None, None]
+        gate = gate_mask(t[:, CONF_LOGIT], tau) & valid[k][:, None, None]
         for v, cam in enumerate(cache.cameras):
             counted[v] += gate[v].size
             passed[v] += gate[v].sum()
-            log_z[cam].append(t[v, 2][gate[v]])
+            log_z[cam].append(t[v, LOG_Z][gate[v]])
         # Cross-view agreement needs metric depth (rule 5); on a subsample, it is the costly part.
         if depth_is_metric and k % max(1, len(rows) // _AGREEMENT_FRAMES) == 0:
             for i, j in pairs:

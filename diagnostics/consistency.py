@@ -1,4 +1,4 @@
-"""Cross-view depth agreement: the end-to-end test of the camera contract (DESIGN.md rule 5).
+"""Cross-view depth agreement: the end-to-end test of the camera contract (docs/design.md, camera contract rule 5).
 
 Back-project one view's targets (ray * z, z) to world points with its c2w, project them into another
 view of the same frame with that view's K and c2w, and compare with that view's own depth. Where
@@ -14,6 +14,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from cache_schemas.camera import project
+from cache_schemas.format import LOG_Z, RAY_X, RAY_Y
 
 
 @dataclass(frozen=True)
@@ -44,8 +45,8 @@ def cross_view_agreement(
     rel_tol: float = 0.02,
 ) -> Agreement:
     """targets_*: (4, H, W) in cache channel order with metric log z; gate_*: (H, W) bool."""
-    z_a = np.exp(targets_a[2].astype(np.float64))
-    cam = np.stack([targets_a[0] * z_a, targets_a[1] * z_a, z_a], -1)[gate_a]
+    z_a = np.exp(targets_a[LOG_Z].astype(np.float64))
+    cam = np.stack([targets_a[RAY_X] * z_a, targets_a[RAY_Y] * z_a, z_a], -1)[gate_a]
     world = cam @ np.asarray(c2w_a, np.float64)[:3, :3].T + np.asarray(c2w_a, np.float64)[:3, 3]
     uv, z = project(K_b, c2w_b, world)
     h, w = gate_b.shape
@@ -53,7 +54,7 @@ def cross_view_agreement(
     inside = (z > 0) & (col >= 0) & (col < w) & (row >= 0) & (row < h)
     col, row, z = col[inside], row[inside], z[inside]
     seen = gate_b[row, col]
-    depth_b = np.exp(targets_b[2].astype(np.float64))[row[seen], col[seen]]
+    depth_b = np.exp(targets_b[LOG_Z].astype(np.float64))[row[seen], col[seen]]
     z = z[seen]
     if z.size == 0:
         return Agreement(points=0, agree=0.0, nearer=0.0)

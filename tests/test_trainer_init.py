@@ -12,7 +12,7 @@ from test_trainer_support import build_cache, run, tiny_recipe
 from trainer.data_spec import DataSpec
 from trainer.point_head import PointHead, PointHeadConfig
 from trainer.policies import build_policy
-from trainer.ray_embedding import RayEmbedding, ray_map
+from trainer.ray_embedding import RayEmbedding
 from trainer.recipe import recipe_from_dict
 
 
@@ -38,12 +38,6 @@ def test_ray_embedding_leaves_tokens_unchanged_at_step_0():
     torch.nn.init.normal_(emb.proj.weight)
     assert not torch.equal(emb(tokens, _K(2, 2)), tokens)
 
-
-def test_ray_map_follows_rule_4():
-    K = _K(1, 1)[0, 0]
-    q = ray_map(K, 224, 224)
-    i, j = 5, 17
-    assert torch.allclose(q[:, i, j], torch.tensor([(j + 0.5 - 100.8) / 190.0, (i + 0.5 - 127.7) / 194.9]))
 
 
 def test_point_head_outputs_zeros_at_step_0():

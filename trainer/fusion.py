@@ -8,10 +8,11 @@
     fused tokens (B, V, N, D); invalid views are masked out as keys and their outputs zeroed.
 
 Each of the two is a pre-norm residual attention layer; `mlp_ratio` > 0 adds an MLP and makes it a
-full transformer block. Both recipes use attention layers alone (mlp_ratio 0): the DESIGN names
-attention layers, and the MLPs would add a third to the module's cost for the small policy (see
-benchmarks/bench_train_step.py). Residual branches carry LayerScale (0.01), so a pretrained
-encoder's tokens pass nearly unchanged at step 0.
+full transformer block. The paper specifies neither the fusion blocks' MLP nor their QK norm; this
+project's choice, the default here and in both recipes, is attention layers alone (mlp_ratio 0,
+no QK norm): the paper describes the fusion as attention, and the MLPs would add a third to the
+module's cost for the small policy (benchmarks/bench_train_step.py). Residual branches carry
+LayerScale (0.01), so a pretrained encoder's tokens pass nearly unchanged at step 0.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from cache_schemas.format import RESOLUTION
 from trainer.layers import Block
 from trainer.prope import PRoPE, placeholder_cameras
 from trainer.ray_embedding import RayEmbedding
@@ -33,13 +35,13 @@ class GeometryConfig:
     ray_embedding: bool = True
     prope: bool = True
     heads: int = 8
-    mlp_ratio: float = 4.0
+    mlp_ratio: float = 0.0  # attention-only fusion layers: the project's choice (module docstring)
     layerscale: float = 0.01
     qk_norm: bool = False
 
 
 class GeometricModule(nn.Module):
-    def __init__(self, dim: int, config: GeometryConfig, grid: int = 16, image_size: int = 224):
+    def __init__(self, dim: int, config: GeometryConfig, grid: int = 16, image_size: int = RESOLUTION):
         super().__init__()
         self.config, self.grid, self.image_size = config, grid, image_size
         self.ray_embedding = RayEmbedding(dim, grid, image_size) if config.enabled and config.ray_embedding else None

@@ -14,21 +14,26 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
+from cache_schemas.format import CHANNELS, CONF_LOGIT, LOG_Z, RAY
+from cache_schemas.gate import gate_threshold
+
 
 def gated_distillation_loss(pred: Tensor, target: Tensor, valid: Tensor, tau: float = 0.1, eps: float = 1e-6) -> Tensor:
     """pred (B, V, 3, H, W): ray_x, ray_y, log_z; target (B, V, 4, H, W) in the cache's channel order
     (ray_x, ray_y, log_z, conf_logit); valid (B, V) bool. Returns a scalar tensor."""
-    if pred.shape[2] != 3 or target.shape[2] != 4 or pred.shape[:2] != target.shape[:2] or pred.shape[3:] != target.shape[3:]:
+    if pred.shape[2] != 3 or target.shape[2] != len(CHANNELS) or pred.shape[:2] != target.shape[:2] or pred.shape[3:] != target.shape[3:]:
         raise ValueError(f"pred {tuple(pred.shape)} / target {tuple(target.shape)}: expected (B, V, 3, H, W) and (B, V, 4, H, W)")
     if valid.shape != pred.shape[:2]:
         raise ValueError(f"valid {tuple(valid.shape)} does not match (B, V) = {tuple(pred.shape[:2])}")
     pred = pred.float()
     target = target.to(pred.device, torch.float32)
-    gate = (torch.sigmoid(target[:, :, 3]) > tau) & valid.to(pred.device, torch.bool)[:, :, None, None]  # (B, V, H, W)
+    # The cache's gate (sigmoid(c) > tau, compared as logits: cache_schemas/gate.py).
+    gate = (target[:, :, CONF_LOGIT] > gate_threshold(tau)) & valid.to(pred.device, torch.bool)[:, :, None, None]  # (B, V, H, W)
+    # pred's channels are the cache's first three (ray_x, ray_y, log_z), in the same order.
     # Select before squaring: the gradient of a squared non-finite target would be NaN even where
     # the selection drops it.
-    err = torch.where(gate[:, :, None], pred - target[:, :, :3], torch.zeros((), device=pred.device))
-    per_pixel = 0.5 * err[:, :, :2].square().sum(dim=2) + err[:, :, 2].square()
+    err = torch.where(gate[:, :, None], pred - target[:, :, : LOG_Z + 1], torch.zeros((), device=pred.device))
+    per_pixel = 0.5 * err[:, :, RAY].square().sum(dim=2) + err[:, :, LOG_Z].square()
     return per_pixel.sum() / (gate.sum() + eps)
 
 

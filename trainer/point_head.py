@@ -16,6 +16,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from cache_schemas.format import RESOLUTION
 from trainer.layers import Block
 from trainer.rope import Rope2D
 
@@ -31,7 +32,7 @@ class PointHeadConfig:
 
 
 class PointHead(nn.Module):
-    def __init__(self, in_dim: int, config: PointHeadConfig, grid: int = 16, image_size: int = 224):
+    def __init__(self, in_dim: int, config: PointHeadConfig, grid: int = 16, image_size: int = RESOLUTION):
         super().__init__()
         self.grid, self.image_size = grid, image_size
         w = config.width

@@ -8,29 +8,22 @@ tokens are unchanged, so a pretrained encoder's features are untouched until tra
 The ray map is affine in the pixel coordinates, so its projection onto a patch is affine in four
 numbers per patch: 1/fx, (j0 + 0.5 - cx)/fx, 1/fy, (i0 + 0.5 - cy)/fy, with (i0, j0) the patch's
 top-left pixel. `forward` uses that closed form with the convolution's own weights (exactly the
-convolution of the ray map, without building 224 x 224 maps); `convolve` is the direct form.
+convolution of the ray map, without building 224 x 224 maps); `convolve` is the direct form, on
+the contract's own ray map (cache_schemas.camera.ray_map).
 """
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
-
-def ray_map(K: Tensor, height: int, width: int) -> Tensor:
-    """(..., 3, 3) intrinsics -> (..., 2, height, width) ray coordinates at pixel centres."""
-    j = torch.arange(width, dtype=K.dtype, device=K.device) + 0.5
-    i = torch.arange(height, dtype=K.dtype, device=K.device) + 0.5
-    fx, fy = K[..., 0, 0, None, None], K[..., 1, 1, None, None]
-    cx, cy = K[..., 0, 2, None, None], K[..., 1, 2, None, None]
-    x = (j[None, :] - cx) / fx
-    y = (i[:, None] - cy) / fy
-    shape = (*K.shape[:-2], height, width)
-    return torch.stack([x.expand(shape), y.expand(shape)], dim=-3)
+from cache_schemas.camera import ray_map
+from cache_schemas.format import RESOLUTION
 
 
 class RayEmbedding(nn.Module):
-    def __init__(self, dim: int, grid: int = 16, image_size: int = 224):
+    def __init__(self, dim: int, grid: int = 16, image_size: int = RESOLUTION):
         super().__init__()
         if image_size % grid:
             raise ValueError(f"image size {image_size} is not a multiple of the patch grid {grid}")
@@ -62,6 +55,7 @@ class RayEmbedding(nn.Module):
     def convolve(self, K: Tensor) -> Tensor:
         """The embedding as the convolution of the explicit ray map: (B, V, N, D)."""
         b, v = K.shape[:2]
-        rays = ray_map(K.float().reshape(b * v, 3, 3), self.image_size, self.image_size)
-        emb = self.proj(rays.to(self.proj.weight.dtype)).flatten(2).transpose(1, 2)
+        maps = [ray_map(k, self.image_size, self.image_size) for k in K.detach().cpu().double().reshape(b * v, 3, 3).numpy()]
+        rays = torch.from_numpy(np.stack(maps)).to(self.proj.weight.device, self.proj.weight.dtype)
+        emb = self.proj(rays).flatten(2).transpose(1, 2)
         return emb.reshape(b, v, *emb.shape[1:])

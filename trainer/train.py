@@ -1,8 +1,9 @@
 """The training loop: L = lambda_act L_act + lambda_distill L_distill over the recipe's stages.
 
-Reads top to bottom: open the data (which validates the cache and its dataset), build the policy,
-find where to start (fresh, or the latest checkpoint with --resume), then for each stage freeze
-per the curriculum, make a fresh AdamW and a loader for the stage's global steps, and step. Every
+Reads top to bottom: `train` opens the data (which validates the cache and its dataset), builds
+the policy, finds where to start (fresh, or the latest checkpoint with --resume), runs each stage
+and saves the inference weights; `run_stage` freezes per the curriculum, makes a fresh AdamW and a
+loader for the stage's global steps, and steps; `train_step` is one optimiser step. Every
 step's randomness (flow-matching noise and time) is seeded by (seed, global step), and the batch
 of a step is a function of (seed, global step) too, so a resumed run repeats an uninterrupted one.
 """
@@ -34,8 +35,8 @@ from trainer.curriculum import make_optimizer, set_trainable
 from trainer.data import CacheTrainingDataset, make_loader
 from trainer.losses import gated_distillation_loss
 from trainer.metrics import MetricsLog, plot_losses
-from trainer.policies import build_policy
-from trainer.recipe import Recipe
+from trainer.policies import G3Policy, build_policy
+from trainer.recipe import Recipe, Stage
 from trainer.schedule import learning_rate
 
 
@@ -73,10 +74,7 @@ def train(run: RunConfig) -> RunResult:
     t_start = time.perf_counter()
     recipe = run.recipe
     device = resolve_device(run.device)
-    if device.type == "cpu":
-        # More compute threads than free cores makes OpenMP wait at every barrier (ten times slower
-        # here with 2 threads beside one loader worker on 2 cores).
-        torch.set_num_threads(run.threads or max(1, len(os.sched_getaffinity(0)) - recipe.workers))
+    set_cpu_threads(device, run.threads, recipe.workers)
 
     # 1. Data: the cache joined with its LeRobot dataset (every consistency check happens here).
     data = CacheTrainingDataset(run.cache, chunk_size=recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete)
@@ -87,81 +85,110 @@ def train(run: RunConfig) -> RunResult:
     data.tokenizer = policy.tokenizer
     policy.train()
 
-    # 3. Where to start.
+    # 3. Where to start: fresh, or the latest checkpoint (its weights, and its stage and step).
     start = resume_point(run, data) if run.resume else fresh_start(run)
     if start.checkpoint is not None:
         load_weights(policy, start.checkpoint)
-    first_step = sum(s.steps for s in recipe.stages[: start.stage_index]) + start.stage_step
-    metrics = MetricsLog(run.out / "metrics.jsonl", keep_until=first_step if run.resume else None)
+    step = stage_offset(recipe, start.stage_index) + start.stage_step
+    metrics = MetricsLog(run.out / "metrics.jsonl", keep_until=step if run.resume else None)
 
-    # 4. The stages.
-    offset = sum(s.steps for s in recipe.stages[: start.stage_index])
-    global_step = first_step
+    # 4. The stages, each from where the previous one left the weights in memory.
     for si in range(start.stage_index, len(recipe.stages)):
-        stage = recipe.stages[si]
-        begin = start.stage_step if si == start.stage_index else 0
-        if si > start.stage_index and si > 0 and recipe.stages[si - 1].steps > 0:
-            load_weights(policy, checkpoint_dir(run.out, offset))  # stage 2 from stage 1's checkpoint
-        params = set_trainable(policy, stage)
-        names = [n for n, _ in params]
-        optimizer = make_optimizer(params, recipe)
-        if begin > 0 and start.checkpoint is not None and si == start.stage_index:
-            load_optimizer(optimizer, names, start.checkpoint)
-        loader = make_loader(
-            data, batch_size=recipe.batch_size, seed=recipe.seed, start=offset + begin, stop=offset + stage.steps,
-            workers=recipe.workers, pin_memory=device.type == "cuda",
-        )
-        bar = tqdm(total=stage.steps, initial=begin, desc=f"stage {si + 1}/{len(recipe.stages)} ({stage.name})", file=sys.stderr, disable=not run.progress, dynamic_ncols=True)
-        t_last = time.perf_counter()
-        for k, batch in enumerate(loader, start=begin):
-            lr = learning_rate(k, warmup=stage.warmup, total=stage.steps, peak=recipe.peak_lr, end=recipe.end_lr)
-            for group in optimizer.param_groups:
-                group["lr"] = lr
-            torch.manual_seed(step_seed(recipe.seed, global_step))
-            batch = {key: value.to(device, non_blocking=True) for key, value in batch.items()}
-
-            with autocast(device, recipe.precision):
-                out = policy(batch, with_points=stage.lambda_distill > 0)
-                loss_act = out.loss_act.float()
-                loss_distill = gated_distillation_loss(out.points, batch["targets"], batch["valid"], tau=data.tau) if out.points is not None else torch.zeros((), device=device)
-                loss = stage.lambda_act * loss_act + stage.lambda_distill * loss_distill
-            optimizer.zero_grad(set_to_none=True)
-            loss.backward()
-            grad_norm = torch.nn.utils.clip_grad_norm_([p for _, p in params], recipe.grad_clip)
-            optimizer.step()
-            global_step += 1
-
-            now = time.perf_counter()
-            if global_step % recipe.log_every == 0 or k == stage.steps - 1:  # .item() waits for the device: only here
-                record = {"step": global_step, "stage": si + 1, "stage_step": k + 1, "loss": loss.item(), "loss_act": loss_act.item(),
-                          "loss_distill": loss_distill.item(), "lr": lr, "grad_norm": grad_norm.item(), "step_time_s": round(now - t_last, 4)}
-                metrics.log(record)
-                bar.set_postfix(loss=f"{record['loss']:.4f}", act=f"{record['loss_act']:.4f}", distill=f"{record['loss_distill']:.4f}", refresh=False)
-            t_last = now
-            bar.update(1)
-            stage_done = k == stage.steps - 1
-            if stage_done or global_step % recipe.checkpoint_every == 0:
-                path = save_checkpoint(
-                    checkpoint_dir(run.out, global_step), policy, optimizer, names,
-                    {"global_step": global_step, "stage_index": si, "stage_step": k + 1, "stage_complete": stage_done,
-                     "recipe": recipe.as_dict(), "cache": str(Path(run.cache).resolve()), "dataset_fingerprint": data.attrs["dataset"]["fingerprint"]},
-                )
-                prune_checkpoints(run.out, keep=path)
-            if run.stop_after is not None and global_step >= run.stop_after:
-                bar.close()
-                return RunResult(run.out, global_step, False, metrics.records, time.perf_counter() - t_start)
-        bar.close()
-        offset += stage.steps
+        resumed = start.checkpoint if si == start.stage_index and start.stage_step > 0 else None
+        step = run_stage(run, policy, data, device, si, step, resumed, metrics)
+        if run.stop_after is not None and step >= run.stop_after:
+            return RunResult(run.out, step, False, metrics.records, time.perf_counter() - t_start)
 
     # 5. Inference weights (no point head) and the loss plot.
+    save_policy(run, policy, data)
+    if metrics.records:
+        plot_losses(metrics.records, run.out / "loss.png", title=f"{recipe.name}: {recipe.policy} on {'/'.join(Path(run.cache).resolve().parts[-2:])}")
+    return RunResult(run.out, step, True, metrics.records, time.perf_counter() - t_start)
+
+
+def run_stage(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset, device: torch.device, si: int, step: int,
+              resumed: Path | None, metrics: MetricsLog) -> int:
+    """Global steps [step, end of stage si); `resumed` is the checkpoint whose optimiser state
+    continues a stage begun earlier. Returns the global step reached (early with --stop-after)."""
+    recipe, stage = run.recipe, run.recipe.stages[si]
+    first = stage_offset(recipe, si)  # global step of the stage's first step
+    params = set_trainable(policy, stage)
+    names = [n for n, _ in params]
+    optimizer = make_optimizer(params, recipe)
+    if resumed is not None:
+        load_optimizer(optimizer, names, resumed)
+    loader = make_loader(data, batch_size=recipe.batch_size, seed=recipe.seed, start=step, stop=first + stage.steps,
+                         workers=recipe.workers, pin_memory=device.type == "cuda")
+    bar = tqdm(total=stage.steps, initial=step - first, desc=f"stage {si + 1}/{len(recipe.stages)} ({stage.name})", file=sys.stderr,
+               disable=not run.progress, dynamic_ncols=True)
+    t_last = time.perf_counter()
+    for batch in loader:
+        k = step - first  # step within the stage
+        lr = learning_rate(k, warmup=stage.warmup, total=stage.steps, peak=recipe.peak_lr, end=recipe.end_lr)
+        losses = train_step(policy, optimizer, params, batch, device, recipe, stage, lr, step_seed(recipe.seed, step), data.tau)
+        step += 1
+        stage_done = k == stage.steps - 1
+        now = time.perf_counter()
+        if step % recipe.log_every == 0 or stage_done:  # .item() waits for the device: only here
+            record = {"step": step, "stage": si + 1, "stage_step": k + 1, **{name: v.item() for name, v in losses.items()}, "lr": lr,
+                      "step_time_s": round(now - t_last, 4)}
+            metrics.log(record)
+            bar.set_postfix(loss=f"{record['loss']:.4f}", act=f"{record['loss_act']:.4f}", distill=f"{record['loss_distill']:.4f}", refresh=False)
+        t_last = now
+        bar.update(1)
+        if stage_done or step % recipe.checkpoint_every == 0:
+            path = save_checkpoint(
+                checkpoint_dir(run.out, step), policy, optimizer, names,
+                {"global_step": step, "stage_index": si, "stage_step": k + 1, "stage_complete": stage_done,
+                 "recipe": recipe.as_dict(), "cache": str(Path(run.cache).resolve()), "dataset_fingerprint": data.attrs["dataset"]["fingerprint"]},
+            )
+            prune_checkpoints(run.out, keep=path)
+        if run.stop_after is not None and step >= run.stop_after:
+            break
+    bar.close()
+    return step
+
+
+def train_step(policy: G3Policy, optimizer: torch.optim.Optimizer, params: list, batch: dict, device: torch.device, recipe: Recipe,
+               stage: Stage, lr: float, seed: int, tau: float) -> dict[str, torch.Tensor]:
+    """One optimiser step of lambda_act L_act + lambda_distill L_distill; the step's randomness
+    (flow-matching noise and time) comes from `seed`."""
+    for group in optimizer.param_groups:
+        group["lr"] = lr
+    torch.manual_seed(seed)
+    batch = {key: value.to(device, non_blocking=True) for key, value in batch.items()}
+    with autocast(device, recipe.precision):
+        out = policy(batch, with_points=stage.lambda_distill > 0)
+        loss_act = out.loss_act.float()
+        loss_distill = gated_distillation_loss(out.points, batch["targets"], batch["valid"], tau=tau) if out.points is not None else torch.zeros((), device=device)
+        loss = stage.lambda_act * loss_act + stage.lambda_distill * loss_distill
+    optimizer.zero_grad(set_to_none=True)
+    loss.backward()
+    grad_norm = torch.nn.utils.clip_grad_norm_([p for _, p in params], recipe.grad_clip)
+    optimizer.step()
+    return {"loss": loss.detach(), "loss_act": loss_act.detach(), "loss_distill": loss_distill.detach(), "grad_norm": grad_norm}
+
+
+def save_policy(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset) -> None:
+    """policy.safetensors: what inference needs (no point head)."""
+    recipe = run.recipe
     save_inference_weights(
         run.out / "policy.safetensors", policy.inference_state_dict(),
         {"policy": recipe.policy, "recipe": recipe.as_dict(), "cameras": list(data.spec.cameras),
          "stats": {k: {s: v.tolist() for s, v in st.items()} for k, st in data.stats.items()}},
     )
-    if metrics.records:
-        plot_losses(metrics.records, run.out / "loss.png", title=f"{recipe.name}: {recipe.policy} on {'/'.join(Path(run.cache).resolve().parts[-2:])}")
-    return RunResult(run.out, global_step, True, metrics.records, time.perf_counter() - t_start)
+
+
+def stage_offset(recipe: Recipe, stage_index: int) -> int:
+    """Global step at which stage `stage_index` begins."""
+    return sum(s.steps for s in recipe.stages[:stage_index])
+
+
+def set_cpu_threads(device: torch.device, threads: int | None, workers: int) -> None:
+    if device.type == "cpu":
+        # More compute threads than free cores makes OpenMP wait at every barrier (ten times slower
+        # here with 2 threads beside one loader worker on 2 cores).
+        torch.set_num_threads(threads or max(1, len(os.sched_getaffinity(0)) - workers))
 
 
 def fresh_start(run: RunConfig) -> StartPoint:
