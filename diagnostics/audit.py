@@ -6,6 +6,7 @@ at a time, so auditing a 273k-frame cache takes the same memory as a small one.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -20,11 +21,32 @@ _AGREEMENT_FRAMES = 16
 
 
 def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -> dict[str, Any]:
-    a = cache.attrs
-    tau = float(a["gate_tau"] if tau is None else tau)
+    """The report: what the cache says of itself, then statistics of sampled frames per camera and,
+    for metric depth, the cross-view agreement of camera pairs."""
+    tau = float(cache.attrs["gate_tau"] if tau is None else tau)
     done = cache.done_mask()
     rows = _sample_rows(cache, done, max_frames)
-    report: dict[str, Any] = {
+    report = _summary(cache, done, tau, len(rows))
+    if not len(rows):
+        return report
+    stats = _frame_statistics(cache, rows, tau)
+    report["cross_view"] = {
+        f"{cache.cameras[i]}->{cache.cameras[j]}": {
+            "frames": len(found),
+            "agree": float(np.mean([x.agree for x in found])),
+            "nearer": float(np.mean([x.nearer for x in found])),
+            "consistent_frames": float(np.mean([x.consistent for x in found])),
+        }
+        for (i, j), found in stats.agreements.items()
+        if found
+    }
+    report["per_camera"] = {cam: _camera_entry(cache, stats, v) for v, cam in enumerate(cache.cameras)}
+    return report
+
+
+def _summary(cache: Cache, done: np.ndarray, tau: float, sampled: int) -> dict[str, Any]:
+    a = cache.attrs
+    return {
         "path": str(cache.path),
         "frames": cache.num_frames,
         "episodes": a["dataset"]["num_episodes"],
@@ -36,64 +58,69 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
         "shards": cache.num_shards,
         "complete": bool(done.all()),
         "tau": tau,
-        "frames_sampled": len(rows),
+        "frames_sampled": sampled,
         "per_camera": {},
     }
-    if not len(rows):
-        return report
+
+
+@dataclass
+class _Statistics:
+    """What the sampled frames give: per camera gated log z and gate counts, the calibration of
+    the sampled rows, and per camera pair the cross-view agreements."""
+
+    K: np.ndarray
+    c2w: np.ndarray
+    valid: np.ndarray
+    log_z: list[list[np.ndarray]]
+    passed: np.ndarray
+    counted: np.ndarray
+    agreements: dict[tuple[int, int], list[Agreement]]
+
+
+def _frame_statistics(cache: Cache, rows: np.ndarray, tau: float) -> _Statistics:
+    v = len(cache.cameras)
+    pairs = [(i, j) for i in range(v) for j in range(v) if i != j]
+    stats = _Statistics(
+        K=cache.array("K").oindex[rows], c2w=cache.array("c2w").oindex[rows], valid=cache.array("valid").oindex[rows],
+        log_z=[[] for _ in range(v)], passed=np.zeros(v), counted=np.zeros(v), agreements={p: [] for p in pairs},
+    )
     targets = cache.array("targets")
-    K = cache.array("K").oindex[rows]
-    c2w = cache.array("c2w").oindex[rows]
-    valid = cache.array("valid").oindex[rows]
-    log_z = {c: [] for c in cache.cameras}
-    passed = np.zeros(len(cache.cameras))
-    counted = np.zeros(len(cache.cameras))
-    depth_is_metric = cache.depth_is_metric
-    pairs = [(i, j) for i in range(len(cache.cameras)) for j in range(len(cache.cameras)) if i != j]
-    agreements: dict[tuple[int, int], list[Agreement]] = {p: [] for p in pairs}
     for k, r in enumerate(rows):
         t = targets[int(r)].astype(np.float32)  # (V, 4, H, W)
-        gate = gate_mask(t[:, CONF_LOGIT], tau) & valid[k][:, None, None]
-        for v, cam in enumerate(cache.cameras):
-            counted[v] += gate[v].size
-            passed[v] += gate[v].sum()
-            log_z[cam].append(t[v, LOG_Z][gate[v]])
+        gate = gate_mask(t[:, CONF_LOGIT], tau) & stats.valid[k][:, None, None]
+        for c in range(v):
+            stats.counted[c] += gate[c].size
+            stats.passed[c] += gate[c].sum()
+            stats.log_z[c].append(t[c, LOG_Z][gate[c]])
         # Cross-view agreement needs metric depth (rule 5); on a subsample, it is the costly part.
-        if depth_is_metric and k % max(1, len(rows) // _AGREEMENT_FRAMES) == 0:
+        if cache.depth_is_metric and k % max(1, len(rows) // _AGREEMENT_FRAMES) == 0:
             for i, j in pairs:
-                agreements[(i, j)].append(cross_view_agreement(t[i], gate[i], c2w[k, i], t[j], gate[j], K[k, j], c2w[k, j]))
-    report["cross_view"] = {
-        f"{cache.cameras[i]}->{cache.cameras[j]}": {
-            "frames": len(found),
-            "agree": float(np.mean([x.agree for x in found])),
-            "nearer": float(np.mean([x.nearer for x in found])),
-            "consistent_frames": float(np.mean([x.consistent for x in found])),
-        }
-        for (i, j), found in agreements.items()
-        if found
+                stats.agreements[(i, j)].append(cross_view_agreement(t[i], gate[i], stats.c2w[k, i], t[j], gate[j], stats.K[k, j], stats.c2w[k, j]))
+    return stats
+
+
+def _camera_entry(cache: Cache, stats: _Statistics, v: int) -> dict[str, Any]:
+    z = np.concatenate(stats.log_z[v]) if stats.log_z[v] else np.zeros(0)
+    K, c2w = stats.K[:, v], stats.c2w[:, v]
+    centres = c2w[:, :3, 3]
+    entry = {
+        "valid_views": float(stats.valid[:, v].mean()),
+        "gate_pass_rate": float(stats.passed[v] / stats.counted[v]),
+        "log_z_percentiles": _percentiles(z),
+        "K": {
+            name: {"min": float(vals.min()), "max": float(vals.max())}
+            for name, vals in (("fx", K[:, 0, 0]), ("fy", K[:, 1, 1]), ("cx", K[:, 0, 2]), ("cy", K[:, 1, 2]))
+        },
+        "pose": {
+            "centre_min": centres.min(0).round(4).tolist(),
+            "centre_max": centres.max(0).round(4).tolist(),
+            "det_R": sorted({int(np.sign(d)) for d in np.linalg.det(c2w[:, :3, :3])}),
+            "handedness": cache.attrs["conventions"]["cameras"][cache.cameras[v]]["handedness"],
+        },
     }
-    for v, cam in enumerate(cache.cameras):
-        z = np.concatenate(log_z[cam]) if log_z[cam] else np.zeros(0)
-        centres = c2w[:, v, :3, 3]
-        entry = {
-            "valid_views": float(valid[:, v].mean()),
-            "gate_pass_rate": float(passed[v] / counted[v]),
-            "log_z_percentiles": _percentiles(z),
-            "K": {
-                name: {"min": float(vals.min()), "max": float(vals.max())}
-                for name, vals in (("fx", K[:, v, 0, 0]), ("fy", K[:, v, 1, 1]), ("cx", K[:, v, 0, 2]), ("cy", K[:, v, 1, 2]))
-            },
-            "pose": {
-                "centre_min": centres.min(0).round(4).tolist(),
-                "centre_max": centres.max(0).round(4).tolist(),
-                "det_R": sorted({int(np.sign(d)) for d in np.linalg.det(c2w[:, v, :3, :3])}),
-                "handedness": a["conventions"]["cameras"][cam]["handedness"],
-            },
-        }
-        if depth_is_metric:
-            entry["depth_m_percentiles"] = _percentiles(np.exp(z))
-        report["per_camera"][cam] = entry
-    return report
+    if cache.depth_is_metric:
+        entry["depth_m_percentiles"] = _percentiles(np.exp(z))
+    return entry
 
 
 def _sample_rows(cache: Cache, done: np.ndarray, max_frames: int) -> np.ndarray:
