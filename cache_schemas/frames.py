@@ -53,8 +53,14 @@ def convert_view(
         raise ValueError(f"depth is {depth.shape[:2]} but rgb is {(h, w)}")
     K, c2w = transform_camera(K_pinhole, c2w_pinhole, stored_from_pinhole.then(output_transform), w, h)
     K = scale_intrinsics(K, size / w, size / h)
-    out_rgb = resize_rgb(transform_image(rgb, output_transform), size)
+    out_rgb = convert_image(rgb, output_transform, size)
     out_depth = None
     if depth is not None:
         out_depth = resize_nearest(transform_image(depth, output_transform), size).astype(np.float32)
     return StoredView(rgb=out_rgb, depth=out_depth, K=K, c2w=c2w)
+
+
+def convert_image(rgb: np.ndarray, output_transform: ImageTransform = ImageTransform.NONE, size: int = RESOLUTION) -> np.ndarray:
+    """The image half of `convert_view`: the dataset's frame, transformed and resized to the cache's
+    (for a reader that takes K and c2w from the cache)."""
+    return resize_rgb(transform_image(rgb, output_transform), size)

@@ -95,6 +95,14 @@ class DatasetProfile:
     def as_attrs(self) -> dict[str, Any]:
         return asdict(self)
 
+    @classmethod
+    def from_attrs(cls, attrs: dict[str, Any]) -> DatasetProfile:
+        """The profile a cache was built with, from its attributes (`dataset.profile`)."""
+        return cls(name=attrs["name"], cameras=tuple(CameraProfile(**c) for c in attrs["cameras"]))
+
+    def camera(self, name: str) -> CameraProfile:
+        return next(c for c in self.cameras if c.name == name)
+
 
 def load_profile(path: Path) -> DatasetProfile:
     """A profile from a JSON file: {"name": ..., "cameras": [{"name": ..., "rgb_key": ..., ...}]}."""

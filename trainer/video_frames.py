@@ -2,9 +2,9 @@
 
 Each camera of the cache names its video feature and transforms in the cache attributes (the
 profile the pipeline built with, and the conventions). Frames are found and decoded by
-`cache_schemas.video` and converted by `cache_schemas.frames.convert_view`, the functions the
-pipeline uses too, so the trainer sees the image the teacher saw (DESIGN.md, "Data flow").
-K and c2w always come from the cache; only the image is taken from the conversion here.
+`cache_schemas.video` and converted by `cache_schemas.frames.convert_image`, the image half of the
+pipeline's own conversion, so the trainer sees the image the teacher saw (docs/design.md, "Data
+flow"). K and c2w always come from the cache.
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from cache_schemas.camera import ImageTransform
-from cache_schemas.frames import convert_view
+from cache_schemas.frames import convert_image
+from cache_schemas.profiles import DatasetProfile
 from cache_schemas.video import decode_episode_frames, episode_video
 
 
@@ -23,24 +24,16 @@ from cache_schemas.video import decode_episode_frames, episode_video
 class CameraVideo:
     name: str
     rgb_key: str
-    stored_from_pinhole: ImageTransform
-    output_transform: ImageTransform
+    output_transform: ImageTransform  # the dataset's frame -> the cache's
 
 
 def cameras_from_attrs(attrs: dict) -> list[CameraVideo]:
-    profile = {c["name"]: c for c in attrs["dataset"]["profile"]["cameras"]}
+    profile = DatasetProfile.from_attrs(attrs["dataset"]["profile"])
     conventions = attrs["conventions"]["cameras"]
     out = []
     for name in attrs["cameras"]:
-        cam, conv = profile[name], conventions[name]
-        out.append(
-            CameraVideo(
-                name=name,
-                rgb_key=cam["rgb_key"],
-                stored_from_pinhole=ImageTransform.parse(cam["stored_from_pinhole"]),
-                output_transform=ImageTransform.parse(conv["output_transform"]),
-            )
-        )
+        cam = profile.camera(name)
+        out.append(CameraVideo(name, cam.rgb_key, ImageTransform.parse(conventions[name]["output_transform"])))
     return out
 
 
@@ -71,12 +64,5 @@ class VideoFrames:
                 path, start = self.videos[(c, ep)]
                 frames = decode_episode_frames(path, start, self.timestamp[rows[sel]], self.backend)
                 for k, frame in zip(sel, frames, strict=True):
-                    out[k, c] = self._convert(frame, cam)
+                    out[k, c] = convert_image(frame, cam.output_transform, self.size).transpose(2, 0, 1)
         return out
-
-    def _convert(self, rgb: np.ndarray, cam: CameraVideo) -> np.ndarray:
-        h, w = rgb.shape[:2]
-        # The camera passed here is nominal: the cache's K and c2w are the ones training uses.
-        K = np.array([[float(w), 0.0, w / 2], [0.0, float(h), h / 2], [0.0, 0.0, 1.0]])
-        view = convert_view(rgb, None, K, np.eye(4), cam.stored_from_pinhole, cam.output_transform, self.size)
-        return view.rgb.transpose(2, 0, 1)
