@@ -23,9 +23,9 @@ class FixedRateTeacher:
         self._targets: dict[tuple[int, ...], np.ndarray] = {}
 
     def predict(self, batch: TeacherBatch) -> np.ndarray:
-        b, h, w = batch.rgb.shape[:3]
-        time.sleep(b / self.rate)
-        shape = (b, 4, h, w)
+        b, v, h, w = batch.rgb.shape[:4]
+        time.sleep(b * v / self.rate)
+        shape = (b, v, 4, h, w)
         if shape not in self._targets:
             self._targets[shape] = np.zeros(shape, np.float32)
         return self._targets[shape]

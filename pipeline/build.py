@@ -6,6 +6,7 @@ them over the shards left to do are in pipeline/executors/.
 
 from __future__ import annotations
 
+import importlib.metadata
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,20 +19,13 @@ from cache_schemas.profiles import DatasetProfile
 from teacher.base import Teacher, TeacherInfo
 from teacher.registry import TeacherSpec, build_teacher, describe_teacher
 
-TOOL_VERSION = "0.1.0"
-
 
 @dataclass(frozen=True)
 class BuildConfig:
     dataset_root: Path
     profile: DatasetProfile
     out: Path
-    teacher: str = "sim_depth"
-    checkpoint: Path | None = None
-    random_init: bool = False
-    teacher_size: str = "full"  # pi3x configuration with --random-init
-    device: str = "cpu"
-    teacher_batch_size: int = 16
+    teacher: TeacherSpec = TeacherSpec("sim_depth")  # name, its own options, device and batch size
     output_transform: str = "none"
     shard_size: int = 64
     with_rgb: bool = True
@@ -40,15 +34,12 @@ class BuildConfig:
     def make_source(self) -> LeRobotSource:
         return LeRobotSource(self.dataset_root, self.profile, repo_id=self.repo_id)
 
-    def teacher_spec(self) -> TeacherSpec:
-        return TeacherSpec(self.teacher, self.checkpoint, self.random_init, self.teacher_size, self.device, self.teacher_batch_size)
-
     def make_teacher(self) -> Teacher:
-        return build_teacher(self.teacher_spec())
+        return build_teacher(self.teacher)
 
     def describe_teacher(self) -> TeacherInfo:
         """What the teacher will record, without loading it (for a driver whose workers load it)."""
-        return describe_teacher(self.teacher_spec())
+        return describe_teacher(self.teacher)
 
 
 def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> dict:
@@ -72,7 +63,7 @@ def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo
             "depth_kind": teacher.depth_kind,
             "cameras": cameras,
         },
-        "tool_version": TOOL_VERSION,
+        "tool_version": importlib.metadata.version("g3vla"),
     }
 
 

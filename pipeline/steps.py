@@ -92,15 +92,7 @@ class TeacherStep:
 
     def __call__(self, batch: TeacherBatch) -> np.ndarray:
         """(B, V, ...) frames -> float32 targets (B, V, 4, H, W)."""
-        n, v = batch.valid.shape
-        flat = TeacherBatch(
-            rgb=batch.rgb.reshape(n * v, *batch.rgb.shape[2:]),
-            K=batch.K.reshape(n * v, 3, 3),
-            depth=None if batch.depth is None else batch.depth.reshape(n * v, *batch.depth.shape[2:]),
-            valid=batch.valid.reshape(n * v),
-        )
-        out = self.teacher.predict(flat)
-        return out.reshape(n, v, *out.shape[1:])
+        return self.teacher.predict(batch)
 
 
 class WriteStep:

@@ -18,14 +18,15 @@ from cache_schemas.profiles import load_profile
 from pipeline.build import BuildConfig, prepare_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, LocalExecutor
 from pipeline.steps import ReadStep, TeacherStep, WriteStep
+from teacher.registry import TeacherSpec
 
 PI3X_TINY = ("--teacher", "pi3x", "--random-init", "--teacher-size", "tiny")
 
 
-def serial_build(root: Path, profile: Path, out: Path, **teacher) -> dict[str, str]:
+def serial_build(root: Path, profile: Path, out: Path, teacher: TeacherSpec = TeacherSpec("sim_depth")) -> dict[str, str]:
     """The steps run as the build ran them before the stage processes: one shard at a time, read,
     teacher (on that shard alone), write, in this process."""
-    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=out, shard_size=4, **teacher)
+    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=out, shard_size=4, teacher=teacher)
     cache = prepare_cache(config, config.make_source(), config.describe_teacher())
     read, write = ReadStep(config, cache), WriteStep(config, cache)
     model = config.make_teacher()
@@ -49,7 +50,7 @@ def pi3x_dataset(synthetic_dataset):
 @pytest.fixture(scope="module")
 def serial_pi3x(pi3x_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("serial_pi3x") / "cache"
-    return serial_build(*pi3x_dataset, out, teacher="pi3x", random_init=True, teacher_size="tiny")
+    return serial_build(*pi3x_dataset, out, TeacherSpec("pi3x", {"random_init": True, "teacher_size": "tiny"}))
 
 
 @pytest.mark.parametrize("workers", [1, 2])

@@ -91,7 +91,9 @@ def _audit(config: BuildConfig) -> str:
 
 
 def with_teacher_batch_size(config: BuildConfig, batch_size: int) -> BuildConfig:
-    return dataclasses.replace(config, teacher_batch_size=batch_size)
+    """The config whose teacher is built to run `batch_size` view-frames per call."""
+    target = dataclasses.replace(config.teacher.target, batch_size=batch_size)
+    return dataclasses.replace(config, teacher=dataclasses.replace(config.teacher, target=target))
 
 
 def make_executor(name: str, config: BuildConfig, *, workers: int | None = None, batch_size: int | None = None, progress: bool = True, address: str | None = None, num_gpus_per_worker: float = 0.0) -> PipelineExecutor:

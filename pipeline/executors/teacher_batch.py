@@ -53,12 +53,13 @@ def choose_batch_size(config: BuildConfig, factory: Callable[[BuildConfig], Teac
         if given < 1:
             raise TeacherError(f"--batch-size must be at least 1, got {given}")
         return TeacherBatching(factory(with_teacher_batch_size(config, given)), given, "given")
-    if not config.device.startswith("cuda"):
-        return TeacherBatching(factory(with_teacher_batch_size(config, CPU_DEFAULT)), CPU_DEFAULT, f"default on {config.device}")
+    device = config.teacher.target.device
+    if not device.startswith("cuda"):
+        return TeacherBatching(factory(with_teacher_batch_size(config, CPU_DEFAULT)), CPU_DEFAULT, f"default on {device}")
     # The teacher's own chunking is set above any probe, so the batch the pipeline hands it is the one that runs.
     teacher = factory(with_teacher_batch_size(config, PROBE_MAX))
     size = probe_batch_size(TeacherStep(teacher), len(config.profile.cameras), teacher.needs_depth)
-    return TeacherBatching(teacher, size, f"the largest that fits {config.device}, probed up to {PROBE_MAX}", probed=True)
+    return TeacherBatching(teacher, size, f"the largest that fits {device}, probed up to {PROBE_MAX}", probed=True)
 
 
 def probe_batch_size(step: TeacherStep, views: int, needs_depth: bool, limit: int = PROBE_MAX) -> int:
