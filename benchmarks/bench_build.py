@@ -69,7 +69,7 @@ def decode_only(root: Path, profile: DatasetProfile, with_depth: bool = True) ->
     return frames / len(keys) / (time.perf_counter() - t0)
 
 
-def throughput(root: Path, big: Path, profile: DatasetProfile, repeats: int = 2) -> dict:
+def throughput(root: Path, big: Path, profile: DatasetProfile, repeats: int = 1) -> dict:
     builds, decodes = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):

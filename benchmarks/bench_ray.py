@@ -1,8 +1,9 @@
-"""Ray executor scaling: a CPU-bound simulator-depth build with 2 Ray workers against 1, each on a
-fresh cache, in one Ray session started once. Frames/s count the shard phase only: Ray's and the
-actors' start-up (each opens the dataset and builds its teacher) are reported apart.
+"""Ray executors side by side: Ray Data's streaming execution (the `--executor ray` path) against the
+hand-made actor pool it replaced (each actor reads, runs its teacher replica and writes whole
+shards), same data, same worker count, one Ray session started once; alternating A B A B. The
+rate is frames over the whole `run` (actor start-up included, for both alike).
 
-    python -m benchmarks.bench_ray --dataset libero [--json out.json]
+    python -m benchmarks.bench_ray --dataset libero [--json out.json] [--repeats 1]
 """
 
 from __future__ import annotations
@@ -12,47 +13,43 @@ import json
 import tempfile
 from pathlib import Path
 
+import numpy as np
+
 from benchmarks.report import write_json
-from pipeline.build import BuildConfig, prepare_cache
+from pipeline.build import BuildConfig
 from pipeline.datasets import resolve_dataset
-from pipeline.executors import ray_executor
+from pipeline.executors.base import make_executor
+
+EXECUTORS = {"ray_data": "ray", "actor_pool": "ray-actors"}
 
 
-def timed_build(ray, root: Path, profile, out: Path, workers: int, shard_size: int) -> tuple[float, float]:
-    """(frames/s of the shard phase, start-up seconds)."""
-    config = BuildConfig(dataset_root=root, profile=profile, out=out, shard_size=shard_size)
-    cache = prepare_cache(config, config.make_source(), config.describe_teacher())
-    times = ray_executor.run_with_actors(ray, config, list(range(cache.num_shards)), workers, 0.0, progress=False)
-    return times.frames / times.extra["shards_s"], times.extra["startup_s"]
-
-
-def scaling(root: Path, profile, shard_size: int = 16) -> dict:
+def compare(root: Path, profile, workers: int = 2, shard_size: int = 16, repeats: int = 1) -> dict:
     import ray
 
     ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False)
+    rates: dict[str, list[float]] = {name: [] for name in EXECUTORS}
     try:
         with tempfile.TemporaryDirectory() as tmp:
-            one, start_one = timed_build(ray, root, profile, Path(tmp) / "w1", 1, shard_size)
-            two, start_two = timed_build(ray, root, profile, Path(tmp) / "w2", 2, shard_size)
+            for k in range(repeats):
+                for name, kind in EXECUTORS.items():
+                    config = BuildConfig(dataset_root=root, profile=profile, out=Path(tmp) / f"{name}{k}", shard_size=shard_size)
+                    report = make_executor(kind, config, workers=workers, progress=False).build()
+                    rates[name].append(report.frames / report.elapsed_s)
     finally:
         ray.shutdown()
-    return {
-        "frames_per_s_1_worker": one,
-        "frames_per_s_2_workers": two,
-        "ratio": two / one,
-        "startup_s_1_worker": start_one,
-        "startup_s_2_workers": start_two,
-        "shard_size": shard_size,
-    }
+    result = {f"frames_per_s_{name}": float(np.mean(r)) for name, r in rates.items()}
+    result.update({"ratio": result["frames_per_s_ray_data"] / result["frames_per_s_actor_pool"], "workers": workers, "shard_size": shard_size, "repeats": repeats})
+    return result
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--dataset", default="libero")
     parser.add_argument("--json", type=Path, default=None)
+    parser.add_argument("--repeats", type=int, default=1)
     args = parser.parse_args()
     root, profile = resolve_dataset(args.dataset)
-    result = {"dataset": str(root), "ray": scaling(root, profile)}
+    result = {"dataset": str(root), "ray": compare(root, profile, repeats=args.repeats)}
     print(json.dumps(result, indent=2))
     write_json(args.json, result)
 

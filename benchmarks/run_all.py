@@ -17,6 +17,7 @@ from pathlib import Path
 
 # name -> (module, extra arguments); each module accepts --json PATH and --dataset where relevant.
 BENCHMARKS: dict[str, tuple[str, list[str]]] = {
+    "stages": ("benchmarks.bench_stages", ["--dataset", "{dataset}"]),
     "build": ("benchmarks.bench_build", ["--dataset", "{dataset}"]),
     "ray": ("benchmarks.bench_ray", ["--dataset", "{dataset}"]),
     "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
@@ -51,13 +52,25 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     def add(figure, value, how, fmt="{:.2f}"):
         out.append((figure, "n/a" if value is None else fmt.format(value), how))
 
-    add("build / decode-only frames/s", get("build", "throughput", "ratio"), "sim_depth build vs decoding the same videos, alternating, same process")
-    add("build frames/s", get("build", "throughput", "build_frames_per_s"), "local executor, 2 cameras", "{:.1f}")
+    stages = get("stages", "stages", "cpu_ms_per_row") or {}
+    for name, ms in stages.items():
+        add(f"CPU ms/row: {name}", ms, "one process, CPU time (decoder threads included), every shard of the dataset")
+    add("CPU ms/row sim_depth build, before -> after", get("stages", "stages", "sim_depth_total_before"), "lerobot decode + pickled hand-offs", "{:.1f}")
+    add("  after", get("stages", "stages", "sim_depth_total_after"), "PyAV decode + shared-memory hand-offs", "{:.1f}")
+    add("CPU ms/row with an RGB-only GPU teacher", get("stages", "stages", "rgb_teacher_host_ms_per_row"), "decode rgb + resize + write + hand-off", "{:.1f}")
+    add("cores an H100 pi3X build needs", get("stages", "stages", "h100_cores"), "that CPU cost x 450 rows/s (900 view-frames/s, 2 views), under 5% teacher waiting", "{:.1f}")
+    add("build / decode-only rows/s", get("build", "throughput", "ratio"), "sim_depth build (2 workers, marginal over 1x and 4x copies) vs plain PyAV over the same files, threads on")
+    add("build marginal rows/s", get("build", "throughput", "build_marginal_rows_per_s"), "local executor, 2 workers, 2 cameras", "{:.1f}")
+    for rate, frac in (get("build", "teacher", "waiting_fraction") or {}).items():
+        add(f"stand-in teacher at {rate} view-frames/s: waiting", frac, "fraction of its time with no input (2 workers, RGB only)")
+    add("highest listed R with < 5% waiting", get("build", "teacher", "highest_listed_rate_under_5pct_waiting"), "of 100, 250, 500, 1000 view-frames/s", "{}")
+    add("feed rate, 2 workers (view-frames/s)", get("build", "teacher", "feed_view_frames_per_s_2_workers"), "stand-in that never waits", "{:.0f}")
+    add("stage processes, 2 workers / 1 worker", get("build", "teacher", "scaling_2_over_1"), "same, 1 and 2 CPU workers")
     add("cache bytes / float32 targets", get("build", "size", "ratio"), "stored `targets` bytes per view-frame vs 4 x 4 x 224 x 224", "{:.3f}")
     for ch, v in (get("build", "size", "per_channel_ratio_vs_float32") or {}).items():
         add(f"  channel {ch} / float32", v, "that channel alone, cache codec, sampled frames", "{:.3f}")
-    add("peak RSS 4x / 1x frames", get("build", "memory", "ratio"), "fresh process per build; dataset aggregated 4x with lerobot")
-    add("Ray 2 workers / 1 worker", get("ray", "ray", "ratio"), "CPU-bound sim_depth build, one Ray session")
+    add("peak memory 4x / 1x frames", get("build", "memory", "ratio"), "summed PSS of the build's processes; dataset aggregated 4x with lerobot")
+    add("Ray Data / Ray actor pool frames/s", get("ray", "ray", "ratio"), "same data, 2 workers, one Ray session")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
     for row in get("pi3x", "rows") or []:

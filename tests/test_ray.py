@@ -1,5 +1,5 @@
-"""The Ray executor on a real local Ray instance: the same cache as a local build, byte for byte,
-also when a worker process is killed mid-build."""
+"""The Ray executor (Ray Data's streaming execution) on a real local Ray instance: the same cache as
+a local build, byte for byte, also when a worker process is killed mid-build."""
 
 from __future__ import annotations
 
@@ -20,10 +20,11 @@ def test_ray_build_equals_local_build(long_dataset, long_reference, tmp_path):
 
 
 def _shard_actor_processes() -> list[psutil.Process]:
+    """Ray Data's actors of the CPU stages (read + decode + convert, and write)."""
     found = []
     for proc in psutil.process_iter(["cmdline"]):
         cmdline = " ".join(proc.info["cmdline"] or [])
-        if cmdline.startswith("ray::_ShardActor"):
+        if cmdline.startswith(("ray::MapWorker(MapBatches(ReadShards))", "ray::MapWorker(MapBatches(WriteShards))")):
             found.append(proc)
     return found
 

@@ -103,6 +103,10 @@ def make_executor(name: str, config: BuildConfig, *, workers: int | None = None,
 
         return LocalExecutor(config, workers=workers, batch_size=batch_size, progress=progress)
     if name == "ray":
+        from pipeline.executors.ray_data import RayDataExecutor
+
+        return RayDataExecutor(config, workers=workers, batch_size=batch_size, progress=progress, address=address, num_gpus_per_worker=num_gpus_per_worker)
+    if name == "ray-actors":  # the hand-made actor pool Ray Data replaced, kept for benchmarks/bench_ray.py
         from pipeline.executors.ray_executor import RayExecutor
 
         return RayExecutor(config, workers=workers, batch_size=batch_size, progress=progress, address=address, num_gpus_per_worker=num_gpus_per_worker)

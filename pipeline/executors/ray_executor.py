@@ -1,4 +1,7 @@
-"""Ray executor: the steps of pipeline/steps.py, each shard's three in one Ray actor, over a pool.
+"""Ray actor-pool executor: the steps of pipeline/steps.py, each shard's three in one Ray actor.
+
+The hand-made pool that Ray Data's streaming execution (pipeline/executors/ray_data.py, the
+`--executor ray` path) replaced; kept as `ray-actors` for benchmarks/bench_ray.py's comparison.
 
 One actor holds one teacher replica (one per GPU, or one per CPU without GPUs), with its batch size
 chosen for its device as the local executor's teacher process does. Shards are handed
