@@ -161,3 +161,49 @@ def test_output_transform_undoes_the_value_transform_token_by_token():
     v = torch.randn(2, HEADS, 3 * GRID * GRID, 16)
     torch.testing.assert_close(pos.on_o(pos.on_v(v)), v, rtol=1e-4, atol=1e-5)
     assert (pos.on_v(v) - v).abs().max() > 1e-2  # the transform itself is not the identity
+
+
+def test_normalised_intrinsics_by_hand():
+    """[[fx/W, 0, cx/W - 0.5], [0, fy/H, cy/H - 0.5], [0, 0, 1]] (FACTS.md, "PRoPE"): a centred camera
+    gets a zero principal point, an off-centre one its offset from the centre in image widths."""
+    from trainer.prope import normalise_intrinsics
+
+    centred = torch.tensor([[50.0, 0, 32], [0, 60, 24], [0, 0, 1]], dtype=torch.float64)
+    expected = torch.tensor([[50 / 64, 0, 0], [0, 60 / 48, 0], [0, 0, 1]], dtype=torch.float64)
+    torch.testing.assert_close(normalise_intrinsics(centred, width=64, height=48), expected, rtol=0, atol=1e-15)
+    off = torch.tensor([[50.0, 0, 16], [0, 60, 36], [0, 0, 1]], dtype=torch.float64)
+    expected = torch.tensor([[50 / 64, 0, -0.25], [0, 60 / 48, 0.25], [0, 0, 1]], dtype=torch.float64)
+    torch.testing.assert_close(normalise_intrinsics(off, width=64, height=48), expected, rtol=0, atol=1e-15)
+
+
+def test_projection_matrix_by_hand_and_against_the_camera_contract():
+    """P = lift(K_norm) . w2c maps a world point to image coordinates normalised to [-0.5, 0.5]:
+    u / W - 0.5 and v / H - 0.5 of the pixel position that cache_schemas.camera.project gives."""
+    import numpy as np
+
+    from cache_schemas.camera import project
+    from trainer.prope import projection_matrices
+
+    W, H = 64, 48
+    K = torch.tensor([[50.0, 0, 16], [0, 60, 36], [0, 0, 1]], dtype=torch.float64)
+    c2w = torch.eye(4, dtype=torch.float64)
+    c2w[:3, 3] = torch.tensor([1.0, 2.0, 3.0])  # camera at (1, 2, 3), axes aligned with the world's
+    P, P_inv = projection_matrices(K, c2w, W, H)
+    # w2c = [I, -t]; lift(K_norm) . w2c row by row.
+    fx, fy, cx, cy = 50 / 64, 60 / 48, -0.25, 0.25
+    by_hand = torch.tensor(
+        [[fx, 0, cx, -(fx * 1 + cx * 3)], [0, fy, cy, -(fy * 2 + cy * 3)], [0, 0, 1, -3], [0, 0, 0, 1]], dtype=torch.float64
+    )
+    torch.testing.assert_close(P, by_hand, rtol=0, atol=1e-14)
+    torch.testing.assert_close(P_inv @ P, torch.eye(4, dtype=torch.float64), rtol=0, atol=1e-12)
+
+    # A general camera: rotated, off-centre, non-square image.
+    K2 = torch.tensor([[70.0, 0, 40.5], [0, 65, 19.25], [0, 0, 1]], dtype=torch.float64)
+    c2w2 = rigid(3)
+    P2, _ = projection_matrices(K2, c2w2, W, H)
+    points = torch.tensor([[0.3, -0.2, 0.5], [1.0, 1.0, -1.0], [-2.0, 0.5, 0.1]], dtype=torch.float64)
+    uv, z = project(K2.numpy(), c2w2.numpy(), points.numpy())
+    homog = (P2 @ torch.cat([points, torch.ones(3, 1, dtype=torch.float64)], 1).T).T
+    normalised = (homog[:, :2] / homog[:, 2:3]).numpy()
+    np.testing.assert_allclose(normalised, uv / [W, H] - 0.5, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(homog[:, 2].numpy(), z, rtol=1e-12)
