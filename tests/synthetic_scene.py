@@ -8,6 +8,7 @@ writer), with frames stored under any of the four image transforms.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -101,8 +102,12 @@ def render(cam: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
     return rgb.astype(np.uint8), depth
 
 
-def write_lerobot_dataset(root: Path, stored: ImageTransform, episodes: int = 2, frames: int = 6, size: int = 128, fps: int = 10) -> None:
-    """The scene as a LeRobot v3 dataset in the recorder's layout, frames stored under `stored`."""
+def write_lerobot_dataset(
+    root: Path, stored: ImageTransform, episodes: int = 2, frames: int = 6, size: int = 128, fps: int = 10,
+    depth_edit: Callable[[np.ndarray], np.ndarray] | None = None,
+) -> None:
+    """The scene as a LeRobot v3 dataset in the recorder's layout, frames stored under `stored`;
+    `depth_edit` changes each rendered pinhole depth map (metres, NaN = no hit) before it is stored."""
     from lerobot.datasets import LeRobotDataset
 
     names = [c.name for c in default_cameras(size)]
@@ -121,6 +126,7 @@ def write_lerobot_dataset(root: Path, stored: ImageTransform, episodes: int = 2,
             frame: dict = {"task": "look at the sphere", "observation.state": np.zeros(8, np.float32), "action": np.full(7, f / frames, np.float32)}
             for cam in default_cameras(size, t=ep + f / frames):
                 rgb, depth = render(cam)
+                depth = depth if depth_edit is None else depth_edit(depth)
                 frame[f"observation.images.{cam.name}"] = transform_image(rgb, stored)
                 frame[f"observation.depth.{cam.name}"] = np.nan_to_num(transform_image(depth, stored), nan=0.0)[..., None]
                 frame[f"observation.calib.{cam.name}.intrinsics"] = cam.K.astype(np.float32).reshape(9)
