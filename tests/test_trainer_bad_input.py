@@ -62,6 +62,18 @@ def test_dataset_changed(trainer_cache, tmp_path):
     assert_one_line_error(*_train(tmp_path, cache), "not the one cache", "rebuild the cache")
 
 
+@pytest.mark.parametrize(("key", "other"), [("rgb_key", "observation.images.side"), ("extrinsics_key", "observation.calib.side.extrinsics")])
+def test_cache_whose_camera_reads_another_feature(trainer_cache, tmp_path, key, other):
+    """The same dataset, unchanged, but the cache's profile says camera 'front' is another feature:
+    not the data the cache was built from."""
+    cache = copy_cache(trainer_cache, tmp_path / "cache")
+    profile = json.loads((cache / "zarr.json").read_text())["attributes"]["g3vla_cache"]["dataset"]["profile"]
+    assert profile["cameras"][0]["name"] == "front" and profile["cameras"][0][key] != other
+    profile["cameras"][0][key] = other
+    set_cache_attrs(cache, profile=profile)
+    assert_one_line_error(*_train(tmp_path, cache), "not the one cache", "rebuild the cache")
+
+
 def test_dataset_that_moved_is_found_with_dataset_option(trainer_cache, tmp_path):
     cache = copy_cache(trainer_cache, tmp_path / "cache")
     original = json.loads((cache / "zarr.json").read_text())["attributes"]["g3vla_cache"]["dataset"]["root"]
