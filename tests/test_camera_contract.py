@@ -76,10 +76,13 @@ def test_gl_pose_converts_to_opencv_axes():
 
 
 def test_nearest_resize_samples_pixel_centres():
-    # 256 -> 224: destination pixel k samples source floor((k + 0.5) * 256 / 224).
+    # 256 -> 224: destination pixel k samples source floor((k + 0.5) * 256 / 224); pixel 111's centre
+    # 111.5 lands at 127.43 (cv2's floor(k * 256 / 224) would pick 126 and, at the end, 254).
     idx = camera.nearest_indices(256, 224)
     assert idx[0] == 0 and idx[-1] == 255
-    assert idx[111] == int((111.5) * 256 / 224)
+    assert idx[111] == 127
+    assert camera.nearest_indices(3, 2).tolist() == [0, 2]  # centres 0.75 and 2.25
+    assert camera.nearest_indices(2, 5).tolist() == [0, 0, 1, 1, 1]  # centres 0.2, 0.6, 1.0, 1.4, 1.8
 
 
 def _cache_views(stored: ImageTransform, t: float = 0.3):

@@ -65,6 +65,24 @@ def test_rope_scores_depend_only_on_relative_position() -> None:
     scores = apply_rope_2d(q, pos, 100.0) @ apply_rope_2d(k, pos, 100.0).transpose(-1, -2)
     shifted_scores = apply_rope_2d(q, shifted, 100.0) @ apply_rope_2d(k, shifted, 100.0).transpose(-1, -2)
     torch.testing.assert_close(scores, shifted_scores, atol=1e-4, rtol=1e-4)
+    # ... which no rotation at all would satisfy too: the scores do depend on the relative positions.
+    assert (scores - q @ k.transpose(-1, -2)).abs().max() > 0.1
+    moved_k = apply_rope_2d(q, pos, 100.0) @ apply_rope_2d(k, shifted, 100.0).transpose(-1, -2)
+    assert (moved_k - scores).abs().max() > 0.1
+
+
+def test_rope_turns_channel_pairs_by_hand() -> None:
+    """D = 8, base 100: the y half turns pairs (0, 2) by y and (1, 3) by y / 10, the x half pairs
+    (4, 6) by x and (5, 7) by x / 10 (pairs (i, i + D/4), angle pos * base^(-2i / (D/2)))."""
+    eye = torch.eye(8).reshape(1, 1, 8, 8)  # token t is the unit vector on channel t
+    y, x = 2.0, 5.0
+    out = apply_rope_2d(eye, torch.tensor([[2, 5]] * 8), 100.0)[0, 0]
+    expected = torch.zeros(8, 8)
+    for first, second, angle in ((0, 2, y), (1, 3, y / 10), (4, 6, x), (5, 7, x / 10)):
+        c, s = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
+        expected[first, first], expected[first, second] = c, s  # e_first -> cos e_first + sin e_second
+        expected[second, first], expected[second, second] = -s, c
+    torch.testing.assert_close(out, expected, atol=1e-6, rtol=0)
 
 
 def test_token_positions_layout() -> None:
@@ -153,6 +171,7 @@ def test_teacher_info_and_seeded_init() -> None:
     assert a.info.config["compute_dtype"] == "float32"
     images = torch.rand(1, 3, 112, 112)
     assert torch.equal(a.predict_raw(images), b.predict_raw(images))
+    assert not torch.equal(a.predict_raw(images), Pi3XTeacher.random_init(TINY, device="cpu", seed=6).predict_raw(images))
 
 
 def test_bf16_autocast_runs_transformers_in_bf16_and_heads_in_fp32() -> None:
