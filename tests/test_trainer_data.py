@@ -65,13 +65,30 @@ def test_rows_join_lerobots_own_reading_of_the_same_index(data, lerobot, index):
     assert batch["targets"].dtype == torch.float16 and batch["rgb"].dtype == torch.uint8
 
 
-def test_frames_decoded_from_video_equal_the_stored_ones(data, tmp_path_factory, synthetic_dataset):
+def test_frames_decoded_from_video_equal_the_stored_ones(data, lerobot, tmp_path_factory, synthetic_dataset):
     no_rgb = CacheTrainingDataset(build_cache(tmp_path_factory, synthetic_dataset, rgb=False), chunk_size=CHUNK)
     assert not no_rgb.has_rgb
     rows = [7, 0, 11, 4]  # unsorted, across both episodes
     decoded = no_rgb.__getitems__(rows)["rgb"]
     stored = data.__getitems__(rows)["rgb"]
     assert torch.equal(decoded, stored)  # same decoder, same conversion (cache_schemas.frames.convert_view)
+    # Both are LeRobot's own frame of that index (the cache keeps the stored orientation, resized),
+    # not a neighbouring one: the same decoder could be wrong for both.
+    for k, row in enumerate(rows):
+        for v, camera in enumerate(data.spec.cameras):
+            expected = lerobot_frame(lerobot, row, camera)
+            assert (decoded[k, v].int() - expected).abs().max() <= 1, (row, camera)
+            neighbour = lerobot_frame(lerobot, row + 1 if row % 6 < 5 else row - 1, camera)
+            assert (neighbour - expected).abs().float().mean() > 1.0  # the check can tell frames apart
+
+
+def lerobot_frame(lerobot, row: int, camera: str) -> torch.Tensor:
+    """(3, 224, 224) int of LeRobot's reading of `row`'s image, resized as the cache resizes."""
+    from cache_schemas.camera import resize_rgb
+    from cache_schemas.format import RESOLUTION
+
+    image = (lerobot[row][f"observation.images.{camera}"] * 255).round().to(torch.uint8).permute(1, 2, 0).numpy()
+    return torch.from_numpy(resize_rgb(image, RESOLUTION)).permute(2, 0, 1).int()
 
 
 def test_fast_rows_equal_zarr(data):
