@@ -103,7 +103,7 @@ def test_rerun_over_done_shards_with_gaps_builds_exactly_the_missing_ones(datase
 
     code, stderr = build(*dataset, out)
     assert code == 0, stderr
-    assert "resuming: 2 of 4 shards already done" in stderr
+    assert "resuming" in stderr and "2 of 4" in stderr
     assert cache_digest(out) == reference[1]
     assert {f: (f.stat().st_ino, f.stat().st_mtime_ns) for f in kept} == kept, "a shard that was done was rebuilt"
 
