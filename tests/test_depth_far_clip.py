@@ -16,7 +16,8 @@ from cache_schemas.format import RESOLUTION, open_cache
 from cache_schemas.gate import gate_mask
 from cache_schemas.video import decode_episode_frames, episode_video
 
-SIZE, FRAMES, FPS = 64, 2, 10
+# The suite's usual image size and a few frames: the shapes its other LeRobot-written datasets encode reliably.
+SIZE, FRAMES, FPS = 128, 4, 10
 
 
 def far_clip() -> float:
