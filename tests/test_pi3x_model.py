@@ -196,3 +196,26 @@ def test_bf16_autocast_runs_transformers_in_bf16_and_heads_in_fp32() -> None:
     teacher.dtype = torch.float32
     high = teacher.predict_raw(images)
     assert (low - high).abs().max() < 0.1 * high.abs().max()
+
+
+def test_output_channels_are_the_heads_outputs_in_cache_order(net: Pi3XNet) -> None:
+    """ray_x, ray_y = the point head's raw xy, log_z = its raw z, conf_logit = the conf head's logit.
+    (The teacher test compares predict with predict_raw, which holds with the channels in any order.)"""
+    heads: dict[str, tuple[torch.Tensor, ...]] = {}
+    hooks = [
+        net.point_head.register_forward_hook(lambda m, i, o: heads.__setitem__("point", o)),
+        net.conf_head.register_forward_hook(lambda m, i, o: heads.__setitem__("conf", o)),
+    ]
+    try:
+        with torch.no_grad():
+            out = net(torch.rand(2, 3, 112, 112, generator=torch.Generator().manual_seed(4)))
+    finally:
+        for h in hooks:
+            h.remove()
+    (xy, log_z), (conf,) = heads["point"], heads["conf"]
+    assert CHANNELS == ("ray_x", "ray_y", "log_z", "conf_logit")
+    assert xy.shape[1] == 2 and log_z.shape[1] == 1 and conf.shape[1] == 1
+    torch.testing.assert_close(out[:, 0:2], xy, rtol=0, atol=0)
+    torch.testing.assert_close(out[:, 2:3], log_z, rtol=0, atol=0)
+    torch.testing.assert_close(out[:, 3:4], conf, rtol=0, atol=0)
+    assert (out[:, 2] - out[:, 3]).abs().max() > 1e-3  # log z and confidence are told apart
