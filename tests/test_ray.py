@@ -19,14 +19,19 @@ def test_ray_build_equals_local_build(long_dataset, long_reference, tmp_path):
     assert cache_digest(out) == long_reference[1]
 
 
-def _shard_actor_processes() -> list[psutil.Process]:
-    """Ray Data's actors of the CPU stages (read + decode + convert, and write)."""
-    found = []
-    for proc in psutil.process_iter(["cmdline"]):
-        cmdline = " ".join(proc.info["cmdline"] or [])
-        if cmdline.startswith(("ray::MapWorker(MapBatches(ReadShards))", "ray::MapWorker(MapBatches(WriteShards))")):
-            found.append(proc)
-    return found
+STAGE_ACTORS = tuple(f"ray::MapWorker(MapBatches({name}))" for name in ("ReadShards", "TeacherShards", "WriteShards"))
+
+
+def _shard_actor_processes(timeout: float = 60) -> list[psutil.Process]:
+    """Ray Data's actors of the three stages; a pool whose stage is finished is shut down, so the
+    ones alive now are looked for until some are found."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith(STAGE_ACTORS)]
+        if found:
+            return found
+        time.sleep(0.05)
+    return []
 
 
 def test_killed_worker_is_replaced_and_its_shard_retried(long_dataset, long_reference, tmp_path):
