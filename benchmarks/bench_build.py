@@ -1,9 +1,9 @@
 """Build benchmarks, each a ratio measured side by side in one run (these machines are noisy):
 
-- throughput: the marginal rate of a simulator-depth build (the dataset, and the dataset aggregated
-  4 times with lerobot's own aggregate_datasets: the difference of rows over the difference of
-  times, so start-up cancels) against decoding the same video files with plain PyAV (threads on,
-  every frame converted to an array), the floor of the work; A B A B;
+- throughput: the rate of a simulator-depth build of the dataset aggregated 4 times (lerobot's own
+  aggregate_datasets), from its first shard read to its last shard written (also the marginal rate
+  over the 1x and 4x builds, whole builds: start-up cancels), against decoding the same video files
+  with plain PyAV (threads on, every frame converted to an array), the floor of the work;
 - teacher: the build with a fixed-rate teacher stand-in (benchmarks/standin_teacher.py, RGB only as
   pi3X) at R view-frames/s: the fraction of time it waits for input, and the rate the CPU workers
   feed it when it never waits; 1 against 2 CPU workers;
@@ -70,15 +70,18 @@ def decode_only(root: Path, profile: DatasetProfile, with_depth: bool = True) ->
 
 
 def throughput(root: Path, big: Path, profile: DatasetProfile, repeats: int = 1) -> dict:
-    builds, decodes = [], []
+    builds, marginal, decodes = [], [], []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):
             _, small = _build(root, profile, Path(tmp) / f"s{k}")
             _, large = _build(big, profile, Path(tmp) / f"l{k}")
-            builds.append((large.frames - small.frames) / (large.elapsed_s - small.elapsed_s))
+            # From the first shard read to the last written: the stage processes' start-up left out.
+            builds.append(large.frames / (large.elapsed_s - large.times.extra["first_read_s"]))
+            marginal.append((large.frames - small.frames) / (large.elapsed_s - small.elapsed_s))
             decodes.append(decode_only(root, profile))
     build_fps, decode_fps = float(np.mean(builds)), float(np.mean(decodes))
-    return {"build_marginal_rows_per_s": build_fps, "decode_only_rows_per_s": decode_fps, "ratio": build_fps / decode_fps, "repeats": repeats, "workers": 2}
+    return {"build_rows_per_s": build_fps, "build_marginal_rows_per_s": float(np.mean(marginal)), "decode_only_rows_per_s": decode_fps,
+            "ratio": build_fps / decode_fps, "repeats": repeats, "workers": 2}
 
 
 def teacher_feed(big: Path, profile: DatasetProfile, batch_size: int = 32) -> dict:

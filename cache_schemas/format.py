@@ -12,7 +12,7 @@ import os
 import re
 import shutil
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +151,9 @@ class Cache:
     path: Path
     group: zarr.Group
     attrs: dict[str, Any]
+    # Opened array handles: opening one reads its metadata from disk (0.8 ms of CPU here), and a
+    # shard's write opened 16.
+    _arrays: dict[str, zarr.Array] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def num_frames(self) -> int:
@@ -172,7 +175,9 @@ class Cache:
         # Store every chunk, even one equal to the fill value: no per-chunk comparison on the write
         # path, and a written shard always has its object on disk to fsync. (A runtime setting of
         # the handle, not of the stored metadata.)
-        return self.group[name].with_config({"write_empty_chunks": True})  # type: ignore[union-attr]
+        if name not in self._arrays:
+            self._arrays[name] = self.group[name].with_config({"write_empty_chunks": True})  # type: ignore[union-attr]
+        return self._arrays[name]
 
     def done_mask(self) -> np.ndarray:
         return self.array("shard_done")[:] == 1
