@@ -317,12 +317,9 @@ class _Queued:
 
 def _teacher(config: BuildConfig, factory: Callable[[BuildConfig], Teacher], batch_size: int | None, workers: int, ch: _Channels) -> None:
     t0 = time.perf_counter()
-    if config.teacher.target.device == "cpu":
-        import torch
-
-        # The cores the workers leave: a torch pool wider than that spins against them (pi3x tiny
-        # ran 3x slower in wall time and CPU with 2 threads than with 1 beside busy workers here).
-        torch.set_num_threads(max(1, (os.cpu_count() or 1) - workers))
+    # The teacher keeps torch's default thread count, though beside busy workers a narrower pool
+    # ran pi3x tiny 3x faster here: pi3x's float32 targets on the CPU change in the last bit with
+    # the thread count (measured), and a cache must not depend on how many workers built it.
     batching: TeacherBatching = choose_batch_size(config, factory, batch_size)
     step, slots = TeacherStep(batching.teacher), ch.slots()
     ch.events.put(("teacher_ready", batching.teacher.needs_depth, _without_teacher(batching), time.perf_counter() - t0))
