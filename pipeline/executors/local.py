@@ -134,7 +134,7 @@ class LocalExecutor(PipelineExecutor):
         try:
             times = self._supervise(shards, workers, procs, ch, bar)
             for p in procs.values():
-                p.join()  # each has sent its last event and is exiting by itself
+                p.join(timeout=60)  # each has sent its last event and is exiting by itself
             return times
         finally:
             bar.close()
