@@ -1,5 +1,6 @@
 # make cache dataset=libero   -- set up, record LIBERO in the simulator, build the ground-truth cache
 # make test                   -- set up if needed, run the test suite
+# make serve policy=RUN_DIR   -- serve a trained policy (openpi's websocket protocol) on 127.0.0.1:$(port)
 SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
 
@@ -13,6 +14,9 @@ teacher_size ?= full
 out ?= caches/$(notdir $(dataset))-$(teacher)
 cache ?= caches/libero-sim_depth
 train_out ?= runs/$(notdir $(cache))
+policy ?= $(train_out)
+port ?= 8000
+OPENPI_VENV ?= .venv-openpi
 TEACHER_ARGS := $(if $(checkpoint),--checkpoint $(checkpoint),$(if $(filter pi3x,$(teacher)),--random-init --teacher-size $(teacher_size),))
 
 # Python 3.12: python3.12 on PATH (a pyenv shim that has no 3.12 active fails its check), else any
@@ -23,7 +27,7 @@ for p in "$$(command -v python3.12 || true)" "$$(pyenv root 2>/dev/null || echo 
 done; echo "error: Python 3.12 not found (install python3.12 or pyenv install 3.12)" >&2; exit 1
 endef
 
-.PHONY: setup cache train audit test bench
+.PHONY: setup cache train serve openpi-client audit test bench
 
 $(VENV)/.installed: pyproject.toml
 	@t0=$$(date +%s); py=$$($(find_python312)); \
@@ -33,6 +37,16 @@ $(VENV)/.installed: pyproject.toml
 	touch $@; echo "setup: $$(( $$(date +%s) - t0 )) s" >&2
 
 setup: $(VENV)/.installed
+
+# openpi's own client (tests/test_serving.py talks to our server with it): it pins numpy < 2, which
+# lerobot cannot share, and forgets to declare typing_extensions, so it gets a venv of its own.
+$(OPENPI_VENV)/.installed:
+	@t0=$$(date +%s); py=$$($(find_python312)); \
+	[ -x $(OPENPI_VENV)/bin/python ] || "$$py" -m venv $(OPENPI_VENV); \
+	$(OPENPI_VENV)/bin/python -m pip install -q "openpi-client==0.1.2" typing_extensions "numpy<2"; \
+	touch $@; echo "openpi-client venv: $$(( $$(date +%s) - t0 )) s" >&2
+
+openpi-client: $(OPENPI_VENV)/.installed
 
 cache: setup
 	@t0=$$(date +%s); \
@@ -49,7 +63,10 @@ audit: setup
 train: setup
 	@$(VENV)/bin/g3vla-train --cache $(cache) --out $(train_out)
 
-test: setup
+serve: setup
+	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port)
+
+test: setup openpi-client
 	@$(PY) -m pytest -q tests
 
 bench: setup

@@ -215,11 +215,12 @@ def _validate_arrays(cache: Cache) -> None:
         raise CacheError(f"{cache.path}: 'shard_done' is missing or does not have one entry per shard")
 
 
-def check_fingerprint(cache: Cache, fingerprint: str, dataset_label: str) -> None:
-    """Refuse a cache built from another dataset (or from the same one since changed)."""
+def check_fingerprint(cache: Cache, fingerprint: str, dataset_label: str, remedy: str = "use a new output path") -> None:
+    """Refuse a cache built from another dataset (or from the same one since changed). The one check
+    of the pipeline (resuming a build) and the trainer (reading a cache); `remedy` says what to do."""
     built_from = cache.attrs["dataset"]["fingerprint"]
     if built_from != fingerprint:
         raise CacheError(
-            f"{cache.path} was built from another dataset than {dataset_label} "
-            f"(fingerprint {built_from[:12]} != {fingerprint[:12]}); use a new output path"
+            f"{cache.path} was built from another dataset than {dataset_label}, or from it before it changed "
+            f"(fingerprint {built_from[:12]} != {fingerprint[:12]}); {remedy}"
         )

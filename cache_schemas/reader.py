@@ -1,4 +1,5 @@
-"""Random access to a cache by LeRobot global index, one frame at a time.
+"""Random access to a cache by LeRobot global index: one frame (`reader[i]`), or whole batches of
+rows through the `targets` and `rgb` row readers (what the trainer's data loader does).
 
 The small per-frame arrays (K, c2w, valid, indices: 100 bytes a view) are read once into memory;
 a frame then costs two chunk reads (targets, rgb) through `CacheRows`. Safe to hand to DataLoader
@@ -32,6 +33,7 @@ class CacheReader:
     def __init__(self, path: Path, require_complete: bool = True):
         self.path = Path(path)
         cache = open_cache(self.path, require_complete=require_complete)
+        self.cache = cache
         self.attrs = cache.attrs
         self.cameras = cache.cameras
         self.has_rgb = bool(self.attrs["has_rgb"])
@@ -40,11 +42,18 @@ class CacheReader:
         self.valid = cache.array("valid")[:]
         self.episode_index = cache.array("episode_index")[:]
         self.frame_index = cache.array("frame_index")[:]
-        self._targets = CacheRows(self.path / "targets")
-        self._rgb = CacheRows(self.path / "rgb") if self.has_rgb else None
+        self.targets = CacheRows(self.path / "targets")
+        self.rgb = CacheRows(self.path / "rgb") if self.has_rgb else None
 
     def __len__(self) -> int:
         return len(self.episode_index)
+
+    def written_rows(self) -> np.ndarray:
+        """Global indices of the rows of finished shards (rows of unfinished shards hold fill values)."""
+        done = np.flatnonzero(self.cache.done_mask())
+        if not len(done):
+            return np.empty(0, np.int64)
+        return np.concatenate([np.arange(*self.cache.shard_bounds(int(s)), dtype=np.int64) for s in done])
 
     def __getitem__(self, index: int) -> CacheFrame:
         if not 0 <= index < len(self):
@@ -53,9 +62,9 @@ class CacheReader:
             index=index,
             episode_index=int(self.episode_index[index]),
             frame_index=int(self.frame_index[index]),
-            targets=self._targets.read([index])[0].astype(np.float32),
+            targets=self.targets.read([index])[0].astype(np.float32),
             K=self.K[index],
             c2w=self.c2w[index],
             valid=self.valid[index],
-            rgb=self._rgb.read([index])[0] if self._rgb is not None else None,
+            rgb=self.rgb.read([index])[0] if self.rgb is not None else None,
         )

@@ -59,7 +59,7 @@ def test_dataset_changed(trainer_cache, tmp_path):
     info["fps"] = info["fps"] + 1  # a changed dataset
     (moved / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     set_cache_attrs(cache, root=str(moved))
-    assert_one_line_error(*_train(tmp_path, cache), "not the one cache", "rebuild the cache")
+    assert_one_line_error(*_train(tmp_path, cache), "built from another dataset", "rebuild the cache")
 
 
 def test_dataset_that_moved_is_found_with_dataset_option(trainer_cache, tmp_path):

@@ -93,7 +93,7 @@ def test_cli_writes_metrics_plot_checkpoints_and_inference_weights(trainer_cache
         names = list(f.keys())
         meta = json.loads(f.metadata()["g3vla"])
     assert names and not any(n.startswith("point_head.") for n in names)  # training-only head left out
-    assert meta["cameras"] == ["front", "side"] and "observation.state" in meta["stats"]
+    assert meta["data_spec"]["cameras"] == ["front", "side"] and "observation.state" in meta["normalisation"]
 
 
 def test_a_second_run_into_the_same_folder_needs_resume(trainer_cache, tmp_path):

@@ -107,4 +107,6 @@ def save_inference_weights(path: Path, tensors: dict[str, torch.Tensor], metadat
             continue
         seen[key] = name
         unique[name] = t.detach().cpu().contiguous()
-    save_file(unique, str(path), metadata={"g3vla": json.dumps(metadata), "aliases": json.dumps(aliases)})
+    tmp = Path(path).with_name(Path(path).name + ".tmp")  # renamed into place: a policy file that exists is whole
+    save_file(unique, str(tmp), metadata={"g3vla": json.dumps(metadata), "aliases": json.dumps(aliases)})
+    os.replace(tmp, path)

@@ -6,22 +6,26 @@ Row n of the cache is LeRobot global index n (DESIGN.md, "Cache format"), so a s
     LeRobot: observation.state, the action chunk [n, n + T) within n's episode (padded past its
              end, with a pad mask, as LeRobot's delta_timestamps do), the task text
 
-Opening checks, in order: the cache is a complete cache (cache_schemas.format.open_cache); its
+Opening checks, in order: the cache is a complete cache (read through cache_schemas.reader); its
 dataset exists where the cache says (or where --dataset says); its fingerprint is the one the cache
-was built from; the dataset's rows are the cache's rows. The LeRobot side is read once, through
+was built from (cache_schemas.format.check_fingerprint, the pipeline's check too); the dataset's
+rows are the cache's rows. State, action and task go through trainer/transforms.py, the path the
+inference side takes too. The LeRobot side is read once, through
 lerobot's own `LeRobotDataset(download_videos=False)` and its `hf_dataset` columns, into memory
 (a few numbers a frame); nothing is decoded from video when the cache holds `rgb`. Without `rgb`
 the frames are decoded and converted as the pipeline does (video_frames.py).
 
 Batches are read whole (`__getitems__`), so a DataLoader worker reads a batch in one call; the
-big arrays go through cache_schemas/rows.py. The batch order is a function of (seed, global step) alone,
+big arrays go through the reader's row readers (cache_schemas/rows.py). The batch order is a function of (seed, global step) alone,
 which is what makes `--resume` exact.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import logging
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -29,16 +33,24 @@ import torch
 
 from cache_schemas.errors import CacheError, DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
-from cache_schemas.format import RESOLUTION, open_cache
-from cache_schemas.rows import CacheRows
+from cache_schemas.format import RESOLUTION, check_fingerprint
+from cache_schemas.reader import CacheReader
 from trainer.data_spec import DataSpec
+from trainer.transforms import ACTION_KEY, STATE_KEY, Normalisation, PolicyTransforms, Tokenizer, cameras_from_cache_attrs
 from trainer.video_frames import VideoFrames, cameras_from_attrs
 
-STATE_KEY = "observation.state"
-ACTION_KEY = "action"
-_NORM_EPS = 1e-8  # LeRobot's MEAN_STD normalisation: (x - mean) / (std + eps)
 
-Tokenizer = Callable[[list[str]], tuple[np.ndarray, np.ndarray]]
+@dataclass(frozen=True)
+class DatasetColumns:
+    """The LeRobot side, every frame in global-index order (a few numbers a frame)."""
+
+    index: np.ndarray
+    episode_index: np.ndarray
+    frame_index: np.ndarray
+    timestamp: np.ndarray
+    task: np.ndarray  # (N,) object: the task text of each frame
+    state: np.ndarray  # (N, state_dim) as recorded
+    action: np.ndarray  # (N, action_dim) as recorded
 
 
 class CacheTrainingDataset(torch.utils.data.Dataset):
@@ -52,72 +64,58 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         video_backend: str = "pyav",
     ):
         self.cache_path = Path(cache_path)
-        cache = open_cache(self.cache_path, require_complete=not allow_incomplete)
-        self.attrs = cache.attrs
-        ds_attrs = self.attrs["dataset"]
-        self.dataset_root = Path(dataset_root) if dataset_root is not None else Path(ds_attrs["root"])
-        if not (self.dataset_root / "meta" / "info.json").is_file():
-            hint = "" if dataset_root is not None else " (pass --dataset PATH if it has moved)"
-            raise DatasetError(f"the dataset of cache {self.cache_path} is missing: no LeRobot dataset at {self.dataset_root}{hint}")
-        now = dataset_fingerprint(self.dataset_root, profile_feature_keys(ds_attrs["profile"]))
-        if now != ds_attrs["fingerprint"]:
-            raise CacheError(
-                f"the dataset at {self.dataset_root} is not the one cache {self.cache_path} was built from, or it has changed since "
-                f"(fingerprint {now[:12]} != {ds_attrs['fingerprint'][:12]}); rebuild the cache"
-            )
-        lerobot = _open_lerobot(self.dataset_root, ds_attrs.get("repo_id"), video_backend)
-        meta = lerobot.meta
-
-        n = cache.num_frames
-        for key in (STATE_KEY, ACTION_KEY):
-            if key not in meta.features:
-                raise DatasetError(f"{self.dataset_root} has no '{key}' feature, which training needs")
-        cols = lerobot.hf_dataset.with_format("numpy").select_columns(
-            ["index", "episode_index", "frame_index", "timestamp", "task_index", STATE_KEY, ACTION_KEY]
-        )[:]
-        if len(cols["index"]) != n or not np.array_equal(cols["index"], np.arange(n)):
-            raise CacheError(f"{self.cache_path} has {n} rows but {self.dataset_root} has {len(cols['index'])} frames in another order")
-        self.episode_index = cols["episode_index"].astype(np.int64)
-        done = cache.done_mask()
-        self.rows = np.concatenate([np.arange(*cache.shard_bounds(int(s))) for s in np.flatnonzero(done)]) if done.any() else np.empty(0, np.int64)
-        if len(self.rows) == 0:
-            raise CacheError(f"{self.cache_path} has no finished shard to train on")
-        written = self.rows  # rows of unfinished shards hold fill values
-        if not (np.array_equal(cache.array("episode_index")[:][written], self.episode_index[written])
-                and np.array_equal(cache.array("frame_index")[:][written], cols["frame_index"][written])):
-            raise CacheError(f"the rows of {self.cache_path} are not the frames of {self.dataset_root} (episode or frame index differs)")
-
-        # LeRobot side, normalised with the dataset's own statistics (LeRobot's MEAN_STD).
-        self.stats = {k: _mean_std(meta.stats, k, cols[k]) for k in (STATE_KEY, ACTION_KEY)}
-        self.state = _normalise(cols[STATE_KEY], self.stats[STATE_KEY])
-        self.action = _normalise(cols[ACTION_KEY], self.stats[ACTION_KEY])
-        tasks = {int(i): str(t) for t, i in zip(meta.tasks.index, meta.tasks["task_index"], strict=True)}
-        self.task = np.array([tasks[int(i)] for i in cols["task_index"]], dtype=object)
+        self.cache = CacheReader(self.cache_path, require_complete=not allow_incomplete)
+        self.attrs = self.cache.attrs
+        self.dataset_root = _dataset_root(self.cache, dataset_root)
+        check_fingerprint(self.cache.cache, _fingerprint_now(self.dataset_root, self.attrs), str(self.dataset_root), remedy="rebuild the cache")
+        lerobot = _open_lerobot(self.dataset_root, self.attrs["dataset"].get("repo_id"), video_backend)
+        columns = _read_columns(lerobot, self.dataset_root)
+        self.rows = _joined_rows(self.cache, columns, self.dataset_root)
+        self.episode_index = columns.episode_index
         self.episode_end = _episode_ends(self.episode_index)
         self.chunk_size = int(chunk_size)
 
-        # Cache side: the small per-frame arrays in memory; the big ones by row.
-        self.K = cache.array("K")[:]
-        self.c2w = cache.array("c2w")[:]
-        self.valid = cache.array("valid")[:]
-        self.targets = CacheRows(self.cache_path / "targets")
-        self.has_rgb = bool(self.attrs.get("has_rgb"))
-        self.rgb = CacheRows(self.cache_path / "rgb") if self.has_rgb else None
+        # The observation-to-model path shared with inference: normalisation with the dataset's own
+        # statistics, the cache's camera conventions; the policy sets the tokenizer.
+        stats = lerobot.meta.stats
+        self.transforms = PolicyTransforms(
+            cameras=cameras_from_cache_attrs(self.attrs),
+            image_size=int(self.attrs.get("resolution", RESOLUTION)),
+            state=Normalisation.from_dataset(stats, STATE_KEY, columns.state),
+            action=Normalisation.from_dataset(stats, ACTION_KEY, columns.action),
+        )
+        self.state = self.transforms.states(columns.state)
+        self.action = self.transforms.actions(columns.action)
+        self.task = columns.task
+
+        # Frames decoded from the videos only for a cache without rgb.
+        self.has_rgb = self.cache.has_rgb
         self.video = None
         if not self.has_rgb:
             self.video = VideoFrames(
-                self.dataset_root, meta, cameras_from_attrs(self.attrs), self.episode_index, cols["timestamp"], int(self.attrs["resolution"]), video_backend
+                self.dataset_root, lerobot.meta, cameras_from_attrs(self.attrs), self.episode_index, columns.timestamp, self.transforms.image_size, video_backend
             )
         self.tau = float(self.attrs.get("gate_tau", 0.1))
         self.spec = DataSpec(
-            cameras=tuple(cache.cameras),
+            cameras=tuple(self.cache.cameras),
             state_dim=int(self.state.shape[1]),
             action_dim=int(self.action.shape[1]),
             chunk_size=self.chunk_size,
-            image_size=int(self.attrs.get("resolution", RESOLUTION)),
-            fps=int(meta.fps),
+            image_size=self.transforms.image_size,
+            fps=int(lerobot.meta.fps),
         )
-        self.tokenizer: Tokenizer | None = None
+
+    @property
+    def stats(self) -> dict[str, dict[str, np.ndarray]]:
+        return {STATE_KEY: dataclasses.asdict(self.transforms.state), ACTION_KEY: dataclasses.asdict(self.transforms.action)}
+
+    @property
+    def tokenizer(self) -> Tokenizer | None:
+        return self.transforms.tokenizer
+
+    @tokenizer.setter
+    def tokenizer(self, tokenizer: Tokenizer | None) -> None:
+        self.transforms = dataclasses.replace(self.transforms, tokenizer=tokenizer)
 
     def __len__(self) -> int:
         return len(self.rows)
@@ -134,24 +132,66 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         steps = np.minimum(steps, end - 1)
         n, v, size = len(rows), self.spec.num_views, self.spec.image_size
         rgb = _batch_tensor((n, v, 3, size, size), torch.uint8)
-        if self.rgb is not None:
-            self.rgb.read(rows, out=rgb.numpy())
+        if self.cache.rgb is not None:
+            self.cache.rgb.read(rows, out=rgb.numpy())
         else:
             rgb.numpy()[...] = self.video.read(rows)
-        targets = _batch_tensor((n, *self.targets.frame_shape), torch.float16)
-        self.targets.read(rows, out=targets.numpy())
-        batch = {
-            "index": rows,
-            "K": self.K[rows],
-            "c2w": self.c2w[rows],
-            "valid": self.valid[rows],
-            "state": self.state[rows],
-            "actions": self.action[steps],
-            "action_is_pad": action_is_pad,
-        }
-        if self.tokenizer is not None:
-            batch["tokens"], batch["token_mask"] = self.tokenizer(list(self.task[rows]))
-        return {"rgb": rgb, "targets": targets, **{k: torch.from_numpy(np.ascontiguousarray(v)) for k, v in batch.items()}}
+        targets = _batch_tensor((n, *self.cache.targets.frame_shape), torch.float16)
+        self.cache.targets.read(rows, out=targets.numpy())
+        extra = {"index": rows, "actions": self.action[steps], "action_is_pad": action_is_pad}
+        batch = {"targets": targets, **{k: torch.from_numpy(np.ascontiguousarray(x)) for k, x in extra.items()}}
+        model = self.transforms.model_batch(rgb, self.cache.K[rows], self.cache.c2w[rows], self.cache.valid[rows], self.state[rows], list(self.task[rows]))
+        return {**model, **batch}
+
+
+# -- opening: each check in its own step ----------------------------------------------------------
+
+
+def _dataset_root(cache: CacheReader, given: Path | None) -> Path:
+    """Where the cache's dataset is: --dataset, or where the cache says it was built from."""
+    root = Path(given) if given is not None else Path(cache.attrs["dataset"]["root"])
+    if not (root / "meta" / "info.json").is_file():
+        hint = "" if given is not None else " (pass --dataset PATH if it has moved)"
+        raise DatasetError(f"the dataset of cache {cache.path} is missing: no LeRobot dataset at {root}{hint}")
+    return root
+
+
+def _fingerprint_now(root: Path, attrs: dict) -> str:
+    return dataset_fingerprint(root, profile_feature_keys(attrs["dataset"]["profile"]))
+
+
+def _read_columns(lerobot, root: Path) -> DatasetColumns:
+    meta = lerobot.meta
+    for key in (STATE_KEY, ACTION_KEY):
+        if key not in meta.features:
+            raise DatasetError(f"{root} has no '{key}' feature, which training needs")
+    cols = lerobot.hf_dataset.with_format("numpy").select_columns(
+        ["index", "episode_index", "frame_index", "timestamp", "task_index", STATE_KEY, ACTION_KEY]
+    )[:]
+    tasks = {int(i): str(t) for t, i in zip(meta.tasks.index, meta.tasks["task_index"], strict=True)}
+    return DatasetColumns(
+        index=cols["index"],
+        episode_index=cols["episode_index"].astype(np.int64),
+        frame_index=cols["frame_index"],
+        timestamp=cols["timestamp"],
+        task=np.array([tasks[int(i)] for i in cols["task_index"]], dtype=object),
+        state=cols[STATE_KEY],
+        action=cols[ACTION_KEY],
+    )
+
+
+def _joined_rows(cache: CacheReader, columns: DatasetColumns, root: Path) -> np.ndarray:
+    """The rows to train on (those of finished shards), after checking that cache row n is dataset
+    frame n (DESIGN.md: the join is by global index)."""
+    n = len(cache)
+    if len(columns.index) != n or not np.array_equal(columns.index, np.arange(n)):
+        raise CacheError(f"{cache.path} has {n} rows but {root} has {len(columns.index)} frames in another order")
+    rows = cache.written_rows()
+    if len(rows) == 0:
+        raise CacheError(f"{cache.path} has no finished shard to train on")
+    if not (np.array_equal(cache.episode_index[rows], columns.episode_index[rows]) and np.array_equal(cache.frame_index[rows], columns.frame_index[rows])):
+        raise CacheError(f"the rows of {cache.path} are not the frames of {root} (episode or frame index differs)")
+    return rows
 
 
 def _batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
@@ -174,18 +214,6 @@ def _open_lerobot(root: Path, repo_id: str | None, video_backend: str):
     except Exception as exc:  # noqa: BLE001 -- whatever LeRobot raises becomes one line for the user
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
         raise DatasetError(f"cannot open the LeRobot dataset at {root}: {type(exc).__name__}: {first}") from None
-
-
-def _mean_std(stats: dict | None, key: str, values: np.ndarray) -> dict[str, np.ndarray]:
-    if stats and key in stats and "mean" in stats[key] and "std" in stats[key]:
-        mean, std = np.asarray(stats[key]["mean"], np.float32), np.asarray(stats[key]["std"], np.float32)
-    else:
-        mean, std = values.mean(0).astype(np.float32), values.std(0).astype(np.float32)
-    return {"mean": mean.reshape(-1), "std": std.reshape(-1)}
-
-
-def _normalise(values: np.ndarray, stats: dict[str, np.ndarray]) -> np.ndarray:
-    return ((values.astype(np.float32) - stats["mean"]) / (stats["std"] + _NORM_EPS)).astype(np.float32)
 
 
 def _episode_ends(episode_index: np.ndarray) -> np.ndarray:

@@ -15,6 +15,7 @@ from cache_schemas.errors import G3VLAError
 
 
 class ByteTokenizer:
+    name = "bytes"  # what the policy file records (trainer/policy_file.py)
     vocab_size = 257  # 0 is padding; byte b is token b + 1
 
     def __init__(self, max_length: int = 48):
@@ -39,6 +40,7 @@ class HFTokenizer:
                 f"cannot load the tokenizer '{name_or_path}' from local files ({type(exc).__name__}); "
                 "put the PaliGemma tokenizer files beside the pi0 checkpoint or in the Hugging Face cache"
             ) from None
+        self.name = str(name_or_path)
         self.max_length = max_length
         self.newline = newline
 

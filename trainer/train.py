@@ -28,13 +28,13 @@ from trainer.checkpoint import (
     prune_checkpoints,
     read_state,
     save_checkpoint,
-    save_inference_weights,
 )
 from trainer.curriculum import make_optimizer, set_trainable
 from trainer.data import CacheTrainingDataset, make_loader
 from trainer.losses import gated_distillation_loss
 from trainer.metrics import MetricsLog, plot_losses
 from trainer.policies import build_policy
+from trainer.policy_file import POLICY_FILE, policy_metadata, save_policy
 from trainer.recipe import Recipe
 from trainer.schedule import learning_rate
 
@@ -154,11 +154,7 @@ def train(run: RunConfig) -> RunResult:
         offset += stage.steps
 
     # 5. Inference weights (no point head) and the loss plot.
-    save_inference_weights(
-        run.out / "policy.safetensors", policy.inference_state_dict(),
-        {"policy": recipe.policy, "recipe": recipe.as_dict(), "cameras": list(data.spec.cameras),
-         "stats": {k: {s: v.tolist() for s, v in st.items()} for k, st in data.stats.items()}},
-    )
+    save_policy(run.out / POLICY_FILE, policy, policy_metadata(recipe, data, policy))
     if metrics.records:
         plot_losses(metrics.records, run.out / "loss.png", title=f"{recipe.name}: {recipe.policy} on {'/'.join(Path(run.cache).resolve().parts[-2:])}")
     return RunResult(run.out, global_step, True, metrics.records, time.perf_counter() - t_start)

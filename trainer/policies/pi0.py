@@ -198,10 +198,14 @@ class PI0G3Policy(G3Policy):
         return losses[:, :, : self.spec.action_dim].mean()
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor]) -> Tensor:
+    def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:
+        """`noise` (B, chunk, action_dim), drawn by LeRobot when not given; padded with zeros to
+        pi0's max_action_dim (the padded action dimensions carry no signal)."""
         fused = self.geometry(self.encode_views(batch["rgb"]), batch["K"], batch["c2w"], batch["valid"])
         images = self.project(fused)
         img_masks = [batch["valid"][:, v] for v in range(len(images))]
         state = padded(batch["state"], self.pi0_config.max_state_dim)
-        actions = self.pi0.sample_actions(images, img_masks, batch["tokens"], batch["token_mask"], state)
+        if noise is not None:
+            noise = padded(noise.to(state.device, state.dtype), self.pi0_config.max_action_dim)
+        actions = self.pi0.sample_actions(images, img_masks, batch["tokens"], batch["token_mask"], state, noise=noise)
         return actions[:, :, : self.spec.action_dim]

@@ -148,12 +148,13 @@ class SmallPolicy(G3Policy):
         return flow_matching_loss(velocity, noise, actions, batch.get("action_is_pad"))
 
     @torch.no_grad()
-    def predict_action_chunk(self, batch: dict[str, Tensor], num_steps: int = 10) -> Tensor:
-        """Euler integration of the velocity field from t = 1 (noise) to t = 0 (normalised actions)."""
+    def predict_action_chunk(self, batch: dict[str, Tensor], num_steps: int = 10, noise: Tensor | None = None) -> Tensor:
+        """Euler integration of the velocity field from t = 1 (`noise`, (B, chunk, action_dim), drawn
+        here when not given) to t = 0 (normalised actions)."""
         fused = self.geometry(self.encode_views(batch["rgb"]), batch["K"], batch["c2w"], batch["valid"])
         context, mask = self.prefix(fused, batch["valid"], batch["tokens"], batch["token_mask"])
         b = fused.shape[0]
-        x = torch.randn(b, self.spec.chunk_size, self.spec.action_dim, device=fused.device)
+        x = noise.to(fused.device, fused.dtype) if noise is not None else torch.randn(b, self.spec.chunk_size, self.spec.action_dim, device=fused.device)
         dt = -1.0 / num_steps
         for k in range(num_steps):
             t = torch.full((b,), 1.0 + k * dt, device=fused.device)

@@ -1,0 +1,24 @@
+"""One robot observation in the camera contract's canonical form (DESIGN.md, "The camera contract").
+
+This is what a policy acts on, whoever produced it: the policy server decodes it from the wire
+(serving/protocol.py checks every field), a rollout client reads it from the simulator, a test
+builds it from a dataset frame. Per camera: the upright pinhole image (any size), its K (pixel
+centres at +0.5) and its camera-to-world pose in OpenCV axes; then the robot state and the task
+text. A policy turns it into model inputs with the conventions of the cache it was trained on
+(trainer/transforms.py).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Observation:
+    images: dict[str, np.ndarray]  # camera -> (H, W, 3) uint8, the upright pinhole view
+    intrinsics: dict[str, np.ndarray]  # camera -> (3, 3) K of that image
+    extrinsics: dict[str, np.ndarray]  # camera -> (4, 4) camera-to-world, OpenCV axes
+    state: np.ndarray  # (state_dim,) float, as the dataset records it (not normalised)
+    prompt: str

@@ -1,0 +1,144 @@
+"""The policy protocol's messages: the metadata frame, the observation keys of a request, and their
+checks. openpi's websocket protocol carries them (serving/server.py, serving/client.py).
+
+A request is a msgpack map (numpy arrays as openpi_client.msgpack_numpy encodes them), with, for
+every camera named in the metadata:
+
+    observation/images/<camera>       uint8 (H, W, 3): the upright pinhole image, any resolution
+    observation/intrinsics/<camera>   float (3, 3): K of that image, pixel centres at +0.5
+                                      (a centred camera of width W has cx = W / 2)
+    observation/extrinsics/<camera>   float (4, 4): camera-to-world, OpenCV axes (x right, y down,
+                                      z forward), metres in the robot's world frame
+
+and `observation/state` float (state_dim,) as the training dataset recorded it, `prompt` str (the
+task). Optional: `noise_seed` int in [0, 2**63): the policy's initial noise is drawn from it, so the
+same request gets the same actions whatever else is batched with it. Other keys are ignored (openpi
+clients send extra ones). The server converts the images to the policy's trained convention itself
+(flips, resize, K and pose updates), so a client never needs to know how the training data was stored.
+
+Every check raises `ProtocolError` with one line naming the key and the problem.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from cache_schemas.camera import check_intrinsics, check_pose
+from cache_schemas.errors import G3VLAError
+from cache_schemas.observation import Observation
+
+PROTOCOL_VERSION = 1
+IMAGE_KEY = "observation/images/{camera}"
+INTRINSICS_KEY = "observation/intrinsics/{camera}"
+EXTRINSICS_KEY = "observation/extrinsics/{camera}"
+STATE_KEY = "observation/state"
+PROMPT_KEY = "prompt"
+NOISE_SEED_KEY = "noise_seed"
+REQUIRED_METADATA = ("cameras", "state_dim", "action_dim", "action_horizon")
+
+
+class ProtocolError(G3VLAError):
+    """A request, or a policy's metadata, that does not follow the protocol."""
+
+
+def observation_keys(cameras: list[str], state_dim: int) -> dict[str, str]:
+    """Every key a request carries, with what it must hold (sent in the metadata frame)."""
+    keys = {}
+    for cam in cameras:
+        keys[IMAGE_KEY.format(camera=cam)] = "uint8 (H, W, 3): upright pinhole image, any size"
+        keys[INTRINSICS_KEY.format(camera=cam)] = "float (3, 3): K of that image, pixel centres at +0.5"
+        keys[EXTRINSICS_KEY.format(camera=cam)] = "float (4, 4): camera-to-world, OpenCV axes"
+    keys[STATE_KEY] = f"float ({state_dim},): robot state as recorded in the training dataset"
+    keys[PROMPT_KEY] = "str: the task"
+    keys[NOISE_SEED_KEY] = "optional int in [0, 2**63): reproducible actions"
+    return keys
+
+
+def wire_metadata(policy_metadata: dict[str, Any]) -> dict[str, Any]:
+    """The metadata frame: the policy's own metadata plus the protocol's version and keys."""
+    missing = [k for k in REQUIRED_METADATA if k not in policy_metadata]
+    if missing:
+        raise ProtocolError(f"the policy's metadata lacks {', '.join(missing)}, which the protocol needs")
+    cameras = list(policy_metadata["cameras"])
+    return {**policy_metadata, "protocol_version": PROTOCOL_VERSION, "observation_keys": observation_keys(cameras, int(policy_metadata["state_dim"]))}
+
+
+def encode_observation(obs: Observation, noise_seed: int | None = None) -> dict[str, Any]:
+    """The request map of an observation (what a client sends)."""
+    msg: dict[str, Any] = {}
+    for cam, image in obs.images.items():
+        msg[IMAGE_KEY.format(camera=cam)] = np.ascontiguousarray(image)
+        msg[INTRINSICS_KEY.format(camera=cam)] = np.asarray(obs.intrinsics[cam])
+        msg[EXTRINSICS_KEY.format(camera=cam)] = np.asarray(obs.extrinsics[cam])
+    msg[STATE_KEY] = np.asarray(obs.state)
+    msg[PROMPT_KEY] = obs.prompt
+    if noise_seed is not None:
+        msg[NOISE_SEED_KEY] = int(noise_seed)
+    return msg
+
+
+def decode_request(message: Any, cameras: list[str], state_dim: int) -> tuple[Observation, int | None]:
+    """The observation (and noise seed) of a decoded request; ProtocolError for anything else."""
+    if not isinstance(message, dict):
+        raise ProtocolError(f"a request must be a msgpack map, got {type(message).__name__}")
+    images, intrinsics, extrinsics = {}, {}, {}
+    for cam in cameras:
+        images[cam] = _image(message, IMAGE_KEY.format(camera=cam), cameras)
+        intrinsics[cam] = _matrix(message, INTRINSICS_KEY.format(camera=cam), (3, 3), check_intrinsics)
+        extrinsics[cam] = _matrix(message, EXTRINSICS_KEY.format(camera=cam), (4, 4), check_pose)
+    state = _float_array(message, STATE_KEY, (state_dim,))
+    if not np.all(np.isfinite(state)):
+        raise ProtocolError(f"{STATE_KEY} holds non-finite values")
+    prompt = message.get(PROMPT_KEY)
+    if not isinstance(prompt, str):
+        raise ProtocolError(f"{PROMPT_KEY} must be a str, got {'nothing' if prompt is None else type(prompt).__name__}")
+    return Observation(images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=state.astype(np.float32), prompt=prompt), _noise_seed(message)
+
+
+def _required(message: dict, key: str, cameras: list[str] | None = None) -> Any:
+    if key not in message:
+        hint = f" (the policy's cameras: {', '.join(cameras)})" if cameras else ""
+        raise ProtocolError(f"the request lacks {key}{hint}")
+    return message[key]
+
+
+def _image(message: dict, key: str, cameras: list[str]) -> np.ndarray:
+    image = _required(message, key, cameras)
+    if not isinstance(image, np.ndarray):
+        raise ProtocolError(f"{key} must be a numpy array, got {type(image).__name__}")
+    if image.dtype != np.uint8:
+        raise ProtocolError(f"{key} must be uint8, got {image.dtype}")
+    if image.ndim != 3 or image.shape[2] != 3 or min(image.shape[:2]) < 1:
+        raise ProtocolError(f"{key} must have shape (H, W, 3), got {image.shape}")
+    return image
+
+
+def _float_array(message: dict, key: str, shape: tuple[int, ...]) -> np.ndarray:
+    value = _required(message, key)
+    if not isinstance(value, np.ndarray):
+        raise ProtocolError(f"{key} must be a numpy array, got {type(value).__name__}")
+    if value.dtype.kind != "f":
+        raise ProtocolError(f"{key} must be a float array, got {value.dtype}")
+    if value.shape != shape:
+        raise ProtocolError(f"{key} must have shape {shape}, got {value.shape}")
+    return value.astype(np.float64)
+
+
+def _matrix(message: dict, key: str, shape: tuple[int, int], check) -> np.ndarray:
+    value = _float_array(message, key, shape)
+    try:
+        check(value, key)
+    except ValueError as exc:
+        raise ProtocolError(str(exc)) from None
+    return value
+
+
+def _noise_seed(message: dict) -> int | None:
+    seed = message.get(NOISE_SEED_KEY)
+    if seed is None:
+        return None
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer) or not 0 <= int(seed) < 2**63:
+        raise ProtocolError(f"{NOISE_SEED_KEY} must be an int in [0, 2**63), got {seed!r}"[:200])
+    return int(seed)
