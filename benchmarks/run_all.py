@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "ray": ("benchmarks.bench_ray", ["--dataset", "{dataset}"]),
     "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
     "train_step": ("benchmarks.bench_train_step", []),
+    "serve": ("benchmarks.bench_serve", ["--dataset", "{dataset}"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
 }
 
@@ -60,6 +61,11 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("Ray 2 workers / 1 worker", get("ray", "ray", "ratio"), "CPU-bound sim_depth build, one Ray session")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
+    for row in get("serve", "rows") or []:
+        add(f"policy server, {row['clients']} clients: batched / unbatched req/s", row["throughput_ratio"],
+            f"small policy, CPU; batched {row['batched']['requests_per_s']:.2f} req/s (mean batch {row['batched']['mean_batch_size']:.2f}), "
+            f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms")
+    add("wire format / forward pass", get("serve", "serialisation", "ratio"), "pack + unpack + decode a two-camera 256 px observation vs one small-policy forward", "{:.4f}")
     for row in get("pi3x", "rows") or []:
         add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
     return out

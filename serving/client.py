@@ -35,7 +35,9 @@ class PolicyClient:
         deadline = time.monotonic() + timeout_s
         while True:
             try:
-                return connect(self.url, additional_headers=headers, compression=None, max_size=None, open_timeout=10)
+                # Entered as a context manager (websockets 17.1 deprecates holding a bare connect());
+                # close() ends it.
+                return connect(self.url, additional_headers=headers, compression=None, max_size=None, open_timeout=10).__enter__()
             except InvalidStatus as exc:  # the server answered and said no (e.g. 401): final
                 raise PolicyServerError(f"{self.url} refused the connection: HTTP {exc.response.status_code}") from None
             except (OSError, TimeoutError, InvalidHandshake) as exc:

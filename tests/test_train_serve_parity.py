@@ -10,6 +10,8 @@ simulator (stored upright)."""
 
 from __future__ import annotations
 
+import json
+
 import numpy as np
 import pytest
 import torch
@@ -57,6 +59,10 @@ def test_served_observation_gives_the_training_batch(trained):
             assert torch.equal(served[key], batch[key]), f"{key} differs at row {row}"
         for key in ("K", "c2w"):
             np.testing.assert_allclose(served[key].numpy(), batch[key].numpy(), atol=1e-5, rtol=0, err_msg=f"{key} at row {row}")
+        # State normalised with the dataset's own statistics (read here from meta/stats.json).
+        stats = json.loads((data.dataset_root / "meta" / "stats.json").read_text())["observation.state"]
+        raw = lerobot_dataset(data.dataset_root)[row]["observation.state"].numpy()
+        np.testing.assert_allclose(served["state"][0].numpy(), (raw - np.array(stats["mean"])) / (np.array(stats["std"]) + 1e-8), atol=1e-4, rtol=1e-5)
 
 
 def test_served_actions_are_the_policy_on_the_training_batch(trained):
@@ -64,12 +70,14 @@ def test_served_actions_are_the_policy_on_the_training_batch(trained):
     horizon, action_dim = policy.metadata["action_horizon"], policy.metadata["action_dim"]
     for row in rows:
         batch = {k: v for k, v in data.__getitems__([row]).items() if k in MODEL_KEYS}
-        want = policy.transforms.outputs(policy.model.predict_action_chunk(batch, noise=noise_from_seed(7 + row, horizon, action_dim)[None]))[0]
+        normalised = policy.model.predict_action_chunk(batch, noise=noise_from_seed(7 + row, horizon, action_dim)[None])[0].numpy()
+        stats = data.transforms.action  # the training side's statistics: back to the dataset's units
+        want = normalised * (stats.std + 1e-8) + stats.mean
         observation, _ = _served_inputs(policy, data, row, seed=7 + row)
         got = policy.infer(observation, noise_seed=7 + row)["actions"]
         assert got.shape == (horizon, action_dim) and got.dtype == np.float32
         np.testing.assert_allclose(got, want, atol=1e-5, rtol=0)
-    # The policy file carries the dataset's own statistics, so the actions are in the dataset's units.
+    # The policy file carries the dataset's own statistics.
     for served, trained_with in ((policy.transforms.state, data.transforms.state), (policy.transforms.action, data.transforms.action)):
         np.testing.assert_array_equal(served.mean, trained_with.mean)
         np.testing.assert_array_equal(served.std, trained_with.std)

@@ -50,9 +50,9 @@ def test_spec_comes_from_the_cache_and_the_dataset(data):
 def test_rows_join_lerobots_own_reading_of_the_same_index(data, lerobot, index):
     batch = data.__getitems__([index])
     item = lerobot[index]
-    stats = data.stats
-    want_state = (item["observation.state"].numpy() - stats["observation.state"]["mean"]) / (stats["observation.state"]["std"] + 1e-8)
-    want_action = (item["action"].numpy() - stats["action"]["mean"]) / (stats["action"]["std"] + 1e-8)
+    state, action = data.transforms.state, data.transforms.action
+    want_state = (item["observation.state"].numpy() - state.mean) / (state.std + 1e-8)
+    want_action = (item["action"].numpy() - action.mean) / (action.std + 1e-8)
     np.testing.assert_allclose(batch["state"][0].numpy(), want_state, rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(batch["actions"][0].numpy(), want_action, rtol=1e-5, atol=1e-5)
     assert torch.equal(batch["action_is_pad"][0], item["action_is_pad"])

@@ -75,26 +75,16 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.episode_end = _episode_ends(self.episode_index)
         self.chunk_size = int(chunk_size)
 
-        # The observation-to-model path shared with inference: normalisation with the dataset's own
-        # statistics, the cache's camera conventions; the policy sets the tokenizer.
-        stats = lerobot.meta.stats
-        self.transforms = PolicyTransforms(
-            cameras=cameras_from_cache_attrs(self.attrs),
-            image_size=int(self.attrs.get("resolution", RESOLUTION)),
-            state=Normalisation.from_dataset(stats, STATE_KEY, columns.state),
-            action=Normalisation.from_dataset(stats, ACTION_KEY, columns.action),
-        )
+        # The observation-to-model path shared with inference (the policy sets the tokenizer).
+        self.transforms = _training_transforms(self.attrs, lerobot.meta.stats, columns)
         self.state = self.transforms.states(columns.state)
         self.action = self.transforms.actions(columns.action)
         self.task = columns.task
 
-        # Frames decoded from the videos only for a cache without rgb.
         self.has_rgb = self.cache.has_rgb
-        self.video = None
-        if not self.has_rgb:
-            self.video = VideoFrames(
-                self.dataset_root, lerobot.meta, cameras_from_attrs(self.attrs), self.episode_index, columns.timestamp, self.transforms.image_size, video_backend
-            )
+        self.video = None if self.has_rgb else VideoFrames(  # frames decoded only for a cache without rgb
+            self.dataset_root, lerobot.meta, cameras_from_attrs(self.attrs), self.episode_index, columns.timestamp, self.transforms.image_size, video_backend
+        )
         self.tau = float(self.attrs.get("gate_tau", 0.1))
         self.spec = DataSpec(
             cameras=tuple(self.cache.cameras),
@@ -104,10 +94,6 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
             image_size=self.transforms.image_size,
             fps=int(lerobot.meta.fps),
         )
-
-    @property
-    def stats(self) -> dict[str, dict[str, np.ndarray]]:
-        return {STATE_KEY: dataclasses.asdict(self.transforms.state), ACTION_KEY: dataclasses.asdict(self.transforms.action)}
 
     @property
     def tokenizer(self) -> Tokenizer | None:
@@ -177,6 +163,16 @@ def _read_columns(lerobot, root: Path) -> DatasetColumns:
         task=np.array([tasks[int(i)] for i in cols["task_index"]], dtype=object),
         state=cols[STATE_KEY],
         action=cols[ACTION_KEY],
+    )
+
+
+def _training_transforms(attrs: dict, stats: dict | None, columns: DatasetColumns) -> PolicyTransforms:
+    """The cache's camera conventions and image size; normalisation with the dataset's own statistics."""
+    return PolicyTransforms(
+        cameras=cameras_from_cache_attrs(attrs),
+        image_size=int(attrs.get("resolution", RESOLUTION)),
+        state=Normalisation.from_dataset(stats, STATE_KEY, columns.state),
+        action=Normalisation.from_dataset(stats, ACTION_KEY, columns.action),
     )
 
 
