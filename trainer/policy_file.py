@@ -64,7 +64,7 @@ def policy_metadata(recipe, data, policy) -> dict[str, Any]:
     }
 
 
-def save_policy(path: Path, policy, metadata: dict[str, Any]) -> None:
+def write_policy_file(path: Path, policy, metadata: dict[str, Any]) -> None:
     save_inference_weights(Path(path), policy.inference_state_dict(), metadata)
 
 
