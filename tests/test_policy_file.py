@@ -85,3 +85,13 @@ def test_a_good_copy_still_loads(run_dir, tmp_path):
     """The cases above fail for their own reason: the same file, copied whole, loads."""
     shutil.copy(run_dir / "policy.safetensors", tmp_path / "policy.safetensors")
     assert load_policy(tmp_path, "cpu").metadata["state_dim"] == 8
+
+
+def test_a_registered_name_is_its_loader_and_anything_else_a_run_folder(monkeypatch, tmp_path):
+    from serving.cli import POLICY_LOADERS, load
+
+    marker = object()
+    monkeypatch.setitem(POLICY_LOADERS, "fixed", lambda device: (marker, device))
+    assert load("fixed", "cuda") == (marker, "cuda")
+    with pytest.raises(G3VLAError, match="no policy at"):
+        load(str(tmp_path / "fixed"), "cpu")
