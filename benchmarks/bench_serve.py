@@ -15,6 +15,8 @@ measured by the client. The mean batch size is the mean over replies of `server_
 
 Serialisation: a two-camera 256 px observation packed and unpacked (serving/codec.py) and decoded
 (serving/protocol.py), against one forward pass of the same policy in this process (median times).
+And the bound on what batching can gain: the forward time per observation at batch 8 against batch
+1, in this process.
 """
 
 from __future__ import annotations
@@ -128,7 +130,18 @@ def serialisation(policy_dir: Path, iters: int) -> dict:
         codec_s.append(t1 - t0)
         forward_s.append(t2 - t1)
     codec_ms, forward_ms = 1000 * statistics.median(codec_s), 1000 * statistics.median(forward_s)
-    return {"message_bytes": len(data), "pack_unpack_decode_ms": codec_ms, "forward_ms": forward_ms, "ratio": codec_ms / forward_ms}
+    # What batching can gain at most: the forward time per observation at batch 8 against batch 1,
+    # alternated so both see the same machine.
+    eight = [observation(meta["cameras"][:2], meta["state_dim"], i) for i in range(8)]
+    per_obs = {1: [], 8: []}
+    for _ in range(max(2, iters // 4)):
+        for b in (1, 8):
+            t0 = time.perf_counter()
+            policy.infer_batch(eight[:b], [1] * b)
+            per_obs[b].append((time.perf_counter() - t0) / b)
+    batch1_ms, batch8_ms = 1000 * statistics.median(per_obs[1]), 1000 * statistics.median(per_obs[8])
+    return {"message_bytes": len(data), "pack_unpack_decode_ms": codec_ms, "forward_ms": forward_ms, "ratio": codec_ms / forward_ms,
+            "forward_ms_per_observation_batch1": batch1_ms, "forward_ms_per_observation_batch8": batch8_ms, "batch8_over_batch1_per_observation": batch8_ms / batch1_ms}
 
 
 def main() -> None:
@@ -194,6 +207,8 @@ def table(result: dict) -> str:
     lines.append(f"\nload average {result['load_average_at_start']:.1f} at the start, {result['load_average_at_end']:.1f} at the end; torch threads {result['torch_threads']}")
     lines.append(f"serialisation of a two-camera {result['image_px']} px observation ({s['message_bytes']} bytes): pack+unpack+decode {s['pack_unpack_decode_ms']:.2f} ms, "
                  f"forward {s['forward_ms']:.1f} ms, ratio {s['ratio']:.4f}")
+    lines.append(f"forward per observation in process: batch 1 {s['forward_ms_per_observation_batch1']:.1f} ms, batch 8 {s['forward_ms_per_observation_batch8']:.1f} ms "
+                 f"(ratio {s['batch8_over_batch1_per_observation']:.2f}: what batching can save at most)")
     return "\n".join(lines)
 
 

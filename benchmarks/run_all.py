@@ -66,6 +66,7 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
             f"small policy, CPU; batched {row['batched']['requests_per_s']:.2f} req/s (mean batch {row['batched']['mean_batch_size']:.2f}), "
             f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms")
     add("wire format / forward pass", get("serve", "serialisation", "ratio"), "pack + unpack + decode a two-camera 256 px observation vs one small-policy forward", "{:.4f}")
+    add("forward per observation, batch 8 / batch 1", get("serve", "serialisation", "batch8_over_batch1_per_observation"), "small policy, in process, CPU")
     for row in get("pi3x", "rows") or []:
         add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
     return out

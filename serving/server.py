@@ -3,7 +3,8 @@
 Serves any policy object with
     .metadata                                  dict with at least cameras, state_dim, action_dim, action_horizon
     .infer_batch(observations, noise_seeds)    list of reply maps (each with "actions"), one per observation
-(trainer/inference.py's TrainedPolicy; the scripted LIBERO policy). Per connection:
+or, instead of infer_batch, `.infer(observation)` -> one reply map (called once per observation of a
+batch; the noise seed is then not used). trainer/inference.py's TrainedPolicy has both. Per connection:
 
 - on connect, one binary frame: msgpack of the metadata (protocol.wire_metadata);
 - per binary request frame (a msgpack map of observation keys, serving/protocol.py): one binary
@@ -78,9 +79,10 @@ class Batcher:
     """Runs queued requests through the policy in batches, in one worker thread."""
 
     def __init__(self, policy: Any, window_ms: float, max_batch: int):
-        self.policy, self.window_s, self.max_batch = policy, window_ms / 1000.0, max(1, int(max_batch))
+        self.window_s, self.max_batch = window_ms / 1000.0, max(1, int(max_batch))
         self.queue: asyncio.Queue[_Pending] = asyncio.Queue()
         self.executor = concurrent.futures.ThreadPoolExecutor(max_workers=1, thread_name_prefix="policy")
+        self.infer_batch = getattr(policy, "infer_batch", None) or (lambda observations, _seeds: [policy.infer(o) for o in observations])
 
     async def infer(self, observation: Observation, noise_seed: int | None) -> tuple[dict, dict]:
         """(reply map, timing) of one request, once its batch has run."""
@@ -116,7 +118,7 @@ class Batcher:
         loop = asyncio.get_running_loop()
         start = time.perf_counter()
         try:
-            replies = await loop.run_in_executor(self.executor, self.policy.infer_batch, [p.observation for p in batch], [p.noise_seed for p in batch])
+            replies = await loop.run_in_executor(self.executor, self.infer_batch, [p.observation for p in batch], [p.noise_seed for p in batch])
         except Exception as exc:  # noqa: BLE001 -- one bad observation must not fail the others
             if len(batch) > 1:
                 for p in batch:  # alone, so only the failing request gets the error

@@ -224,3 +224,39 @@ def test_concurrent_clients_each_get_their_own_answer(server, policy, clients):
         assert nearest_other > 1e-2  # the answers are told apart by content
     if clients == 8:
         assert max(r["server_timing"]["batch_size"] for r in replies.values()) > 1  # batched forward passes happened
+
+
+def test_a_policy_with_only_infer_is_served(policy):
+    """Any object with .metadata and .infer is served (each observation of a batch on its own);
+    here in this process, on an event loop of its own thread."""
+    import asyncio
+
+    from serving.server import PolicyServer, ServerConfig
+
+    class InferOnly:
+        metadata = policy.metadata
+
+        def infer(self, observation):
+            return policy.infer(observation, noise_seed=0)
+
+    loop = asyncio.new_event_loop()
+    stop = loop.create_future()
+    ready, where = threading.Event(), {}
+
+    def on_ready(host: str, port: int) -> None:
+        where["url"] = f"ws://{host}:{port}"
+        ready.set()
+
+    thread = threading.Thread(target=loop.run_until_complete, args=(PolicyServer(InferOnly(), ServerConfig(port=0)).serve(on_ready, stop),), daemon=True)
+    thread.start()
+    assert ready.wait(60)
+    obs = make_observation(policy.metadata["cameras"], 4)
+    try:
+        with PolicyClient(where["url"]) as client:
+            reply = client.infer(protocol.encode_observation(obs))
+    finally:
+        loop.call_soon_threadsafe(stop.set_result, None)
+        thread.join(30)
+    assert not thread.is_alive()
+    loop.close()
+    np.testing.assert_allclose(reply["actions"], policy.infer(obs, noise_seed=0)["actions"], atol=1e-5, rtol=0)
