@@ -6,6 +6,8 @@ from __future__ import annotations
 import hashlib
 from pathlib import Path
 
+from cache_schemas.profiles import TASK_INDEX_KEY
+
 # The metadata files of a LeRobot v3 dataset; any change of episodes, lengths or features shows here.
 _METADATA_GLOBS = ("meta/info.json", "meta/tasks.parquet", "meta/episodes/*/*.parquet")
 
@@ -33,4 +35,8 @@ def profile_feature_keys(profile: dict) -> list[str]:
     keys: list[str] = []
     for cam in profile["cameras"]:
         keys += [cam[k] for k in ("rgb_key", "depth_key", "intrinsics_key", "extrinsics_key") if cam.get(k)]
+        if cam.get("hand_eye"):
+            keys.append(cam["hand_eye"]["state_key"])
+        if cam.get("per_task"):
+            keys.append(TASK_INDEX_KEY)  # its instructions are in meta/tasks.parquet, hashed above
     return keys

@@ -1,12 +1,28 @@
 """Dataset profiles: which features of a LeRobot dataset are which camera, how its stored frames
-relate to the pinhole view, and where calibration comes from. Profiles are data (JSON files or the
-built-in conventions below), never guesses: a requested camera without calibration is an error.
+relate to the pinhole view, and where calibration comes from. Profiles are data (JSON files, the
+built-in profiles shipped in builtin_profiles/, or the recorder's layout below), never guesses: a
+requested camera without calibration is an error.
+
+A profile file: {"name", "version", "description", "cameras": [camera, ...]}. A camera names its
+`rgb_key`, its `stored_from_pinhole` transform (none, flip_x, flip_y, rot180) and one calibration
+source:
+- per-frame features: `intrinsics_key` (flat (9,) K) and `extrinsics_key` (flat (16,) c2w);
+- fixed values: `fixed_K`, `fixed_c2w`;
+- fixed per task: `per_task` {"table", "camera", "suites"} (task_calibration.py);
+- hand-eye: `hand_eye` {"table", "camera", "state_key", "position", "axis_angle"} (hand_eye.py).
+A per-task or hand-eye source takes its numbers from a calibration table: `table` names a built-in
+table (builtin_profiles/tables/NAME.json) or a JSON file relative to the profile file, and `camera`
+picks the table's section. Instead of a table, the numbers may be given inline (per_task: "tasks"
+and "image_size"; hand_eye: "K", "ee_from_camera", "image_size").
 """
 
 from __future__ import annotations
 
+import dataclasses
+import hashlib
 import json
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
 from typing import Any
 
@@ -14,21 +30,26 @@ import numpy as np
 
 from cache_schemas.camera import ImageTransform, check_intrinsics, check_pose, gl_to_cv_pose, integer_centre_to_half
 from cache_schemas.errors import DatasetError
+from cache_schemas.hand_eye import HandEye
+from cache_schemas.task_calibration import PerTask, TaskCamera
 
 # Feature-key layout written by the LIBERO recorder (libero_sim/recorder.py).
 RECORDER_RGB_KEY = "observation.images.{camera}"
 RECORDER_DEPTH_KEY = "observation.depth.{camera}"
 RECORDER_INTRINSICS_KEY = "observation.calib.{camera}.intrinsics"
 RECORDER_EXTRINSICS_KEY = "observation.calib.{camera}.extrinsics"
+# The per-frame column that names a row's task (its instruction is in meta/tasks.parquet).
+TASK_INDEX_KEY = "task_index"
+BUILTIN_FOLDER = "builtin_profiles"
 
 
 @dataclass(frozen=True)
 class CameraProfile:
     """One camera of a dataset.
 
-    Calibration is either per-frame features (flat row-major (9,) K and (16,) camera-to-world) or
-    fixed values given by the user. Either way it describes the upright pinhole camera; the stored
-    frames are that view transformed by `stored_from_pinhole`.
+    Calibration is per-frame features (flat row-major (9,) K and (16,) camera-to-world), fixed
+    values, fixed per task, or hand-eye (see the module docstring). Whichever it is, it describes
+    the upright pinhole camera; the stored frames are that view transformed by `stored_from_pinhole`.
     """
 
     name: str
@@ -43,23 +64,41 @@ class CameraProfile:
     # integer-centre convention, which gets +0.5 on cx and cy when read.
     pixel_centre: float = 0.5
     pose_axes: str = "opencv"  # or "opengl": converted with c2w . diag(1, -1, -1, 1)
+    per_task: PerTask | None = None
+    hand_eye: HandEye | None = None
 
     @property
     def transform(self) -> ImageTransform:
         return ImageTransform.parse(self.stored_from_pinhole)
 
     def calibration_keys(self) -> list[str]:
+        """The per-frame columns the calibration is computed from."""
+        if self.hand_eye is not None:
+            return [self.hand_eye.state_key]
+        if self.per_task is not None:
+            return [TASK_INDEX_KEY]
         return [k for k in (self.intrinsics_key, self.extrinsics_key) if k is not None]
 
     def check_complete(self, features: dict[str, Any]) -> None:
         """Raise DatasetError unless every key this camera names exists and calibration is given."""
-        for key in (self.rgb_key, self.depth_key, self.intrinsics_key, self.extrinsics_key):
+        for key in (self.rgb_key, self.depth_key, self.intrinsics_key, self.extrinsics_key, self.hand_eye and self.hand_eye.state_key):
             if key is not None and key not in features:
                 raise DatasetError(f"camera '{self.name}': feature '{key}' is not in the dataset")
-        if self.intrinsics_key is None and self.fixed_K is None:
-            raise DatasetError(f"camera '{self.name}' has no intrinsics (neither a per-frame feature nor fixed values)")
-        if self.extrinsics_key is None and self.fixed_c2w is None:
-            raise DatasetError(f"camera '{self.name}' has no camera pose (neither a per-frame feature nor fixed values)")
+        own = [k for k in ("intrinsics_key", "extrinsics_key", "fixed_K", "fixed_c2w") if getattr(self, k) is not None]
+        if (self.per_task is not None) + (self.hand_eye is not None) + bool(own) > 1:
+            raise DatasetError(f"camera '{self.name}' has more than one calibration source; give one of per-frame/fixed values, per_task, hand_eye")
+        if self.hand_eye is not None:
+            dim = int(np.prod(features[self.hand_eye.state_key].get("shape") or (0,)))
+            if dim < self.hand_eye.state_dim_needed:
+                raise DatasetError(
+                    f"camera '{self.name}': '{self.hand_eye.state_key}' has {dim} entries, but the hand-eye calibration reads "
+                    f"position {list(self.hand_eye.position)} and axis-angle {list(self.hand_eye.axis_angle)} (needs {self.hand_eye.state_dim_needed})"
+                )
+        if self.hand_eye is None and self.per_task is None:
+            if self.intrinsics_key is None and self.fixed_K is None:
+                raise DatasetError(f"camera '{self.name}' has no intrinsics (neither a per-frame feature nor fixed values)")
+            if self.extrinsics_key is None and self.fixed_c2w is None:
+                raise DatasetError(f"camera '{self.name}' has no camera pose (neither a per-frame feature nor fixed values)")
         try:
             self.transform  # noqa: B018 -- parsing is the check
         except ValueError as exc:
@@ -77,11 +116,30 @@ class CameraProfile:
             raise DatasetError(str(exc)) from None
         return K, c2w
 
+    def as_attrs(self) -> dict[str, Any]:
+        """The camera as the cache attributes record it; a calibration table by name and hash."""
+        out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("per_task", "hand_eye")}
+        out["calibration"] = self.calibration_source
+        out["per_task"] = self.per_task.as_attrs() if self.per_task else None
+        out["hand_eye"] = self.hand_eye.as_attrs() if self.hand_eye else None
+        return out
+
+    @property
+    def calibration_source(self) -> str:
+        if self.hand_eye is not None:
+            return "hand_eye"
+        if self.per_task is not None:
+            return "per_task"
+        return "per_frame" if self.intrinsics_key or self.extrinsics_key else "fixed"
+
 
 @dataclass(frozen=True)
 class DatasetProfile:
     name: str
     cameras: tuple[CameraProfile, ...] = field(default_factory=tuple)
+    version: int | None = None
+    origin: str | None = None  # "builtin", a profile file's path, or the layout it was derived from
+    sha256: str | None = None  # of the profile file
 
     def select(self, names: list[str] | None) -> DatasetProfile:
         if not names:
@@ -90,22 +148,118 @@ class DatasetProfile:
         missing = [n for n in names if n not in known]
         if missing:
             raise DatasetError(f"camera(s) {', '.join(missing)} not in profile '{self.name}' (has {', '.join(known)})")
-        return DatasetProfile(self.name, tuple(known[n] for n in names))
+        return dataclasses.replace(self, cameras=tuple(known[n] for n in names))
 
     def as_attrs(self) -> dict[str, Any]:
-        return asdict(self)
+        return {
+            "name": self.name,
+            "version": self.version,
+            "origin": self.origin,
+            "sha256": self.sha256,
+            "cameras": [c.as_attrs() for c in self.cameras],
+        }
 
 
-def load_profile(path: Path) -> DatasetProfile:
-    """A profile from a JSON file: {"name": ..., "cameras": [{"name": ..., "rgb_key": ..., ...}]}."""
+def builtin_folder() -> Path:
+    return Path(str(resources.files("cache_schemas") / BUILTIN_FOLDER))
+
+
+def builtin_profile_names() -> list[str]:
+    return sorted(p.stem for p in builtin_folder().glob("*.json"))
+
+
+def builtin_table_path(name: str) -> Path:
+    return builtin_folder() / "tables" / f"{name}.json"
+
+
+def load_profile(name_or_path: str | Path) -> DatasetProfile:
+    """A built-in profile by name, or a profile JSON file (see the module docstring)."""
+    text = str(name_or_path)
+    if text in builtin_profile_names():
+        return _parse_profile(builtin_folder() / f"{text}.json", origin="builtin")
+    path = Path(name_or_path)
+    if not path.is_file():
+        raise DatasetError(f"unknown profile {text!r}: not a built-in profile ({', '.join(builtin_profile_names())}) and no such file")
+    return _parse_profile(path, origin=str(path.resolve()))
+
+
+def _parse_profile(path: Path, origin: str) -> DatasetProfile:
+    raw = path.read_bytes()
     try:
-        data = json.loads(Path(path).read_text())
-        cameras = tuple(CameraProfile(**c) for c in data["cameras"])
-        return DatasetProfile(name=data.get("name", Path(path).stem), cameras=cameras)
-    except FileNotFoundError:
-        raise DatasetError(f"profile file {path} does not exist") from None
-    except (json.JSONDecodeError, KeyError, TypeError) as exc:
-        raise DatasetError(f"profile file {path} is malformed: {exc}") from None
+        data = json.loads(raw)
+        cameras = tuple(_parse_camera(dict(c), path.parent) for c in data["cameras"])
+        version = data.get("version")
+        return DatasetProfile(
+            name=data.get("name", path.stem),
+            cameras=cameras,
+            version=None if version is None else int(version),
+            origin=origin,
+            sha256=hashlib.sha256(raw).hexdigest(),
+        )
+    except DatasetError:
+        raise
+    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"profile file {path} is malformed: {type(exc).__name__}: {exc}") from None
+
+
+def _parse_camera(data: dict[str, Any], folder: Path) -> CameraProfile:
+    if data.get("per_task") is not None:
+        data["per_task"] = _parse_per_task(dict(data["per_task"]), folder)
+    if data.get("hand_eye") is not None:
+        data["hand_eye"] = _parse_hand_eye(dict(data["hand_eye"]), folder)
+    return CameraProfile(**data)
+
+
+def _table_section(spec: dict[str, Any], kind: str, folder: Path) -> tuple[dict[str, Any], dict[str, Any]]:
+    """(values, provenance) of a per_task or hand_eye spec: its table's section for `camera`, or the
+    spec itself when the numbers are given inline."""
+    name = spec.pop("table", None)
+    camera = spec.pop("camera", None)
+    if name is None:
+        return spec, {"table": None, "table_sha256": None}
+    path = folder / name if str(name).endswith(".json") else builtin_table_path(name)
+    if not path.is_file():
+        raise DatasetError(f"calibration table {name!r} not found ({path})")
+    raw = path.read_bytes()
+    table = json.loads(raw)
+    section = table.get(kind, {}).get(camera)
+    if section is None:
+        raise DatasetError(f"calibration table {name!r} has no {kind} entry for camera {camera!r}")
+    values = {"image_size": table["image_size"], **section, **spec}
+    return values, {"table": table.get("name", Path(name).stem), "table_sha256": hashlib.sha256(raw).hexdigest()}
+
+
+def _parse_per_task(spec: dict[str, Any], folder: Path) -> PerTask:
+    values, provenance = _table_section(spec, "per_task", folder)
+    tasks = values["tasks"]
+    entries = tuple(
+        TaskCamera(suite=t["suite"], task_id=int(t["task_id"]), instructions=tuple(t["instructions"]), K=_matrix(t["K"]), c2w=_matrix(t["c2w"]))
+        for t in tasks
+    )
+    suites = values.get("suites")
+    return PerTask(entries=entries, image_size=_pair(values["image_size"]), suites=tuple(suites) if suites else None, **provenance)
+
+
+def _parse_hand_eye(spec: dict[str, Any], folder: Path) -> HandEye:
+    values, provenance = _table_section(spec, "hand_eye", folder)
+    return HandEye(
+        state_key=values["state_key"],
+        position=_pair(values["position"]),
+        axis_angle=_pair(values["axis_angle"]),
+        K=_matrix(values["K"]),
+        ee_from_camera=_matrix(values["ee_from_camera"]),
+        image_size=_pair(values["image_size"]),
+        **provenance,
+    )
+
+
+def _matrix(rows: list[list[float]]) -> tuple[tuple[float, ...], ...]:
+    return tuple(tuple(float(x) for x in r) for r in rows)
+
+
+def _pair(values: list[int]) -> tuple[int, int]:
+    a, b = values
+    return int(a), int(b)
 
 
 def recorder_profile(features: dict[str, Any]) -> DatasetProfile | None:
@@ -130,4 +284,4 @@ def recorder_profile(features: dict[str, Any]) -> DatasetProfile | None:
                 extrinsics_key=extr,
             )
         )
-    return DatasetProfile(name="g3vla_recorder", cameras=tuple(cameras)) if cameras else None
+    return DatasetProfile(name="g3vla_recorder", cameras=tuple(cameras), origin="recorder layout") if cameras else None

@@ -32,6 +32,7 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
         "teacher": a["teacher"],
         "random_init_teacher": bool(a["teacher"].get("random_init")),
         "dataset": {k: a["dataset"][k] for k in ("repo_id", "root", "fingerprint")},
+        "profile": _provenance(a["dataset"]["profile"]),
         "shards_done": int(done.sum()),
         "shards": cache.num_shards,
         "complete": bool(done.all()),
@@ -96,6 +97,20 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
     return report
 
 
+def _provenance(profile: dict[str, Any]) -> dict[str, Any]:
+    """Where the calibration came from: the profile (name, version, file hash) and, per camera, its
+    source and calibration table (name, hash). Caches built before profiles were versioned lack some."""
+    cameras = {}
+    for cam in profile["cameras"]:
+        detail = cam.get("per_task") or cam.get("hand_eye") or {}
+        entry = {"calibration": cam.get("calibration", "per_frame" if cam.get("intrinsics_key") else "fixed"), "table": detail.get("table"), "table_sha256": detail.get("table_sha256")}
+        if cam.get("hand_eye"):
+            he = cam["hand_eye"]
+            entry["state"] = f"{he['state_key']} position {he['position']} axis-angle {he['axis_angle']}"
+        cameras[cam["name"]] = entry
+    return {k: profile.get(k) for k in ("name", "version", "origin", "sha256")} | {"cameras": cameras}
+
+
 def _sample_rows(cache: Cache, done: np.ndarray, max_frames: int) -> np.ndarray:
     rows = np.concatenate([np.arange(*cache.shard_bounds(s)) for s in np.flatnonzero(done)]) if done.any() else np.zeros(0, int)
     return spread_rows(rows, max_frames)
@@ -107,6 +122,12 @@ def _percentiles(x: np.ndarray) -> dict[str, float] | None:
     return {f"p{p}": float(v) for p, v in zip(_PERCENTILES, np.percentile(x, _PERCENTILES), strict=True)}
 
 
+def _format_profile(p: dict[str, Any]) -> str:
+    version = f" v{p['version']}" if p.get("version") is not None else ""
+    digest = f", sha256 {p['sha256'][:12]}" if p.get("sha256") else ""
+    return f"profile    {p['name']}{version} ({p.get('origin') or 'origin not recorded'}{digest})"
+
+
 def format_report(report: dict[str, Any]) -> str:
     lines = [
         f"cache      {report['path']}",
@@ -114,7 +135,14 @@ def format_report(report: dict[str, Any]) -> str:
         f"teacher    {report['teacher']['name']} v{report['teacher']['version']}"
         + (f" (checkpoint sha256 {report['teacher']['checkpoint_sha256'][:12]})" if report["teacher"].get("checkpoint_sha256") else ""),
         f"complete   {'yes' if report['complete'] else 'NO'} ({report['shards_done']}/{report['shards']} shards done)",
+        _format_profile(report["profile"]),
     ]
+    for cam, e in report["profile"]["cameras"].items():
+        lines.append(
+            f"  [{cam}] calibration {e['calibration']}"
+            + (f" from table {e['table']} (sha256 {e['table_sha256'][:12]})" if e.get("table") else "")
+            + (f"; {e['state']}" if e.get("state") else "")
+        )
     if report["random_init_teacher"]:
         lines.append("WARNING    RANDOM-INIT TEACHER: these targets come from random weights, not a trained model; do not train on them")
     lines.append(f"sampled    {report['frames_sampled']} frames; gate tau = {report['tau']}")

@@ -27,6 +27,7 @@ import numpy as np
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
+    from libero.libero.envs.env_wrapper import ControlEnv
 
 # Dataset camera name -> robosuite camera name.
 CAMERAS: dict[str, str] = {"agentview": "agentview", "wrist": "robot0_eye_in_hand"}
@@ -194,6 +195,29 @@ def entity_of(suite: str, task_id: int, name: str) -> str:
     if not owners:
         raise ValueError(f"{name!r} names no object or fixture of {suite} task {task_id}")
     return max(owners, key=len)
+
+
+def task_instructions(suite: str, task_id: int) -> tuple[str, ...]:
+    """Every name of a task's instruction: the one from its task file name (what LIBERO's benchmark
+    and openpi's evaluation send) and its BDDL file's `:language`, when that differs."""
+    names = [task_language(suite, task_id), " ".join(_problem(suite, task_id)["language_instruction"])]
+    return tuple(dict.fromkeys(names))
+
+
+def scene_class(suite: str, task_id: int) -> str:
+    """The LIBERO problem class of a task (it sets the scene, and with it the agentview camera)."""
+    return str(_problem(suite, task_id)["problem_name"])
+
+
+def make_model_env(suite: str, task_id: int) -> ControlEnv:
+    """A LIBERO env for one packaged task that renders nothing: for reading the model (fixed camera
+    poses, robot geometry); it builds several times faster than `make_env`."""
+    _libero()
+    from libero.libero.envs.env_wrapper import ControlEnv
+
+    return ControlEnv(
+        bddl_file_name=str(bddl_path(suite, task_id)), use_camera_obs=False, has_offscreen_renderer=False, control_freq=CONTROL_FREQ_HZ
+    )
 
 
 def make_env(suite: str, task_id: int, size: int = 256) -> OffScreenRenderEnv:

@@ -55,6 +55,25 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
     click.echo(str(root))
 
 
+@main.command("libero-calibration")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Table file to write (default: the built-in table the libero profiles read).")
+@click.option("--tasks", default=None, help="Comma-separated SUITE:TASK_ID (default: every task of libero_spatial, _object, _goal, _10 and _90).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def libero_calibration_cmd(out: Path | None, tasks: str | None, quiet: bool) -> None:
+    """Generate LIBERO's calibration table from the simulator: agentview K and pose per task, wrist hand-eye."""
+    from cache_schemas.profiles import builtin_table_path
+    from libero_sim.calibration_tables import TABLE_NAME, generate_table, write_table
+
+    chosen = None
+    if tasks:
+        try:
+            chosen = [(suite, int(task_id)) for suite, task_id in (t.split(":") for t in tasks.split(","))]
+        except ValueError:
+            raise click.BadParameter(f"expected SUITE:TASK_ID,..., got {tasks!r}", param_hint="--tasks") from None
+    click.echo(str(write_table(generate_table(chosen, progress=not quiet), out or builtin_table_path(TABLE_NAME))))
+
+
 @main.command()
 @click.option("--dataset", required=True, help="'libero' (the embedded recording) or a LeRobot v3 dataset folder.")
 @click.option("--teacher", default="sim_depth", show_default=True)
@@ -62,7 +81,7 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--checkpoint", type=click.Path(path_type=Path), default=None, help="Teacher checkpoint (pi3x: model.safetensors).")
 @click.option("--random-init", is_flag=True, help="pi3x with random weights (tests and benchmarks only; the cache says so).")
 @click.option("--teacher-size", default="full", show_default=True, type=click.Choice(["full", "tiny"]), help="pi3x configuration with --random-init (tiny: for tests).")
-@click.option("--profile", "profile_file", type=click.Path(path_type=Path), default=None, help="Dataset profile JSON (cameras, transforms, calibration).")
+@click.option("--profile", "profile_file", default=None, help="Dataset profile: a built-in name (libero_hub, libero_openpi) or a JSON file (cameras, transforms, calibration).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
 @click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
 @click.option("--shard-size", default=64, show_default=True)
@@ -75,7 +94,7 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
+def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: str | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from cache_schemas.format import open_cache
     from diagnostics.audit import audit_cache, format_report

@@ -17,7 +17,7 @@ import numpy as np
 from cache_schemas.errors import DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
 from cache_schemas.video import decode_episode_frames, episode_video
-from cache_schemas.profiles import CameraProfile, DatasetProfile
+from cache_schemas.profiles import TASK_INDEX_KEY, CameraProfile, DatasetProfile
 
 
 @dataclass(frozen=True)
@@ -66,6 +66,7 @@ class LeRobotSource:
             if cam.rgb_key not in self.meta.video_keys:
                 raise DatasetError(f"camera '{cam.name}': '{cam.rgb_key}' is not a video feature")
         self._columns = self.dataset.hf_dataset.with_format("numpy")
+        self._tasks = {int(i): str(t) for t, i in zip(self.meta.tasks.index, self.meta.tasks["task_index"], strict=True)}
         self._check_index_order()
 
     @property
@@ -133,14 +134,25 @@ class LeRobotSource:
         n = stop - start
         if rows is None:
             rows = self._columns.select_columns(cam.calibration_keys())[start:stop] if cam.calibration_keys() else {}
-        if cam.intrinsics_key:
-            K = np.asarray(rows[cam.intrinsics_key], dtype=np.float64).reshape(n, 3, 3)
+        height, width = self.meta.features[cam.rgb_key]["shape"][:2]
+        if cam.hand_eye is not None:
+            K = np.broadcast_to(cam.hand_eye.intrinsics(height, width), (n, 3, 3))
+            c2w = cam.hand_eye.c2w(np.asarray(rows[cam.hand_eye.state_key]).reshape(n, -1))
+        elif cam.per_task is not None:
+            K, c2w = np.empty((n, 3, 3)), np.empty((n, 4, 4))
+            task_index = np.asarray(rows[TASK_INDEX_KEY])
+            for t in np.unique(task_index).tolist():
+                at = task_index == t
+                K[at], c2w[at] = cam.per_task.lookup(self._tasks[int(t)], height, width)
         else:
-            K = np.broadcast_to(np.asarray(cam.fixed_K, dtype=np.float64), (n, 3, 3))
-        if cam.extrinsics_key:
-            c2w = np.asarray(rows[cam.extrinsics_key], dtype=np.float64).reshape(n, 4, 4)
-        else:
-            c2w = np.broadcast_to(np.asarray(cam.fixed_c2w, dtype=np.float64), (n, 4, 4))
+            if cam.intrinsics_key:
+                K = np.asarray(rows[cam.intrinsics_key], dtype=np.float64).reshape(n, 3, 3)
+            else:
+                K = np.broadcast_to(np.asarray(cam.fixed_K, dtype=np.float64), (n, 3, 3))
+            if cam.extrinsics_key:
+                c2w = np.asarray(rows[cam.extrinsics_key], dtype=np.float64).reshape(n, 4, 4)
+            else:
+                c2w = np.broadcast_to(np.asarray(cam.fixed_c2w, dtype=np.float64), (n, 4, 4))
         return cam.to_pinhole_calibration(K, c2w)
 
     def _decode(self, key: str, rows: dict, depth: bool) -> np.ndarray:
