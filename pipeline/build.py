@@ -135,8 +135,15 @@ def _check_same_build(cache: Cache, config: BuildConfig, teacher: TeacherInfo) -
         mismatches.append("rgb storage differs")
     if any(c["output_transform"] != config.output_transform for c in a["conventions"]["cameras"].values()):
         mismatches.append("output transform differs")
+    if _profile_without_origin(a["dataset"]["profile"]) != _profile_without_origin(json.loads(json.dumps(config.profile.as_attrs()))):
+        mismatches.append(f"dataset profile {config.profile.name} differs (camera keys, transforms, or calibration and its tables)")
     if mismatches:
         raise CacheError(f"{cache.path} was started by a different build ({'; '.join(mismatches)}); use a new output path")
+
+
+def _profile_without_origin(profile: dict) -> dict:
+    """The profile as it decides the cache's numbers; where its file lies does not."""
+    return {k: v for k, v in profile.items() if k != "origin"}
 
 
 class ShardWorker:

@@ -281,3 +281,20 @@ def test_replica_has_no_calibration_and_public_keys(tiny_replica):
     assert recorder_profile(features) is None
     assert not [k for k in features if "calib" in k or k in DEPTH_KEYS.values()]
     assert features["observation.state"]["shape"] == [8] and features["observation.images.image"]["dtype"] == "video"
+
+
+def test_resuming_with_another_profile_is_refused(synthetic_dataset, tmp_path):
+    """A cache must not mix calibrations: a resumed build checks the profile (and its tables' hashes)."""
+    from cache_schemas.camera import ImageTransform
+
+    root, profile = synthetic_dataset(ImageTransform.ROT180)
+    out = tmp_path / "c"
+    assert _build("--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4")[0] == 0
+    moved = tmp_path / "same.json"
+    moved.write_text(profile.read_text())
+    assert _build("--dataset", root, "--profile", moved, "--out", out, "--shard-size", "4")[0] == 0  # its place does not matter
+    data = json.loads(profile.read_text())
+    data["version"] = 2
+    changed = tmp_path / "changed.json"
+    changed.write_text(json.dumps(data))
+    assert_one_line_error(*_build("--dataset", root, "--profile", changed, "--out", out, "--shard-size", "4"), "different build", "dataset profile")
