@@ -9,6 +9,7 @@ dataset ?= libero
 teacher ?= sim_depth
 episodes ?= 2
 checkpoint ?=
+profile ?=
 teacher_size ?= full
 out ?= caches/$(notdir $(dataset))-$(teacher)
 cache ?= caches/libero-sim_depth
@@ -39,7 +40,7 @@ cache: setup
 	if [ "$(dataset)" = libero ]; then $(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null; fi; \
 	t1=$$(date +%s); \
 	mkdir -p $(dir $(out)); \
-	path=$$($(VENV)/bin/g3vla-cache build --dataset $(dataset) --teacher $(teacher) $(TEACHER_ARGS) --out $(out)); \
+	path=$$($(VENV)/bin/g3vla-cache build --dataset $(dataset) $(if $(profile),--profile $(profile),) --teacher $(teacher) $(TEACHER_ARGS) --out $(out)); \
 	t2=$$(date +%s); echo "stages: record $$(( t1 - t0 )) s, build $$(( t2 - t1 )) s" >&2; \
 	echo "$$path"
 

@@ -48,13 +48,16 @@ def _columns(root: Path, keys: list[str]) -> dict[str, np.ndarray]:
 
 
 def _pose_errors(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Position (metres) and rotation (radians) differences of stacks of 4x4 poses (mirrored poses too:
-    the relative rotation of two poses mirrored alike is proper)."""
+    """Position (metres) and rotation (radians) differences of stacks of 4x4 poses. Poses mirrored
+    alike have a proper relative rotation; a mirrored pose against an unmirrored one is infinitely far."""
     from scipy.spatial.transform import Rotation
 
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
     relative = np.einsum("...ji,...jk->...ik", a[..., :3, :3], b[..., :3, :3]).reshape(-1, 3, 3)
-    return np.linalg.norm(a[..., :3, 3] - b[..., :3, 3], axis=-1).ravel(), Rotation.from_matrix(relative).magnitude()
+    proper = np.linalg.det(relative) > 0
+    angle = np.full(len(relative), np.inf)
+    angle[proper] = Rotation.from_matrix(relative[proper]).magnitude()
+    return np.linalg.norm(a[..., :3, 3] - b[..., :3, 3], axis=-1).ravel(), angle
 
 
 def _camera(profile_name: str, camera: str):
