@@ -124,6 +124,15 @@ class CameraProfile:
         out["hand_eye"] = self.hand_eye.as_attrs() if self.hand_eye else None
         return out
 
+    @classmethod
+    def from_attrs(cls, attrs: dict[str, Any]) -> CameraProfile:
+        fields = {f.name for f in dataclasses.fields(cls)}
+        values = {k: v for k, v in attrs.items() if k in fields}  # "calibration" is derived
+        for key, build in (("per_task", _per_task), ("hand_eye", _hand_eye)):
+            if values.get(key):
+                values[key] = build(values[key], values[key]["table"], values[key]["table_sha256"])
+        return cls(**values)
+
     @property
     def calibration_source(self) -> str:
         if self.hand_eye is not None:
@@ -158,6 +167,20 @@ class DatasetProfile:
             "sha256": self.sha256,
             "cameras": [c.as_attrs() for c in self.cameras],
         }
+
+    @classmethod
+    def from_attrs(cls, attrs: dict[str, Any]) -> DatasetProfile:
+        """The profile a cache was built with, from its attributes (`dataset.profile`)."""
+        return cls(
+            name=attrs["name"],
+            cameras=tuple(CameraProfile.from_attrs(c) for c in attrs["cameras"]),
+            version=attrs.get("version"),
+            origin=attrs.get("origin"),
+            sha256=attrs.get("sha256"),
+        )
+
+    def camera(self, name: str) -> CameraProfile:
+        return next(c for c in self.cameras if c.name == name)
 
 
 def builtin_folder() -> Path:
@@ -231,17 +254,24 @@ def _table_section(spec: dict[str, Any], kind: str, folder: Path) -> tuple[dict[
 
 def _parse_per_task(spec: dict[str, Any], folder: Path) -> PerTask:
     values, provenance = _table_section(spec, "per_task", folder)
-    tasks = values["tasks"]
-    entries = tuple(
-        TaskCamera(suite=t["suite"], task_id=int(t["task_id"]), instructions=tuple(t["instructions"]), K=_matrix(t["K"]), c2w=_matrix(t["c2w"]))
-        for t in tasks
-    )
-    suites = values.get("suites")
-    return PerTask(entries=entries, image_size=_pair(values["image_size"]), suites=tuple(suites) if suites else None, **provenance)
+    return _per_task(values, **provenance)
 
 
 def _parse_hand_eye(spec: dict[str, Any], folder: Path) -> HandEye:
     values, provenance = _table_section(spec, "hand_eye", folder)
+    return _hand_eye(values, **provenance)
+
+
+def _per_task(values: dict[str, Any], table: str | None, table_sha256: str | None) -> PerTask:
+    entries = tuple(
+        TaskCamera(suite=t["suite"], task_id=int(t["task_id"]), instructions=tuple(t["instructions"]), K=_matrix(t["K"]), c2w=_matrix(t["c2w"]))
+        for t in values["tasks"]
+    )
+    suites = values.get("suites")
+    return PerTask(entries=entries, image_size=_pair(values["image_size"]), suites=tuple(suites) if suites else None, table=table, table_sha256=table_sha256)
+
+
+def _hand_eye(values: dict[str, Any], table: str | None, table_sha256: str | None) -> HandEye:
     return HandEye(
         state_key=values["state_key"],
         position=_pair(values["position"]),
@@ -249,7 +279,8 @@ def _parse_hand_eye(spec: dict[str, Any], folder: Path) -> HandEye:
         K=_matrix(values["K"]),
         ee_from_camera=_matrix(values["ee_from_camera"]),
         image_size=_pair(values["image_size"]),
-        **provenance,
+        table=table,
+        table_sha256=table_sha256,
     )
 
 

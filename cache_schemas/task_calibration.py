@@ -60,13 +60,17 @@ class PerTask:
         return K, np.asarray(distinct[0].c2w, dtype=np.float64)
 
     def as_attrs(self) -> dict:
-        """Provenance, not the table itself (the cache holds every frame's K and c2w)."""
+        """The entries lookups can reach (those of `suites`), with the table's name and hash."""
+        reachable = [e for e in self.entries if self.suites is None or e.suite in self.suites]
         return {
             "table": self.table,
             "table_sha256": self.table_sha256,
             "suites": list(self.suites) if self.suites else None,
-            "tasks": len(self.entries),
             "image_size": list(self.image_size),
+            "tasks": [
+                {"suite": e.suite, "task_id": e.task_id, "instructions": list(e.instructions), "K": [list(r) for r in e.K], "c2w": [list(r) for r in e.c2w]}
+                for e in reachable
+            ],
         }
 
 

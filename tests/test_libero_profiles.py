@@ -19,7 +19,7 @@ from libero_replica import DEPTH_KEYS, LAYOUTS, profile_with_depth, write_replic
 
 from cache_schemas.fingerprint import profile_feature_keys
 from cache_schemas.format import open_cache
-from cache_schemas.profiles import builtin_folder, builtin_table_path, load_profile, recorder_profile
+from cache_schemas.profiles import DatasetProfile, builtin_folder, builtin_table_path, load_profile, recorder_profile
 from diagnostics.audit import audit_cache, format_report
 from pipeline.cli import main
 
@@ -164,6 +164,15 @@ def test_cache_records_and_audit_prints_the_calibrations_provenance(replicas):
     assert profile["cameras"]["wrist"]["calibration"] == "hand_eye" and profile["cameras"]["wrist"]["table_sha256"] == table_sha
     text = format_report(report)
     assert "profile    libero_hub v1" in text and f"from table libero_calibration (sha256 {table_sha[:12]})" in text
+    # The attributes hold the profile whole: it comes back from them and calibrates as the built-in one does.
+    attrs = open_cache(path).attrs["dataset"]["profile"]
+    again = DatasetProfile.from_attrs(attrs)
+    assert json.loads(json.dumps(again.as_attrs())) == attrs
+    builtin = load_profile("libero_hub")
+    state = np.array([[0.1, -0.2, 1.0, 3.0, 0.1, -0.2, 0.03, -0.03]])
+    np.testing.assert_array_equal(again.camera("wrist").hand_eye.c2w(state), builtin.camera("wrist").hand_eye.c2w(state))
+    instruction = "pick up the ketchup and place it in the basket"
+    np.testing.assert_array_equal(again.camera("agentview").per_task.lookup(instruction, 256, 256)[1], builtin.camera("agentview").per_task.lookup(instruction, 256, 256)[1])
 
 
 def test_audit_cross_view_agreement_passes_through_the_replica_profile(replicas):
