@@ -117,7 +117,7 @@ class CameraProfile:
         return K, c2w
 
     def as_attrs(self) -> dict[str, Any]:
-        """The camera as the cache attributes record it; a calibration table by name and hash."""
+        """The camera as the cache attributes record it: its calibration's numbers, and its table's name and hash."""
         out = {f.name: getattr(self, f.name) for f in dataclasses.fields(self) if f.name not in ("per_task", "hand_eye")}
         out["calibration"] = self.calibration_source
         out["per_task"] = self.per_task.as_attrs() if self.per_task else None

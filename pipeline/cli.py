@@ -64,6 +64,7 @@ def libero_calibration_cmd(out: Path | None, tasks: str | None, quiet: bool) -> 
     """Generate LIBERO's calibration table from the simulator: agentview K and pose per task, wrist hand-eye."""
     from cache_schemas.profiles import builtin_table_path
     from libero_sim.calibration_tables import TABLE_NAME, generate_table, write_table
+    from libero_sim.simulator import PACKAGED_SUITES, num_tasks
 
     chosen = None
     if tasks:
@@ -71,6 +72,9 @@ def libero_calibration_cmd(out: Path | None, tasks: str | None, quiet: bool) -> 
             chosen = [(suite, int(task_id)) for suite, task_id in (t.split(":") for t in tasks.split(","))]
         except ValueError:
             raise click.BadParameter(f"expected SUITE:TASK_ID,..., got {tasks!r}", param_hint="--tasks") from None
+        unknown = [f"{s}:{t}" for s, t in chosen if s not in PACKAGED_SUITES or not 0 <= t < num_tasks(s)]
+        if unknown:
+            raise click.BadParameter(f"no such LIBERO task: {', '.join(unknown)}", param_hint="--tasks")
     click.echo(str(write_table(generate_table(chosen, progress=not quiet), out or builtin_table_path(TABLE_NAME))))
 
 
