@@ -55,6 +55,29 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
     click.echo(str(root))
 
 
+@main.command("libero-calibration")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Table file to write (default: the built-in table the libero profiles read).")
+@click.option("--tasks", default=None, help="Comma-separated SUITE:TASK_ID (default: every task of libero_spatial, _object, _goal, _10 and _90).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def libero_calibration_cmd(out: Path | None, tasks: str | None, quiet: bool) -> None:
+    """Generate LIBERO's calibration table from the simulator: agentview K and pose per task, wrist hand-eye."""
+    from cache_schemas.profiles import builtin_table_path
+    from libero_sim.calibration_tables import TABLE_NAME, generate_table, write_table
+    from libero_sim.simulator import PACKAGED_SUITES, num_tasks
+
+    chosen = None
+    if tasks:
+        try:
+            chosen = [(suite, int(task_id)) for suite, task_id in (t.split(":") for t in tasks.split(","))]
+        except ValueError:
+            raise click.BadParameter(f"expected SUITE:TASK_ID,..., got {tasks!r}", param_hint="--tasks") from None
+        unknown = [f"{s}:{t}" for s, t in chosen if s not in PACKAGED_SUITES or not 0 <= t < num_tasks(s)]
+        if unknown:
+            raise click.BadParameter(f"no such LIBERO task: {', '.join(unknown)}", param_hint="--tasks")
+    click.echo(str(write_table(generate_table(chosen, progress=not quiet), out or builtin_table_path(TABLE_NAME))))
+
+
 def _teacher_options(command):
     """The flags every registered teacher declares (teacher/registry.py), added to `build`."""
     from teacher.registry import all_options
@@ -77,7 +100,7 @@ def _teacher_help() -> str:
 @click.option("--teacher", default="sim_depth", show_default=True, help=_teacher_help())
 @_teacher_options
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Cache folder to create or resume.")
-@click.option("--profile", "profile_file", type=click.Path(path_type=Path), default=None, help="Dataset profile JSON (cameras, transforms, calibration).")
+@click.option("--profile", "profile_file", default=None, help="Dataset profile: a built-in name (libero_hub, libero_openpi) or a JSON file (cameras, transforms, calibration).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
 @click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
 @click.option("--shard-size", default=64, show_default=True)
@@ -90,7 +113,7 @@ def _teacher_help() -> str:
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool, **teacher_options) -> None:
+def build(dataset: str, teacher: str, out: Path, profile_file: str | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool, **teacher_options) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from cache_schemas.format import open_cache
     from diagnostics.audit import audit_cache, format_report
