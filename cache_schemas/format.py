@@ -1,8 +1,14 @@
-"""Cache format version 1 (DESIGN.md, "Cache format"): create, open and validate.
+"""Cache format version 2 (DESIGN.md, "Cache format"): create, open and validate.
 
 A cache is a Zarr v3 group. Row n of every per-frame array is LeRobot global index n. Every
 per-frame array is sharded by S frames along axis 0, so shard s of every array is one object and
 parallel writers of different shards never touch the same object.
+
+Version 2 adds checksums: every chunk carries a crc32c (zarr's `crc32c` codec after blosc; the
+shard index has its own), and the checksum table `chunk_crc32c` keeps a copy of each chunk's crc
+outside its shard file, so a shard copied in from another cache is caught too
+(cache_schemas/checksums.py). Version 1 caches are refused with the command that rebuilds them:
+their bytes cannot be checked, and a cache is derived data that the build reproduces exactly.
 """
 
 from __future__ import annotations
@@ -12,18 +18,19 @@ import os
 import re
 import shutil
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import zarr
-from zarr.codecs import BloscCodec
+from zarr.codecs import BloscCodec, Crc32cCodec
 
+from cache_schemas.checksums import CHECKSUMS, COLUMNS_ATTR, check_one_chunk_arrays, layout_of
 from cache_schemas.errors import CacheError
 
 SCHEMA_NAME = "g3vla_cache"
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 RESOLUTION = 224
 CHANNELS = ("ray_x", "ray_y", "log_z", "conf_logit")
 DEFAULT_TAU = 0.1
@@ -106,10 +113,22 @@ def create_cache(
             dtype=spec.dtype,
             chunks=inner,
             shards=shard,
-            compressors=spec.compressor,
+            compressors=[spec.compressor, Crc32cCodec()],  # the shard index carries a crc32c by default
             fill_value=0,
         )
-    # One chunk per element, so marking shard s done rewrites only its own tiny object.
+    names = [spec.name for spec in array_specs(len(cameras), with_rgb)]
+    checksums = root.create_array(
+        CHECKSUMS,
+        shape=(num_frames, len(names)),
+        dtype="uint32",
+        chunks=(shard_size, len(names)),
+        shards=(shard_size, len(names)),
+        compressors=[FLOAT_CODEC, Crc32cCodec()],
+        fill_value=0,
+    )
+    checksums.attrs[COLUMNS_ATTR] = names
+    # One chunk per element, so marking shard s done rewrites only its own tiny object. No checksum:
+    # a mark is done only when it is exactly 1, so a damaged mark can only make a good shard rebuild.
     root.create_array(
         "shard_done",
         shape=(num_shards(num_frames, shard_size),),
@@ -142,6 +161,9 @@ class Cache:
     path: Path
     group: zarr.Group
     attrs: dict[str, Any]
+    # Whether this handle's writer has compared the free disk space with the cache's needs
+    # (cache_schemas/shard_writes.py does, once, after its first shard).
+    space_checked: bool = field(default=False, compare=False)
 
     @property
     def num_frames(self) -> int:
@@ -175,8 +197,12 @@ class Cache:
         return shard_bounds(shard, self.num_frames, self.shard_size)
 
 
-def open_cache(path: Path, *, mode: str = "r", require_complete: bool = True) -> Cache:
-    """Open and validate a cache; raises CacheError naming the first problem found."""
+def open_cache(path: Path, *, mode: str = "r", require_complete: bool = True, check_checksums: bool | None = None) -> Cache:
+    """Open and validate a cache; raises CacheError naming the first problem found.
+
+    `check_checksums` (default: when opened read-only, i.e. by every reader) checks every done
+    shard of the arrays stored one chunk per shard; the big arrays are checked as they are read.
+    """
     path = Path(path)
     if not path.exists():
         raise CacheError(f"no cache at {path}")
@@ -189,10 +215,17 @@ def open_cache(path: Path, *, mode: str = "r", require_complete: bool = True) ->
     attrs = group.attrs.get(ATTRS_KEY)
     if not isinstance(attrs, dict) or attrs.get("schema") != SCHEMA_NAME:
         raise CacheError(f"{path} is not a g3vla cache (no '{ATTRS_KEY}' attributes)")
+    if attrs.get("version") == 1:
+        raise CacheError(
+            f"{path} is a cache of format version 1, which has no checksums, so its bytes cannot be trusted; rebuild it with "
+            f"g3vla-cache build --dataset {attrs.get('dataset', {}).get('root')} --out NEW_PATH (and its original options)"
+        )
     if attrs.get("version") != SCHEMA_VERSION:
         raise CacheError(f"{path} has cache schema version {attrs.get('version')}; this tool reads version {SCHEMA_VERSION}")
     cache = Cache(path=path, group=group, attrs=attrs)
     _validate_arrays(cache)
+    if check_checksums if check_checksums is not None else mode == "r":
+        check_one_chunk_arrays(cache)
     if require_complete and not cache.is_complete():
         missing = int((~cache.done_mask()).sum())
         raise CacheError(f"{path} is incomplete: {missing} of {cache.num_shards} shards not done (rerun the build to finish it)")
@@ -211,6 +244,11 @@ def _validate_arrays(cache: Cache) -> None:
             raise CacheError(f"{cache.path}: array '{name}' has shape {arr.shape}, expected {(n, *spec.frame_shape)}")
         if np.dtype(arr.dtype) != np.dtype(spec.dtype):
             raise CacheError(f"{cache.path}: array '{name}' has dtype {arr.dtype}, expected {spec.dtype}")
+    names = list(expected)
+    if CHECKSUMS not in present or cache.array(CHECKSUMS).shape != (n, len(names)) or cache.group[CHECKSUMS].attrs.get(COLUMNS_ATTR) != names:
+        raise CacheError(f"{cache.path}: the checksum table '{CHECKSUMS}' is missing or does not have one column per array")
+    for name in [*names, CHECKSUMS]:
+        layout_of(cache.path, name)  # raises unless stored with checksums, as format 2 is
     if "shard_done" not in present or cache.array("shard_done").shape != (cache.num_shards,):
         raise CacheError(f"{cache.path}: 'shard_done' is missing or does not have one entry per shard")
 

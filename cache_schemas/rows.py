@@ -1,15 +1,18 @@
 """Random rows of the cache's big per-frame arrays (`targets`, `rgb`), read straight from the shard files.
 
 A cache array (cache_schemas/format.py) is sharded by S frames with one frame per inner chunk, coded
-`bytes` + `blosc`, with the shard index (offset, length per chunk; little-endian uint64; crc32c) at
-the end of each shard file. Reading one row through zarr costs ~2-5 ms, almost all per-call
-overhead; here a row is one `pread` of its chunk and one blosc decode into the output batch.
-Blosc's own threads are turned off: on a busy 2-core machine they made a decode 4x slower.
+`bytes` + `blosc` + `crc32c`, with the shard index (offset, length per chunk; crc32c) at the end of
+each shard file (cache_schemas/shard_file.py). Reading one row through zarr costs ~2-5 ms, almost
+all per-call overhead; here a row is one `pread` of its chunk, a crc32c check against the chunk's
+own checksum and the cache's checksum table (cache_schemas/checksums.py), and one blosc decode into
+the output batch. Blosc's own threads are turned off: on a busy 2-core machine they made a decode 4x
+slower. A damaged chunk, index or file of a done shard is a `DamagedCacheError` (one line, with the
+repair command), never data; rows of a shard not done read as the fill value.
 
 The fast path is taken only for the exact layout above, and only after it has read back row 0 the
-same as zarr does; anything else (another codec chain, a zarr change) falls back to zarr's
-orthogonal indexing, which is slower but always right. Shard indices are cached per process: a
-done shard is never rewritten.
+same as zarr does; anything else (a zarr change) falls back to zarr's orthogonal indexing, which is
+slower and checks only what zarr checks (each chunk's and index's crc32c). Shard indices are cached
+per process: a done shard is never rewritten.
 """
 
 from __future__ import annotations
@@ -21,39 +24,9 @@ from pathlib import Path
 import numpy as np
 import zarr
 
-_EMPTY = 2**64 - 1
-
-
-def _fast_layout(meta: dict) -> dict | None:
-    """The parameters of the layout this reader decodes itself, or None for any other layout."""
-    try:
-        (codec,) = meta["codecs"]
-        if codec["name"] != "sharding_indexed" or meta["chunk_grid"]["name"] != "regular":
-            return None
-        conf = codec["configuration"]
-        inner = conf["chunk_shape"]
-        shard = meta["chunk_grid"]["configuration"]["chunk_shape"]
-        shape = meta["shape"]
-        names = [c["name"] for c in conf["codecs"]]
-        index_names = [c["name"] for c in conf["index_codecs"]]
-        if inner[0] != 1 or list(inner[1:]) != list(shape[1:]) or list(shard[1:]) != list(shape[1:]):
-            return None
-        if names != ["bytes", "blosc"] or conf["codecs"][0].get("configuration", {}).get("endian", "little") != "little":
-            return None
-        if index_names not in (["bytes", "crc32c"], ["bytes"]) or conf.get("index_location", "end") != "end":
-            return None
-        if meta["chunk_key_encoding"]["name"] != "default":
-            return None
-        return {
-            "shard_rows": int(shard[0]),
-            "frame_shape": tuple(int(x) for x in shape[1:]),
-            "dtype": np.dtype(meta["data_type"]).newbyteorder("<"),
-            "fill_value": meta.get("fill_value", 0),
-            "separator": meta["chunk_key_encoding"].get("configuration", {}).get("separator", "/"),
-            "crc": index_names[-1] == "crc32c",
-        }
-    except (KeyError, TypeError, ValueError):
-        return None
+from cache_schemas.checksums import CHECKSUMS, COLUMNS_ATTR, damaged, layout_of, read_table_shard
+from cache_schemas.format import ATTRS_KEY
+from cache_schemas.shard_file import ShardDamage, ShardLayout, chunk_range, read_index, verified_payload
 
 
 class CacheRows:
@@ -61,12 +34,21 @@ class CacheRows:
 
     def __init__(self, array_dir: Path):
         self.array_dir = Path(array_dir)
+        self.cache_path = self.array_dir.parent
+        self.name = self.array_dir.name
         meta = json.loads((self.array_dir / "zarr.json").read_text())
         self.shape = tuple(meta["shape"])
         self.dtype = np.dtype(meta["data_type"])
         self.frame_shape = self.shape[1:]
-        self._layout = _fast_layout(meta)
-        self._indices: dict[int, np.ndarray | None] = {}
+        self._fill = meta.get("fill_value", 0)
+        root = json.loads((self.cache_path / "zarr.json").read_text())
+        self._attrs = root["attributes"][ATTRS_KEY]
+        self._shard_rows = int(self._attrs["shard_size"])
+        self._done = self._open(self.cache_path / "shard_done")[:] == 1
+        self._expected = self._checksum_column()
+        layout = ShardLayout.parse(self.array_dir)
+        self._layout = layout if layout is not None and layout.chunk_rows == 1 else None
+        self._indices: dict[int, np.ndarray] = {}
         self._zarr: zarr.Array | None = None
         self._pid = os.getpid()
         import numcodecs.blosc
@@ -98,68 +80,84 @@ class CacheRows:
             self._read_fast(int(row), out[k])
         return out
 
+    def _checksum_column(self) -> np.ndarray:
+        """The crc32c the cache recorded for each row's chunk of this array (0 in shards not done)."""
+        table = layout_of(self.cache_path, CHECKSUMS)
+        column = list(self._open(self.cache_path / CHECKSUMS).attrs[COLUMNS_ATTR]).index(self.name)
+        expected = np.zeros(self.shape[0], dtype=np.uint32)
+        for shard in np.flatnonzero(self._done):
+            start = int(shard) * self._shard_rows
+            rows = read_table_shard(self.cache_path, self._attrs, int(shard), table)
+            expected[start : start + len(rows)] = rows[:, column]
+        return expected
+
     # -- the fast path ----------------------------------------------------------------------------
-
-    def _shard_file(self, shard: int) -> Path:
-        sep = self._layout["separator"]
-        key = sep.join(["c", str(shard), *(["0"] * len(self.frame_shape))])
-        return self.array_dir / key
-
-    def _shard_index(self, shard: int, fd: int, size: int) -> np.ndarray:
-        index = self._indices.get(shard)
-        if index is None:
-            s = self._layout["shard_rows"]
-            n_bytes = 16 * s + (4 if self._layout["crc"] else 0)
-            raw = os.pread(fd, n_bytes, size - n_bytes)
-            index = np.frombuffer(raw[: 16 * s], dtype="<u8").reshape(s, 2)
-            if self._layout["crc"]:
-                import google_crc32c  # zarr's own crc32c dependency
-
-                if int.from_bytes(raw[16 * s :], "little") != google_crc32c.value(raw[: 16 * s]):
-                    raise OSError(f"{self._shard_file(shard)}: shard index checksum mismatch")
-            self._indices[shard] = index
-        return index
 
     def _read_fast(self, row: int, out: np.ndarray) -> None:
         from numcodecs import Blosc
 
-        s = self._layout["shard_rows"]
-        shard, j = divmod(row, s)
-        path = self._shard_file(shard)
-        try:
-            fd = os.open(path, os.O_RDONLY)
-        except FileNotFoundError:  # a shard never written holds the fill value
-            out[...] = self._layout["fill_value"]
+        shard, j = divmod(row, self._shard_rows)
+        if not self._done[shard]:  # rows of a shard not done hold nothing yet
+            out[...] = self._fill
             return
         try:
-            index = self._shard_index(shard, fd, os.fstat(fd).st_size)
-            offset, length = (int(x) for x in index[j])
-            if offset == _EMPTY and length == _EMPTY:
-                out[...] = self._layout["fill_value"]
-                return
-            raw = os.pread(fd, length, offset)
+            payload = self._chunk(shard, j, int(self._expected[row]))
+        except ShardDamage as exc:
+            raise damaged(self.cache_path, self._attrs, self.name, shard, f"row {row}: {exc}") from None
+        except OSError as exc:  # an I/O error of the disk itself
+            raise damaged(self.cache_path, self._attrs, self.name, shard, f"row {row}: {exc.strerror or exc}") from None
+        Blosc().decode(payload, out=out.reshape(-1).view(np.uint8))
+
+    def _chunk(self, shard: int, j: int, expected_crc: int) -> memoryview:
+        try:
+            fd = os.open(self._layout.shard_path(shard), os.O_RDONLY)
+        except FileNotFoundError:
+            raise ShardDamage("shard file is missing") from None
+        try:
+            index = self._indices.get(shard)
+            if index is None:
+                index = self._indices[shard] = read_index(self._layout, lambda off, n: os.pread(fd, n, off), os.fstat(fd).st_size)
+            where = chunk_range(index, j)
+            if where is None:
+                raise ShardDamage(f"chunk {j} is missing from the shard index")
+            stored = os.pread(fd, where[1], where[0])
         finally:
             os.close(fd)
-        Blosc().decode(raw, out=out.reshape(-1).view(np.uint8))
+        if len(stored) != where[1]:
+            raise ShardDamage("chunk is cut short (file truncated)")
+        return verified_payload(stored, expected_crc)
 
     def _agrees_with_zarr(self) -> bool:
+        """Row 0 read both ways; a damaged row 0 is an error here, not a reason to use zarr."""
+        mine = np.empty(self.frame_shape, dtype=self.dtype)
+        self._read_fast(0, mine)
         try:
-            mine = np.empty(self.frame_shape, dtype=self.dtype)
-            self._read_fast(0, mine)
             return bool(np.array_equal(mine, self._array()[0], equal_nan=mine.dtype.kind == "f"))
         except Exception:  # noqa: BLE001 -- any surprise in the layout: use zarr
             return False
 
     # -- the zarr path ----------------------------------------------------------------------------
 
+    def _open(self, path: Path) -> zarr.Array:
+        return zarr.open_array(zarr.storage.LocalStore(path, read_only=True), mode="r")
+
     def _array(self) -> zarr.Array:
         if self._zarr is None or self._pid != os.getpid():
-            self._zarr = zarr.open_array(zarr.storage.LocalStore(self.array_dir, read_only=True), mode="r")
+            self._zarr = self._open(self.array_dir)
             self._pid = os.getpid()
         return self._zarr
 
     def _read_zarr(self, rows: np.ndarray) -> np.ndarray:
-        if len(rows) == 0:
-            return np.empty((0, *self.frame_shape), dtype=self.dtype)
-        unique, inverse = np.unique(rows, return_inverse=True)  # zarr wants sorted, distinct rows
-        return self._array().oindex[unique][inverse]
+        out = np.empty((len(rows), *self.frame_shape), dtype=self.dtype)
+        arr = self._array()
+        for shard in np.unique(rows // self._shard_rows):
+            mine = rows // self._shard_rows == shard
+            key = arr.metadata.encode_chunk_key((int(shard),) + (0,) * len(self.frame_shape))
+            if self._done[shard] and not (self.array_dir / key).is_file():
+                raise damaged(self.cache_path, self._attrs, self.name, int(shard), "shard file is missing")
+            unique, inverse = np.unique(rows[mine], return_inverse=True)  # zarr wants sorted, distinct rows
+            try:
+                out[mine] = arr.oindex[unique][inverse]
+            except Exception as exc:  # noqa: BLE001 -- zarr's crc32c check raises ValueError, blosc RuntimeError
+                raise damaged(self.cache_path, self._attrs, self.name, int(shard), f"zarr cannot read it ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+        return out

@@ -12,6 +12,7 @@ import numpy as np
 
 from cache_schemas.format import Cache
 from cache_schemas.gate import gate_mask
+from cache_schemas.rows import CacheRows
 from diagnostics.consistency import Agreement, cross_view_agreement
 from diagnostics.sampling import spread_rows
 
@@ -41,7 +42,7 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
     }
     if not len(rows):
         return report
-    targets = cache.array("targets")
+    targets = CacheRows(cache.path / "targets")  # checks every chunk it reads (cache_schemas/rows.py)
     K = cache.array("K").oindex[rows]
     c2w = cache.array("c2w").oindex[rows]
     valid = cache.array("valid").oindex[rows]
@@ -52,7 +53,7 @@ def audit_cache(cache: Cache, tau: float | None = None, max_frames: int = 256) -
     pairs = [(i, j) for i in range(len(cache.cameras)) for j in range(len(cache.cameras)) if i != j]
     agreements: dict[tuple[int, int], list[Agreement]] = {p: [] for p in pairs}
     for k, r in enumerate(rows):
-        t = targets[int(r)].astype(np.float32)  # (V, 4, H, W)
+        t = targets.read([int(r)])[0].astype(np.float32)  # (V, 4, H, W)
         gate = gate_mask(t[:, 3], tau) & valid[k][:, None, None]
         for v, cam in enumerate(cache.cameras):
             counted[v] += gate[v].size

@@ -28,12 +28,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import zarr
 from tqdm import tqdm
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import CHANNELS, RESOLUTION, Cache
 from cache_schemas.gate import gate_mask
+from cache_schemas.rows import CacheRows
 from diagnostics.plots import FramePanel, plot_frame, plot_log_ratio_histograms
 from diagnostics.sampling import spread_rows
 
@@ -145,12 +145,12 @@ class _FrameReader:
     """One cache's gated log depth, one frame at a time (valid is small and read once)."""
 
     def __init__(self, cache: Cache):
-        self.targets: zarr.Array = cache.array("targets")
+        self.targets = CacheRows(cache.path / "targets")  # checks every chunk it reads
         self.valid = cache.array("valid")[:]
         self.tau = float(cache.attrs["gate_tau"])
 
     def read(self, row: int) -> tuple[np.ndarray, np.ndarray]:
-        return gated_log_depth(self.targets[row], self.valid[row], self.tau)
+        return gated_log_depth(self.targets.read([row])[0], self.valid[row], self.tau)
 
 
 def compare_caches(teacher: Cache, gt: Cache, frame: int | None = None, out_dir: Path | None = None, max_frames: int | None = None, progress: bool = False) -> dict[str, Any]:

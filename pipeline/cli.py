@@ -73,9 +73,10 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option("--workers", default=None, type=int, help="Ray workers (default: one per GPU, else one per CPU).")
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
+@click.option("--repair", is_flag=True, help="First verify the cache and rebuild its damaged shards (g3vla-cache verify).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool) -> None:
+def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random_init: bool, teacher_size: str, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, repair: bool, quiet: bool) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from cache_schemas.format import open_cache
     from diagnostics.audit import audit_cache, format_report
@@ -95,6 +96,10 @@ def build(dataset: str, teacher: str, out: Path, checkpoint: Path | None, random
     teacher_obj = config.make_teacher() if executor == "local" else None
     cache = prepare_cache(config, source, teacher_obj.info if teacher_obj else config.describe_teacher())
     with build_lock(out):
+        if repair:
+            from pipeline.repair import clear_damaged_shards
+
+            click.echo(f"repair: rebuilding damaged shards {clear_damaged_shards(cache, progress=not quiet) or 'none'}", err=True)
         todo = [int(s) for s in (~cache.done_mask()).nonzero()[0]]
         if len(todo) < cache.num_shards:
             click.echo(f"resuming: {cache.num_shards - len(todo)} of {cache.num_shards} shards already done", err=True)
@@ -132,6 +137,24 @@ def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None
 
     report = audit_cache(open_cache(path, require_complete=False), tau=tau, max_frames=max_frames)
     click.echo(json.dumps(report, indent=2) if as_json else format_report(report))
+
+
+@main.command()
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--workers", default=None, type=click.IntRange(min=1), help="Shards checked at once (default: one per CPU).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def verify(path: Path, as_json: bool, workers: int | None, quiet: bool) -> None:
+    """Read every chunk of every shard and check it; exit status 1 when a shard is damaged or not done."""
+    from cache_schemas.errors import CacheError
+    from diagnostics.verify import format_verify, is_sound, verify_cache
+
+    report = verify_cache(path, workers=workers, progress=not quiet)
+    click.echo(json.dumps(report, indent=2) if as_json else format_verify(report))
+    if not is_sound(report):
+        damaged = ", ".join(report["damaged"]) or "none"
+        raise CacheError(f"cache {report['path']} is not sound: damaged shards {damaged}; {len(report['not_done'])} shards not done; repair with: {report['repair']}")
 
 
 @main.command()
