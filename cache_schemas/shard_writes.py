@@ -82,7 +82,7 @@ def _space_line(cache: Cache) -> str:
     done = cache.done_mask()
     free = _mb(shutil.disk_usage(cache.path).free)
     if not done.any():
-        return f"{free} free, and not one shard fits"
+        return f"{free} free, less than one shard takes"
     per_shard = shard_nbytes(cache, int(np.flatnonzero(done)[0]))
     return f"the {int((~done).sum())} unfinished shards need about {_mb(per_shard * int((~done).sum()))}, {free} free"
 

@@ -131,10 +131,15 @@ def test_cache_of_another_schema_version(tmp_path, dataset):
     out = tmp_path / "c"
     assert _build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)[0] == 0
     meta = json.loads((out / "zarr.json").read_text())
-    meta["attributes"]["g3vla_cache"]["version"] = 2
+    meta["attributes"]["g3vla_cache"]["version"] = 3
     (out / "zarr.json").write_text(json.dumps(meta))
     result = CliRunner().invoke(main, ["audit", str(out)])
-    assert_one_line_error(result.exit_code, result.stderr, "schema version 2")
+    assert_one_line_error(result.exit_code, result.stderr, "schema version 3")
+    # A version 1 cache (no checksums) is refused with the command that rebuilds it.
+    meta["attributes"]["g3vla_cache"]["version"] = 1
+    (out / "zarr.json").write_text(json.dumps(meta))
+    result = CliRunner().invoke(main, ["audit", str(out)])
+    assert_one_line_error(result.exit_code, result.stderr, "format version 1", "no checksums", "g3vla-cache build")
 
 
 def test_audit_of_a_path_that_is_no_cache(tmp_path):

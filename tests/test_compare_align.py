@@ -15,6 +15,7 @@ from conftest import run_cli
 from matplotlib.image import imread
 
 from cache_schemas.camera import ImageTransform
+from cache_schemas.checksums import record_checksums
 from cache_schemas.errors import CacheError
 from cache_schemas.format import ATTRS_KEY, LOCK_FILE, Cache, open_cache
 from diagnostics.align import align_cache
@@ -45,7 +46,10 @@ def derive(gt_path, tmp_path_factory) -> Callable[[str, Callable[[Cache], None]]
     def make(name: str, edit: Callable[[Cache], None]) -> Path:
         out = tmp_path_factory.mktemp(name) / "cache"
         shutil.copytree(gt_path, out, ignore=shutil.ignore_patterns(LOCK_FILE))
-        edit(open_cache(out, mode="r+"))
+        cache = open_cache(out, mode="r+")
+        edit(cache)
+        for shard in range(cache.num_shards):  # edits through zarr: record the new chunks' checksums, as a writer does
+            record_checksums(cache, shard)
         return out
 
     return make
