@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "ray": ("benchmarks.bench_ray", ["--dataset", "{dataset}"]),
     "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
     "train_step": ("benchmarks.bench_train_step", []),
+    "checksums": ("benchmarks.bench_checksums", ["--dataset", "{dataset}"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
 }
 
@@ -60,6 +61,9 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("Ray 2 workers / 1 worker", get("ray", "ray", "ratio"), "CPU-bound sim_depth build, one Ray session")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
+    add("build with / without checksums", get("checksums", "build", "ratio"), "sim_depth build, format 2 vs the format 1 layout, alternating", "{:.3f}")
+    add("training read with / without checksum checks", get("checksums", "training_read", "ratio"), "CacheTrainingDataset batches, same cache, same rows", "{:.3f}")
+    add("verify frames/s, 1 worker", get("checksums", "verify", "workers_1_frames_per_s"), "every chunk of every shard read, checked, decoded", "{:.0f}")
     for row in get("pi3x", "rows") or []:
         add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
     return out

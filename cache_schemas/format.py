@@ -72,6 +72,11 @@ def array_specs(num_views: int, with_rgb: bool) -> list[ArraySpec]:
     return specs
 
 
+def chunk_codecs(compressor: BloscCodec) -> list:
+    """Every chunk: compressed, then its crc32c appended (the shard index carries one by default)."""
+    return [compressor, Crc32cCodec()]
+
+
 def num_shards(num_frames: int, shard_size: int) -> int:
     return -(-num_frames // shard_size)
 
@@ -113,7 +118,7 @@ def create_cache(
             dtype=spec.dtype,
             chunks=inner,
             shards=shard,
-            compressors=[spec.compressor, Crc32cCodec()],  # the shard index carries a crc32c by default
+            compressors=chunk_codecs(spec.compressor),
             fill_value=0,
         )
     names = [spec.name for spec in array_specs(len(cameras), with_rgb)]
@@ -123,7 +128,7 @@ def create_cache(
         dtype="uint32",
         chunks=(shard_size, len(names)),
         shards=(shard_size, len(names)),
-        compressors=[FLOAT_CODEC, Crc32cCodec()],
+        compressors=chunk_codecs(FLOAT_CODEC),
         fill_value=0,
     )
     checksums.attrs[COLUMNS_ATTR] = names

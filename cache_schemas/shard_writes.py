@@ -40,8 +40,7 @@ def write_shard_arrays(cache: Cache, shard: int, values: dict[str, np.ndarray]) 
             cache.array(name)[start:stop] = value
         for name in values:
             _fsync_shard_object(cache, name, shard)
-        record_checksums(cache, shard)
-        _fsync_shard_object(cache, CHECKSUMS, shard)
+        _record_checksums(cache, shard)
         cache.array(DONE)[shard] = 1
         _fsync_shard_object(cache, DONE, shard)
     except OSError as exc:
@@ -51,6 +50,11 @@ def write_shard_arrays(cache: Cache, shard: int, values: dict[str, np.ndarray]) 
     if not cache.space_checked:
         cache.space_checked = True
         _check_room_for_the_rest(cache, shard)
+
+
+def _record_checksums(cache: Cache, shard: int) -> None:
+    record_checksums(cache, shard)
+    _fsync_shard_object(cache, CHECKSUMS, shard)
 
 
 def clear_shards(cache: Cache, shards: list[int]) -> None:
