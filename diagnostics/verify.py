@@ -26,6 +26,9 @@ from cache_schemas.format import RESOLUTION, Cache, open_cache
 from cache_schemas.shard_file import ShardDamage, ShardLayout, decode_chunk, read_shard_chunks
 
 Problems = list[str]
+# The arrays whose decoded values are checked against each other and the attributes (small ones).
+_VALUE_CHECKED = ("episode_index", "frame_index", "K", "c2w", "valid")
+_FLOAT16_EXPONENT = 0x7C00  # all exponent bits set: inf or nan
 
 
 def verify_cache(path: Path, workers: int | None = None, progress: bool = True) -> dict[str, Any]:
@@ -87,9 +90,14 @@ def _check_shard(cache: Cache, layouts: dict[str, ShardLayout], shard: int) -> t
         layout = layouts[name]
         try:
             chunks = read_shard_chunks(layout, shard, None if table is None else expected_crcs(table, a, layout))
-            values[name] = np.concatenate([decode_chunk(layout, c) for c in chunks])[:rows]
+            decoded = [decode_chunk(layout, c) for c in chunks]  # each checked against the array's shape
         except ShardDamage as exc:
             problems.append(f"{name}: {exc}")
+            continue
+        if name == "targets" and any(_has_non_finite_float16(d) for d in decoded):
+            problems.append("targets: non-finite values")
+        if name in _VALUE_CHECKED:
+            values[name] = np.concatenate(decoded)[:rows]
     problems += _value_problems(values)
     return shard, problems, values.get("episode_index")
 
@@ -104,7 +112,7 @@ def _value_problems(values: dict[str, np.ndarray]) -> Problems:
             problems.append("episode_index: not in order")
         if np.any(fr < 0) or np.any(np.diff(fr)[same] != 1):
             problems.append("frame_index: frames of an episode are not consecutive")
-    for name in ("K", "c2w", "targets"):
+    for name in ("K", "c2w"):
         if name in values and not np.all(np.isfinite(values[name])):
             problems.append(f"{name}: non-finite values")
     if "K" in values and "valid" in values:
@@ -112,6 +120,11 @@ def _value_problems(values: dict[str, np.ndarray]) -> Problems:
         if np.any((K[..., 0, 0] <= 0) & valid) or np.any((K[..., 1, 1] <= 0) & valid):
             problems.append("K: a focal length is not positive")
     return problems
+
+
+def _has_non_finite_float16(x: np.ndarray) -> bool:
+    """np.isfinite on float16 has no fast kernel; the exponent bits say the same 10x faster."""
+    return bool(np.any((x.view(np.uint16) & _FLOAT16_EXPONENT) == _FLOAT16_EXPONENT))
 
 
 def _attribute_problems(cache: Cache, layouts: dict[str, ShardLayout]) -> Problems:
