@@ -60,13 +60,14 @@ def without_read_checks() -> Iterator[None]:
         yield
 
 
-def build_fps(root: Path, profile, out: Path) -> float:
+def build_fps(root: Path, profile, out: Path) -> tuple[float, float]:
+    """(frames/s of the whole build, milliseconds per frame of its write stage)."""
     config = BuildConfig(dataset_root=root, profile=profile, out=out)
     source, teacher = config.make_source(), config.make_teacher()
     cache = prepare_cache(config, source, teacher.info)
     t0 = time.perf_counter()
     times = run_local(ShardWorker(config, cache, source=source, teacher=teacher), list(range(cache.num_shards)), progress=False)
-    return times.frames / (time.perf_counter() - t0)
+    return times.frames / (time.perf_counter() - t0), 1e3 * times.write / times.frames
 
 
 def cache_bytes(path: Path) -> int:
@@ -96,16 +97,19 @@ def main(argv: list[str] | None = None) -> dict:
     root, profile = resolve_dataset(args.dataset, None, None)
     result: dict = {"dataset": str(root)}
     with tempfile.TemporaryDirectory() as tmp:
-        with_fps, without_fps = [], []
+        with_runs, without_runs = [], []
         for k in range(args.repeats):
-            with_fps.append(build_fps(root, profile, Path(tmp) / f"with{k}"))
+            with_runs.append(build_fps(root, profile, Path(tmp) / f"with{k}"))
             with without_build_checksums():
-                without_fps.append(build_fps(root, profile, Path(tmp) / f"without{k}"))
+                without_runs.append(build_fps(root, profile, Path(tmp) / f"without{k}"))
+        (with_fps, with_write), (without_fps, without_write) = np.mean(with_runs, axis=0), np.mean(without_runs, axis=0)
         checked = Path(tmp) / "with0"
         result["build"] = {
-            "with_checksums_frames_per_s": float(np.mean(with_fps)),
-            "without_checksums_frames_per_s": float(np.mean(without_fps)),
-            "ratio": float(np.mean(with_fps) / np.mean(without_fps)),
+            "with_checksums_frames_per_s": float(with_fps),
+            "without_checksums_frames_per_s": float(without_fps),
+            "ratio": float(with_fps / without_fps),
+            "write_stage_ms_per_frame_with": float(with_write),
+            "write_stage_ms_per_frame_without": float(without_write),
             "bytes_with": cache_bytes(checked),
             "bytes_without": cache_bytes(Path(tmp) / "without0"),
             "repeats": args.repeats,
@@ -147,7 +151,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     b, t, v = result["build"], result["training_read"], result["verify"]
     print(f"checksums on {root}: build {b['with_checksums_frames_per_s']:.1f} vs {b['without_checksums_frames_per_s']:.1f} frames/s "
-          f"(ratio {b['ratio']:.3f}; bytes {b['bytes_with']} vs {b['bytes_without']}); training read {t['with_checks_rows_per_s']:.0f} vs "
+          f"(ratio {b['ratio']:.3f}; write stage {b['write_stage_ms_per_frame_with']:.2f} vs {b['write_stage_ms_per_frame_without']:.2f} ms a frame; bytes {b['bytes_with']} vs {b['bytes_without']}); training read {t['with_checks_rows_per_s']:.0f} vs "
           f"{t['without_checks_rows_per_s']:.0f} rows/s (ratio {t['ratio']:.3f}); open check {result['open']['check_ms_per_shard']:.2f} ms per shard; verify {v}")
     write_json(args.json, result)
     return result
