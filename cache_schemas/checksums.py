@@ -14,6 +14,7 @@ the command that repairs it.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -27,6 +28,7 @@ if TYPE_CHECKING:
 
 CHECKSUMS = "chunk_crc32c"
 COLUMNS_ATTR = "columns"
+_OPEN_THREADS = 8
 
 
 def repair_command(cache_path: Path, attrs: dict[str, Any]) -> str:
@@ -83,14 +85,19 @@ def expected_crcs(table_rows: np.ndarray, column: int, layout: ShardLayout) -> n
 def check_one_chunk_arrays(cache: Cache) -> None:
     """On open: every done shard of the arrays stored one chunk per shard (K, c2w, valid, indices:
     the ones readers load whole, through zarr) is intact and this cache's own. The big arrays are
-    checked chunk by chunk as they are read (cache_schemas/rows.py)."""
+    checked chunk by chunk as they are read (cache_schemas/rows.py). Shards are read by a few
+    threads: on a network file system the reads wait on latency, not on the CPU."""
     table_layout = layout_of(cache.path, CHECKSUMS)
     names = columns(cache)
     small = [(a, layout) for a, layout in ((a, layout_of(cache.path, n)) for a, n in enumerate(names)) if layout.chunk_rows == layout.shard_rows]
-    for shard in np.flatnonzero(cache.done_mask()):
-        table = read_table_shard(cache.path, cache.attrs, int(shard), table_layout)
+
+    def check(shard: int) -> None:
+        table = read_table_shard(cache.path, cache.attrs, shard, table_layout)
         for a, layout in small:
             try:
-                read_shard_chunks(layout, int(shard), expected_crcs(table, a, layout))
+                read_shard_chunks(layout, shard, expected_crcs(table, a, layout))
             except ShardDamage as exc:
-                raise damaged(cache.path, cache.attrs, layout.name, int(shard), str(exc)) from None
+                raise damaged(cache.path, cache.attrs, layout.name, shard, str(exc)) from None
+
+    with ThreadPoolExecutor(_OPEN_THREADS, thread_name_prefix="check") as pool:
+        list(pool.map(check, map(int, np.flatnonzero(cache.done_mask()))))  # re-raises the first damage

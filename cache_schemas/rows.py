@@ -81,15 +81,17 @@ class CacheRows:
         return out
 
     def _checksum_column(self) -> np.ndarray:
-        """The crc32c the cache recorded for each row's chunk of this array (0 in shards not done)."""
-        table = layout_of(self.cache_path, CHECKSUMS)
-        column = list(self._open(self.cache_path / CHECKSUMS).attrs[COLUMNS_ATTR]).index(self.name)
-        expected = np.zeros(self.shape[0], dtype=np.uint32)
-        for shard in np.flatnonzero(self._done):
-            start = int(shard) * self._shard_rows
-            rows = read_table_shard(self.cache_path, self._attrs, int(shard), table)
-            expected[start : start + len(rows)] = rows[:, column]
-        return expected
+        """The crc32c the cache recorded for each row's chunk of this array, read through zarr
+        (which checks the table's own crc32c); when that fails, shard by shard, to name the damage."""
+        table = self._open(self.cache_path / CHECKSUMS)
+        column = list(table.attrs[COLUMNS_ATTR]).index(self.name)
+        try:
+            return table[:, column]
+        except Exception:  # noqa: BLE001 -- zarr's crc32c check raises ValueError, blosc RuntimeError
+            layout = layout_of(self.cache_path, CHECKSUMS)
+            for shard in map(int, np.flatnonzero(self._done)):
+                read_table_shard(self.cache_path, self._attrs, shard, layout)  # raises naming the shard
+            raise
 
     # -- the fast path ----------------------------------------------------------------------------
 

@@ -17,6 +17,7 @@ from tqdm import tqdm
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import LOG_Z, Cache, array_specs, create_cache, open_cache
+from cache_schemas.rows import CacheRows
 from diagnostics.depth_stats import check_comparable, gated_log_depth, map_log_ratios
 from cache_schemas.shard_writes import write_shard_arrays
 
@@ -41,9 +42,11 @@ def align_cache(teacher: Cache, gt: Cache, out: Path, progress: bool = False) ->
     )
     aligned = open_cache(out, mode="r+", require_complete=False)
     names = [spec.name for spec in array_specs(len(teacher.cameras), bool(teacher.attrs["has_rgb"]))]
+    # The big arrays through the reader that checks every chunk (the small ones were checked on open).
+    big = {name: CacheRows(teacher.path / name) for name in names if name in ("targets", "rgb")}
     for shard in tqdm(range(aligned.num_shards), unit="shard", desc="align", disable=not progress):
         start, stop = aligned.shard_bounds(shard)
-        values = {name: teacher.array(name)[start:stop] for name in names}
+        values = {name: big[name].read(np.arange(start, stop)) if name in big else teacher.array(name)[start:stop] for name in names}
         values["targets"] = shifted_targets(teacher, gt, start, stop, values["targets"], values["valid"])
         write_shard_arrays(aligned, shard, values)
     return out
