@@ -11,6 +11,7 @@ episodes ?= 2
 # The teacher's own flags, as `g3vla-cache build --help` lists them, e.g.
 # teacher=pi3x teacher_args="--checkpoint model.safetensors" or teacher_args="--random-init --teacher-size tiny".
 teacher_args ?=
+profile ?=
 out ?= caches/$(notdir $(dataset))-$(teacher)
 cache ?= caches/libero-sim_depth
 train_out ?= runs/$(notdir $(cache))
@@ -39,7 +40,7 @@ cache: setup
 	if [ "$(dataset)" = libero ]; then $(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null; fi; \
 	t1=$$(date +%s); \
 	mkdir -p $(dir $(out)); \
-	path=$$($(VENV)/bin/g3vla-cache build --dataset $(dataset) --teacher $(teacher) $(teacher_args) --out $(out)); \
+	path=$$($(VENV)/bin/g3vla-cache build --dataset $(dataset) $(if $(profile),--profile $(profile),) --teacher $(teacher) $(teacher_args) --out $(out)); \
 	t2=$$(date +%s); echo "stages: record $$(( t1 - t0 )) s, build $$(( t2 - t1 )) s" >&2; \
 	echo "$$path"
 
