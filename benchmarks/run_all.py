@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
     "train_step": ("benchmarks.bench_train_step", []),
     "serve": ("benchmarks.bench_serve", ["--dataset", "{dataset}"]),
+    "checksums": ("benchmarks.bench_checksums", ["--dataset", "{dataset}"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
 }
 
@@ -67,6 +68,9 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
             f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms")
     add("wire format / forward pass", get("serve", "serialisation", "ratio"), "pack + unpack + decode a two-camera 256 px observation vs one small-policy forward", "{:.4f}")
     add("forward per observation, batch 8 / batch 1", get("serve", "serialisation", "batch8_over_batch1_per_observation"), "small policy, in process, CPU")
+    add("build with / without checksums", get("checksums", "build", "ratio"), "sim_depth build, format 2 vs the format 1 layout, alternating", "{:.3f}")
+    add("training read with / without checksum checks", get("checksums", "training_read", "ratio"), "CacheTrainingDataset batches, same cache, same rows", "{:.3f}")
+    add("verify frames/s, 1 worker", get("checksums", "verify", "workers_1_frames_per_s"), "every chunk of every shard read, checked, decoded", "{:.0f}")
     for row in get("pi3x", "rows") or []:
         add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
     return out

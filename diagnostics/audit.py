@@ -13,6 +13,7 @@ import numpy as np
 
 from cache_schemas.format import CONF_LOGIT, LOG_Z, Cache
 from cache_schemas.gate import gate_mask
+from cache_schemas.rows import CacheRows
 from diagnostics.consistency import Agreement, cross_view_agreement
 from diagnostics.sampling import spread_rows
 
@@ -85,9 +86,9 @@ def _frame_statistics(cache: Cache, rows: np.ndarray, tau: float) -> _Statistics
         K=cache.array("K").oindex[rows], c2w=cache.array("c2w").oindex[rows], valid=cache.array("valid").oindex[rows],
         log_z=[[] for _ in range(v)], passed=np.zeros(v), counted=np.zeros(v), agreements={p: [] for p in pairs},
     )
-    targets = cache.array("targets")
+    targets = CacheRows(cache.path / "targets")  # checks every chunk it reads (cache_schemas/rows.py)
     for k, r in enumerate(rows):
-        t = targets[int(r)].astype(np.float32)  # (V, 4, H, W)
+        t = targets.read([int(r)])[0].astype(np.float32)  # (V, 4, H, W)
         gate = gate_mask(t[:, CONF_LOGIT], tau) & stats.valid[k][:, None, None]
         for c in range(v):
             stats.counted[c] += gate[c].size
