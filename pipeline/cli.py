@@ -55,6 +55,29 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
     click.echo(str(root))
 
 
+@main.command("libero-calibration")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Table file to write (default: the built-in table the libero profiles read).")
+@click.option("--tasks", default=None, help="Comma-separated SUITE:TASK_ID (default: every task of libero_spatial, _object, _goal, _10 and _90).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def libero_calibration_cmd(out: Path | None, tasks: str | None, quiet: bool) -> None:
+    """Generate LIBERO's calibration table from the simulator: agentview K and pose per task, wrist hand-eye."""
+    from cache_schemas.profiles import builtin_table_path
+    from libero_sim.calibration_tables import TABLE_NAME, generate_table, write_table
+    from libero_sim.simulator import PACKAGED_SUITES, num_tasks
+
+    chosen = None
+    if tasks:
+        try:
+            chosen = [(suite, int(task_id)) for suite, task_id in (t.split(":") for t in tasks.split(","))]
+        except ValueError:
+            raise click.BadParameter(f"expected SUITE:TASK_ID,..., got {tasks!r}", param_hint="--tasks") from None
+        unknown = [f"{s}:{t}" for s, t in chosen if s not in PACKAGED_SUITES or not 0 <= t < num_tasks(s)]
+        if unknown:
+            raise click.BadParameter(f"no such LIBERO task: {', '.join(unknown)}", param_hint="--tasks")
+    click.echo(str(write_table(generate_table(chosen, progress=not quiet), out or builtin_table_path(TABLE_NAME))))
+
+
 def _teacher_options(command):
     """The flags every registered teacher declares (teacher/registry.py), added to `build`."""
     from teacher.registry import all_options
@@ -77,7 +100,7 @@ def _teacher_help() -> str:
 @click.option("--teacher", default="sim_depth", show_default=True, help=_teacher_help())
 @_teacher_options
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Cache folder to create or resume.")
-@click.option("--profile", "profile_file", type=click.Path(path_type=Path), default=None, help="Dataset profile JSON (cameras, transforms, calibration).")
+@click.option("--profile", "profile_file", default=None, help="Dataset profile: a built-in name (libero_hub, libero_openpi) or a JSON file (cameras, transforms, calibration).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
 @click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
 @click.option("--shard-size", default=64, show_default=True)
@@ -88,9 +111,10 @@ def _teacher_help() -> str:
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option("--workers", default=None, type=click.IntRange(min=1), help="CPU worker processes (local; default one per core) or Ray workers (default: one per GPU, else one per CPU).")
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
+@click.option("--repair", is_flag=True, help="First verify the cache and rebuild its damaged shards (g3vla-cache verify).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int | None, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool, **teacher_options) -> None:
+def build(dataset: str, teacher: str, out: Path, profile_file: str | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int | None, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, repair: bool, quiet: bool, **teacher_options) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
@@ -102,7 +126,7 @@ def build(dataset: str, teacher: str, out: Path, profile_file: Path | None, came
     # The batch size the teacher is built with; without --batch-size the executor chooses it.
     spec = TeacherSpec(teacher, teacher_options, BuildTarget(device=device, batch_size=batch_size or BuildTarget.batch_size))
     config = BuildConfig(dataset_root=root, profile=profile, out=out, teacher=spec, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb)
-    runner = make_executor(executor, config, workers=workers, batch_size=batch_size, progress=not quiet, address=address, num_gpus_per_worker=num_gpus_per_worker)
+    runner = make_executor(executor, config, workers=workers, batch_size=batch_size, progress=not quiet, address=address, num_gpus_per_worker=num_gpus_per_worker, repair=repair)
     report = runner.build()
     if report.frames:
         click.echo(report.summary(), err=True)
@@ -123,6 +147,24 @@ def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None
 
     report = audit_cache(open_cache(path, require_complete=False), tau=tau, max_frames=max_frames)
     click.echo(json.dumps(report, indent=2) if as_json else format_report(report))
+
+
+@main.command()
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--workers", default=None, type=click.IntRange(min=1), help="Shards checked at once (default: one per CPU).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def verify(path: Path, as_json: bool, workers: int | None, quiet: bool) -> None:
+    """Read every chunk of every shard and check it; exit status 1 when a shard is damaged or not done."""
+    from cache_schemas.errors import CacheError
+    from diagnostics.verify import format_verify, is_sound, verify_cache
+
+    report = verify_cache(path, workers=workers, progress=not quiet)
+    click.echo(json.dumps(report, indent=2) if as_json else format_verify(report))
+    if not is_sound(report):
+        damaged = ", ".join(report["damaged"]) or "none"
+        raise CacheError(f"cache {report['path']} is not sound: damaged shards {damaged}; {len(report['not_done'])} shards not done; repair with: {report['repair']}")
 
 
 @main.command()

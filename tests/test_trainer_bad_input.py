@@ -59,7 +59,7 @@ def test_dataset_changed(trainer_cache, tmp_path):
     info["fps"] = info["fps"] + 1  # a changed dataset
     (moved / "meta" / "info.json").write_text(json.dumps(info, indent=4))
     set_cache_attrs(cache, root=str(moved))
-    assert_one_line_error(*_train(tmp_path, cache), "not the one cache", "rebuild the cache")
+    assert_one_line_error(*_train(tmp_path, cache), "built from another dataset", "rebuild the cache")
 
 
 @pytest.mark.parametrize(("key", "other"), [("rgb_key", "observation.images.side"), ("extrinsics_key", "observation.calib.side.extrinsics")])
@@ -71,7 +71,7 @@ def test_cache_whose_camera_reads_another_feature(trainer_cache, tmp_path, key, 
     assert profile["cameras"][0]["name"] == "front" and profile["cameras"][0][key] != other
     profile["cameras"][0][key] = other
     set_cache_attrs(cache, profile=profile)
-    assert_one_line_error(*_train(tmp_path, cache), "not the one cache", "rebuild the cache")
+    assert_one_line_error(*_train(tmp_path, cache), "built from another dataset", "rebuild the cache")
 
 
 def test_dataset_that_moved_is_found_with_dataset_option(trainer_cache, tmp_path):

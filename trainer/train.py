@@ -29,13 +29,13 @@ from trainer.checkpoint import (
     prune_checkpoints,
     read_state,
     save_checkpoint,
-    save_inference_weights,
 )
 from trainer.curriculum import make_optimizer, set_trainable
 from trainer.data import CacheTrainingDataset, make_loader
 from trainer.losses import gated_distillation_loss
 from trainer.metrics import MetricsLog, plot_losses
 from trainer.policies import G3Policy, build_policy
+from trainer.policy_file import POLICY_FILE, policy_metadata, write_policy_file
 from trainer.recipe import Recipe, Stage
 from trainer.schedule import learning_rate
 
@@ -170,13 +170,8 @@ def train_step(policy: G3Policy, optimizer: torch.optim.Optimizer, params: list,
 
 
 def save_policy(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset) -> None:
-    """policy.safetensors: what inference needs (no point head)."""
-    recipe = run.recipe
-    save_inference_weights(
-        run.out / "policy.safetensors", policy.inference_state_dict(),
-        {"policy": recipe.policy, "recipe": recipe.as_dict(), "cameras": list(data.spec.cameras),
-         "stats": {k: {s: v.tolist() for s, v in st.items()} for k, st in data.stats.items()}},
-    )
+    """policy.safetensors: everything inference needs (trainer/policy_file.py; no point head)."""
+    write_policy_file(run.out / POLICY_FILE, policy, policy_metadata(run.recipe, data, policy))
 
 
 def stage_offset(recipe: Recipe, stage_index: int) -> int:

@@ -45,9 +45,11 @@ class PipelineExecutor(ABC):
 
     name: str = "executor"
 
-    def __init__(self, config: BuildConfig, progress: bool = True):
+    def __init__(self, config: BuildConfig, progress: bool = True, repair: bool = False):
+        """`repair`: first verify the cache and clear its damaged shards, so they are rebuilt."""
         self.config = config
         self.progress = progress
+        self.repair = repair
         self.cache: Cache | None = None
 
     def build(self) -> BuildReport:
@@ -58,6 +60,10 @@ class PipelineExecutor(ABC):
         self.cache = prepare_cache(self.config, source, self.config.describe_teacher())
         del source
         with build_lock(self.config.out):
+            if self.repair:
+                from pipeline.repair import clear_damaged_shards
+
+                self.log(f"repair: rebuilding damaged shards {clear_damaged_shards(self.cache, progress=self.progress) or 'none'}")
             todo = self.shards_to_do(self.cache)
             resumed = self.cache.num_shards - len(todo)
             if resumed:
@@ -96,18 +102,19 @@ def with_teacher_batch_size(config: BuildConfig, batch_size: int) -> BuildConfig
     return dataclasses.replace(config, teacher=dataclasses.replace(config.teacher, target=target))
 
 
-def make_executor(name: str, config: BuildConfig, *, workers: int | None = None, batch_size: int | None = None, progress: bool = True, address: str | None = None, num_gpus_per_worker: float = 0.0) -> PipelineExecutor:
+def make_executor(name: str, config: BuildConfig, *, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False, address: str | None = None, num_gpus_per_worker: float = 0.0) -> PipelineExecutor:
     """The executor the command line names: "local" (stage processes) or "ray" (a Ray cluster)."""
     if name == "local":
         from pipeline.executors.local import LocalExecutor
 
-        return LocalExecutor(config, workers=workers, batch_size=batch_size, progress=progress)
+        return LocalExecutor(config, workers=workers, batch_size=batch_size, progress=progress, repair=repair)
+    ray_options = {"workers": workers, "batch_size": batch_size, "progress": progress, "repair": repair, "address": address, "num_gpus_per_worker": num_gpus_per_worker}
     if name == "ray":
         from pipeline.executors.ray_data import RayDataExecutor
 
-        return RayDataExecutor(config, workers=workers, batch_size=batch_size, progress=progress, address=address, num_gpus_per_worker=num_gpus_per_worker)
+        return RayDataExecutor(config, **ray_options)
     if name == "ray-actors":  # the hand-made actor pool Ray Data replaced, kept for benchmarks/bench_ray.py
         from pipeline.executors.ray_executor import RayExecutor
 
-        return RayExecutor(config, workers=workers, batch_size=batch_size, progress=progress, address=address, num_gpus_per_worker=num_gpus_per_worker)
+        return RayExecutor(config, **ray_options)
     raise ValueError(f"unknown executor {name!r}")

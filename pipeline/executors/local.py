@@ -108,10 +108,11 @@ class LocalExecutor(PipelineExecutor):
         batch_size: int | None = None,
         progress: bool = True,
         teacher_factory: Callable[[BuildConfig], Teacher] = make_teacher,
+        repair: bool = False,
     ):
         """`batch_size`: view-frames per teacher call (None: probed on a GPU, a default on the CPU).
         `teacher_factory` builds the teacher in its process (benchmarks pass a stand-in)."""
-        super().__init__(config, progress)
+        super().__init__(config, progress, repair)
         self.workers = workers or max(1, (os.cpu_count() or 2))
         self.batch_size = batch_size
         self.teacher_factory = teacher_factory

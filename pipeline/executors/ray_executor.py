@@ -57,8 +57,8 @@ class RayExecutor(PipelineExecutor):
 
     name = "ray"
 
-    def __init__(self, config: BuildConfig, workers: int | None = None, batch_size: int | None = None, progress: bool = True, address: str | None = None, num_gpus_per_worker: float = 0.0):
-        super().__init__(config, progress)
+    def __init__(self, config: BuildConfig, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False, address: str | None = None, num_gpus_per_worker: float = 0.0):
+        super().__init__(config, progress, repair)
         self.workers, self.batch_size, self.address, self.num_gpus_per_worker = workers, batch_size, address, num_gpus_per_worker
 
     def run(self, shards: list[int]) -> StageTimes:
