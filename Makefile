@@ -13,6 +13,13 @@ teacher_size ?= full
 out ?= caches/$(notdir $(dataset))-$(teacher)
 cache ?= caches/libero-sim_depth
 train_out ?= runs/$(notdir $(cache))
+policy ?= scripted
+suites ?= libero_object
+trials ?= 5
+clients ?= 2
+port ?= 8000
+eval_out ?= runs/eval-$(notdir $(policy))-$(subst $(comma),-,$(suites))
+comma := ,
 TEACHER_ARGS := $(if $(checkpoint),--checkpoint $(checkpoint),$(if $(filter pi3x,$(teacher)),--random-init --teacher-size $(teacher_size),))
 
 # Python 3.12: python3.12 on PATH (a pyenv shim that has no 3.12 active fails its check), else any
@@ -23,7 +30,7 @@ for p in "$$(command -v python3.12 || true)" "$$(pyenv root 2>/dev/null || echo 
 done; echo "error: Python 3.12 not found (install python3.12 or pyenv install 3.12)" >&2; exit 1
 endef
 
-.PHONY: setup cache train audit test bench
+.PHONY: setup cache train audit test bench eval
 
 $(VENV)/.installed: pyproject.toml
 	@t0=$$(date +%s); py=$$($(find_python312)); \
@@ -55,3 +62,8 @@ test: setup
 bench: setup
 	@$(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null
 	@$(PY) -m benchmarks.run_all --dataset libero
+
+# make eval policy=RUN_DIR suites=libero_object trials=5 -- serve the policy, run the LIBERO clients, print the table
+eval: setup
+	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port) & server=$$!; trap 'kill $$server 2>/dev/null' EXIT; \
+	$(VENV)/bin/g3vla-eval libero --server ws://127.0.0.1:$(port) --suites $(suites) --trials-per-task $(trials) --clients $(clients) --out $(eval_out)

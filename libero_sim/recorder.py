@@ -23,7 +23,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from libero_sim import simulator
-from libero_sim.scripted_policy import GRIPPER_OPEN, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
+from libero_sim.scripted_policy import GRIPPER_OPEN, LiveGeometry, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -134,7 +134,9 @@ def episode_schedule(suites: Sequence[str], episodes: int, seed: int) -> list[Ep
 
 
 def start_episode(env: OffScreenRenderEnv, spec: EpisodeSpec, seed: int) -> dict[str, np.ndarray]:
-    """Reset to the spec's packaged init state and let it settle; returns the first observation."""
+    """Reset to the spec's packaged init state and let it settle; returns the first observation.
+    This is also the evaluation protocol's start of a trial (openpi's: reset, init state, 10 no-op
+    steps with the gripper open), so recorded frames and evaluation observations match."""
     env.seed(seed)
     env.reset()
     obs = env.set_init_state(simulator.init_states(spec.suite, spec.task_id)[spec.init_index])
@@ -158,7 +160,7 @@ def scripted_episode(
     """Run the scripted policy from `obs`, one Step per control step, until the task succeeds,
     the script ends, or `max_steps`. The simulator still holds a step's state while it is being
     consumed (read its cameras then); afterwards `env.check_success()` tells the outcome."""
-    policy = ScriptedPickPlace(env, goal)
+    policy = ScriptedPickPlace(LiveGeometry(env), goal)
     for _ in range(max_steps):
         action = policy(obs)
         yield Step(obs=obs, sim_state=env.get_sim_state(), action=action)

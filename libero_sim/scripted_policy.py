@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
 
@@ -41,6 +41,41 @@ def pick_place_goal(suite: str, task_id: int) -> PickPlaceGoal | None:
     )
 
 
+class SceneGeometry(Protocol):
+    """What the scripted policy reads about the scene besides the observation, at the current step."""
+
+    def entity_names(self) -> list[str]: ...
+
+    def bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World (low, high) corners of an object's or fixture's rendered vertices."""
+
+    def gripper_points(self) -> np.ndarray:
+        """(N, 3) world points spanning the gripper's collision shape."""
+
+    def site_bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        """World (low, high) corners of a box site such as a containment region."""
+
+
+class LiveGeometry:
+    """SceneGeometry read from a running env (in-process: the recorder, the reference rollout)."""
+
+    def __init__(self, env: OffScreenRenderEnv) -> None:
+        self.env = env
+
+    def entity_names(self) -> list[str]:
+        return simulator.entity_names(self.env)
+
+    def bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        points = simulator.object_vertices(self.env, name)
+        return points.min(axis=0), points.max(axis=0)
+
+    def gripper_points(self) -> np.ndarray:
+        return simulator.gripper_vertices(self.env)
+
+    def site_bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
+        return simulator.site_bounds(self.env, name)
+
+
 def _orientation_error(target: np.ndarray, current_quat: np.ndarray) -> np.ndarray:
     """World-frame axis-angle rotating the current eef orientation onto `target` (3x3)."""
     from robosuite.utils.transform_utils import mat2quat, quat2axisangle, quat2mat
@@ -54,7 +89,8 @@ class ScriptedPickPlace:
     Phases: above the grasp point, down to it, close, lift, carry above the target, lower, open,
     retreat. Actions are delta-position OSC commands (LIBERO scales 1.0 to 5 cm) clipped to
     [-1, 1]; the orientation is held at its start value, so the fingers stay along the world y
-    axis, where LIBERO's Panda starts. Geometry comes from the objects' rendered vertices.
+    axis, where LIBERO's Panda starts. Geometry comes from the objects' rendered vertices, read
+    through `scene` (a live env, or a snapshot that travelled with the observation).
     """
 
     HOVER = 0.10  # metres above the grasp point before descending
@@ -68,8 +104,8 @@ class ScriptedPickPlace:
     MAX_PHASE_STEPS = 60  # a motion that has not converged by then is given up as blocked
     MISSED_GRASP = 0.0015  # metres from a finger's closed stop below which it holds nothing
 
-    def __init__(self, env: OffScreenRenderEnv, goal: PickPlaceGoal) -> None:
-        self.env = env
+    def __init__(self, scene: SceneGeometry, goal: PickPlaceGoal) -> None:
+        self.scene = scene
         self.goal = goal
         self.phase = "approach"
         self.phase_steps = 0
@@ -84,8 +120,7 @@ class ScriptedPickPlace:
         return self.phase == "done"
 
     def _bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
-        points = simulator.object_vertices(self.env, name)
-        return points.min(axis=0), points.max(axis=0)
+        return self.scene.bounds(name)
 
     def _grasp_candidates(self) -> list[np.ndarray]:
         """Grasp points, most central first: along a narrow object's length, or at either end of
@@ -101,8 +136,8 @@ class ScriptedPickPlace:
 
     def _grasp_point(self, eef: np.ndarray) -> np.ndarray:
         """The candidate grasp where the gripper would overlap other things least."""
-        gripper = simulator.gripper_vertices(self.env) - eef
-        obstacles = [self._bounds(n) for n in simulator.entity_names(self.env) if n != self.goal.picked]
+        gripper = self.scene.gripper_points() - eef
+        obstacles = [self._bounds(n) for n in self.scene.entity_names() if n != self.goal.picked]
 
         def overlap(grasp: np.ndarray) -> int:
             moved = gripper + grasp
@@ -122,7 +157,7 @@ class ScriptedPickPlace:
             self.release_z = hi[2] + self.RELEASE_GAP + self.hold_offset
         else:
             # Lower into the containment region rather than dropping from above its rim.
-            lo, region_hi = simulator.site_bounds(self.env, self.goal.region)
+            lo, region_hi = self.scene.site_bounds(self.goal.region)
             self.place_xy = (lo[:2] + region_hi[:2]) / 2
             self.release_z = lo[2] + self.RELEASE_GAP + self.hold_offset
 

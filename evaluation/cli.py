@@ -1,0 +1,135 @@
+"""`g3vla-eval`: LIBERO rollouts against a policy server, and their report.
+
+    g3vla-eval libero --server ws://127.0.0.1:8000 --suites libero_spatial,libero_object,libero_goal,libero_10
+                      [--tasks 0,3] [--trials-per-task 50] [--seed 7] [--clients 4 | --executor ray [--address auto]]
+                      [--videos-per-task 2] [--out DIR]
+    g3vla-eval report DIR [--json]
+
+Every user-facing failure is a one-line `error: ...` on stderr and exit status 1.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+from functools import wraps
+from pathlib import Path
+
+import click
+
+from cache_schemas.errors import G3VLAError
+from evaluation import protocol
+
+
+def _user_errors(fn):
+    @wraps(fn)
+    def wrapper(*args, **kwargs):
+        try:
+            return fn(*args, **kwargs)
+        except G3VLAError as exc:
+            click.echo(f"error: {exc}", err=True)
+            sys.exit(1)
+
+    return wrapper
+
+
+@click.group()
+def main() -> None:
+    """LIBERO evaluation of a policy served over the websocket protocol."""
+
+
+def _ints(text: str | None) -> list[int] | None:
+    if text is None:
+        return None
+    try:
+        return [int(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise protocol.EvaluationError(f"--tasks takes task ids like 0,3; got {text!r}") from None
+
+
+def _server_metadata(server: str, api_key: str | None) -> dict:
+    from evaluation.observation import server_cameras
+    from libero_sim import simulator
+    from serving.client import PolicyClient, PolicyServerError
+
+    try:
+        with PolicyClient(server, api_key, connect_timeout_s=120) as client:
+            metadata = client.metadata
+    except PolicyServerError as exc:
+        raise protocol.EvaluationError(str(exc)) from None
+    server_cameras(metadata)
+    if metadata.get("action_dim", simulator.ACTION_DIM) != simulator.ACTION_DIM:
+        raise protocol.EvaluationError(f"the policy's action_dim is {metadata.get('action_dim')}; LIBERO takes {simulator.ACTION_DIM}")
+    return metadata
+
+
+@main.command()
+@click.option("--server", default="ws://127.0.0.1:8000", show_default=True, help="Policy server address.")
+@click.option("--suites", default=",".join(protocol.SUITES), show_default=True)
+@click.option("--tasks", default=None, help="Task ids of each suite, e.g. 0,3 (default: all).")
+@click.option("--trials-per-task", default=protocol.TRIALS_PER_TASK, show_default=True, type=click.IntRange(1))
+@click.option("--seed", default=protocol.SEED, show_default=True)
+@click.option("--clients", default=1, show_default=True, type=click.IntRange(1), help="Client processes on this machine.")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True)
+@click.option("--address", default=None, help="Ray cluster address (e.g. auto); default: a local Ray instance.")
+@click.option("--videos-per-task", default=2, show_default=True, type=click.IntRange(0), help="MP4s of the first N trials of each task.")
+@click.option("--out", type=click.Path(path_type=Path), default=Path("runs/eval"), show_default=True, help="Results folder (a rerun resumes it).")
+@click.option("--max-steps", default=None, type=click.IntRange(1), help="Override every suite's step limit (smoke tests; not the protocol).")
+@click.option("--api-key", default=lambda: os.environ.get("G3VLA_API_KEY"), help="Sent as 'Authorization: Api-Key KEY' [env G3VLA_API_KEY].")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def libero(server, suites, tasks, trials_per_task, seed, clients, executor, address, videos_per_task, out, max_steps, api_key, quiet) -> None:
+    """Run the LIBERO protocol's trials against a policy server; print the table."""
+    from tqdm.auto import tqdm
+
+    from evaluation import executors, report
+    from evaluation.results import ResultsLog, check_run, pending
+    from evaluation.trial import RunConfig
+
+    specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task)
+    metadata = _server_metadata(server, api_key)
+    check_run(out, {"seed": seed, "max_steps_override": max_steps, "policy": json.loads(json.dumps(metadata, default=str))})
+    todo = pending(specs, out)
+    click.echo(f"{len(specs) - len(todo)} of {len(specs)} trials already in {out}; running {len(todo)}", err=True)
+    config = RunConfig(server=server, out=str(out), seed=seed, max_steps_override=max_steps, videos_per_task=videos_per_task, api_key=api_key)
+    bar = tqdm(total=len(todo), desc="trials", unit="trial", disable=quiet)
+    wins = [0, 0]
+    with ResultsLog(out) as log:
+
+        def on_result(record: dict) -> None:
+            log.append(record)
+            wins[0] += bool(record["success"])
+            wins[1] += 1
+            bar.set_postfix(success=f"{wins[0]}/{wins[1]} ({wins[0] / wins[1]:.0%})")
+            bar.update()
+
+        try:
+            if executor == "ray":
+                executors.run_ray(todo, config, on_result, address)
+            elif clients == 1:
+                executors.run_in_process(todo, config, on_result)
+            else:
+                executors.run_client_processes(todo, config, clients, on_result)
+        finally:
+            bar.close()
+    summary = report.load_summary(out)
+    report.plot(summary, out / "report.png")
+    click.echo(report.format_table(summary))
+
+
+@main.command("report")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@_user_errors
+def report_cmd(out: Path, as_json: bool) -> None:
+    """Successes / trials, rate and 95% Wilson interval per task, per suite and macro; writes OUT/report.png."""
+    from evaluation import report
+
+    summary = report.load_summary(out)
+    report.plot(summary, out / "report.png")
+    click.echo(json.dumps(summary, indent=2) if as_json else report.format_table(summary))
+
+
+if __name__ == "__main__":
+    main()

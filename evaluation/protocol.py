@@ -1,0 +1,79 @@
+"""The evaluation protocol's constants and the list of trials (openpi `examples/libero/main.py`,
+which the paper follows; FACTS.md, "LIBERO evaluation protocol")."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass
+
+import numpy as np
+
+from cache_schemas.errors import G3VLAError
+
+IMAGE_SIZE = 256  # OffScreenRenderEnv camera_heights = camera_widths
+SEED = 7  # numpy and env.seed
+WAIT_STEPS = 10  # no-op steps after the init state, before the policy acts (objects settle)
+WAIT_ACTION = np.array([0, 0, 0, 0, 0, 0, -1], dtype=np.float64)  # still, gripper open
+REPLAN_STEPS = 5  # actions executed from each chunk before asking again
+TRIALS_PER_TASK = 50
+# Policy steps per trial, not counting the wait (the longest demonstration of each suite, rounded up).
+MAX_STEPS: dict[str, int] = {
+    "libero_spatial": 220,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_10": 520,
+    "libero_90": 400,
+}
+SUITES = ("libero_spatial", "libero_object", "libero_goal", "libero_10")  # the paper's four
+
+
+class EvaluationError(G3VLAError):
+    """The evaluation cannot go on as asked (bad arguments, results of another run, server gone)."""
+
+
+@dataclass(frozen=True, order=True)
+class TrialSpec:
+    """One trial: init state `trial` of a task (openpi: trial k starts from init state k)."""
+
+    suite: str
+    task_id: int
+    trial: int
+
+    @property
+    def init_state(self) -> int:
+        return self.trial
+
+    @property
+    def key(self) -> tuple[str, int, int]:
+        return (self.suite, self.task_id, self.trial)
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+def max_steps(suite: str, override: int | None = None) -> int:
+    """The suite's step limit, or `override` (smoke tests only: results say which was used)."""
+    if override is not None:
+        return override
+    if suite not in MAX_STEPS:
+        raise EvaluationError(f"unknown suite {suite!r}; expected one of {', '.join(MAX_STEPS)}")
+    return MAX_STEPS[suite]
+
+
+def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_task: int) -> list[TrialSpec]:
+    """Every trial of the run, ordered by suite, task and trial (so a client keeps its env)."""
+    from libero_sim import simulator
+
+    specs = []
+    for suite in suites:
+        max_steps(suite)  # unknown suites fail before any work
+        n_tasks = simulator.num_tasks(suite)
+        chosen = range(n_tasks) if tasks is None else tasks
+        for task_id in chosen:
+            if not 0 <= task_id < n_tasks:
+                raise EvaluationError(f"{suite} has tasks 0-{n_tasks - 1}; got task {task_id}")
+            n_init = len(simulator.init_states(suite, task_id))
+            if trials_per_task > n_init:
+                raise EvaluationError(f"{suite} task {task_id} has {n_init} init states; asked for {trials_per_task} trials")
+            specs += [TrialSpec(suite, task_id, k) for k in range(trials_per_task)]
+    return specs

@@ -1,0 +1,100 @@
+"""`g3vla-eval report`: successes / trials, rate and 95% Wilson interval per task, per suite,
+pooled over all trials and as the macro average of the suites (the paper's headline number), as a
+table, a PNG bar chart, or JSON."""
+
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from evaluation import protocol
+from evaluation.protocol import EvaluationError
+from evaluation.results import read_results
+
+Z95 = 1.959963984540054  # two-sided 95% normal quantile
+
+
+def wilson(successes: int, trials: int, z: float = Z95) -> tuple[float, float]:
+    """Wilson score interval of a binomial rate (sound at 0 and at n successes, unlike the normal one)."""
+    if trials == 0:
+        return (0.0, 1.0)
+    p = successes / trials
+    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
+    half = z * math.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / (1 + z * z / trials)
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def _row(name: str, records: list[dict[str, Any]]) -> dict[str, Any]:
+    n, k = len(records), sum(bool(r["success"]) for r in records)
+    lo, hi = wilson(k, n)
+    return {"name": name, "successes": k, "trials": n, "rate": k / n if n else 0.0, "ci95": [lo, hi],
+            "errors": sum(r.get("error") is not None for r in records)}
+
+
+def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
+    """Per task, per suite, pooled and macro rows of a run's records."""
+    by_task: dict[tuple[str, int], list] = defaultdict(list)
+    for r in records:
+        by_task[(r["suite"], r["task_id"])].append(r)
+    tasks = []
+    for (suite, task_id), rs in sorted(by_task.items()):
+        tasks.append({**_row(f"{suite} task {task_id}", rs), "suite": suite, "task_id": task_id, "task": rs[0]["task"]})
+    suites = [{**_row(s, [r for r in records if r["suite"] == s]), "suite": s} for s in sorted({r["suite"] for r in records})]
+    overridden = sorted({r["suite"] for r in records if r["max_steps"] != protocol.MAX_STEPS.get(r["suite"])})
+    return {
+        "tasks": tasks,
+        "suites": suites,
+        "all": _row("all trials", records),
+        "macro_rate": sum(s["rate"] for s in suites) / len(suites) if suites else 0.0,
+        "protocol_step_limits": not overridden,  # False: a smoke run with --max-steps, not the paper's protocol
+    }
+
+
+def load_summary(out: Path) -> dict[str, Any]:
+    records = read_results(out)
+    if not records:
+        raise EvaluationError(f"{out} holds no finished trials ({out}/results.jsonl)")
+    return summarize(records)
+
+
+def format_table(summary: dict[str, Any]) -> str:
+    lines = [f"{'':44s} {'succ/trials':>11s} {'rate':>6s}  {'95% Wilson':>13s}  errors"]
+
+    def line(row: dict[str, Any], indent: str = "") -> str:
+        lo, hi = row["ci95"]
+        return f"{indent + row['name']:44.44s} {row['successes']:>5d}/{row['trials']:<5d} {row['rate']:6.1%}  [{lo:5.1%}, {hi:5.1%}]  {row['errors']}"
+
+    for suite in summary["suites"]:
+        for task in (t for t in summary["tasks"] if t["suite"] == suite["suite"]):
+            lines.append(line(task, "  "))
+        lines.append(line(suite))
+    lines.append(line(summary["all"]))
+    lines.append(f"{'macro average over suites':44s} {'':11s} {summary['macro_rate']:6.1%}")
+    if not summary["protocol_step_limits"]:
+        lines.append("note: step limits overridden (--max-steps): not the paper's protocol")
+    return "\n".join(lines)
+
+
+def plot(summary: dict[str, Any], path: Path) -> Path:
+    """Bar chart of the task and suite rates with their Wilson intervals."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    rows = [*summary["tasks"], *summary["suites"], summary["all"]]
+    colours = ["tab:blue"] * len(summary["tasks"]) + ["tab:orange"] * len(summary["suites"]) + ["tab:green"]
+    rates = [r["rate"] for r in rows]
+    errors = [[r["rate"] - r["ci95"][0] for r in rows], [r["ci95"][1] - r["rate"] for r in rows]]
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.45 * len(rows) + 2), 4.5))
+    ax.bar(range(len(rows)), rates, yerr=errors, color=colours, capsize=3)
+    ax.set_xticks(range(len(rows)), [f"{r['name']}\n{r['successes']}/{r['trials']}" for r in rows], rotation=60, ha="right", fontsize=7)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% Wilson interval)")
+    ax.set_title(f"LIBERO success; macro average {summary['macro_rate']:.1%}")
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,94 @@
+"""Trial results: one JSON line per finished trial in `<out>/results.jsonl`, appended, flushed and
+fsynced when the trial ends, by the one process that collects results (so lines never
+interleave). A killed run leaves at most a torn last line, which reading ignores and the next
+append starts after; a rerun skips the trials already there."""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+from typing import Any
+
+from evaluation.protocol import EvaluationError, TrialSpec
+
+RESULTS = "results.jsonl"
+RUN = "run.json"
+
+
+def results_path(out: Path) -> Path:
+    return Path(out) / RESULTS
+
+
+def read_results(out: Path) -> list[dict[str, Any]]:
+    """Finished trials in the order they were written (a torn last line is skipped)."""
+    path = results_path(out)
+    if not path.is_file():
+        return []
+    records = []
+    lines = path.read_text().split("\n")
+    for i, line in enumerate(lines):
+        if not line.strip():
+            continue
+        try:
+            records.append(json.loads(line))
+        except json.JSONDecodeError:
+            if i < len(lines) - 1:  # only the last line, written when the run was killed, may be torn
+                raise EvaluationError(f"{path} line {i + 1} is not JSON; it is not a results file of g3vla-eval") from None
+    return records
+
+
+def finished_keys(out: Path) -> set[tuple[str, int, int]]:
+    return {(r["suite"], r["task_id"], r["trial"]) for r in read_results(out)}
+
+
+class ResultsLog:
+    """Appends trial records; opening it cuts a torn last line left by a killed run (that trial
+    was not finished, so it runs again)."""
+
+    def __init__(self, out: Path) -> None:
+        path = results_path(out)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        if path.is_file():
+            data = path.read_bytes()
+            if data and not data.endswith(b"\n"):
+                with open(path, "r+b") as f:
+                    f.truncate(data.rfind(b"\n") + 1)
+        self._file = open(path, "ab")
+
+    def append(self, record: dict[str, Any]) -> None:
+        self._file.write((json.dumps(record, sort_keys=True) + "\n").encode())
+        self._file.flush()
+        os.fsync(self._file.fileno())
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> ResultsLog:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def check_run(out: Path, run: dict[str, Any]) -> None:
+    """Record the run's settings on the first run; refuse a rerun whose settings differ (its
+    trials would not be comparable with the ones already there)."""
+    path = Path(out) / RUN
+    if path.is_file():
+        previous = json.loads(path.read_text())
+        changed = sorted(k for k in run if previous.get(k) != run[k])
+        if changed:
+            raise EvaluationError(
+                f"{out} holds results of a run with other settings ({', '.join(f'{k}: {previous.get(k)!r} -> {run[k]!r}' for k in changed)}); use another --out"
+            )
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(run, indent=2, sort_keys=True))
+    tmp.replace(path)
+
+
+def pending(specs: list[TrialSpec], out: Path) -> list[TrialSpec]:
+    done = finished_keys(out)
+    return [s for s in specs if s.key not in done]

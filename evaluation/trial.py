@@ -1,0 +1,197 @@
+"""One trial of the protocol, the unit of work every executor runs: reset to init state k, wait,
+then ask the server for a chunk, execute its first REPLAN_STEPS actions, ask again, until the env
+says done or the suite's step limit. Any exception is a failed trial with its message, except the
+server going away, which stops the run (its trials are not the policy's failures)."""
+
+from __future__ import annotations
+
+import time
+import traceback
+import uuid
+from collections import deque
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from evaluation import protocol
+from evaluation.observation import server_cameras, wire_observation
+from evaluation.protocol import TrialSpec
+from evaluation.video import TrialVideo
+from libero_sim import simulator
+from libero_sim.recorder import EpisodeSpec, start_episode
+from libero_sim.served_scripted_policy import privileged_observation
+from serving.client import PolicyClient, PolicyServerError
+
+if TYPE_CHECKING:
+    from libero.libero.envs import OffScreenRenderEnv
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """What every trial of a run shares (picklable: it travels to client processes and Ray tasks)."""
+
+    server: str
+    out: str
+    seed: int = protocol.SEED
+    max_steps_override: int | None = None
+    videos_per_task: int = 0
+    api_key: str | None = None
+
+
+@dataclass
+class Timing:
+    """Seconds spent per part of a trial; `policy` is the server's own report, inside `request`."""
+
+    reset: float = 0.0
+    env_step: float = 0.0
+    observation: float = 0.0
+    request: float = 0.0
+    policy: float = 0.0
+    video: float = 0.0
+    requests: int = 0
+
+    def as_dict(self) -> dict[str, float]:
+        return {k: round(v, 4) if isinstance(v, float) else v for k, v in self.__dict__.items()}
+
+
+@dataclass
+class Outcome:
+    success: bool = False
+    steps: int = 0
+    timing: Timing = field(default_factory=Timing)
+
+
+class EnvPool:
+    """The env of the task a process last ran (building one takes seconds; trials of a task reuse it)."""
+
+    def __init__(self) -> None:
+        self._key: tuple[str, int] | None = None
+        self._env: OffScreenRenderEnv | None = None
+
+    def get(self, suite: str, task_id: int) -> OffScreenRenderEnv:
+        if self._key != (suite, task_id):
+            self.close()
+            self._env = simulator.make_env(suite, task_id, protocol.IMAGE_SIZE)
+            self._key = (suite, task_id)
+        return self._env
+
+    def close(self) -> None:
+        if self._env is not None:
+            self._env.close()
+        self._env, self._key = None, None
+
+
+def _server_ms(timing: Any) -> float:
+    """The policy's own time from a reply's server_timing (openpi: infer_ms), in seconds."""
+    if isinstance(timing, dict):
+        for key in ("infer_ms", "policy_ms"):
+            if isinstance(timing.get(key), int | float):
+                return float(timing[key]) / 1000.0
+    return 0.0
+
+
+def _chunk(reply: dict[str, Any], action_dim: int) -> np.ndarray:
+    actions = np.asarray(reply.get("actions"))
+    if actions.ndim != 2 or actions.shape[0] < 1 or actions.shape[1] != action_dim or not np.all(np.isfinite(actions)):
+        raise ValueError(f"the policy returned actions of shape {actions.shape}; expected (horizon >= 1, {action_dim}) finite values")
+    return actions.astype(np.float64)
+
+
+def rollout(
+    env: OffScreenRenderEnv, client: PolicyClient, spec: TrialSpec, config: RunConfig, video: TrialVideo | None = None
+) -> Outcome:
+    """The protocol's episode loop on an env of the spec's task."""
+    outcome = Outcome()
+    timing = outcome.timing
+    cameras = server_cameras(client.metadata)
+    privileged = bool(client.metadata.get("privileged"))
+    prompt = simulator.task_language(spec.suite, spec.task_id)
+    episode = f"{spec.suite}/{spec.task_id}/{spec.trial}/{uuid.uuid4().hex}"
+    limit = protocol.max_steps(spec.suite, config.max_steps_override)
+
+    t = time.perf_counter()
+    # Seeded per trial rather than once per task (openpi), so a trial's outcome does not depend on
+    # which trials ran before it in the same process: sharding and resuming change nothing.
+    np.random.seed(config.seed)
+    # The recorder's start: env.seed, reset, set_init_state(k), WAIT_STEPS no-op steps (gripper open).
+    obs = start_episode(env, EpisodeSpec(spec.suite, spec.task_id, spec.init_state), config.seed)
+    timing.reset = time.perf_counter() - t
+    plan: deque[np.ndarray] = deque()
+    frames = None
+    while outcome.steps < limit:
+        if not plan or video is not None:
+            t = time.perf_counter()
+            request, frames = wire_observation(env, obs, cameras, prompt)
+            timing.observation += time.perf_counter() - t
+            if video is not None:
+                t = time.perf_counter()
+                video.add(frames)
+                timing.video += time.perf_counter() - t
+        if not plan:
+            t = time.perf_counter()
+            if privileged:
+                request.update(privileged_observation(env, obs, spec.suite, spec.task_id, episode, first=timing.requests == 0))
+            timing.observation += time.perf_counter() - t
+            t = time.perf_counter()
+            reply = client.infer(request)
+            timing.request += time.perf_counter() - t
+            timing.policy += _server_ms(reply.get("server_timing"))
+            timing.requests += 1
+            plan.extend(_chunk(reply, simulator.ACTION_DIM)[: protocol.REPLAN_STEPS])
+        t = time.perf_counter()
+        obs, _, done, _ = env.step(plan.popleft())
+        timing.env_step += time.perf_counter() - t
+        outcome.steps += 1
+        if done:
+            outcome.success = True
+            break
+    if video is not None:
+        video.add(simulator.camera_frames(env, obs))
+    return outcome
+
+
+def run_trial(spec: TrialSpec, config: RunConfig, envs: EnvPool) -> dict[str, Any]:
+    """Run one trial and return its record; raises PolicyServerError when the server is gone."""
+    started = time.time()
+    t0 = time.perf_counter()
+    video = TrialVideo(Path(config.out), spec.suite, spec.task_id, spec.trial) if spec.trial < config.videos_per_task else None
+    outcome, error, video_file = Outcome(), None, None
+    try:
+        env = envs.get(spec.suite, spec.task_id)
+        with PolicyClient(config.server, config.api_key) as client:
+            outcome = rollout(env, client, spec, config, video)
+    except PolicyServerError:
+        if video is not None:
+            video.abandon()
+        raise
+    except Exception as exc:  # noqa: BLE001 -- every other failure is the trial's, recorded
+        error = f"{type(exc).__name__}: {exc}"
+        tb = traceback.extract_tb(exc.__traceback__)
+        if tb:
+            error += f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})"
+        envs.close()  # a broken env is not reused
+    if video is not None:
+        video_file = str(video.finish("success" if outcome.success else "failure").relative_to(config.out))
+    return trial_record(spec, config, outcome, error, time.perf_counter() - t0, started, video_file)
+
+
+def trial_record(
+    spec: TrialSpec, config: RunConfig, outcome: Outcome, error: str | None, wall_s: float, started: float | None, video: str | None
+) -> dict[str, Any]:
+    """The JSON line of a finished trial."""
+    return {
+        **spec.to_dict(),
+        "task": simulator.task_language(spec.suite, spec.task_id),
+        "init_state": spec.init_state,
+        "seed": config.seed,
+        "max_steps": protocol.max_steps(spec.suite, config.max_steps_override),
+        "success": outcome.success,
+        "steps": outcome.steps,
+        "wall_s": round(wall_s, 3),
+        "started_at": started,
+        "error": error,
+        "video": video,
+        "timing": outcome.timing.as_dict(),
+    }

@@ -1,0 +1,145 @@
+"""The evaluation protocol against the real LIBERO simulator and a fake policy server on 127.0.0.1
+that records what it was asked and returns known actions: wait, chunking, step limit, success
+from `done`, the observation on the wire (equal to the recorder's frame), videos."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pytest.importorskip("libero")
+
+from fake_policy_server import FakeServer, KnownActions  # noqa: E402
+
+from evaluation import protocol  # noqa: E402
+from evaluation.protocol import TrialSpec  # noqa: E402
+from evaluation.trial import EnvPool, RunConfig, rollout, run_trial  # noqa: E402
+from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
+from serving.client import PolicyClient  # noqa: E402
+
+SUITE, TASK = "libero_object", 0
+
+
+class StepSpy:
+    """A real env whose step() calls are recorded; optionally `done` is forced at policy step N
+    (counted after the wait) to check that success is read from it."""
+
+    def __init__(self, env, done_at: int | None = None) -> None:
+        self._env = env
+        self.actions: list[np.ndarray] = []
+        self.done_at = done_at
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def step(self, action):
+        self.actions.append(np.array(action, dtype=np.float64))
+        obs, reward, done, info = self._env.step(action)
+        if self.done_at is not None:
+            done = len(self.actions) - protocol.WAIT_STEPS == self.done_at
+        return obs, reward, done, info
+
+
+@pytest.fixture(scope="module")
+def envs():
+    pool = EnvPool()
+    yield pool
+    pool.close()
+
+
+def test_protocol_constants() -> None:
+    """openpi examples/libero/main.py (FACTS.md)."""
+    assert protocol.MAX_STEPS == {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
+    assert (protocol.IMAGE_SIZE, protocol.SEED, protocol.WAIT_STEPS, protocol.REPLAN_STEPS, protocol.TRIALS_PER_TASK) == (256, 7, 10, 5, 50)
+    np.testing.assert_array_equal(protocol.WAIT_ACTION, [0, 0, 0, 0, 0, 0, -1])
+    assert libero_recorder.SETTLE_STEPS == protocol.WAIT_STEPS  # the recorder's episode start is the protocol's
+    assert protocol.max_steps("libero_10") == 520 and protocol.max_steps("libero_10", 3) == 3
+    specs = protocol.trial_specs(["libero_object"], [0, 3], 2)
+    assert [s.key for s in specs] == [("libero_object", 0, 0), ("libero_object", 0, 1), ("libero_object", 3, 0), ("libero_object", 3, 1)]
+    assert all(s.init_state == s.trial for s in specs)
+    with pytest.raises(protocol.EvaluationError):
+        protocol.trial_specs(["libero_object"], [10], 1)
+    with pytest.raises(protocol.EvaluationError):
+        protocol.trial_specs(["libero_object"], [0], 51)  # 50 init states per task
+
+
+def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> None:
+    policy = KnownActions(horizon=8)
+    env = StepSpy(envs.get(SUITE, TASK))
+    config = RunConfig(server="", out=str(tmp_path), max_steps_override=12)
+    with FakeServer(policy) as server, PolicyClient(server.url) as client:
+        outcome = rollout(env, client, TrialSpec(SUITE, TASK, 1), config)
+    assert outcome.success is False and outcome.steps == 12
+    wait, acted = env.actions[: protocol.WAIT_STEPS], env.actions[protocol.WAIT_STEPS:]
+    np.testing.assert_array_equal(np.stack(wait), np.broadcast_to(protocol.WAIT_ACTION, (protocol.WAIT_STEPS, 7)))
+    assert len(policy.chunks) == len(server.requests) == 3  # 5 + 5 + 2 actions
+    expected = np.concatenate([c[: protocol.REPLAN_STEPS] for c in policy.chunks])[:12].astype(np.float64)
+    np.testing.assert_array_equal(np.stack(acted), expected)
+    first = server.requests[0]
+    assert first["prompt"] == simulator.task_language(SUITE, TASK)
+    assert not any(k.startswith("observation/privileged/") for k in first)  # not asked for by the metadata
+    # Each request is the observation after the actions executed before it: the state moves.
+    assert not np.array_equal(server.requests[0]["observation/state"], server.requests[1]["observation/state"])
+
+
+def test_success_is_read_from_done(envs, tmp_path: Path) -> None:
+    env = StepSpy(envs.get(SUITE, TASK), done_at=7)
+    config = RunConfig(server="", out=str(tmp_path), max_steps_override=50)
+    with FakeServer(KnownActions(horizon=8)) as server, PolicyClient(server.url) as client:
+        outcome = rollout(env, client, TrialSpec(SUITE, TASK, 0), config)
+    assert outcome.success is True and outcome.steps == 7
+    assert len(env.actions) == protocol.WAIT_STEPS + 7 and len(server.requests) == 2
+
+
+def test_trial_record_video_and_recorded_failure(envs, tmp_path: Path) -> None:
+    import av
+
+    with FakeServer(KnownActions(horizon=3)) as server:
+        config = RunConfig(server=server.url, out=str(tmp_path), max_steps_override=4, videos_per_task=1)
+        record = run_trial(TrialSpec(SUITE, TASK, 0), config, envs)
+        assert record["error"] is None and record["steps"] == 4 and record["success"] is False
+        assert record["max_steps"] == 4 and record["seed"] == 7 and record["init_state"] == 0
+        assert record["timing"]["requests"] == 2  # chunks of 3: 3 + 1 actions
+        video = tmp_path / record["video"]
+        assert video.name == "task00_trial000_failure.mp4" and video.is_file()
+        with av.open(str(video)) as container:
+            frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+        assert len(frames) == 5 and frames[0].shape == (256, 512, 3)  # both cameras side by side, one per step
+        assert run_trial(TrialSpec(SUITE, TASK, 1), config, envs)["video"] is None  # only the first trial per task
+    # A policy answering the wrong shape: a failed trial with its message, not a crash.
+    bad = KnownActions(horizon=2)
+    bad.metadata["action_dim"] = 6
+    bad.infer = lambda obs: {"actions": np.zeros((2, 6), np.float32)}
+    with FakeServer(bad) as server:
+        record = run_trial(TrialSpec(SUITE, TASK, 2), RunConfig(server=server.url, out=str(tmp_path), max_steps_override=4), envs)
+    assert record["success"] is False and record["steps"] == 0
+    assert record["error"].startswith("ValueError: the policy returned actions of shape (2, 6)")
+
+
+def test_observation_equals_the_recorders_frame(envs, tmp_path: Path) -> None:
+    """The first request of a trial on init state k is the recorder's first frame of an episode on
+    init state k: image exactly, K and pose to 1e-6, the same state."""
+    frames: list[dict] = []
+    original = libero_recorder.dataset_frame
+
+    def spy(*args, **kwargs):
+        frame = original(*args, **kwargs)
+        frames.append({k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in frame.items()})
+        return frame
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(libero_recorder, "dataset_frame", spy)
+        libero_recorder.record_libero(tmp_path / "rec", episodes=1, suites=(SUITE,), max_steps=1, size=256, seed=0, progress=False)
+    spec = libero_recorder.episode_schedule((SUITE,), 1, seed=0)[0]
+    recorded = frames[0]
+    with FakeServer(KnownActions(horizon=1)) as server, PolicyClient(server.url) as client:
+        rollout(envs.get(spec.suite, spec.task_id), client, TrialSpec(spec.suite, spec.task_id, spec.init_index), RunConfig(server="", out=str(tmp_path), max_steps_override=1))
+    sent = server.requests[0]
+    for camera in simulator.CAMERAS:
+        np.testing.assert_array_equal(sent[f"observation/images/{camera}"], recorded[f"observation.images.{camera}"])
+        np.testing.assert_allclose(sent[f"observation/intrinsics/{camera}"], recorded[f"observation.calib.{camera}.intrinsics"].reshape(3, 3), atol=1e-6)
+        np.testing.assert_allclose(sent[f"observation/extrinsics/{camera}"], recorded[f"observation.calib.{camera}.extrinsics"].reshape(4, 4), atol=1e-6)
+    np.testing.assert_array_equal(sent["observation/state"], recorded["observation.state"])
+    assert sent["prompt"] == recorded["task"]

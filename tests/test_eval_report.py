@@ -1,0 +1,82 @@
+"""Results file and report, without the simulator: torn lines, settings of a resumed run, Wilson
+intervals, per task / suite / macro rows, the PNG and the CLI's one-line errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from evaluation import report
+from evaluation.protocol import EvaluationError
+from evaluation.results import ResultsLog, check_run, read_results
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _record(suite: str, task_id: int, trial: int, success: bool, max_steps: int | None = None) -> dict:
+    return {"suite": suite, "task_id": task_id, "trial": trial, "task": f"task {task_id}", "success": success,
+            "max_steps": max_steps or report.protocol.MAX_STEPS[suite], "error": None, "steps": 1}
+
+
+def test_wilson_interval() -> None:
+    lo, hi = report.wilson(5, 10)
+    assert lo == pytest.approx(0.2366, abs=1e-4) and hi == pytest.approx(0.7634, abs=1e-4)
+    assert report.wilson(0, 10) == pytest.approx((0.0, 0.2775), abs=1e-4)
+    assert report.wilson(10, 10) == pytest.approx((0.7225, 1.0), abs=1e-4)
+    assert report.wilson(0, 0) == (0.0, 1.0)
+
+
+def test_summary_rows_and_macro(tmp_path: Path) -> None:
+    records = [_record("libero_object", 0, k, k < 3) for k in range(4)] + [_record("libero_object", 1, k, True) for k in range(4)]
+    records += [_record("libero_spatial", 2, k, k == 0) for k in range(2)]
+    summary = report.summarize(records)
+    assert [(t["name"], t["successes"], t["trials"]) for t in summary["tasks"]] == [
+        ("libero_object task 0", 3, 4), ("libero_object task 1", 4, 4), ("libero_spatial task 2", 1, 2)]
+    assert [(s["suite"], s["successes"], s["trials"]) for s in summary["suites"]] == [("libero_object", 7, 8), ("libero_spatial", 1, 2)]
+    assert summary["all"]["successes"] == 8 and summary["all"]["trials"] == 10
+    assert summary["macro_rate"] == pytest.approx((7 / 8 + 1 / 2) / 2)  # suites weigh alike, not trials
+    assert summary["protocol_step_limits"] is True
+    assert report.summarize([_record("libero_object", 0, 0, True, max_steps=3)])["protocol_step_limits"] is False
+    table = report.format_table(summary)
+    assert "libero_object task 1" in table and "4/4" in table.replace(" ", "") and "68.8%" in table
+    png = report.plot(summary, tmp_path / "r.png")
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_results_log_cuts_a_torn_line_and_keeps_the_rest(tmp_path: Path) -> None:
+    with ResultsLog(tmp_path) as log:
+        log.append(_record("libero_object", 0, 0, True))
+    with open(tmp_path / "results.jsonl", "ab") as f:
+        f.write(b'{"suite": "libe')  # killed mid-write
+    assert len(read_results(tmp_path)) == 1  # a reader skips the torn last line
+    with ResultsLog(tmp_path) as log:
+        log.append(_record("libero_object", 0, 1, False))
+    assert [r["trial"] for r in read_results(tmp_path)] == [0, 1]
+    (tmp_path / "results.jsonl").write_text('not json\n{"a": 1}\n')
+    with pytest.raises(EvaluationError):
+        read_results(tmp_path)
+
+
+def test_rerun_with_other_settings_is_refused(tmp_path: Path) -> None:
+    check_run(tmp_path, {"seed": 7, "max_steps_override": None, "policy": {"policy": "scripted"}})
+    check_run(tmp_path, {"seed": 7, "max_steps_override": None, "policy": {"policy": "scripted"}})
+    with pytest.raises(EvaluationError, match="seed: 7 -> 8"):
+        check_run(tmp_path, {"seed": 8, "max_steps_override": None, "policy": {"policy": "scripted"}})
+
+
+def test_report_cli(tmp_path: Path) -> None:
+    with ResultsLog(tmp_path) as log:
+        for k in range(3):
+            log.append(_record("libero_spatial", 0, k, k != 1))
+    cli = [sys.executable, "-m", "evaluation.cli", "report"]
+    proc = subprocess.run([*cli, str(tmp_path), "--json"], cwd=REPO, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["all"]["successes"] == 2 and summary["all"]["trials"] == 3
+    assert (tmp_path / "report.png").is_file()
+    empty = subprocess.run([*cli, str(tmp_path / "nothing")], cwd=REPO, capture_output=True, text=True)
+    assert empty.returncode == 1 and empty.stderr.startswith("error: ") and len(empty.stderr.strip().splitlines()) == 1

@@ -1,0 +1,155 @@
+"""`g3vla-eval` as a user runs it, against policy servers on 127.0.0.1: results survive a SIGKILL
+and a rerun completes them; a server that dies mid-run stops the run with one line and leaves the
+finished trials; Ray tasks on a real local Ray instance (a killed worker's trial is retried); the
+scripted policy through a server process and 2 client processes succeeds as it does in process."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+pytest.importorskip("libero")
+
+from fake_policy_server import FakeServer, KnownActions  # noqa: E402
+
+from evaluation.results import read_results  # noqa: E402
+
+REPO = Path(__file__).resolve().parent.parent
+EVAL = [sys.executable, "-m", "evaluation.cli"]
+SMOKE = ["--suites", "libero_object", "--tasks", "0", "--videos-per-task", "0", "--quiet"]
+
+
+def _env() -> dict:
+    return {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+
+
+def run_eval(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    return subprocess.run([*EVAL, *map(str, args)], cwd=REPO, capture_output=True, text=True, env=_env(), timeout=timeout)
+
+
+def start_eval(*args: str) -> subprocess.Popen:
+    return subprocess.Popen([*EVAL, *map(str, args)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), start_new_session=True)
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _wait_for_lines(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 400) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        if len(read_results(out)) >= at_least:
+            return
+        time.sleep(0.2)
+    raise AssertionError(f"no {at_least} finished trials in {out} (exit {proc.poll()})")
+
+
+def _keys(out: Path) -> list[tuple]:
+    return sorted((r["suite"], r["task_id"], r["trial"]) for r in read_results(out))
+
+
+def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    args = ["--trials-per-task", "3", "--max-steps", "3", "--out", out, *SMOKE]
+    with FakeServer(KnownActions(horizon=8)) as server:
+        proc = start_eval("libero", "--server", server.url, *args)
+        _wait_for_lines(out, proc, at_least=1)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        finished = read_results(out)
+        assert 1 <= len(finished) < 3
+        with open(out / "results.jsonl", "ab") as f:  # as if killed in the middle of writing a line
+            f.write(b'{"suite": "libero_obj')
+        rerun = run_eval("libero", "--server", server.url, *args)
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert f"{len(finished)} of 3 trials already in" in rerun.stderr
+    records = read_results(out)
+    assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # each trial once, none lost
+    assert records[: len(finished)] == finished  # finished trials untouched
+    assert all(r["steps"] == 3 and r["success"] is False and r["error"] is None for r in records)
+    assert "0/3" in rerun.stdout.replace(" ", "")  # the table of all three
+
+
+def test_server_going_away_mid_run(tmp_path: Path) -> None:
+    port = _free_port()
+    # One request per trial (max-steps 4 <= 5 of a chunk of 8); the server dies at the second.
+    server = subprocess.Popen([sys.executable, str(REPO / "tests" / "fake_policy_server.py"), "--port", str(port), "--exit-after", "1"],
+                              cwd=REPO, env=_env(), stdout=subprocess.PIPE, text=True)
+    try:
+        assert "serving on" in server.stdout.readline()
+        out = tmp_path / "eval"
+        proc = run_eval("libero", "--server", f"ws://127.0.0.1:{port}", "--trials-per-task", "3", "--max-steps", "4", "--out", out, *SMOKE)
+    finally:
+        server.kill()
+        server.wait()
+    assert proc.returncode == 1
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "closed the connection" in errors[0], proc.stderr[-2000:]
+    assert "Traceback" not in proc.stderr
+    assert _keys(out) == [("libero_object", 0, 0)]  # the finished trial is kept, the interrupted one is not recorded
+
+
+def _ray_trial_processes() -> list[psutil.Process]:
+    return [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith("ray::_ray_trial")]
+
+
+def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    with FakeServer(KnownActions(horizon=8)) as server:
+        proc = start_eval("libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "40", "--out", out, *SMOKE)
+        deadline = time.monotonic() + 300
+        while not (victims := _ray_trial_processes()) and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert victims, "no Ray trial worker found"
+        time.sleep(8)  # inside the trial (env built, stepping), not before it
+        assert not read_results(out) or len(read_results(out)) < 3
+        victims[0].send_signal(signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr.decode()[-2000:]
+    assert _keys(out) == [("libero_object", 0, k) for k in range(3)]
+    assert all(r["error"] is None and r["steps"] == 40 for r in read_results(out))
+
+
+def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
+    """The validation in small: two scripted trials served by a server process to two client
+    processes succeed, in the same number of steps as the in-process reference."""
+    from evaluation.protocol import TrialSpec
+    from evaluation.scripted_reference import reference_trial
+    from evaluation.trial import EnvPool, RunConfig
+
+    port = _free_port()
+    server = subprocess.Popen([sys.executable, str(REPO / "tests" / "fake_policy_server.py"), "--port", str(port), "--policy", "scripted"],
+                              cwd=REPO, env=_env(), stdout=subprocess.PIPE, text=True)
+    try:
+        assert "serving on" in server.stdout.readline()
+        out = tmp_path / "eval"
+        proc = run_eval("libero", "--server", f"ws://127.0.0.1:{port}", "--clients", "2", "--trials-per-task", "2", "--out", out,
+                        "--suites", "libero_object", "--tasks", "0", "--videos-per-task", "1", "--quiet")
+    finally:
+        server.kill()
+        server.wait()
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    records = {r["trial"]: r for r in read_results(out)}
+    assert sorted(records) == [0, 1] and all(r["success"] for r in records.values()), records
+    assert all(r["timing"]["requests"] == r["steps"] for r in records.values())  # chunks of one action
+    assert (out / records[0]["video"]).name == "task00_trial000_success.mp4"
+    envs = EnvPool()
+    try:
+        reference = reference_trial(TrialSpec("libero_object", 0, 0), RunConfig(server="", out=str(tmp_path)), envs)
+    finally:
+        envs.close()
+    assert reference["success"] and reference["steps"] == records[0]["steps"]
+    summary = json.loads(run_eval("report", out, "--json").stdout)
+    assert summary["all"]["successes"] == 2 and summary["protocol_step_limits"] is True
+    assert (out / "report.png").stat().st_size > 0
