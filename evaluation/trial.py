@@ -22,7 +22,7 @@ from evaluation.video import TrialVideo
 from libero_sim import simulator
 from libero_sim.recorder import EpisodeSpec, start_episode
 from libero_sim.served_scripted_policy import privileged_observation
-from serving.client import PolicyClient, PolicyServerError
+from serving.client import PolicyClient, PolicyRequestError, PolicyServerError
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
@@ -162,7 +162,9 @@ def run_trial(spec: TrialSpec, config: RunConfig, envs: EnvPool) -> dict[str, An
         env = envs.get(spec.suite, spec.task_id)
         with PolicyClient(config.server, config.api_key) as client:
             outcome = rollout(env, client, spec, config, video)
-    except PolicyServerError:
+    except PolicyRequestError as exc:  # the policy failed on this request: the trial's failure
+        error = f"the policy server answered: {exc}"
+    except PolicyServerError:  # gone or refusing: not the policy's failure, the run stops
         if video is not None:
             video.abandon()
         raise

@@ -93,7 +93,9 @@ class SnapshotGeometry:
 
 
 class ServedScriptedPolicy:
-    """`.metadata` and `.infer(observation) -> {"actions": (1, 7) float32}` around ScriptedPickPlace."""
+    """ScriptedPickPlace as a served policy: `.metadata`, `.infer(wire map) -> {"actions": (1, 7)
+    float32}`, and `.infer_batch(observations, noise_seeds)` for serving/server.py, whose decoded
+    observations carry the privileged keys in `.privileged`."""
 
     def __init__(self) -> None:
         self.metadata: dict[str, Any] = {
@@ -129,3 +131,6 @@ class ServedScriptedPolicy:
         obs = {k[len(start):]: np.asarray(v) for k, v in observation.items() if k.startswith(start)}
         action = controller(obs)
         return {"actions": action.astype(np.float32)[None]}
+
+    def infer_batch(self, observations: list[Any], noise_seeds: list[int | None] | None = None) -> list[dict[str, Any]]:
+        return [self.infer(o.privileged) for o in observations]  # deterministic: no noise to seed

@@ -17,6 +17,10 @@ class PolicyServerError(RuntimeError):
     """The server answered with an error, refused the connection, or went away."""
 
 
+class PolicyRequestError(PolicyServerError):
+    """The server answered this request with an error (text frame) and is still there."""
+
+
 class PolicyClient:
     """`PolicyClient(url)` waits up to `connect_timeout_s` for the server to accept, then holds one
     connection: `.metadata` is the server's metadata map, `.infer(obs)` returns the reply map."""
@@ -52,7 +56,7 @@ class PolicyClient:
         except TimeoutError:
             raise PolicyServerError(f"the policy server at {self.url} sent no reply within {self.reply_timeout_s} s") from None
         if isinstance(reply, str):
-            raise PolicyServerError(reply)
+            raise PolicyRequestError(reply)
         return codec.unpackb(reply)
 
     def close(self) -> None:
