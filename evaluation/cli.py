@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import os
+import signal
 import sys
 from functools import wraps
 from pathlib import Path
@@ -46,6 +47,10 @@ def _ints(text: str | None) -> list[int] | None:
         return [int(t) for t in text.split(",") if t.strip()]
     except ValueError:
         raise protocol.EvaluationError(f"--tasks takes task ids like 0,3; got {text!r}") from None
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
 
 
 def _server_metadata(server: str, api_key: str | None) -> dict:
@@ -87,6 +92,8 @@ def libero(server, suites, tasks, trials_per_task, seed, clients, executor, addr
     from evaluation.results import ResultsLog, check_run, pending
     from evaluation.trial import RunConfig
 
+    # SIGTERM unwinds like Ctrl-C, so client processes are stopped and the results file closed.
+    signal.signal(signal.SIGTERM, _interrupt)
     specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task)
     metadata = _server_metadata(server, api_key)
     check_run(out, {"seed": seed, "max_steps_override": max_steps, "policy": json.loads(json.dumps(metadata, default=str))})

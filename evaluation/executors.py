@@ -6,6 +6,9 @@ handed out twice, and a trial whose process dies is run again (up to MAX_ATTEMPT
 from __future__ import annotations
 
 import multiprocessing as mp
+import os
+import threading
+import time
 from collections.abc import Callable
 from multiprocessing.connection import Connection, wait
 from typing import Any
@@ -35,8 +38,16 @@ def run_in_process(specs: list[TrialSpec], config: RunConfig, on_result: OnResul
         envs.close()
 
 
-def _client_main(conn: Connection, config: RunConfig) -> None:
+def _exit_with_parent(parent: int) -> None:
+    """A client whose parent was killed stops at once rather than finishing a trial nobody records."""
+    while os.getppid() == parent:
+        time.sleep(1.0)
+    os._exit(1)
+
+
+def _client_main(conn: Connection, config: RunConfig, parent: int) -> None:
     """A client process: run the trials the parent sends until it sends None or goes away."""
+    threading.Thread(target=_exit_with_parent, args=(parent,), daemon=True).start()
     envs = EnvPool()
     try:
         while True:
@@ -60,7 +71,7 @@ def _client_main(conn: Connection, config: RunConfig) -> None:
 class _Client:
     def __init__(self, ctx: Any, config: RunConfig) -> None:
         self.conn, child = ctx.Pipe()
-        self.process = ctx.Process(target=_client_main, args=(child, config), daemon=True)
+        self.process = ctx.Process(target=_client_main, args=(child, config, os.getpid()), daemon=True)
         self.process.start()
         child.close()
         self.spec: TrialSpec | None = None

@@ -100,6 +100,28 @@ def test_server_going_away_mid_run(tmp_path: Path) -> None:
     assert _keys(out) == [("libero_object", 0, 0)]  # the finished trial is kept, the interrupted one is not recorded
 
 
+def _client_processes(pid: int) -> list[psutil.Process]:
+    """The spawned client processes of a g3vla-eval (not multiprocessing's resource tracker)."""
+    return [p for p in psutil.Process(pid).children() if "spawn_main" in " ".join(p.cmdline())]
+
+
+def test_killed_client_process_has_its_trial_run_again(tmp_path: Path) -> None:
+    out = tmp_path / "eval"
+    with FakeServer(KnownActions(horizon=8)) as server:
+        proc = start_eval("libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "40", "--out", out, *SMOKE)
+        deadline = time.monotonic() + 300
+        while len(clients := _client_processes(proc.pid)) < 2 and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.2)
+        assert len(clients) >= 2, "no client processes found"
+        time.sleep(8)  # inside a trial, not before it
+        assert len(read_results(out)) < 3
+        clients[0].send_signal(signal.SIGKILL)
+        stdout, stderr = proc.communicate(timeout=600)
+    assert proc.returncode == 0, stderr.decode()[-2000:]
+    assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # the killed client's trial ran again, once
+    assert all(r["error"] is None and r["steps"] == 40 for r in read_results(out))
+
+
 def _ray_trial_processes() -> list[psutil.Process]:
     return [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith("ray::_ray_trial")]
 
@@ -122,23 +144,24 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
 
 
 def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
-    """The validation in small: two scripted trials served by a server process to two client
-    processes succeed, in the same number of steps as the in-process reference."""
+    """The validation in small: two scripted trials served by `g3vla-serve --policy scripted` to
+    two client processes succeed, in the same number of steps as the in-process reference."""
     from evaluation.protocol import TrialSpec
     from evaluation.scripted_reference import reference_trial
     from evaluation.trial import EnvPool, RunConfig
 
-    port = _free_port()
-    server = subprocess.Popen([sys.executable, str(REPO / "tests" / "fake_policy_server.py"), "--port", str(port), "--policy", "scripted"],
-                              cwd=REPO, env=_env(), stdout=subprocess.PIPE, text=True)
+    server = subprocess.Popen([sys.executable, "-m", "serving.cli", "--policy", "scripted", "--port", "0"],
+                              cwd=REPO, env=_env(), stderr=subprocess.PIPE, text=True)
     try:
-        assert "serving on" in server.stdout.readline()
+        ready = server.stderr.readline()  # "serving scripted on ws://127.0.0.1:PORT (GET /healthz)"
+        assert "serving scripted on ws://127.0.0.1:" in ready, ready
+        url = ready.split(" on ")[1].split()[0]
         out = tmp_path / "eval"
-        proc = run_eval("libero", "--server", f"ws://127.0.0.1:{port}", "--clients", "2", "--trials-per-task", "2", "--out", out,
+        proc = run_eval("libero", "--server", url, "--clients", "2", "--trials-per-task", "2", "--out", out,
                         "--suites", "libero_object", "--tasks", "0", "--videos-per-task", "1", "--quiet")
     finally:
-        server.kill()
-        server.wait()
+        server.terminate()
+        server.wait(timeout=30)
     assert proc.returncode == 0, proc.stderr[-3000:]
     records = {r["trial"]: r for r in read_results(out)}
     assert sorted(records) == [0, 1] and all(r["success"] for r in records.values()), records
