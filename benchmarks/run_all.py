@@ -21,6 +21,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "ray": ("benchmarks.bench_ray", ["--dataset", "{dataset}"]),
     "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
     "train_step": ("benchmarks.bench_train_step", []),
+    "eval": ("benchmarks.bench_eval", ["--steps", "40", "--trials", "2"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
 }
 
@@ -60,6 +61,9 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("Ray 2 workers / 1 worker", get("ray", "ray", "ratio"), "CPU-bound sim_depth build, one Ray session")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
+    add("eval trials/min: 2 clients / 1 client", get("eval", "trials_per_min_ratio_2_vs_1"), "LIBERO trials cut to 40 steps, one server, chunks of 8 executing 5")
+    add("eval sim steps/s per client", get("eval", "one_client", "sim_steps_per_s_per_client"), "env.step with both cameras at 256, 1 client", "{:.1f}")
+    add("eval full protocol hours on 8 cores", get("eval", "full_protocol", "hours_on_8_cores"), "4 suites x 10 tasks x 50 trials, every trial to its limit", "{:.1f}")
     for row in get("pi3x", "rows") or []:
         add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
     return out

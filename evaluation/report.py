@@ -87,7 +87,8 @@ def plot(summary: dict[str, Any], path: Path) -> Path:
     rows = [*summary["tasks"], *summary["suites"], summary["all"]]
     colours = ["tab:blue"] * len(summary["tasks"]) + ["tab:orange"] * len(summary["suites"]) + ["tab:green"]
     rates = [r["rate"] for r in rows]
-    errors = [[r["rate"] - r["ci95"][0] for r in rows], [r["ci95"][1] - r["rate"] for r in rows]]
+    # Clipped: at 0 or n successes the interval's end equals the rate up to rounding.
+    errors = [[max(0.0, r["rate"] - r["ci95"][0]) for r in rows], [max(0.0, r["ci95"][1] - r["rate"]) for r in rows]]
     fig, ax = plt.subplots(figsize=(max(6.0, 0.45 * len(rows) + 2), 4.5))
     ax.bar(range(len(rows)), rates, yerr=errors, color=colours, capsize=3)
     ax.set_xticks(range(len(rows)), [f"{r['name']}\n{r['successes']}/{r['trials']}" for r in rows], rotation=60, ha="right", fontsize=7)

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -55,6 +56,12 @@ class FakeServer:
         self._thread = threading.Thread(target=self._server.serve_forever, daemon=True)
 
     def _handle(self, ws: ServerConnection) -> None:
+        try:
+            self._serve(ws)
+        except ConnectionClosed:  # a client that was killed
+            pass
+
+    def _serve(self, ws: ServerConnection) -> None:
         ws.send(codec.packb(self.policy.metadata))
         for message in ws:
             try:

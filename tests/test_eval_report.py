@@ -45,6 +45,8 @@ def test_summary_rows_and_macro(tmp_path: Path) -> None:
     assert "libero_object task 1" in table and "4/4" in table.replace(" ", "") and "68.8%" in table
     png = report.plot(summary, tmp_path / "r.png")
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    none = report.summarize([_record("libero_goal", 0, k, False) for k in range(3)])  # 0 successes: the interval starts at the rate
+    report.plot(none, tmp_path / "none.png")
 
 
 def test_results_log_cuts_a_torn_line_and_keeps_the_rest(tmp_path: Path) -> None:
