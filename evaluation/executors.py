@@ -87,6 +87,14 @@ class _Client:
         self.process.join(timeout=10)
 
 
+def _reply(client: _Client) -> tuple[str, Any] | None:
+    """The client's message, or None when its pipe was closed by its death."""
+    try:
+        return client.conn.recv()
+    except (EOFError, OSError):
+        return None
+
+
 def _next_for(client: _Client, queue: list[TrialSpec]) -> TrialSpec:
     """The next trial of the client's current task if any (its env is built), else the first."""
     for i, spec in enumerate(queue):
@@ -108,17 +116,18 @@ def run_client_processes(specs: list[TrialSpec], config: RunConfig, clients: int
             busy = [c for c in pool if c.spec is not None]
             ready = wait([c.conn for c in busy] + [c.process.sentinel for c in busy])
             for client in busy:
-                if client.conn in ready and client.conn.poll():
-                    kind, payload = client.conn.recv()
+                reply = _reply(client) if client.conn in ready else None
+                if reply is not None:
+                    kind, payload = reply
                     if kind == "server_gone":
                         raise EvaluationError(payload)
                     on_result(payload)
                     client.spec = None
-                elif client.process.sentinel in ready:  # died without a reply: run its trial again
+                elif client.conn in ready or client.process.sentinel in ready:  # died without a reply: run its trial again
                     spec = client.spec
                     attempts[spec.key] = attempts.get(spec.key, 0) + 1
-                    why = f"client process died (exit code {client.process.exitcode})"
                     client.stop()
+                    why = f"client process died (exit code {client.process.exitcode})"
                     pool[pool.index(client)] = client = _Client(ctx, config)
                     if attempts[spec.key] >= MAX_ATTEMPTS:
                         on_result(_died(spec, config, f"{why}, {MAX_ATTEMPTS} times"))
