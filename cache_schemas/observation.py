@@ -16,6 +16,10 @@ from typing import Any
 import numpy as np
 
 
+# Wire keys of simulator ground truth (a scripted policy's privileged input), kept in `privileged`.
+PRIVILEGED_PREFIX = "observation/privileged/"
+
+
 @dataclass(frozen=True)
 class Observation:
     images: dict[str, np.ndarray]  # camera -> (H, W, 3) uint8, the upright pinhole view

@@ -23,13 +23,14 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from cache_schemas.observation import PRIVILEGED_PREFIX
 from libero_sim import simulator
 from libero_sim.scripted_policy import LiveGeometry, ScriptedPickPlace, pick_place_goal
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
 
-PREFIX = "observation/privileged/"
+PREFIX = PRIVILEGED_PREFIX
 # Low-dimensional env observations the script reads besides the objects' positions.
 ROBOT_KEYS = ("robot0_eef_pos", "robot0_eef_quat", "robot0_gripper_qpos")
 MAX_EPISODES = 256  # controllers kept at once: far more than the clients a server serves

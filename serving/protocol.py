@@ -27,7 +27,7 @@ import numpy as np
 
 from cache_schemas.camera import check_intrinsics, check_pose
 from cache_schemas.errors import G3VLAError
-from cache_schemas.observation import Observation
+from cache_schemas.observation import PRIVILEGED_PREFIX, Observation
 
 PROTOCOL_VERSION = 1
 IMAGE_KEY = "observation/images/{camera}"
@@ -36,7 +36,6 @@ EXTRINSICS_KEY = "observation/extrinsics/{camera}"
 STATE_KEY = "observation/state"
 PROMPT_KEY = "prompt"
 NOISE_SEED_KEY = "noise_seed"
-PRIVILEGED_PREFIX = "observation/privileged/"  # simulator ground truth, for a policy whose metadata has privileged: True
 REQUIRED_METADATA = ("cameras", "state_dim", "action_dim", "action_horizon")
 
 
