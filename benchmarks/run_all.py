@@ -22,6 +22,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
     "train_step": ("benchmarks.bench_train_step", []),
     "eval": ("benchmarks.bench_eval", ["--steps", "40", "--trials", "2"]),
+    "serve": ("benchmarks.bench_serve", ["--dataset", "{dataset}"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
 }
 
@@ -64,6 +65,11 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("eval trials/min: 2 clients / 1 client", get("eval", "trials_per_min_ratio_2_vs_1"), "LIBERO trials cut to 40 steps, one server, chunks of 8 executing 5")
     add("eval sim steps/s per client", get("eval", "one_client", "sim_steps_per_s_per_client"), "env.step with both cameras at 256, 1 client", "{:.1f}")
     add("eval full protocol hours on 8 cores", get("eval", "full_protocol", "hours_on_8_cores"), "4 suites x 10 tasks x 50 trials, every trial to its limit", "{:.1f}")
+    for row in get("serve", "rows") or []:
+        add(f"policy server, {row['clients']} clients: batched / unbatched req/s", row["throughput_ratio"],
+            f"small policy, CPU; batched {row['batched']['requests_per_s']:.2f} req/s (mean batch {row['batched']['mean_batch_size']:.2f}), "
+            f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms")
+    add("wire format / forward pass", get("serve", "serialisation", "ratio"), "pack + unpack + decode a two-camera 256 px observation vs one small-policy forward", "{:.4f}")
     for row in get("pi3x", "rows") or []:
         add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
     return out

@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from teacher.base import CHANNELS, TeacherBatch
+from cache_schemas.format import CHANNELS
+from teacher.base import TeacherBatch
 from teacher.pi3x import Pi3XConfig, Pi3XNet, Pi3XTeacher, local_points
 from teacher.pi3x.rope import apply_rope_2d, token_positions
 
@@ -65,6 +66,24 @@ def test_rope_scores_depend_only_on_relative_position() -> None:
     scores = apply_rope_2d(q, pos, 100.0) @ apply_rope_2d(k, pos, 100.0).transpose(-1, -2)
     shifted_scores = apply_rope_2d(q, shifted, 100.0) @ apply_rope_2d(k, shifted, 100.0).transpose(-1, -2)
     torch.testing.assert_close(scores, shifted_scores, atol=1e-4, rtol=1e-4)
+    # ... which no rotation at all would satisfy too: the scores do depend on the relative positions.
+    assert (scores - q @ k.transpose(-1, -2)).abs().max() > 0.1
+    moved_k = apply_rope_2d(q, pos, 100.0) @ apply_rope_2d(k, shifted, 100.0).transpose(-1, -2)
+    assert (moved_k - scores).abs().max() > 0.1
+
+
+def test_rope_turns_channel_pairs_by_hand() -> None:
+    """D = 8, base 100: the y half turns pairs (0, 2) by y and (1, 3) by y / 10, the x half pairs
+    (4, 6) by x and (5, 7) by x / 10 (pairs (i, i + D/4), angle pos * base^(-2i / (D/2)))."""
+    eye = torch.eye(8).reshape(1, 1, 8, 8)  # token t is the unit vector on channel t
+    y, x = 2.0, 5.0
+    out = apply_rope_2d(eye, torch.tensor([[2, 5]] * 8), 100.0)[0, 0]
+    expected = torch.zeros(8, 8)
+    for first, second, angle in ((0, 2, y), (1, 3, y / 10), (4, 6, x), (5, 7, x / 10)):
+        c, s = torch.cos(torch.tensor(angle)), torch.sin(torch.tensor(angle))
+        expected[first, first], expected[first, second] = c, s  # e_first -> cos e_first + sin e_second
+        expected[second, first], expected[second, second] = -s, c
+    torch.testing.assert_close(out, expected, atol=1e-6, rtol=0)
 
 
 def test_token_positions_layout() -> None:
@@ -133,8 +152,10 @@ def test_teacher_predict_matches_predict_raw_and_gates_invalid_views() -> None:
     rng = np.random.default_rng(0)
     rgb = rng.integers(0, 256, size=(3, 112, 112, 3), dtype=np.uint8)
     valid = np.array([True, False, True])
-    batch = TeacherBatch(rgb=rgb, K=np.tile(np.eye(3), (3, 1, 1)), depth=None, valid=valid)
-    out = teacher.predict(batch)
+    # Three frames of one view, and the same three views as one frame of three views.
+    out = teacher.predict(TeacherBatch(rgb=rgb[:, None], K=np.tile(np.eye(3), (3, 1, 1, 1)), depth=None, valid=valid[:, None]))[:, 0]
+    as_views = teacher.predict(TeacherBatch(rgb=rgb[None], K=np.tile(np.eye(3), (1, 3, 1, 1)), depth=None, valid=valid[None]))[0]
+    np.testing.assert_array_equal(out, as_views)
 
     assert out.shape == (3, len(CHANNELS), 112, 112) and out.dtype == np.float32
     images = torch.from_numpy(rgb[valid]).permute(0, 3, 1, 2).float() / 255.0
@@ -153,6 +174,7 @@ def test_teacher_info_and_seeded_init() -> None:
     assert a.info.config["compute_dtype"] == "float32"
     images = torch.rand(1, 3, 112, 112)
     assert torch.equal(a.predict_raw(images), b.predict_raw(images))
+    assert not torch.equal(a.predict_raw(images), Pi3XTeacher.random_init(TINY, device="cpu", seed=6).predict_raw(images))
 
 
 def test_bf16_autocast_runs_transformers_in_bf16_and_heads_in_fp32() -> None:
@@ -174,3 +196,26 @@ def test_bf16_autocast_runs_transformers_in_bf16_and_heads_in_fp32() -> None:
     teacher.dtype = torch.float32
     high = teacher.predict_raw(images)
     assert (low - high).abs().max() < 0.1 * high.abs().max()
+
+
+def test_output_channels_are_the_heads_outputs_in_cache_order(net: Pi3XNet) -> None:
+    """ray_x, ray_y = the point head's raw xy, log_z = its raw z, conf_logit = the conf head's logit.
+    (The teacher test compares predict with predict_raw, which holds with the channels in any order.)"""
+    heads: dict[str, tuple[torch.Tensor, ...]] = {}
+    hooks = [
+        net.point_head.register_forward_hook(lambda m, i, o: heads.__setitem__("point", o)),
+        net.conf_head.register_forward_hook(lambda m, i, o: heads.__setitem__("conf", o)),
+    ]
+    try:
+        with torch.no_grad():
+            out = net(torch.rand(2, 3, 112, 112, generator=torch.Generator().manual_seed(4)))
+    finally:
+        for h in hooks:
+            h.remove()
+    (xy, log_z), (conf,) = heads["point"], heads["conf"]
+    assert CHANNELS == ("ray_x", "ray_y", "log_z", "conf_logit")
+    assert xy.shape[1] == 2 and log_z.shape[1] == 1 and conf.shape[1] == 1
+    torch.testing.assert_close(out[:, 0:2], xy, rtol=0, atol=0)
+    torch.testing.assert_close(out[:, 2:3], log_z, rtol=0, atol=0)
+    torch.testing.assert_close(out[:, 3:4], conf, rtol=0, atol=0)
+    assert (out[:, 2] - out[:, 3]).abs().max() > 1e-3  # log z and confidence are told apart
