@@ -32,14 +32,16 @@ def _trained_policy(path: str, device: str) -> Any:
 # name -> loader(device); anything else given to --policy is a run folder. Register a policy with
 # one line here, e.g.  POLICY_LOADERS["scripted"] = _scripted_policy
 POLICY_LOADERS: dict[str, Callable[[str], Any]] = {}
-POLICY_LOADERS["scripted"] = lambda device: _scripted_policy()
 
 
-def _scripted_policy() -> Any:
-    """LIBERO's scripted pick-and-place (privileged ground truth): the evaluation's known-success check."""
+def _scripted_policy(device: str) -> Any:
+    """LIBERO's scripted pick-and-place on privileged ground truth: the evaluation's known-success check."""
     from libero_sim.served_scripted_policy import ServedScriptedPolicy
 
     return ServedScriptedPolicy()
+
+
+POLICY_LOADERS["scripted"] = _scripted_policy
 
 
 def load(policy: str, device: str) -> Any:
