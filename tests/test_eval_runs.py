@@ -11,6 +11,7 @@ import signal
 import socket
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -156,9 +157,10 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
         ready = server.stderr.readline()  # "serving scripted on ws://127.0.0.1:PORT (GET /healthz)"
         assert "serving scripted on ws://127.0.0.1:" in ready, ready
         url = ready.split(" on ")[1].split()[0]
+        threading.Thread(target=server.stderr.read, daemon=True).start()  # drained, so the server never blocks on it
         out = tmp_path / "eval"
         proc = run_eval("libero", "--server", url, "--clients", "2", "--trials-per-task", "2", "--out", out,
-                        "--suites", "libero_object", "--tasks", "0", "--videos-per-task", "1", "--quiet")
+                        "--suites", "libero_object", "--tasks", "0", "--videos-per-task", "1", "--quiet", timeout=1500)
     finally:
         server.terminate()
         server.wait(timeout=30)
