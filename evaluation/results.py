@@ -5,6 +5,7 @@ append starts after; a rerun skips the trials already there."""
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 from pathlib import Path
@@ -14,6 +15,7 @@ from evaluation.protocol import EvaluationError, TrialSpec
 
 RESULTS = "results.jsonl"
 RUN = "run.json"
+LOCK = ".lock"
 
 
 def results_path(out: Path) -> Path:
@@ -44,11 +46,18 @@ def finished_keys(out: Path) -> set[tuple[str, int, int]]:
 
 class ResultsLog:
     """Appends trial records; opening it cuts a torn last line left by a killed run (that trial
-    was not finished, so it runs again)."""
+    was not finished, so it runs again). One writer per folder: an advisory flock, which the
+    kernel drops when its holder dies, refuses a second run on the same folder."""
 
     def __init__(self, out: Path) -> None:
         path = results_path(out)
         path.parent.mkdir(parents=True, exist_ok=True)
+        self._lock = os.open(Path(out) / LOCK, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(self._lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(self._lock)
+            raise EvaluationError(f"another g3vla-eval is writing to {out}; wait for it or use another --out") from None
         if path.is_file():
             data = path.read_bytes()
             if data and not data.endswith(b"\n"):
@@ -63,6 +72,7 @@ class ResultsLog:
 
     def close(self) -> None:
         self._file.close()
+        os.close(self._lock)
 
     def __enter__(self) -> ResultsLog:
         return self

@@ -63,6 +63,14 @@ def test_results_log_cuts_a_torn_line_and_keeps_the_rest(tmp_path: Path) -> None
         read_results(tmp_path)
 
 
+def test_one_writer_per_results_folder(tmp_path: Path) -> None:
+    with ResultsLog(tmp_path):
+        with pytest.raises(EvaluationError, match="another g3vla-eval is writing"):
+            ResultsLog(tmp_path)
+    with ResultsLog(tmp_path) as log:  # released when the first one closed
+        log.append(_record("libero_object", 0, 0, True))
+
+
 def test_rerun_with_other_settings_is_refused(tmp_path: Path) -> None:
     check_run(tmp_path, {"seed": 7, "max_steps_override": None, "policy": {"policy": "scripted"}})
     check_run(tmp_path, {"seed": 7, "max_steps_override": None, "policy": {"policy": "scripted"}})
