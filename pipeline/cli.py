@@ -55,6 +55,29 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
     click.echo(str(root))
 
 
+@main.command("libero-calibration")
+@click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Table file to write (default: the built-in table the libero profiles read).")
+@click.option("--tasks", default=None, help="Comma-separated SUITE:TASK_ID (default: every task of libero_spatial, _object, _goal, _10 and _90).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def libero_calibration_cmd(out: Path | None, tasks: str | None, quiet: bool) -> None:
+    """Generate LIBERO's calibration table from the simulator: agentview K and pose per task, wrist hand-eye."""
+    from cache_schemas.profiles import builtin_table_path
+    from libero_sim.calibration_tables import TABLE_NAME, generate_table, write_table
+    from libero_sim.simulator import PACKAGED_SUITES, num_tasks
+
+    chosen = None
+    if tasks:
+        try:
+            chosen = [(suite, int(task_id)) for suite, task_id in (t.split(":") for t in tasks.split(","))]
+        except ValueError:
+            raise click.BadParameter(f"expected SUITE:TASK_ID,..., got {tasks!r}", param_hint="--tasks") from None
+        unknown = [f"{s}:{t}" for s, t in chosen if s not in PACKAGED_SUITES or not 0 <= t < num_tasks(s)]
+        if unknown:
+            raise click.BadParameter(f"no such LIBERO task: {', '.join(unknown)}", param_hint="--tasks")
+    click.echo(str(write_table(generate_table(chosen, progress=not quiet), out or builtin_table_path(TABLE_NAME))))
+
+
 def _teacher_options(command):
     """The flags every registered teacher declares (teacher/registry.py), added to `build`."""
     from teacher.registry import all_options
@@ -77,7 +100,7 @@ def _teacher_help() -> str:
 @click.option("--teacher", default="sim_depth", show_default=True, help=_teacher_help())
 @_teacher_options
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Cache folder to create or resume.")
-@click.option("--profile", "profile_file", type=click.Path(path_type=Path), default=None, help="Dataset profile JSON (cameras, transforms, calibration).")
+@click.option("--profile", "profile_file", default=None, help="Dataset profile: a built-in name (libero_hub, libero_openpi) or a JSON file (cameras, transforms, calibration).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
 @click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
 @click.option("--shard-size", default=64, show_default=True)
@@ -88,9 +111,10 @@ def _teacher_help() -> str:
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option("--workers", default=None, type=int, help="Ray workers (default: one per GPU, else one per CPU).")
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
+@click.option("--repair", is_flag=True, help="First verify the cache and rebuild its damaged shards (g3vla-cache verify).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @_user_errors
-def build(dataset: str, teacher: str, out: Path, profile_file: Path | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, quiet: bool, **teacher_options) -> None:
+def build(dataset: str, teacher: str, out: Path, profile_file: str | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, repair: bool, quiet: bool, **teacher_options) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from cache_schemas.format import open_cache
     from diagnostics.audit import audit_cache, format_report
@@ -110,6 +134,10 @@ def build(dataset: str, teacher: str, out: Path, profile_file: Path | None, came
     teacher_obj = config.make_teacher() if executor == "local" else None
     cache = prepare_cache(config, source, teacher_obj.info if teacher_obj else config.describe_teacher())
     with build_lock(out):
+        if repair:
+            from pipeline.repair import clear_damaged_shards
+
+            click.echo(f"repair: rebuilding damaged shards {clear_damaged_shards(cache, progress=not quiet) or 'none'}", err=True)
         todo = [int(s) for s in (~cache.done_mask()).nonzero()[0]]
         if len(todo) < cache.num_shards:
             click.echo(f"resuming: {cache.num_shards - len(todo)} of {cache.num_shards} shards already done", err=True)
@@ -147,6 +175,24 @@ def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None
 
     report = audit_cache(open_cache(path, require_complete=False), tau=tau, max_frames=max_frames)
     click.echo(json.dumps(report, indent=2) if as_json else format_report(report))
+
+
+@main.command()
+@click.argument("path", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+@click.option("--workers", default=None, type=click.IntRange(min=1), help="Shards checked at once (default: one per CPU).")
+@click.option("--quiet", is_flag=True, help="No progress bar.")
+@_user_errors
+def verify(path: Path, as_json: bool, workers: int | None, quiet: bool) -> None:
+    """Read every chunk of every shard and check it; exit status 1 when a shard is damaged or not done."""
+    from cache_schemas.errors import CacheError
+    from diagnostics.verify import format_verify, is_sound, verify_cache
+
+    report = verify_cache(path, workers=workers, progress=not quiet)
+    click.echo(json.dumps(report, indent=2) if as_json else format_verify(report))
+    if not is_sound(report):
+        damaged = ", ".join(report["damaged"]) or "none"
+        raise CacheError(f"cache {report['path']} is not sound: damaged shards {damaged}; {len(report['not_done'])} shards not done; repair with: {report['repair']}")
 
 
 @main.command()
