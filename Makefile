@@ -22,6 +22,7 @@ OPENPI_VENV ?= .venv-openpi
 suites ?= libero_object
 trials ?= 5
 clients ?= 2
+tasks ?=
 comma := ,
 eval_out ?= runs/eval-$(notdir $(policy))-$(subst $(comma),-,$(suites))
 
@@ -79,7 +80,7 @@ bench: setup
 	@$(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null
 	@$(PY) -m benchmarks.run_all --dataset libero
 
-# make eval policy=RUN_DIR suites=libero_object trials=5 -- serve the policy, run the LIBERO clients, print the table
+# make eval policy=RUN_DIR suites=libero_object trials=5 [tasks=0,3] -- serve the policy, run the LIBERO clients, print the table
 eval: setup
 	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port) & server=$$!; trap 'kill $$server 2>/dev/null' EXIT; \
-	$(VENV)/bin/g3vla-eval libero --server ws://127.0.0.1:$(port) --suites $(suites) --trials-per-task $(trials) --clients $(clients) --out $(eval_out)
+	$(VENV)/bin/g3vla-eval libero --server ws://127.0.0.1:$(port) --suites $(suites) --trials-per-task $(trials) $(if $(tasks),--tasks $(tasks),) --clients $(clients) --out $(eval_out)
