@@ -178,6 +178,9 @@ class Cache:
     # Whether this handle's writer has compared the free disk space with the cache's needs
     # (cache_schemas/shard_writes.py does, once, after its first shard).
     space_checked: bool = field(default=False, compare=False)
+    # Opened array handles: opening one reads its metadata from disk (0.8 ms of CPU here), and a
+    # shard's write opened 16.
+    _arrays: dict[str, zarr.Array] = field(default_factory=dict, repr=False, compare=False)
 
     @property
     def num_frames(self) -> int:
@@ -199,7 +202,9 @@ class Cache:
         # Store every chunk, even one equal to the fill value: no per-chunk comparison on the write
         # path, and a written shard always has its object on disk to fsync. (A runtime setting of
         # the handle, not of the stored metadata.)
-        return self.group[name].with_config({"write_empty_chunks": True})  # type: ignore[union-attr]
+        if name not in self._arrays:
+            self._arrays[name] = self.group[name].with_config({"write_empty_chunks": True})  # type: ignore[union-attr]
+        return self._arrays[name]
 
     def done_mask(self) -> np.ndarray:
         return self.array("shard_done")[:] == 1
