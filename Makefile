@@ -19,6 +19,12 @@ train_out ?= runs/$(notdir $(cache))
 policy ?= $(train_out)
 port ?= 8000
 OPENPI_VENV ?= .venv-openpi
+suites ?= libero_object
+trials ?= 5
+clients ?= 2
+tasks ?=
+comma := ,
+eval_out ?= runs/eval-$(notdir $(policy))-$(subst $(comma),-,$(suites))
 
 # Python 3.12: python3.12 on PATH (a pyenv shim that has no 3.12 active fails its check), else any
 # pyenv-installed 3.12.
@@ -28,7 +34,7 @@ for p in "$$(command -v python3.12 || true)" "$$(pyenv root 2>/dev/null || echo 
 done; echo "error: Python 3.12 not found (install python3.12 or pyenv install 3.12)" >&2; exit 1
 endef
 
-.PHONY: setup cache train serve openpi-client audit test bench
+.PHONY: setup cache train serve openpi-client audit test bench eval
 
 $(VENV)/.installed: pyproject.toml
 	@t0=$$(date +%s); py=$$($(find_python312)); \
@@ -73,3 +79,8 @@ test: setup openpi-client
 bench: setup
 	@$(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null
 	@$(PY) -m benchmarks.run_all --dataset libero
+
+# make eval policy=RUN_DIR suites=libero_object trials=5 [tasks=0,3] -- serve the policy, run the LIBERO clients, print the table
+eval: setup
+	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port) & server=$$!; trap 'kill $$server 2>/dev/null' EXIT; \
+	$(VENV)/bin/g3vla-eval libero --server ws://127.0.0.1:$(port) --suites $(suites) --trials-per-task $(trials) $(if $(tasks),--tasks $(tasks),) --clients $(clients) --out $(eval_out)

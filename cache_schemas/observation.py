@@ -10,9 +10,14 @@ text. A policy turns it into model inputs with the conventions of the cache it w
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
+
+
+# Wire keys of simulator ground truth (a scripted policy's privileged input), kept in `privileged`.
+PRIVILEGED_PREFIX = "observation/privileged/"
 
 
 @dataclass(frozen=True)
@@ -22,3 +27,6 @@ class Observation:
     extrinsics: dict[str, np.ndarray]  # camera -> (4, 4) camera-to-world, OpenCV axes
     state: np.ndarray  # (state_dim,) float, as the dataset records it (not normalised)
     prompt: str
+    # Simulator ground truth under `observation/privileged/...` (full wire keys), sent by a LIBERO
+    # client only when the policy's metadata says `privileged: True` (the scripted policy); empty else.
+    privileged: dict[str, Any] = field(default_factory=dict)

@@ -34,6 +34,16 @@ def _trained_policy(path: str, device: str) -> Any:
 POLICY_LOADERS: dict[str, Callable[[str], Any]] = {}
 
 
+def _scripted_policy(device: str) -> Any:
+    """LIBERO's scripted pick-and-place on privileged ground truth: the evaluation's known-success check."""
+    from libero_sim.served_scripted_policy import ServedScriptedPolicy
+
+    return ServedScriptedPolicy()
+
+
+POLICY_LOADERS["scripted"] = _scripted_policy
+
+
 def load(policy: str, device: str) -> Any:
     if policy in POLICY_LOADERS:
         return POLICY_LOADERS[policy](device)

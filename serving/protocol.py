@@ -27,7 +27,7 @@ import numpy as np
 
 from cache_schemas.camera import check_intrinsics, check_pose
 from cache_schemas.errors import G3VLAError
-from cache_schemas.observation import Observation
+from cache_schemas.observation import PRIVILEGED_PREFIX, Observation
 
 PROTOCOL_VERSION = 1
 IMAGE_KEY = "observation/images/{camera}"
@@ -94,7 +94,8 @@ def decode_request(message: Any, cameras: list[str], state_dim: int) -> tuple[Ob
     prompt = message.get(PROMPT_KEY)
     if not isinstance(prompt, str):
         raise ProtocolError(f"{PROMPT_KEY} must be a str, got {'nothing' if prompt is None else type(prompt).__name__}")
-    return Observation(images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=state.astype(np.float32), prompt=prompt), _noise_seed(message)
+    privileged = {k: v for k, v in message.items() if isinstance(k, str) and k.startswith(PRIVILEGED_PREFIX)}
+    return Observation(images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=state.astype(np.float32), prompt=prompt, privileged=privileged), _noise_seed(message)
 
 
 def _required(message: dict, key: str, cameras: list[str] | None = None) -> Any:
