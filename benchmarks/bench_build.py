@@ -1,9 +1,8 @@
 """Build benchmarks, each a ratio measured side by side in one run (these machines are noisy):
 
 - throughput: the rate of a simulator-depth build of the dataset aggregated 4 times (lerobot's own
-  aggregate_datasets), from its first shard read to its last shard written (also the marginal rate
-  over the 1x and 4x builds, whole builds: start-up cancels), against decoding the same video files
-  with plain PyAV (threads on, every frame converted to an array), the floor of the work;
+  aggregate_datasets), from its first shard read to its last shard written, against decoding the
+  same video files with plain PyAV (threads on, every frame converted to an array), the floor;
 - teacher: the build with a fixed-rate teacher stand-in (benchmarks/standin_teacher.py, RGB only as
   pi3X) at R view-frames/s: the fraction of time it waits for input, and the rate the CPU workers
   feed it when it never waits; 1 against 2 CPU workers;
@@ -69,19 +68,17 @@ def decode_only(root: Path, profile: DatasetProfile, with_depth: bool = True) ->
     return frames / len(keys) / (time.perf_counter() - t0)
 
 
-def throughput(root: Path, big: Path, profile: DatasetProfile, repeats: int = 1) -> dict:
-    builds, marginal, decodes = [], [], []
+def throughput(big: Path, root: Path, profile: DatasetProfile, repeats: int = 1) -> dict:
+    builds, decodes = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):
-            _, small = _build(root, profile, Path(tmp) / f"s{k}")
             _, large = _build(big, profile, Path(tmp) / f"l{k}")
-            # From the first shard read to the last written: the stage processes' start-up left out.
+            # From the first shard read to the last written: the stage processes' start-up (and the
+            # forkserver's, which only a process's first build pays) left out.
             builds.append(large.frames / (large.elapsed_s - large.times.extra["first_read_s"]))
-            marginal.append((large.frames - small.frames) / (large.elapsed_s - small.elapsed_s))
             decodes.append(decode_only(root, profile))
     build_fps, decode_fps = float(np.mean(builds)), float(np.mean(decodes))
-    return {"build_rows_per_s": build_fps, "build_marginal_rows_per_s": float(np.mean(marginal)), "decode_only_rows_per_s": decode_fps,
-            "ratio": build_fps / decode_fps, "repeats": repeats, "workers": 2}
+    return {"build_rows_per_s": build_fps, "decode_only_rows_per_s": decode_fps, "ratio": build_fps / decode_fps, "repeats": repeats, "workers": 2}
 
 
 def teacher_feed(big: Path, profile: DatasetProfile, batch_size: int = 32) -> dict:
@@ -178,7 +175,7 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp:
         big = _aggregate(root, Path(tmp) / "aggregated", args.copies)
         if "throughput" in only:
-            result["throughput"] = throughput(root, big, profile)
+            result["throughput"] = throughput(big, root, profile)
         if "teacher" in only:
             result["teacher"] = teacher_feed(big, profile)
         if "size" in only:

@@ -64,7 +64,6 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("cores an H100 pi3X build needs", get("stages", "stages", "h100_cores"), "that CPU cost x 450 rows/s (900 view-frames/s, 2 views), under 5% teacher waiting", "{:.1f}")
     add("build / decode-only rows/s", get("build", "throughput", "ratio"), "sim_depth build (2 workers, dataset x4, first read to last write) vs plain PyAV over the same files, threads on")
     add("build rows/s", get("build", "throughput", "build_rows_per_s"), "local executor, 2 workers, 2 cameras", "{:.1f}")
-    add("build marginal rows/s (1x -> 4x, whole builds)", get("build", "throughput", "build_marginal_rows_per_s"), "same builds", "{:.1f}")
     for rate, frac in (get("build", "teacher", "waiting_fraction") or {}).items():
         add(f"stand-in teacher at {rate} view-frames/s: waiting", frac, "fraction of its time with no input (2 workers, RGB only)")
     add("highest listed R with < 5% waiting", get("build", "teacher", "highest_listed_rate_under_5pct_waiting"), "of 100, 250, 500, 1000 view-frames/s", "{}")
