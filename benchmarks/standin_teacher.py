@@ -14,7 +14,7 @@ from teacher.base import TeacherBatch, TeacherInfo
 
 
 class FixedRateTeacher:
-    uses_torch = False
+    """Returns zero targets at `rate` view-frames per second, sleeping as a GPU makes its host wait."""
 
     def __init__(self, rate: float, needs_depth: bool):
         self.rate = rate

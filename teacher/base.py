@@ -78,7 +78,6 @@ class TeacherInfo:
 class Teacher(Protocol):
     info: TeacherInfo
     needs_depth: bool  # the pipeline decodes depth only for teachers that use it
-    uses_torch: bool  # a torch teacher gets torch's thread pool; others leave it to the decoder
 
     def predict(self, batch: TeacherBatch) -> np.ndarray:
         """float32 targets (B, V, 4, H, W) in CHANNELS order. Invalid views may hold anything."""

@@ -18,7 +18,6 @@ class _DeviceOfLimitedMemory:
     """Runs batches of at most `limit` view-frames; returns each frame's mean value as its targets."""
 
     needs_depth = False
-    uses_torch = True
 
     def __init__(self, limit: int):
         self.limit = limit

@@ -30,16 +30,16 @@ MAX_RESTARTS = 3
 
 class _ShardActor:
     def __init__(self, config: BuildConfig, batch_size: int | None):
-        os.environ.setdefault("OMP_NUM_THREADS", "1")  # one core per actor; torch would take all
+        import torch
+
+        # One core per actor (num_cpus=1): torch's pool on every core would contend with the other actors.
+        os.environ.setdefault("OMP_NUM_THREADS", "1")
+        torch.set_num_threads(1)
         self.read, self.write = ReadStep(config), WriteStep(config)
         self.batching = choose_batch_size(config, lambda c: c.make_teacher(), batch_size)
         if self.batching.probed:
             print(f"teacher batch size: {self.batching.size} view-frames ({self.batching.reason})", file=sys.stderr, flush=True)
         self.teacher = TeacherStep(self.batching.teacher)
-        if not self.batching.teacher.uses_torch:
-            import torch
-
-            torch.set_num_threads(1)  # lerobot's decoder's torch copies contend with a pool on every core
 
     def ready(self) -> bool:
         return True

@@ -35,7 +35,6 @@ def compute_dtype(device: torch.device, dtype: torch.dtype | None) -> torch.dtyp
 
 class Pi3XTeacher:
     needs_depth = False
-    uses_torch = True
 
     def __init__(
         self,

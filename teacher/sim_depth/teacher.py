@@ -20,7 +20,6 @@ class SimDepthTeacher:
     """
 
     needs_depth = True
-    uses_torch = False
 
     def __init__(self) -> None:
         self.info = TeacherInfo(
