@@ -149,6 +149,9 @@ class DatasetProfile:
     version: int | None = None
     origin: str | None = None  # "builtin", a profile file's path, or the layout it was derived from
     sha256: str | None = None  # of the profile file
+    # The features training reads beside the cameras (LeRobot's names unless the dataset's differ).
+    state_key: str = "observation.state"
+    action_key: str = "action"
 
     def select(self, names: list[str] | None) -> DatasetProfile:
         if not names:
@@ -165,6 +168,8 @@ class DatasetProfile:
             "version": self.version,
             "origin": self.origin,
             "sha256": self.sha256,
+            "state_key": self.state_key,
+            "action_key": self.action_key,
             "cameras": [c.as_attrs() for c in self.cameras],
         }
 
@@ -177,6 +182,8 @@ class DatasetProfile:
             version=attrs.get("version"),
             origin=attrs.get("origin"),
             sha256=attrs.get("sha256"),
+            state_key=attrs.get("state_key", cls.state_key),
+            action_key=attrs.get("action_key", cls.action_key),
         )
 
     def camera(self, name: str) -> CameraProfile:
@@ -218,6 +225,8 @@ def _parse_profile(path: Path, origin: str) -> DatasetProfile:
             version=None if version is None else int(version),
             origin=origin,
             sha256=hashlib.sha256(raw).hexdigest(),
+            state_key=data.get("state_key", DatasetProfile.state_key),
+            action_key=data.get("action_key", DatasetProfile.action_key),
         )
     except DatasetError:
         raise

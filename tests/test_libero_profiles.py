@@ -147,6 +147,24 @@ def test_replica_cache_matches_the_recorder_cache_frame_by_frame(layout, replica
         assert position.max() < POSITION_TOL and rotation.max() < ROTATION_TOL
 
 
+@pytest.mark.parametrize("layout", list(LAYOUTS))
+def test_a_replica_cache_trains_on_the_layouts_own_state_and_action(layout, replicas, tmp_path):
+    """The trainer reads the state and action features the profile names (openpi's `state` and
+    `actions`, LeRobot's `observation.state` and `action`), not fixed key names."""
+    from test_trainer_support import run, tiny_recipe
+
+    from trainer.data import CacheTrainingDataset
+
+    root, path = replicas(layout)
+    data = CacheTrainingDataset(path, chunk_size=4)
+    raw = _columns(root, [LAYOUTS[layout]["state"], LAYOUTS[layout]["action"]])
+    state, action = (raw[LAYOUTS[layout][k]].astype(np.float32) for k in ("state", "action"))
+    np.testing.assert_allclose(data.state, data.transforms.states(state), atol=0)
+    np.testing.assert_allclose(data.action, data.transforms.actions(action), atol=0)
+    result = run(path, tmp_path / "run", tiny_recipe(stage1_steps=1, stage2_steps=1))
+    assert result.finished and np.isfinite(result.records[-1]["loss"])
+
+
 def _stored_pose(frames, convention: dict) -> np.ndarray:
     from cache_schemas.camera import ImageTransform, transform_camera
 

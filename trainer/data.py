@@ -34,9 +34,10 @@ import torch
 from cache_schemas.errors import CacheError, DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
 from cache_schemas.format import RESOLUTION, check_fingerprint
+from cache_schemas.profiles import DatasetProfile
 from cache_schemas.reader import CacheReader
 from trainer.data_spec import DataSpec
-from trainer.transforms import ACTION_KEY, STATE_KEY, Normalisation, PolicyTransforms, Tokenizer, cameras_from_cache_attrs
+from trainer.transforms import Normalisation, PolicyTransforms, Tokenizer, cameras_from_cache_attrs
 from trainer.video_frames import VideoFrames, cameras_from_attrs
 
 
@@ -69,14 +70,15 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.dataset_root = _dataset_root(self.cache, dataset_root)
         check_fingerprint(self.cache.cache, _fingerprint_now(self.dataset_root, self.attrs), str(self.dataset_root), remedy="rebuild the cache")
         lerobot = _open_lerobot(self.dataset_root, self.attrs["dataset"].get("repo_id"), video_backend)
-        columns = _read_columns(lerobot, self.dataset_root)
+        profile = DatasetProfile.from_attrs(self.attrs["dataset"]["profile"])
+        columns = _read_columns(lerobot, self.dataset_root, profile)
         self.rows = _joined_rows(self.cache, columns, self.dataset_root)
         self.episode_index = columns.episode_index
         self.episode_end = _episode_ends(self.episode_index)
         self.chunk_size = int(chunk_size)
 
         # The observation-to-model path shared with inference (the policy sets the tokenizer).
-        self.transforms = _training_transforms(self.attrs, lerobot.meta.stats, columns)
+        self.transforms = _training_transforms(self.attrs, lerobot.meta.stats, columns, profile)
         self.state = self.transforms.states(columns.state)
         self.action = self.transforms.actions(columns.action)
         self.task = columns.task
@@ -146,13 +148,15 @@ def _fingerprint_now(root: Path, attrs: dict) -> str:
     return dataset_fingerprint(root, profile_feature_keys(attrs["dataset"]["profile"]))
 
 
-def _read_columns(lerobot, root: Path) -> DatasetColumns:
+def _read_columns(lerobot, root: Path, profile: DatasetProfile) -> DatasetColumns:
+    """The columns training reads; state and action are the features the cache's profile names
+    (LeRobot's `observation.state` and `action` unless the dataset's differ, e.g. openpi's)."""
     meta = lerobot.meta
-    for key in (STATE_KEY, ACTION_KEY):
+    for key in (profile.state_key, profile.action_key):
         if key not in meta.features:
             raise DatasetError(f"{root} has no '{key}' feature, which training needs")
     cols = lerobot.hf_dataset.with_format("numpy").select_columns(
-        ["index", "episode_index", "frame_index", "timestamp", "task_index", STATE_KEY, ACTION_KEY]
+        ["index", "episode_index", "frame_index", "timestamp", "task_index", profile.state_key, profile.action_key]
     )[:]
     tasks = {int(i): str(t) for t, i in zip(meta.tasks.index, meta.tasks["task_index"], strict=True)}
     return DatasetColumns(
@@ -161,18 +165,18 @@ def _read_columns(lerobot, root: Path) -> DatasetColumns:
         frame_index=cols["frame_index"],
         timestamp=cols["timestamp"],
         task=np.array([tasks[int(i)] for i in cols["task_index"]], dtype=object),
-        state=cols[STATE_KEY],
-        action=cols[ACTION_KEY],
+        state=cols[profile.state_key],
+        action=cols[profile.action_key],
     )
 
 
-def _training_transforms(attrs: dict, stats: dict | None, columns: DatasetColumns) -> PolicyTransforms:
+def _training_transforms(attrs: dict, stats: dict | None, columns: DatasetColumns, profile: DatasetProfile) -> PolicyTransforms:
     """The cache's camera conventions and image size; normalisation with the dataset's own statistics."""
     return PolicyTransforms(
         cameras=cameras_from_cache_attrs(attrs),
         image_size=int(attrs.get("resolution", RESOLUTION)),
-        state=Normalisation.from_dataset(stats, STATE_KEY, columns.state),
-        action=Normalisation.from_dataset(stats, ACTION_KEY, columns.action),
+        state=Normalisation.from_dataset(stats, profile.state_key, columns.state),
+        action=Normalisation.from_dataset(stats, profile.action_key, columns.action),
     )
 
 
