@@ -1,6 +1,6 @@
-"""The camera contract of DESIGN.md, written once: every component calls these functions.
+"""The camera contract of docs/design.md, written once: every component calls these functions.
 
-Conventions (DESIGN.md, "The camera contract"):
+Conventions (docs/design.md, "The camera contract"):
 - pixel (row i, column j) covers [j, j+1) x [i, i+1); its centre is (j + 0.5, i + 0.5), and K is
   expressed in these continuous coordinates, so a centred camera of width W has cx = W / 2;
 - camera frame OpenCV (x right, y down, z forward); poses are camera-to-world 4x4 (`c2w`);
@@ -87,7 +87,7 @@ def transform_image(image: np.ndarray, transform: ImageTransform) -> np.ndarray:
 def transform_camera(
     K: np.ndarray, c2w: np.ndarray, transform: ImageTransform, width: int, height: int
 ) -> tuple[np.ndarray, np.ndarray]:
-    """K and c2w of the image after `transform` (DESIGN.md rule 3).
+    """K and c2w of the image after `transform` (docs/design.md rule 3).
 
     A horizontal flip maps x -> W - x, so cx' = W - cx and the camera's x axis reverses:
     c2w' = c2w . diag(-1, 1, 1, 1). Likewise for a vertical flip with cy and the y axis.

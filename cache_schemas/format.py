@@ -1,4 +1,4 @@
-"""Cache format version 2 (DESIGN.md, "Cache format"): create, open and validate.
+"""Cache format version 2 (docs/design.md, "Cache format"): create, open and validate.
 
 A cache is a Zarr v3 group. Row n of every per-frame array is LeRobot global index n. Every
 per-frame array is sharded by S frames along axis 0, so shard s of every array is one object and

@@ -1,4 +1,4 @@
-"""Turn one camera's stored dataset frame into the cache's frame (DESIGN.md rule 3).
+"""Turn one camera's stored dataset frame into the cache's frame (docs/design.md rule 3).
 
 Shared by the pipeline's convert step and by the trainer when it decodes frames itself, so the two
 can never drift apart.

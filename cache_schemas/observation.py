@@ -1,4 +1,4 @@
-"""One robot observation in the camera contract's canonical form (DESIGN.md, "The camera contract").
+"""One robot observation in the camera contract's canonical form (docs/design.md, "The camera contract").
 
 This is what a policy acts on, whoever produced it: the policy server decodes it from the wire
 (serving/protocol.py checks every field), a rollout client reads it from the simulator, a test

@@ -3,7 +3,7 @@
 Everything that knows how LIBERO and robosuite are laid out lives here: the environment variables
 that must be set before MuJoCo is first imported, LIBERO's config file, where the meshes and
 textures are, building an environment for a packaged task, and turning a raw observation into the
-camera contract's frames (DESIGN.md, "The camera contract"): pinhole-upright RGB and planar depth,
+camera contract's frames (docs/design.md, "The camera contract"): pinhole-upright RGB and planar depth,
 K with pixel centres at +0.5, camera-to-world in OpenCV axes.
 
 Camera facts this module relies on, checked by tests/test_projection_sim.py:

@@ -1,4 +1,4 @@
-"""Pipeline step: dataset frames -> the cache's OpenCV-convention 224 frames (DESIGN.md rule 3)."""
+"""Pipeline step: dataset frames -> the cache's OpenCV-convention 224 frames (docs/design.md rule 3)."""
 
 from __future__ import annotations
 

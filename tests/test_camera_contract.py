@@ -1,4 +1,4 @@
-"""The camera contract (DESIGN.md rules 1-5) on an analytic scene with exact depth.
+"""The camera contract (docs/design.md rules 1-5) on an analytic scene with exact depth.
 
 Each test would fail if a convention were wrong: the mutation test below removes one flip or K update
 at a time from the conversion and shows that cross-view agreement then breaks.

@@ -1,4 +1,4 @@
-"""The camera contract in the real LIBERO simulator (DESIGN.md rule 5).
+"""The camera contract in the real LIBERO simulator (docs/design.md rule 5).
 
 At a packaged init state, for every object and both cameras: the object's mesh vertices (world
 coordinates from the MuJoCo model) projected with the stored image's K and c2w, as

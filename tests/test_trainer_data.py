@@ -118,7 +118,7 @@ def test_loader_workers_deliver_the_same_batches(data):
 
 
 def test_the_trainer_imports_neither_the_pipeline_nor_a_teacher():
-    """DESIGN.md: both sides speak only through cache_schemas."""
+    """docs/design.md: both sides speak only through cache_schemas."""
     import subprocess
     import sys
 

@@ -2,7 +2,7 @@
 
 Reads a teacher cache (through `cache_schemas`) joined with the LeRobot dataset it was built from,
 and trains a policy (`small`, or LeRobot's PI0) under lambda_act L_act + lambda_distill L_distill
-(DESIGN.md, "Trainer"). One concept per module:
+(docs/design.md, "Trainer"). One concept per module:
 
     rope.py            2D rotary position helpers
     layers.py          attention, MLP, LayerScale and the pre-norm transformer block

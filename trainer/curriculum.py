@@ -1,4 +1,4 @@
-"""The two-stage curriculum (DESIGN.md, "Trainer"; paper appendix D).
+"""The two-stage curriculum (docs/design.md, "Trainer"; paper appendix D).
 
 Stage 1 trains only the geometric parameters (ray embedding, fusion with PRoPE, point head) under
 lambda_act 0.1, lambda_distill 1.0; everything else is frozen (requires_grad False, and not given

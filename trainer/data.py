@@ -1,6 +1,6 @@
 """The training data: cache rows joined with the LeRobot frames of the same global index.
 
-Row n of the cache is LeRobot global index n (DESIGN.md, "Cache format"), so a sample is
+Row n of the cache is LeRobot global index n (docs/design.md, "Cache format"), so a sample is
 
     cache:   targets (V, 4, H, W) float16, K, c2w, valid, and rgb (V, 3, H, W) uint8 when stored
     LeRobot: observation.state, the action chunk [n, n + T) within n's episode (padded past its
@@ -182,7 +182,7 @@ def _training_transforms(attrs: dict, stats: dict | None, columns: DatasetColumn
 
 def _joined_rows(cache: CacheReader, columns: DatasetColumns, root: Path) -> np.ndarray:
     """The rows to train on (those of finished shards), after checking that cache row n is dataset
-    frame n (DESIGN.md: the join is by global index)."""
+    frame n (docs/design.md: the join is by global index)."""
     n = len(cache)
     if len(columns.index) != n or not np.array_equal(columns.index, np.arange(n)):
         raise CacheError(f"{cache.path} has {n} rows but {root} has {len(columns.index)} frames in another order")

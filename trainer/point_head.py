@@ -1,4 +1,4 @@
-"""The training-only point head (DESIGN.md, "Trainer"), attached to the fused tokens.
+"""The training-only point head (docs/design.md, "Trainer"), attached to the fused tokens.
 
 Per view: linear to width 512; 2 transformer blocks (8 heads, 2D rotary positions, QK norm, MLP
 ratio 4, LayerScale 0.01); the 16 x 16 token grid as a feature map through 3 transposed-convolution

@@ -1,4 +1,4 @@
-"""Intrinsic-conditioned ray embedding (DESIGN.md, "Trainer").
+"""Intrinsic-conditioned ray embedding (docs/design.md, "Trainer").
 
 The ray map of a stored image is q(i, j) = ((j + 0.5 - cx) / fx, (i + 0.5 - cy) / fy) (camera
 contract rule 4). A zero-initialised strided convolution projects it onto the patch grid, one

@@ -11,7 +11,7 @@ it from `policy.safetensors` (trainer/policy_file.py), so both sides run these s
 Input group, one step each:
 - views: the upright pinhole image of each camera, with its K and camera-to-world, becomes the
   cache's stored image by `cache_schemas.frames.convert_view` (the pipeline's own conversion: flip
-  per the cache conventions, resize to the image size, K and pose updated per DESIGN.md rule 3),
+  per the cache conventions, resize to the image size, K and pose updated per docs/design.md rule 3),
   stacked in the trained view order (slot v is camera v of the cache; every slot is valid, since
   a camera the policy was trained with is required);
 - state: normalised;

@@ -1,7 +1,7 @@
 """Loading the released pi3X `model.safetensors` (Hugging Face yyfz233/Pi3X) into `Pi3XNet`.
 
 Every key of a built module must be present with the exact shape; a checkpoint that does not fit
-is an error, never a partially random network in a cache (DESIGN.md, Teachers).
+is an error, never a partially random network in a cache (docs/design.md, Teachers).
 
 The unbuilt modules are those of yyfz/Pi3 @ 9fa3ddb, pi3/models/pi3x.py that the cache does not
 need: the camera decoder/head, the metric token/decoder/head, and the multimodal depth encoder,

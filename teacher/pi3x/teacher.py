@@ -1,7 +1,7 @@
 """The pi3X teacher: stored-convention frames -> raw pi3X targets, one frame per sequence.
 
 Targets are the point head's raw xy and raw log z and the confidence head's raw logit
-(DESIGN.md, Teachers); their channel order equals the cache's (ray_x, ray_y, log_z, conf_logit).
+(docs/design.md, Teachers); their channel order equals the cache's (ray_x, ray_y, log_z, conf_logit).
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""Ground-truth targets from simulator depth (DESIGN.md, Teachers: `sim_depth`)."""
+"""Ground-truth targets from simulator depth (docs/design.md, Teachers: `sim_depth`)."""
 
 from __future__ import annotations
 
