@@ -4,7 +4,7 @@
 A frame lives at the episode's `from_timestamp` in its video file plus the row's `timestamp`
 (FACTS.md). Frames are decoded with PyAV directly, as lerobot's pyav path does (seek to the keyframe
 before the first timestamp, decode forward, take the decoded frame closest to each timestamp within
-the tolerance) but with the decoder's threads on and each frame converted once, straight into the
+the tolerance) but with the decoder's slice threads on and each frame converted once, straight into the
 output array: lerobot's path (single-threaded, a torch copy per frame, a stack, a transpose) cost
 2.5x as much here (benchmarks/bench_stages.py). The frames are the same: tests/test_video_decode.py.
 """
@@ -60,7 +60,10 @@ def _decode_pyav(path: Path, ts: np.ndarray, is_depth: bool) -> np.ndarray:
     stamps: list[float] = []
     with av.open(str(path)) as container:
         stream = container.streams.video[0]
-        stream.thread_type = "AUTO"  # frame and slice threads; the decoder releases the GIL
+        # Slice threads only: with frame threads, leaving the decode loop early (as here, at the last
+        # wanted frame) can hang FFmpeg's avcodec_free_context waiting for its frame workers (seen in
+        # the test suite). The decoder releases the GIL either way.
+        stream.thread_type = "SLICE"
         container.seek(round(ts.min() / stream.time_base) - 1, backward=True, any_frame=False, stream=stream)
         last = ts.max()
         for frame in container.decode(stream):
