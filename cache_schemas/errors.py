@@ -1,6 +1,14 @@
 """Errors a user can act on. Each message is one line that names the problem; the CLIs print it and
 exit non-zero instead of showing a traceback."""
 
+import functools
+import sys
+from collections.abc import Callable
+from typing import ParamSpec, TypeVar
+
+_P = ParamSpec("_P")
+_R = TypeVar("_R")
+
 _WORKER_TRACEBACK = "\nOriginal Traceback"
 
 
@@ -36,3 +44,18 @@ def _users_line(message: str) -> str:
         return message
     last = message.rstrip().splitlines()[-1]
     return last.split(": ", 1)[1] if ": " in last else last
+
+
+def exit_on_user_error(command: Callable[_P, _R]) -> Callable[_P, _R]:
+    """Wraps a command-line entry point: a G3VLAError becomes `error: <its line>` on stderr and exit
+    status 1; anything else is a bug and keeps its traceback."""
+
+    @functools.wraps(command)
+    def wrapper(*args: _P.args, **kwargs: _P.kwargs) -> _R:
+        try:
+            return command(*args, **kwargs)
+        except G3VLAError as exc:
+            print(f"error: {exc}", file=sys.stderr)
+            raise SystemExit(1) from None
+
+    return wrapper

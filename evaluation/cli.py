@@ -13,26 +13,12 @@ from __future__ import annotations
 import json
 import os
 import signal
-import sys
-from functools import wraps
 from pathlib import Path
 
 import click
 
-from cache_schemas.errors import G3VLAError
+from cache_schemas.errors import exit_on_user_error
 from evaluation import protocol
-
-
-def _user_errors(fn):
-    @wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except G3VLAError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(1)
-
-    return wrapper
 
 
 @click.group()
@@ -83,7 +69,7 @@ def _server_metadata(server: str, api_key: str | None) -> dict:
 @click.option("--max-steps", default=None, type=click.IntRange(1), help="Override every suite's step limit (smoke tests; not the protocol).")
 @click.option("--api-key", default=lambda: os.environ.get("G3VLA_API_KEY"), help="Sent as 'Authorization: Api-Key KEY' [env G3VLA_API_KEY].")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-@_user_errors
+@exit_on_user_error
 def libero(server, suites, tasks, trials_per_task, seed, clients, executor, address, videos_per_task, out, max_steps, api_key, quiet) -> None:
     """Run the LIBERO protocol's trials against a policy server; print the table."""
     from tqdm.auto import tqdm
@@ -128,7 +114,7 @@ def libero(server, suites, tasks, trials_per_task, seed, clients, executor, addr
 @main.command("report")
 @click.argument("out", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
-@_user_errors
+@exit_on_user_error
 def report_cmd(out: Path, as_json: bool) -> None:
     """Successes / trials, rate and 95% Wilson interval per task, per suite and macro; writes OUT/report.png."""
     from evaluation import report

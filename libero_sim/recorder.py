@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm.auto import tqdm
 
+from cache_schemas.errors import DatasetError
 from libero_sim import simulator
 from libero_sim.scripted_policy import GRIPPER_OPEN, LiveGeometry, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
 
@@ -35,6 +36,9 @@ FPS = simulator.CONTROL_FREQ_HZ
 # LIBERO's init states are not at rest (objects float or sink into the floor by centimetres);
 # like LeRobot's LIBERO env, step no-op actions before the first recorded frame.
 SETTLE_STEPS = 10
+# LeRobot's lossless HEVC depth encoding (libx265 through PyAV) muxes a 1- or 2-frame video with a
+# garbage decode timestamp and fails ("pts (0) < dts (...)"), 14 of 20 tries here; 3 frames never did.
+MIN_EPISODE_FRAMES = 3
 
 
 def dataset_features(size: int) -> dict[str, dict]:
@@ -185,6 +189,8 @@ def record_libero(
     episode is kept, successful or not (the geometry is valid either way), and the success rate is
     logged. Returns `root`.
     """
+    if max_steps < MIN_EPISODE_FRAMES:
+        raise DatasetError(f"--max-steps {max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames (LeRobot's depth video encoder fails on fewer)")
     root = Path(root)
     schedule = episode_schedule(suites, episodes, seed)
     env: OffScreenRenderEnv | None = None

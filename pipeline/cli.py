@@ -6,26 +6,12 @@ Every user-facing failure is a one-line `error: ...` on stderr and exit status 1
 from __future__ import annotations
 
 import json
-import sys
 import time
-from functools import wraps
 from pathlib import Path
 
 import click
 
-from cache_schemas.errors import G3VLAError
-
-
-def _user_errors(fn):
-    @wraps(fn)
-    def wrapper(*args, **kwargs):
-        try:
-            return fn(*args, **kwargs)
-        except G3VLAError as exc:
-            click.echo(f"error: {exc}", err=True)
-            sys.exit(1)
-
-    return wrapper
+from cache_schemas.errors import exit_on_user_error
 
 
 @click.group()
@@ -39,7 +25,7 @@ def main() -> None:
 @click.option("--suites", default="libero_object,libero_spatial", show_default=True)
 @click.option("--max-steps", default=220, show_default=True)
 @click.option("--seed", default=0, show_default=True)
-@_user_errors
+@exit_on_user_error
 def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: int, seed: int) -> None:
     """Record LIBERO episodes in the simulator into a LeRobot v3 dataset (skipped if it exists)."""
     from pipeline.datasets import embedded_root
@@ -59,7 +45,7 @@ def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: i
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Table file to write (default: the built-in table the libero profiles read).")
 @click.option("--tasks", default=None, help="Comma-separated SUITE:TASK_ID (default: every task of libero_spatial, _object, _goal, _10 and _90).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-@_user_errors
+@exit_on_user_error
 def libero_calibration_cmd(out: Path | None, tasks: str | None, quiet: bool) -> None:
     """Generate LIBERO's calibration table from the simulator: agentview K and pose per task, wrist hand-eye."""
     from cache_schemas.profiles import builtin_table_path
@@ -113,7 +99,7 @@ def _teacher_help() -> str:
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
 @click.option("--repair", is_flag=True, help="First verify the cache and rebuild its damaged shards (g3vla-cache verify).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
-@_user_errors
+@exit_on_user_error
 def build(dataset: str, teacher: str, out: Path, profile_file: str | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int | None, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, repair: bool, quiet: bool, **teacher_options) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
     from pipeline.build import BuildConfig
@@ -139,7 +125,7 @@ def build(dataset: str, teacher: str, out: Path, profile_file: str | None, camer
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--tau", default=None, type=float, help="Gate threshold (default: the cache's).")
 @click.option("--max-frames", default=256, show_default=True, help="Frames sampled for statistics.")
-@_user_errors
+@exit_on_user_error
 def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None:
     """What a cache holds, and how trustworthy it is."""
     from cache_schemas.format import open_cache
@@ -154,7 +140,7 @@ def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--workers", default=None, type=click.IntRange(min=1), help="Shards checked at once (default: one per CPU).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-@_user_errors
+@exit_on_user_error
 def verify(path: Path, as_json: bool, workers: int | None, quiet: bool) -> None:
     """Read every chunk of every shard and check it; exit status 1 when a shard is damaged or not done."""
     from cache_schemas.errors import CacheError
@@ -175,7 +161,7 @@ def verify(path: Path, as_json: bool, workers: int | None, quiet: bool) -> None:
 @click.option("--frame", default=None, type=int, help="Global index of the frame to plot (default: the worst).")
 @click.option("--max-frames", default=None, type=int, help="Compare this many frames spread over the cache (default: all).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-@_user_errors
+@exit_on_user_error
 def compare(teacher_cache: Path, gt_cache: Path, out: Path, as_json: bool, frame: int | None, max_frames: int | None, quiet: bool) -> None:
     """Teacher depth against ground truth: median-depth log-ratios, scale-invariant error, gate rates, plots."""
     from cache_schemas.format import open_cache
@@ -190,7 +176,7 @@ def compare(teacher_cache: Path, gt_cache: Path, out: Path, as_json: bool, frame
 @click.option("--to", "gt_cache", type=click.Path(path_type=Path), required=True, help="Ground-truth cache of the same dataset.")
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Aligned cache folder to create (must not exist).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
-@_user_errors
+@exit_on_user_error
 def align(teacher_cache: Path, gt_cache: Path, out: Path, quiet: bool) -> None:
     """A diagnostic copy of a teacher cache, its log z shifted per frame and camera to the ground truth's median depth."""
     from cache_schemas.format import open_cache

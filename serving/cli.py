@@ -19,7 +19,7 @@ from typing import Any
 
 import click
 
-from cache_schemas.errors import G3VLAError
+from cache_schemas.errors import exit_on_user_error
 from serving.server import DEFAULT_MAX_MESSAGE_BYTES, ServerConfig, run_server
 
 
@@ -59,19 +59,17 @@ def load(policy: str, device: str) -> Any:
 @click.option("--batch-window-ms", type=click.FloatRange(min=0), default=5.0, show_default=True, help="How long a batch waits for more requests.")
 @click.option("--max-batch", type=click.IntRange(min=1), default=16, show_default=True, help="Largest batch; 1 turns batching off.")
 @click.option("--max-message-bytes", type=click.IntRange(min=1024), default=DEFAULT_MAX_MESSAGE_BYTES, show_default=True, help="Larger requests are refused (connection closed, code 1009).")
+@exit_on_user_error
 def main(policy: str, host: str, port: int, device: str, api_key: str | None, batch_window_ms: float, max_batch: int, max_message_bytes: int) -> None:
     """Serve a policy over openpi's websocket protocol until interrupted."""
     config = ServerConfig(host=host, port=port, api_key=api_key, batch_window_ms=batch_window_ms, max_batch=max_batch, max_message_bytes=max_message_bytes)
+    loaded = load(policy, device)
+
+    def ready(bound_host: str, bound_port: int) -> None:
+        click.echo(f"serving {policy} on ws://{bound_host}:{bound_port} (GET /healthz)", err=True)
+
     try:
-        loaded = load(policy, device)
-
-        def ready(bound_host: str, bound_port: int) -> None:
-            click.echo(f"serving {policy} on ws://{bound_host}:{bound_port} (GET /healthz)", err=True)
-
         run_server(loaded, config, on_ready=ready)
-    except G3VLAError as exc:
-        click.echo(f"error: {exc}", err=True)
-        sys.exit(1)
     except OSError as exc:  # the port is taken, the address is not ours
         click.echo(f"error: cannot serve on {host}:{port}: {exc.strerror or exc}", err=True)
         sys.exit(1)

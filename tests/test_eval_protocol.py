@@ -131,7 +131,7 @@ def test_observation_equals_the_recorders_frame(envs, tmp_path: Path) -> None:
 
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(libero_recorder, "dataset_frame", spy)
-        libero_recorder.record_libero(tmp_path / "rec", episodes=1, suites=(SUITE,), max_steps=1, size=256, seed=0, progress=False)
+        libero_recorder.record_libero(tmp_path / "rec", episodes=1, suites=(SUITE,), max_steps=libero_recorder.MIN_EPISODE_FRAMES, size=256, seed=0, progress=False)
     spec = libero_recorder.episode_schedule((SUITE,), 1, seed=0)[0]
     recorded = frames[0]
     with FakeServer(KnownActions(horizon=1)) as server, PolicyClient(server.url) as client:

@@ -5,8 +5,11 @@ of a stalled teacher."""
 
 from __future__ import annotations
 
+import contextlib
 import signal
+import subprocess
 import time
+from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
@@ -83,6 +86,22 @@ def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psu
     raise AssertionError(f"no stage process {name} found")
 
 
+@contextlib.contextmanager
+def frozen_stage_processes(build: subprocess.Popen) -> Iterator[list[psutil.Process]]:
+    """The build's stage processes stopped (SIGSTOP) while the test acts, then continued: on a fast
+    machine an unfrozen build of 15 shards can finish between "a shard is done" and the kill."""
+    children = psutil.Process(build.pid).children(recursive=True)
+    assert children, "no stage process to act on"
+    for child in children:
+        child.suspend()
+    try:
+        yield children
+    finally:
+        for child in children:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                child.resume()
+
+
 @pytest.mark.parametrize("victim", ["worker-1", "teacher"])
 def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
@@ -91,7 +110,8 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     wait_for_done_shards(out, build, at_least=1)
     assert build.poll() is None, "the build ended before a stage process could be killed"
     target = _stage_process(psutil.Process(build.pid), victim)
-    target.send_signal(signal.SIGKILL)
+    with frozen_stage_processes(build):
+        target.send_signal(signal.SIGKILL)
     _, stderr = build.communicate(timeout=120)  # a hang fails here
     assert_one_line_error(build.returncode, stderr.decode(), f"stage process {victim}", "killed by SIGKILL", "rerun")
     assert not open_cache(out, require_complete=False).is_complete()
@@ -100,17 +120,16 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     assert cache_digest(out) == serial_sim
 
 
-@pytest.mark.parametrize("moment", [0.0, 0.5])
-def test_sigkill_of_the_whole_build_leaves_no_stage_process_and_resumes(moment, long_dataset, serial_sim, tmp_path):
+@pytest.mark.parametrize("done_shards", [1, 8])  # of 15: right after the first, and half-way
+def test_sigkill_of_the_whole_build_leaves_no_stage_process_and_resumes(done_shards, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
     out = tmp_path / "cache"
     build = start_build(root, profile, out, "--workers", "2")
-    wait_for_done_shards(out, build, at_least=1)
-    time.sleep(moment)
-    children = psutil.Process(build.pid).children(recursive=True)
-    assert children, "no stage process to outlive the build"
-    build.send_signal(signal.SIGKILL)
-    build.wait()
+    wait_for_done_shards(out, build, at_least=done_shards)
+    assert build.poll() is None, "the build ended before it could be killed"
+    with frozen_stage_processes(build) as children:
+        build.send_signal(signal.SIGKILL)
+        build.wait()
     _, alive = psutil.wait_procs(children, timeout=10)
     assert not alive, f"stage processes outlived the killed build: {alive}"
     assert not open_cache(out, require_complete=False).is_complete(), "the build finished before it could be killed"

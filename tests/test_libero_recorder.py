@@ -9,6 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from conftest import assert_one_line_error, run_cli
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")
@@ -139,6 +140,14 @@ def test_interrupted_recording_leaves_no_finished_folder(tmp_path: Path) -> None
         with libero_recorder.partial_dataset(root, REPO_ID, SIZE):
             raise KeyboardInterrupt
     assert not root.exists() and (tmp_path / "ds.partial").is_dir()
+
+
+def test_too_short_episodes_are_refused_before_anything_is_written(tmp_path: Path) -> None:
+    # LeRobot's depth encoder cannot mux a video of 1 or 2 frames: refused up front, not after an
+    # episode has been simulated.
+    result = run_cli("record-libero", "--out", tmp_path / "ds", "--max-steps", str(libero_recorder.MIN_EPISODE_FRAMES - 1), check=False)
+    assert_one_line_error(result.returncode, result.stderr, "--max-steps 2", "at least 3 frames")
+    assert not any(tmp_path.iterdir())
 
 
 def test_schedule_is_deterministic_and_cycles() -> None:

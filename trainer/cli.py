@@ -5,12 +5,11 @@ Every user-facing failure is a one-line `error: ...` on stderr and exit status 1
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 
 import click
 
-from cache_schemas.errors import G3VLAError
+from cache_schemas.errors import G3VLAError, exit_on_user_error
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -33,17 +32,14 @@ from cache_schemas.errors import G3VLAError
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads on a CPU (default: cores minus loader workers).")
 @click.option("--allow-incomplete", is_flag=True, help="Train on the finished shards of an incomplete cache.")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
+@exit_on_user_error
 def main(cache: Path, policy: str | None, recipe_file: Path | None, stage1_steps: int | None, stage2_steps: int | None, out: Path | None,
          resume: bool, no_ray: bool, no_prope: bool, one_stage: bool, pretrained: Path | None, dataset: Path | None,
          batch_size: int | None, workers: int | None, seed: int | None, device: str, threads: int | None, allow_incomplete: bool, quiet: bool) -> None:
     """Train under lambda_act L_act + lambda_distill L_distill with the two-stage curriculum; writes
     checkpoints, metrics.jsonl and loss.png to --out."""
-    try:
-        result = _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no_ray, no_prope, one_stage, pretrained, dataset,
-                      batch_size, workers, seed, device, threads, allow_incomplete, quiet)
-    except G3VLAError as exc:
-        click.echo(f"error: {exc}", err=True)
-        sys.exit(1)
+    result = _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no_ray, no_prope, one_stage, pretrained, dataset,
+                  batch_size, workers, seed, device, threads, allow_incomplete, quiet)
     first, last = (result.records[0], result.records[-1]) if result.records else ({}, {})
     if result.records:
         click.echo(
