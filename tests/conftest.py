@@ -4,10 +4,13 @@ from pathlib import Path
 # Test helpers (synthetic_scene) import as top-level modules.
 sys.path.insert(0, str(Path(__file__).parent))
 
+import contextlib
 import json
 import os
 import subprocess
+from collections.abc import Iterator
 
+import psutil
 import pytest
 
 from cache_schemas.camera import ImageTransform
@@ -93,6 +96,22 @@ def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeo
         if done_dir.is_dir() and len(list(done_dir.iterdir())) >= at_least:
             return
         time.sleep(0.005)
+
+
+@contextlib.contextmanager
+def frozen_stage_processes(build: subprocess.Popen) -> Iterator[list[psutil.Process]]:
+    """The build's stage processes stopped (SIGSTOP) while the test acts, then continued: on a fast
+    machine an unfrozen build of 15 shards can finish between "a shard is done" and the kill."""
+    children = psutil.Process(build.pid).children(recursive=True)
+    assert children, "no stage process to act on"
+    for child in children:
+        child.suspend()
+    try:
+        yield children
+    finally:
+        for child in children:
+            with contextlib.suppress(psutil.NoSuchProcess):
+                child.resume()
 
 
 @pytest.fixture(scope="session")

@@ -1,20 +1,17 @@
 """The stage-process executor: the same bytes as the build's steps run one shard at a time in one
 process, for 1 and 2 CPU workers and both teachers; a killed stage process is one clear error, never
-a hang, and the rerun completes the cache byte for byte; the queues bound how far readers run ahead
-of a stalled teacher."""
+a hang, and the rerun completes the cache byte for byte (a SIGKILL of the whole build is
+test_resume.py's); the queues bound how far readers run ahead of a stalled teacher."""
 
 from __future__ import annotations
 
-import contextlib
 import signal
-import subprocess
 import time
-from collections.abc import Iterator
 from pathlib import Path
 
 import psutil
 import pytest
-from conftest import assert_one_line_error, cache_digest, run_cli, start_build, wait_for_done_shards
+from conftest import assert_one_line_error, cache_digest, frozen_stage_processes, run_cli, start_build, wait_for_done_shards
 
 from cache_schemas.format import open_cache
 from cache_schemas.profiles import load_profile
@@ -86,22 +83,6 @@ def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psu
     raise AssertionError(f"no stage process {name} found")
 
 
-@contextlib.contextmanager
-def frozen_stage_processes(build: subprocess.Popen) -> Iterator[list[psutil.Process]]:
-    """The build's stage processes stopped (SIGSTOP) while the test acts, then continued: on a fast
-    machine an unfrozen build of 15 shards can finish between "a shard is done" and the kill."""
-    children = psutil.Process(build.pid).children(recursive=True)
-    assert children, "no stage process to act on"
-    for child in children:
-        child.suspend()
-    try:
-        yield children
-    finally:
-        for child in children:
-            with contextlib.suppress(psutil.NoSuchProcess):
-                child.resume()
-
-
 @pytest.mark.parametrize("victim", ["worker-1", "teacher"])
 def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
@@ -117,23 +98,6 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     assert not open_cache(out, require_complete=False).is_complete()
     rerun = run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2")
     assert "resuming" in rerun.stderr
-    assert cache_digest(out) == serial_sim
-
-
-@pytest.mark.parametrize("done_shards", [1, 8])  # of 15: right after the first, and half-way
-def test_sigkill_of_the_whole_build_leaves_no_stage_process_and_resumes(done_shards, long_dataset, serial_sim, tmp_path):
-    root, profile = long_dataset
-    out = tmp_path / "cache"
-    build = start_build(root, profile, out, "--workers", "2")
-    wait_for_done_shards(out, build, at_least=done_shards)
-    assert build.poll() is None, "the build ended before it could be killed"
-    with frozen_stage_processes(build) as children:
-        build.send_signal(signal.SIGKILL)
-        build.wait()
-    _, alive = psutil.wait_procs(children, timeout=10)
-    assert not alive, f"stage processes outlived the killed build: {alive}"
-    assert not open_cache(out, require_complete=False).is_complete(), "the build finished before it could be killed"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2")
     assert cache_digest(out) == serial_sim
 
 

@@ -1,14 +1,14 @@
 """Interrupted builds: SIGKILL part-way, rerun, and the cache equals an uninterrupted build byte for
-byte; a shard marked done is never one with bad content; a second concurrent build is refused."""
+byte; a shard marked done is never one with bad content; no stage process outlives a killed build;
+a second concurrent build is refused."""
 
 from __future__ import annotations
 
-import random
 import signal
-import time
 
+import psutil
 import pytest
-from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
+from conftest import cache_digest, frozen_stage_processes, run_cli, start_build, wait_for_done_shards
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
@@ -34,25 +34,28 @@ def _assert_done_shards_are_good(out, ref_digest) -> None:
             assert digest.get(key) == ref_digest.get(key), f"shard {s} marked done but {name} differs"
 
 
-@pytest.mark.parametrize("trial", range(3))
-def test_sigkill_then_rerun_equals_uninterrupted_build(trial, dataset, reference, tmp_path):
+@pytest.mark.parametrize("done_shards", [1, 8])  # of 15: right after the first, and half-way
+def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, reference, tmp_path):
     root, profile = dataset
     ref_out, ref_digest = reference
     out = tmp_path / "cache"
-    proc = start_build(root, profile, out)
-    rng = random.Random(trial)
-    # Trial 0 kills as soon as one shard is done; the others at a random moment after that.
-    wait_for_done_shards(out, proc, at_least=1)
-    time.sleep(rng.uniform(0, 0.4) if trial else 0)
-    proc.send_signal(signal.SIGKILL)
-    proc.wait()
+    proc = start_build(root, profile, out, "--workers", "2")
+    wait_for_done_shards(out, proc, at_least=done_shards)
+    assert proc.poll() is None, "the build ended before it could be killed"
+    # The stage processes are stopped wherever they are (reading, at the teacher, mid-write) while
+    # the build is killed, so the kill lands part-way however fast the machine is.
+    with frozen_stage_processes(proc) as children:
+        proc.send_signal(signal.SIGKILL)
+        proc.wait()
+    _, alive = psutil.wait_procs(children, timeout=10)
+    assert not alive, f"stage processes outlived the killed build: {alive}"
     cache = open_cache(out, require_complete=False)
-    assert not cache.is_complete(), "the build finished before it could be killed; make the dataset longer"
+    assert not cache.is_complete(), "the build finished before it could be killed"
     with pytest.raises(CacheError, match="incomplete"):
         open_cache(out)
     _assert_done_shards_are_good(out, ref_digest)
 
-    rerun = run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet")
+    rerun = run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2")
     assert "resuming" in rerun.stderr
     assert cache_digest(out) == ref_digest
 

@@ -147,10 +147,12 @@ class LocalExecutor(PipelineExecutor):
         in_flight = 0  # shards read and not yet written
         t0 = time.perf_counter()
         while left or self.teacher_stats is None:
+            # Checked on every event, not only when none comes: the other stage processes keep the
+            # events flowing, and a build that notices a dead worker only at its end has run on for nothing.
+            _check_alive(procs, ch.events)
             try:
                 event = ch.events.get(timeout=POLL_S)
             except queue.Empty:
-                _check_alive(procs)
                 continue
             kind = event[0]
             if kind == "teacher_ready":
@@ -181,11 +183,24 @@ class LocalExecutor(PipelineExecutor):
         return times
 
 
-def _check_alive(procs: dict[str, mp.Process]) -> None:
+def _check_alive(procs: dict[str, mp.Process], events: mp.Queue) -> None:
     for name, p in procs.items():
         if p.exitcode is not None and p.exitcode != 0:
+            _raise_reported_error(events)
             how = f"was killed by {signal.Signals(-p.exitcode).name}" if p.exitcode < 0 else f"exited with status {p.exitcode}"
             raise StageProcessError(f"build stage process {name} (pid {p.pid}) {how}; shards it had not marked done are left undone, rerun the build to resume")
+
+
+def _raise_reported_error(events: mp.Queue) -> None:
+    """A stage process that failed by itself sent its error before exiting: raise that one, not
+    the bare exit status."""
+    while True:
+        try:
+            event = events.get(timeout=POLL_S)
+        except queue.Empty:
+            return
+        if event[0] == "error":
+            raise event[2]
 
 
 def _stop(procs: dict[str, mp.Process], ch: _Channels) -> None:

@@ -15,16 +15,15 @@ on by default); a shard's write is idempotent.
 from __future__ import annotations
 
 import logging
-import os
 import time
 
 import numpy as np
 from tqdm import tqdm
 
-from cache_schemas.errors import G3VLAError
 from pipeline.build import BuildConfig
 from pipeline.convert import ConvertedBatch
-from pipeline.executors.base import PipelineExecutor, shard_rows
+from pipeline.executors.base import shard_rows
+from pipeline.executors.ray_cluster import RayClusterExecutor, one_core_per_actor
 from pipeline.executors.teacher_batch import choose_batch_size
 from pipeline.sources.lerobot_source import FrameBatch
 from pipeline.steps import ReadStep, ShardFrames, StageTimes, TeacherStep, WriteStep, concat_batches
@@ -33,17 +32,9 @@ from teacher.base import TeacherBatch
 _ARRAYS = ("index", "episode_index", "frame_index", "rgb", "K", "c2w", "valid")
 
 
-def _one_thread() -> None:
-    """One core per CPU actor: torch's pool on every core made lerobot's small copies contend."""
-    import torch
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
-
-
 class ReadShards:
     def __init__(self, config: BuildConfig, with_depth: bool):
-        _one_thread()
+        one_core_per_actor()
         self.read, self.with_depth = ReadStep(config), with_depth
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -77,7 +68,7 @@ class TeacherShards:
 
 class WriteShards:
     def __init__(self, config: BuildConfig):
-        _one_thread()
+        one_core_per_actor()
         self.write = WriteStep(config)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -100,34 +91,10 @@ def _column(arrays: list[np.ndarray]) -> np.ndarray:
     return column
 
 
-class RayDataExecutor(PipelineExecutor):
+class RayDataExecutor(RayClusterExecutor):
     """Ray Data's streaming execution over a Ray cluster (without --address, a local instance)."""
 
-    name = "ray"
-
-    def __init__(self, config: BuildConfig, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False, address: str | None = None, num_gpus_per_worker: float = 0.0):
-        super().__init__(config, progress, repair)
-        self.workers, self.batch_size, self.address, self.num_gpus_per_worker = workers, batch_size, address, num_gpus_per_worker
-
-    def run(self, shards: list[int]) -> StageTimes:
-        import ray
-
-        started_here = not ray.is_initialized()
-        if started_here:
-            ray.init(address=self.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-        try:
-            return self._stream(ray, shards)
-        except Exception as exc:
-            # A shard's own error (bad input) is not retried: surface it as the user error it is.
-            user = _user_error(exc)
-            if user is None:
-                raise
-            raise user from None
-        finally:
-            if started_here:
-                ray.shutdown()
-
-    def _stream(self, ray, shards: list[int]) -> StageTimes:
+    def run_on_ray(self, ray, shards: list[int]) -> StageTimes:
         import ray.data
 
         context = ray.data.DataContext.get_current()
@@ -169,13 +136,3 @@ def _teacher_needs(config: BuildConfig, batch_size: int | None) -> tuple[bool, i
         print(f"teacher batch size: {batching.size} view-frames ({batching.reason})", flush=True)
     return bool(batching.teacher.needs_depth), batching.size
 
-
-def _user_error(exc: BaseException | None) -> G3VLAError | None:
-    """The G3VLAError a Ray (Data) error wraps, if any."""
-    seen = 0
-    while exc is not None and seen < 10:
-        if isinstance(exc, G3VLAError):
-            return exc
-        exc = getattr(exc, "cause", None) or exc.__cause__
-        seen += 1
-    return None

@@ -12,16 +12,14 @@ shard writes the same bytes). Without --address a local Ray instance is started.
 
 from __future__ import annotations
 
-import os
 import sys
 import time
 from collections import deque
 
 from tqdm import tqdm
 
-from cache_schemas.errors import G3VLAError
 from pipeline.build import BuildConfig
-from pipeline.executors.base import PipelineExecutor
+from pipeline.executors.ray_cluster import RayClusterExecutor, one_core_per_actor
 from pipeline.executors.teacher_batch import choose_batch_size
 from pipeline.steps import ReadStep, StageTimes, TeacherStep, WriteStep
 
@@ -30,11 +28,7 @@ MAX_RESTARTS = 3
 
 class _ShardActor:
     def __init__(self, config: BuildConfig, batch_size: int | None):
-        import torch
-
-        # One core per actor (num_cpus=1): torch's pool on every core would contend with the other actors.
-        os.environ.setdefault("OMP_NUM_THREADS", "1")
-        torch.set_num_threads(1)
+        one_core_per_actor()
         self.read, self.write = ReadStep(config), WriteStep(config)
         self.batching = choose_batch_size(config, lambda c: c.make_teacher(), batch_size)
         if self.batching.probed:
@@ -52,26 +46,11 @@ class _ShardActor:
         return shard, self.write(item, targets)
 
 
-class RayExecutor(PipelineExecutor):
+class RayExecutor(RayClusterExecutor):
     """A pool of Ray actors, each running whole shards (without --address, a local Ray instance)."""
 
-    name = "ray"
-
-    def __init__(self, config: BuildConfig, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False, address: str | None = None, num_gpus_per_worker: float = 0.0):
-        super().__init__(config, progress, repair)
-        self.workers, self.batch_size, self.address, self.num_gpus_per_worker = workers, batch_size, address, num_gpus_per_worker
-
-    def run(self, shards: list[int]) -> StageTimes:
-        import ray
-
-        started_here = not ray.is_initialized()
-        if started_here:
-            ray.init(address=self.address, include_dashboard=False, log_to_driver=False, configure_logging=False)
-        try:
-            return run_with_actors(ray, self.config, shards, self.workers, self.num_gpus_per_worker, self.progress, self.batch_size)
-        finally:
-            if started_here:
-                ray.shutdown()
+    def run_on_ray(self, ray, shards: list[int]) -> StageTimes:
+        return run_with_actors(ray, self.config, shards, self.workers, self.num_gpus_per_worker, self.progress, self.batch_size)
 
 
 def _num_workers(ray, workers: int | None, num_gpus_per_worker: float) -> int:
@@ -104,11 +83,7 @@ def run_with_actors(ray, config: BuildConfig, shards: list[int], workers: int | 
         while in_flight:
             [ref], _ = ray.wait(list(in_flight), num_returns=1)
             actor = in_flight.pop(ref)
-            try:
-                _, shard_times = ray.get(ref)
-            except ray.exceptions.RayTaskError as exc:
-                # A shard's own error (bad input) is not retried: surface it as the user error it is.
-                raise exc.cause if isinstance(exc.cause, G3VLAError) else exc from None
+            _, shard_times = ray.get(ref)  # a shard's user error is unwrapped by RayClusterExecutor.run
             times.add(shard_times)
             bar.update(1)
             if queue:
