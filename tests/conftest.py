@@ -114,6 +114,26 @@ def frozen_stage_processes(build: subprocess.Popen) -> Iterator[list[psutil.Proc
                 child.resume()
 
 
+def record_with_frames(root: Path, **kwargs) -> tuple[Path, list[dict]]:
+    """`record_libero(root, **kwargs)` and the exact frames it handed to LeRobot (spied on the way in)."""
+    import numpy as np
+
+    from libero_sim import recorder
+
+    frames: list[dict] = []
+    original = recorder.dataset_frame
+
+    def spy(*args, **kw):
+        frame = original(*args, **kw)
+        frames.append({k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in frame.items()})
+        return frame
+
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(recorder, "dataset_frame", spy)
+        out = recorder.record_libero(root, progress=False, **kwargs)
+    return out, frames
+
+
 @pytest.fixture(scope="session")
 def libero_dataset(tmp_path_factory) -> Path:
     """Two short episodes recorded in the real LIBERO simulator (one libero_object and one

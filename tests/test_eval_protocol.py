@@ -11,6 +11,7 @@ import pytest
 
 pytest.importorskip("libero")
 
+from conftest import record_with_frames  # noqa: E402
 from fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation import protocol  # noqa: E402
@@ -121,17 +122,7 @@ def test_trial_record_video_and_recorded_failure(envs, tmp_path: Path) -> None:
 def test_observation_equals_the_recorders_frame(envs, tmp_path: Path) -> None:
     """The first request of a trial on init state k is the recorder's first frame of an episode on
     init state k: image exactly, K and pose to 1e-6, the same state."""
-    frames: list[dict] = []
-    original = libero_recorder.dataset_frame
-
-    def spy(*args, **kwargs):
-        frame = original(*args, **kwargs)
-        frames.append({k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in frame.items()})
-        return frame
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(libero_recorder, "dataset_frame", spy)
-        libero_recorder.record_libero(tmp_path / "rec", episodes=1, suites=(SUITE,), max_steps=libero_recorder.MIN_EPISODE_FRAMES, size=256, seed=0, progress=False)
+    _, frames = record_with_frames(tmp_path / "rec", episodes=1, suites=(SUITE,), max_steps=libero_recorder.MIN_EPISODE_FRAMES, size=256, seed=0)
     spec = libero_recorder.episode_schedule((SUITE,), 1, seed=0)[0]
     recorded = frames[0]
     with FakeServer(KnownActions(horizon=1)) as server, PolicyClient(server.url) as client:

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, record_with_frames, run_cli
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")
@@ -27,19 +27,7 @@ FOVY_DEG = {"agentview": 45.0, "wrist": 75.0}
 def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
     """A one-episode recording and the exact frames handed to LeRobot (spied on the way in)."""
     root = tmp_path_factory.mktemp("libero_recorder") / "libero_sim"
-    frames: list[dict] = []
-    original = libero_recorder.dataset_frame
-
-    def spy(*args, **kwargs):
-        frame = original(*args, **kwargs)
-        frames.append({k: np.array(v) if isinstance(v, np.ndarray) else v for k, v in frame.items()})
-        return frame
-
-    with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(libero_recorder, "dataset_frame", spy)
-        out = libero_recorder.record_libero(
-            root, episodes=1, suites=("libero_object",), max_steps=STEPS, size=SIZE, seed=0, progress=False
-        )
+    out, frames = record_with_frames(root, episodes=1, suites=("libero_object",), max_steps=STEPS, size=SIZE, seed=0)
     assert out == root
     return root, frames
 

@@ -1,5 +1,6 @@
 """The Ray executor (Ray Data's streaming execution) on a real local Ray instance: the same cache as
-a local build, byte for byte, also when a worker process is killed mid-build."""
+a local build, byte for byte, even though one of its worker processes is killed mid-build (one
+Ray build checks both: each costs a Ray start-up)."""
 
 from __future__ import annotations
 
@@ -7,16 +8,9 @@ import signal
 import time
 
 import psutil
-from conftest import cache_digest, run_cli, start_build, wait_for_done_shards
+from conftest import cache_digest, start_build, wait_for_done_shards
 
 from cache_schemas.format import open_cache
-
-
-def test_ray_build_equals_local_build(long_dataset, long_reference, tmp_path):
-    root, profile = long_dataset
-    out = tmp_path / "cache"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--executor", "ray", "--workers", "2")
-    assert cache_digest(out) == long_reference[1]
 
 
 STAGE_ACTORS = tuple(f"ray::MapWorker(MapBatches({name}))" for name in ("ReadShards", "TeacherShards", "WriteShards"))
