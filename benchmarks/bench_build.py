@@ -32,12 +32,12 @@ from cache_schemas.profiles import DatasetProfile
 from pipeline.build import BuildConfig
 from pipeline.datasets import resolve_dataset
 from pipeline.executors.base import BuildReport
-from pipeline.executors.local import LocalExecutor, make_teacher
+from pipeline.executors.local import LocalExecutor
 
 RATES = (100, 250, 500, 1000)
 
 
-def _build(root: Path, profile: DatasetProfile, out: Path, workers: int = 2, factory=make_teacher, batch_size: int | None = None) -> tuple[LocalExecutor, BuildReport]:
+def _build(root: Path, profile: DatasetProfile, out: Path, workers: int = 2, factory=BuildConfig.make_teacher, batch_size: int | None = None) -> tuple[LocalExecutor, BuildReport]:
     executor = LocalExecutor(BuildConfig(dataset_root=root, profile=profile, out=out), workers=workers, batch_size=batch_size, progress=False, teacher_factory=factory)
     return executor, executor.build()
 

@@ -127,11 +127,11 @@ def _camera_entry(cache: Cache, stats: _Statistics, v: int) -> dict[str, Any]:
 
 def _provenance(profile: dict[str, Any]) -> dict[str, Any]:
     """Where the calibration came from: the profile (name, version, file hash) and, per camera, its
-    source and calibration table (name, hash). Caches built before profiles were versioned lack some."""
+    source and calibration table (name, hash)."""
     cameras = {}
     for cam in profile["cameras"]:
         detail = cam.get("per_task") or cam.get("hand_eye") or {}
-        entry = {"calibration": cam.get("calibration", "per_frame" if cam.get("intrinsics_key") else "fixed"), "table": detail.get("table"), "table_sha256": detail.get("table_sha256")}
+        entry = {"calibration": cam["calibration"], "table": detail.get("table"), "table_sha256": detail.get("table_sha256")}
         if cam.get("hand_eye"):
             he = cam["hand_eye"]
             entry["state"] = f"{he['state_key']} position {he['position']} axis-angle {he['axis_angle']}"

@@ -109,8 +109,8 @@ def build(dataset: str, teacher: str, out: Path, profile_file: str | None, camer
     from teacher.registry import TeacherSpec
 
     root, profile = resolve_dataset(dataset, profile_file, cameras.split(",") if cameras else None)
-    # The batch size the teacher is built with; without --batch-size the executor chooses it.
-    spec = TeacherSpec(teacher, teacher_options, BuildTarget(device=device, batch_size=batch_size or BuildTarget.batch_size))
+    # The executor builds the teacher with the batch size it chooses (--batch-size, or probed).
+    spec = TeacherSpec(teacher, teacher_options, BuildTarget(device=device))
     config = BuildConfig(dataset_root=root, profile=profile, out=out, teacher=spec, output_transform=output_transform, shard_size=shard_size, with_rgb=not no_rgb)
     runner = make_executor(executor, config, workers=workers, batch_size=batch_size, progress=not quiet, address=address, num_gpus_per_worker=num_gpus_per_worker, repair=repair)
     report = runner.build()

@@ -10,6 +10,7 @@ protocol: data, fsync, then the mark), so no executor can mark a shard it has no
 from __future__ import annotations
 
 import dataclasses
+import os
 import sys
 import time
 from abc import ABC, abstractmethod
@@ -84,6 +85,21 @@ class PipelineExecutor(ABC):
 
     def log(self, message: str) -> None:
         print(message, file=sys.stderr, flush=True)
+
+
+def one_core_per_process() -> None:
+    """A CPU stage process (or Ray actor) gets one core: lerobot's decoder makes small torch copies
+    per frame, and torch's intra-op pool on every core made them contend with the other stages
+    (measured about 30x slower)."""
+    import torch
+
+    os.environ.setdefault("OMP_NUM_THREADS", "1")
+    torch.set_num_threads(1)
+
+
+def gpu_replicas(resources: dict[str, float], num_gpus_per_worker: float) -> int:
+    """How many teacher replicas of `num_gpus_per_worker` GPUs each a Ray cluster holds (at least one)."""
+    return max(1, int(resources.get("GPU", 0) / num_gpus_per_worker))
 
 
 def shard_rows(cache: Cache, shards: list[int]) -> int:

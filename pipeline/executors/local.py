@@ -27,14 +27,15 @@ import threading
 import time
 import traceback
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from tqdm import tqdm
 
 from cache_schemas.errors import G3VLAError
+from cache_schemas.format import open_cache
 from pipeline.build import BuildConfig
-from pipeline.executors.base import PipelineExecutor, shard_rows
+from pipeline.executors.base import PipelineExecutor, one_core_per_process, shard_rows
 from pipeline.executors.slots import SlotLayout, Slots
 from pipeline.executors.teacher_batch import TeacherBatching, choose_batch_size
 from pipeline.steps import ReadStep, ShardFrames, StageTimes, TeacherStep, WriteStep, concat_batches, slice_batch
@@ -46,10 +47,6 @@ POLL_S = 0.2  # how often the parent looks at its children while it waits
 
 class StageProcessError(G3VLAError):
     """A stage process died or failed; the shards it had not marked done are left for a rerun."""
-
-
-def make_teacher(config: BuildConfig) -> Teacher:
-    return config.make_teacher()
 
 
 @dataclass
@@ -88,9 +85,6 @@ class TeacherStats:
 
     busy_s: float = 0.0  # in the teacher's predict
     wait_s: float = 0.0  # with nothing to run, waiting for frames
-    batches: int = 0
-    view_frames: int = 0
-    batch_sizes: list[int] = field(default_factory=list)
 
     @property
     def wait_fraction(self) -> float:
@@ -107,7 +101,7 @@ class LocalExecutor(PipelineExecutor):
         workers: int | None = None,
         batch_size: int | None = None,
         progress: bool = True,
-        teacher_factory: Callable[[BuildConfig], Teacher] = make_teacher,
+        teacher_factory: Callable[[BuildConfig], Teacher] = BuildConfig.make_teacher,
         repair: bool = False,
     ):
         """`batch_size`: view-frames per teacher call (None: probed on a GPU, a default on the CPU).
@@ -158,7 +152,7 @@ class LocalExecutor(PipelineExecutor):
             if kind == "teacher_ready":
                 _, needs_depth, batch, startup_s = event
                 if batch.probed:
-                    self.log(f"teacher batch size: {batch.size} view-frames ({batch.reason}); teacher start-up {startup_s:.1f} s")
+                    self.log(f"{batch.announcement}; teacher start-up {startup_s:.1f} s")
                 times.extra["startup_s"] = time.perf_counter() - t0
                 for shard in shards:
                     ch.tasks.put((shard, needs_depth))
@@ -177,8 +171,7 @@ class LocalExecutor(PipelineExecutor):
             elif kind == "teacher_stats":
                 self.teacher_stats = event[1]
             elif kind == "error":
-                _, name, exc = event
-                raise exc
+                raise event[2]
         times.extra["teacher_wait_fraction"] = self.teacher_stats.wait_fraction
         return times
 
@@ -269,12 +262,9 @@ def _portable(exc: BaseException) -> BaseException:
 
 
 def _worker(config: BuildConfig, worker: int, ch: _Channels) -> None:
-    import torch
-
-    # lerobot's decoder makes small torch copies per frame; torch's intra-op pool on every core made
-    # them contend with the other stages (measured ~30x slower); one process is one core here.
-    torch.set_num_threads(1)
-    read, write, slots = ReadStep(config), WriteStep(config), ch.slots()
+    one_core_per_process()
+    cache = open_cache(config.out, mode="r+", require_complete=False)
+    read, write, slots = ReadStep(config, cache), WriteStep(config, cache), ch.slots()
     free = [worker * MAX_IN_FLIGHT + k for k in range(MAX_IN_FLIGHT)]
     pending: dict[int, tuple[ShardFrames, int]] = {}
     more = True
@@ -336,7 +326,7 @@ def _teacher(config: BuildConfig, factory: Callable[[BuildConfig], Teacher], bat
     # The teacher keeps torch's default thread count, though beside busy workers a narrower pool
     # ran pi3x tiny 3x faster here: pi3x's float32 targets on the CPU change in the last bit with
     # the thread count (measured), and a cache must not depend on how many workers built it.
-    batching: TeacherBatching = choose_batch_size(config, factory, batch_size)
+    batching: TeacherBatching = choose_batch_size(config, batch_size, factory)
     step, slots = TeacherStep(batching.teacher), ch.slots()
     ch.events.put(("teacher_ready", batching.teacher.needs_depth, _without_teacher(batching), time.perf_counter() - t0))
     stats = TeacherStats()
@@ -383,9 +373,6 @@ def _run_batch(step: TeacherStep, batching: TeacherBatching, buffer: list[_Queue
     targets = batching.predict(step, batch)
     seconds = time.perf_counter() - t0
     rows = int(batch.valid.shape[0])
-    stats.batches += 1
-    stats.view_frames += int(batch.valid.size)
-    stats.batch_sizes.append(int(batch.valid.size))
     at = 0
     for q, k in taken:
         slots.array(q.slot, "targets", q.done_rows + k)[q.done_rows :] = targets[at : at + k]

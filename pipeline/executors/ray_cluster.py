@@ -1,10 +1,9 @@
 """What both Ray executors share: their options, the Ray instance a run uses (a local one started
-and stopped here without --address; a caller's own instance is left alone), one core per CPU actor,
-and a shard's user error unwrapped from Ray's wrappers."""
+and stopped here without --address; a caller's own instance is left alone), and a shard's user
+error unwrapped from Ray's wrappers."""
 
 from __future__ import annotations
 
-import os
 from abc import abstractmethod
 
 from cache_schemas.errors import G3VLAError
@@ -44,15 +43,6 @@ class RayClusterExecutor(PipelineExecutor):
     @abstractmethod
     def run_on_ray(self, ray, shards: list[int]) -> StageTimes:
         """`run`, with Ray initialised."""
-
-
-def one_core_per_actor() -> None:
-    """An actor is given one CPU: torch's pool on every core made lerobot's small per-frame copies
-    contend with the other actors."""
-    import torch
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
 
 
 def user_error(exc: BaseException | None) -> G3VLAError | None:

@@ -22,19 +22,16 @@ from tqdm import tqdm
 
 from pipeline.build import BuildConfig
 from pipeline.convert import ConvertedBatch
-from pipeline.executors.base import shard_rows
-from pipeline.executors.ray_cluster import RayClusterExecutor, one_core_per_actor
+from pipeline.executors.base import gpu_replicas, one_core_per_process, shard_rows
+from pipeline.executors.ray_cluster import RayClusterExecutor
 from pipeline.executors.teacher_batch import choose_batch_size
 from pipeline.sources.lerobot_source import FrameBatch
 from pipeline.steps import ReadStep, ShardFrames, StageTimes, TeacherStep, WriteStep, concat_batches
 from teacher.base import TeacherBatch
 
-_ARRAYS = ("index", "episode_index", "frame_index", "rgb", "K", "c2w", "valid")
-
-
 class ReadShards:
     def __init__(self, config: BuildConfig, with_depth: bool):
-        one_core_per_actor()
+        one_core_per_process()
         self.read, self.with_depth = ReadStep(config), with_depth
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -49,7 +46,7 @@ class ReadShards:
 
 class TeacherShards:
     def __init__(self, config: BuildConfig, batch_size: int | None):
-        self.batching = choose_batch_size(config, lambda c: c.make_teacher(), batch_size)
+        self.batching = choose_batch_size(config, batch_size)
         self.step = TeacherStep(self.batching.teacher)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -68,7 +65,7 @@ class TeacherShards:
 
 class WriteShards:
     def __init__(self, config: BuildConfig):
-        one_core_per_actor()
+        one_core_per_process()
         self.write = WriteStep(config)
 
     def __call__(self, batch: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -101,9 +98,10 @@ class RayDataExecutor(RayClusterExecutor):
         context.enable_progress_bars = False
         context.print_on_execution_start = False
         logging.getLogger("ray.data").setLevel(logging.ERROR)  # the build prints its own progress
-        cpus = int(ray.cluster_resources().get("CPU", 1))
+        resources = ray.cluster_resources()
+        cpus = int(resources.get("CPU", 1))
         workers = min(self.workers or cpus, len(shards))
-        teachers = max(1, int(ray.cluster_resources().get("GPU", 0) / self.num_gpus_per_worker)) if self.num_gpus_per_worker > 0 else 1
+        teachers = gpu_replicas(resources, self.num_gpus_per_worker) if self.num_gpus_per_worker > 0 else 1
         # Logical CPU shares, so the three pools fit beside each other on any cluster size, with half
         # the CPUs left unclaimed: with every CPU claimed by the pools, Ray Data's resource manager
         # held the readers back for a minute at a time on a 2-CPU machine (measured).
@@ -131,8 +129,8 @@ class RayDataExecutor(RayClusterExecutor):
 
 def _teacher_needs(config: BuildConfig, batch_size: int | None) -> tuple[bool, int]:
     """(whether the teacher needs depth, its batch size for the device), run on the teacher's resources."""
-    batching = choose_batch_size(config, lambda c: c.make_teacher(), batch_size)
+    batching = choose_batch_size(config, batch_size)
     if batching.probed:
-        print(f"teacher batch size: {batching.size} view-frames ({batching.reason})", flush=True)
+        print(batching.announcement, flush=True)
     return bool(batching.teacher.needs_depth), batching.size
 

@@ -18,8 +18,10 @@ from collections import deque
 
 from tqdm import tqdm
 
+from cache_schemas.format import open_cache
 from pipeline.build import BuildConfig
-from pipeline.executors.ray_cluster import RayClusterExecutor, one_core_per_actor
+from pipeline.executors.base import gpu_replicas, one_core_per_process
+from pipeline.executors.ray_cluster import RayClusterExecutor
 from pipeline.executors.teacher_batch import choose_batch_size
 from pipeline.steps import ReadStep, StageTimes, TeacherStep, WriteStep
 
@@ -28,11 +30,12 @@ MAX_RESTARTS = 3
 
 class _ShardActor:
     def __init__(self, config: BuildConfig, batch_size: int | None):
-        one_core_per_actor()
-        self.read, self.write = ReadStep(config), WriteStep(config)
-        self.batching = choose_batch_size(config, lambda c: c.make_teacher(), batch_size)
+        one_core_per_process()
+        cache = open_cache(config.out, mode="r+", require_complete=False)
+        self.read, self.write = ReadStep(config, cache), WriteStep(config, cache)
+        self.batching = choose_batch_size(config, batch_size)
         if self.batching.probed:
-            print(f"teacher batch size: {self.batching.size} view-frames ({self.batching.reason})", file=sys.stderr, flush=True)
+            print(self.batching.announcement, file=sys.stderr, flush=True)
         self.teacher = TeacherStep(self.batching.teacher)
 
     def ready(self) -> bool:
@@ -58,7 +61,7 @@ def _num_workers(ray, workers: int | None, num_gpus_per_worker: float) -> int:
         return workers
     resources = ray.cluster_resources()
     if num_gpus_per_worker > 0:
-        return max(1, int(resources.get("GPU", 0) / num_gpus_per_worker))
+        return gpu_replicas(resources, num_gpus_per_worker)
     return max(1, int(resources.get("CPU", 1)))
 
 

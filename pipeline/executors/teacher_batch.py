@@ -32,6 +32,10 @@ class TeacherBatching:
     reason: str
     probed: bool = False  # a probed size is printed; a given one or the CPU's default is not
 
+    @property
+    def announcement(self) -> str:
+        return f"teacher batch size: {self.size} view-frames ({self.reason})"
+
     def predict(self, step: TeacherStep, batch: TeacherBatch) -> np.ndarray:
         """The targets of `batch`, halving the batch size for good if the device runs out of memory."""
         try:
@@ -48,7 +52,7 @@ class TeacherBatching:
             return np.concatenate([self.predict(step, slice_batch(batch, 0, half)), self.predict(step, slice_batch(batch, half, rows))])
 
 
-def choose_batch_size(config: BuildConfig, factory: Callable[[BuildConfig], Teacher], given: int | None) -> TeacherBatching:
+def choose_batch_size(config: BuildConfig, given: int | None, factory: Callable[[BuildConfig], Teacher] = BuildConfig.make_teacher) -> TeacherBatching:
     if given is not None:
         if given < 1:
             raise TeacherError(f"--batch-size must be at least 1, got {given}")
