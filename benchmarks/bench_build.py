@@ -26,20 +26,20 @@ from pathlib import Path
 import numpy as np
 
 from benchmarks.report import write_json
-from benchmarks.standin_teacher import FixedRateTeacherFactory
+from benchmarks.standin_teacher import standin_spec, wait_fraction
 from cache_schemas.format import CHANNELS, FLOAT_CODEC, open_cache
 from cache_schemas.profiles import DatasetProfile
 from pipeline.build import BuildConfig
 from pipeline.datasets import resolve_dataset
 from pipeline.executors.base import BuildReport
 from pipeline.executors.local import LocalExecutor
+from teacher.registry import TeacherSpec
 
 RATES = (100, 250, 500, 1000)
 
 
-def _build(root: Path, profile: DatasetProfile, out: Path, workers: int = 2, factory=BuildConfig.make_teacher, batch_size: int | None = None) -> tuple[LocalExecutor, BuildReport]:
-    executor = LocalExecutor(BuildConfig(dataset_root=root, profile=profile, out=out), workers=workers, batch_size=batch_size, progress=False, teacher_factory=factory)
-    return executor, executor.build()
+def _build(root: Path, profile: DatasetProfile, out: Path, workers: int = 2, teacher: TeacherSpec = TeacherSpec("sim_depth"), batch_size: int | None = None) -> BuildReport:
+    return LocalExecutor(BuildConfig(dataset_root=root, profile=profile, out=out, teacher=teacher), workers=workers, batch_size=batch_size, progress=False).build()
 
 
 def _aggregate(root: Path, big: Path, copies: int) -> Path:
@@ -72,10 +72,10 @@ def throughput(big: Path, root: Path, profile: DatasetProfile, repeats: int = 1)
     builds, decodes = [], []
     with tempfile.TemporaryDirectory() as tmp:
         for k in range(repeats):
-            _, large = _build(big, profile, Path(tmp) / f"l{k}")
-            # From the first shard read to the last written: the stage processes' start-up (and the
-            # forkserver's, which only a process's first build pays) left out.
-            builds.append(large.frames / (large.elapsed_s - large.times.extra["first_read_s"]))
+            large = _build(big, profile, Path(tmp) / f"l{k}")
+            # From the first shard written to the last: the stage processes' start-up (and the
+            # forkserver's, which only a process's first build pays) and the first shard left out.
+            builds.append((large.frames - large.first_shard_frames) / (large.elapsed_s - large.first_shard_s))
             decodes.append(decode_only(root, profile))
     build_fps, decode_fps = float(np.mean(builds)), float(np.mean(decodes))
     return {"build_rows_per_s": build_fps, "decode_only_rows_per_s": decode_fps, "ratio": build_fps / decode_fps, "repeats": repeats, "workers": 2}
@@ -86,12 +86,13 @@ def teacher_feed(big: Path, profile: DatasetProfile, batch_size: int = 32) -> di
     result: dict = {"batch_size": batch_size, "waiting_fraction": {}}
     with tempfile.TemporaryDirectory() as tmp:
         for rate in RATES:
-            ex, _ = _build(big, profile, Path(tmp) / f"r{rate}", factory=FixedRateTeacherFactory(rate), batch_size=batch_size)
-            result["waiting_fraction"][str(rate)] = ex.teacher_stats.wait_fraction
+            stats = Path(tmp) / f"r{rate}.json"
+            _build(big, profile, Path(tmp) / f"r{rate}", teacher=standin_spec(rate, stats_file=stats), batch_size=batch_size)
+            result["waiting_fraction"][str(rate)] = wait_fraction(stats)
         for workers in (1, 2):
-            _, report = _build(big, profile, Path(tmp) / f"w{workers}", workers=workers, factory=FixedRateTeacherFactory(1e9), batch_size=batch_size)
-            t = report.times
-            result[f"feed_view_frames_per_s_{workers}_workers"] = t.frames * len(profile.cameras) / (report.elapsed_s - t.extra["first_read_s"])
+            report = _build(big, profile, Path(tmp) / f"w{workers}", workers=workers, teacher=standin_spec(1e9), batch_size=batch_size)
+            frames = report.frames - report.first_shard_frames
+            result[f"feed_view_frames_per_s_{workers}_workers"] = frames * len(profile.cameras) / (report.elapsed_s - report.first_shard_s)
     result["scaling_2_over_1"] = result["feed_view_frames_per_s_2_workers"] / result["feed_view_frames_per_s_1_workers"]
     under = [r for r in RATES if result["waiting_fraction"][str(r)] < 0.05]
     result["highest_listed_rate_under_5pct_waiting"] = max(under) if under else None

@@ -1,7 +1,7 @@
-"""Ray executors side by side: Ray Data's streaming execution (the `--executor ray` path) against the
-hand-made actor pool it replaced (each actor reads, runs its teacher replica and writes whole
-shards), same data, same worker count, one Ray session started once; alternating A B A B. The
-rate is frames over the whole `run` (actor start-up included, for both alike).
+"""The Ray executor (Ray Data's streaming execution, `--executor ray`) against the local one
+(`--executor local`, stage processes) on one machine: same data, same worker count, one Ray
+session started once; alternating A B A B. The rate is frames over the whole `run` (actor and
+stage-process start-up included, for both alike).
 
     python -m benchmarks.bench_ray --dataset libero [--json out.json] [--repeats 1]
 """
@@ -20,7 +20,7 @@ from pipeline.build import BuildConfig
 from pipeline.datasets import resolve_dataset
 from pipeline.executors.base import make_executor
 
-EXECUTORS = {"ray_data": "ray", "actor_pool": "ray-actors"}
+EXECUTORS = {"ray": "ray", "local": "local"}
 
 
 def compare(root: Path, profile, workers: int = 2, shard_size: int = 16, repeats: int = 1) -> dict:
@@ -38,7 +38,7 @@ def compare(root: Path, profile, workers: int = 2, shard_size: int = 16, repeats
     finally:
         ray.shutdown()
     result = {f"frames_per_s_{name}": float(np.mean(r)) for name, r in rates.items()}
-    result.update({"ratio": result["frames_per_s_ray_data"] / result["frames_per_s_actor_pool"], "workers": workers, "shard_size": shard_size, "repeats": repeats})
+    result.update({"ratio": result["frames_per_s_ray"] / result["frames_per_s_local"], "workers": workers, "shard_size": shard_size, "repeats": repeats})
     return result
 
 

@@ -1,10 +1,10 @@
-"""CPU milliseconds per row (one row = every camera view of a frame) of each build stage, before and
-after the stage-process executor's changes, measured side by side in one process over the same shards.
+"""CPU milliseconds per row (one row = every camera view of a frame) of each build stage, for two ways
+of running the stages, measured side by side in one process over the same shards.
 
 CPU time (process_time: every thread of this process, the decoder's included) rather than wall time,
-so other work on a shared machine changes the figures less. "before" is what the build did before:
-lerobot's decode path, and hand-offs pickled through a pipe; "after" is what it does now: PyAV
-decoding straight into arrays, and hand-offs through shared-memory slots.
+so other work on a shared machine changes the figures less. "before" is the plain way: lerobot's
+decode path, and hand-offs pickled through a pipe; "after" is the build's: PyAV decoding straight
+into arrays, and hand-offs through shared-memory slots (the difference is why the build uses them).
 
     python -m benchmarks.bench_stages --dataset libero [--json out.json]
 """

@@ -8,10 +8,11 @@ Three variants of the same policy train side by side on the same batch, one step
 (ray embedding + frame attention + cross-view PRoPE attention, action loss only) and `full`
 (geometry plus the training-only point head and the gated distillation loss, i.e. a G3VLA training
 step). A step is forward, backward and AdamW update. Reported: the median wall and CPU time per
-step of each variant and the ratios to `plain`; the headline ratio is geometry / plain (the issue's
-target: at most 1.15). CPU time is the robust figure on a shared machine: with one torch thread it
-does not count time spent waiting for a core. The batch is random data of the recipe's shapes
-unless --cache gives a cache to read one from (step time does not depend on the values).
+step of each variant and the ratios to `plain`; the headline ratio is geometry / plain (target: at
+most 1.15, i.e. the geometric module adds at most 15% to a step). CPU time is the robust figure on
+a shared machine: with one torch thread it does not count time spent waiting for a core. The batch
+is random data of the recipe's shapes unless --cache gives a cache to read one from (step time does
+not depend on the values).
 """
 
 from __future__ import annotations

@@ -2,11 +2,12 @@
 (building a cache) and the trainer (for a cache without rgb) both use.
 
 A frame lives at the episode's `from_timestamp` in its video file plus the row's `timestamp`
-(FACTS.md). Frames are decoded with PyAV directly, as lerobot's pyav path does (seek to the keyframe
-before the first timestamp, decode forward, take the decoded frame closest to each timestamp within
-the tolerance) but with the decoder's slice threads on and each frame converted once, straight into the
-output array: lerobot's path (single-threaded, a torch copy per frame, a stack, a transpose) cost
-2.5x as much here (benchmarks/bench_stages.py). The frames are the same: tests/test_video_decode.py.
+(docs/design.md, "Facts the code relies on"). Frames are decoded with PyAV directly, as lerobot's
+pyav path does (seek to the keyframe before the first timestamp, decode forward, take the decoded
+frame closest to each timestamp within the tolerance) but with the decoder's slice threads on and
+each frame converted once, straight into the output array: lerobot's path (single-threaded, a torch
+copy per frame, a stack, a transpose) cost 2.5x as much here (benchmarks/bench_stages.py). The frames
+are the same: tests/test_video_decode.py.
 """
 
 from __future__ import annotations

@@ -1,5 +1,5 @@
 """The evaluation protocol's constants and the list of trials (openpi `examples/libero/main.py`,
-which the paper follows; FACTS.md, "LIBERO evaluation protocol")."""
+which the paper follows; docs/design.md, "Facts the code relies on")."""
 
 from __future__ import annotations
 

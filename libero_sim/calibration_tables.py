@@ -1,6 +1,7 @@
 """The LIBERO calibration table, generated from the simulator (`g3vla-cache libero-calibration`).
 
-The public LIBERO datasets carry no calibration, but all of it is recoverable (FACTS.md):
+The public LIBERO datasets carry no calibration, but all of it is recoverable (docs/design.md,
+"Facts the code relies on"):
 - the agentview camera is fixed per scene, set in each LIBERO problem class; instantiating every
   packaged task and reading the camera gives its K and camera-to-world;
 - the wrist camera is rigidly mounted on the robot's hand, whose pose the datasets' state records:

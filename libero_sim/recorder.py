@@ -96,7 +96,7 @@ def partial_dataset(root: Path, repo_id: str, size: int) -> Iterator[LeRobotData
     depth_encoder.extra_options["x265-params"] += ":log-level=error"
     root = Path(root)
     if root.exists():
-        raise FileExistsError(f"{root} exists; the recorder writes a new dataset only")
+        raise DatasetError(f"{root} exists; a dataset is only written to a new folder (delete it or choose another)")
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)  # left by an interrupted run; never resumed
     root.parent.mkdir(parents=True, exist_ok=True)

@@ -24,8 +24,9 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 from tqdm.auto import tqdm
 
+from cache_schemas.errors import DatasetError
 from libero_sim import simulator
-from libero_sim.recorder import dataset_frame, partial_dataset
+from libero_sim.recorder import MIN_EPISODE_FRAMES, dataset_frame, partial_dataset
 
 if TYPE_CHECKING:
     import h5py
@@ -54,7 +55,7 @@ def demo_task(attrs: Mapping[str, Any], scratch: Path) -> tuple[Path, str]:
         return simulator.bddl_path(*packaged), simulator.task_language(*packaged)
     content = _text(attrs.get("bddl_file_content", ""))
     if "(define" not in content:
-        raise ValueError(f"demonstration task {name!r} is not a packaged LIBERO task and the file holds no BDDL text")
+        raise DatasetError(f"demonstration task {name!r} is not a packaged LIBERO task and the file holds no BDDL text")
     bddl = scratch / (Path(name).name or "task.bddl")
     bddl.write_text(content)
     language = json.loads(_text(attrs["problem_info"]))["language_instruction"] if "problem_info" in attrs else ""
@@ -69,6 +70,62 @@ def _demo_keys(data: h5py.Group, demos: Sequence[str] | None) -> list[str]:
     return sorted(keys, key=lambda k: int(k.split("_")[1]))
 
 
+def _demo_files(paths: Sequence[Path]) -> list[Path]:
+    """The demonstration files named: a file as given, a folder as its .hdf5 files in name order."""
+    files: list[Path] = []
+    for path in map(Path, paths):
+        if path.is_dir():
+            found = sorted(path.glob("*.hdf5"))
+            if not found:
+                raise DatasetError(f"{path} holds no .hdf5 demonstration file")
+            files += found
+        elif path.is_file():
+            files.append(path)
+        else:
+            raise DatasetError(f"no demonstration file or folder at {path}")
+    return files
+
+
+def _checked_demo_task(path: Path, demos: Sequence[str] | None, scratch: Path) -> tuple[Path, str]:
+    """`demo_task` of a demonstration file, after checking that it has LIBERO's layout: the
+    `data` group, and in it each demo group with as many states as actions."""
+    import h5py
+
+    try:
+        f = h5py.File(path, "r")
+    except OSError:
+        raise DatasetError(f"{path} is not an HDF5 file") from None
+    with f:
+        data = f.get("data")
+        if not isinstance(data, h5py.Group):
+            raise DatasetError(f"{path} is not a LIBERO demonstration file: it has no 'data' group")
+        keys = _demo_keys(data, demos)
+        if not keys:
+            raise DatasetError(f"{path} holds no demonstration: no data/demo_N group")
+        for key in keys:
+            _check_demo(path, data, key)
+        return demo_task(data.attrs, scratch)
+
+
+def _check_demo(path: Path, data: h5py.Group, key: str) -> None:
+    """A demo group the replay can render: states and actions, one action per state, and enough of
+    them for LeRobot's depth video encoder."""
+    import h5py
+
+    demo = data.get(key)
+    arrays = [demo.get("states"), demo.get("actions")] if isinstance(demo, h5py.Group) else [None, None]
+    if not all(isinstance(array, h5py.Dataset) for array in arrays):
+        raise DatasetError(f"{path}: data/{key} is not a demonstration with states and actions")
+    steps, actions = (len(array) for array in arrays)
+    if steps != actions:
+        raise DatasetError(f"{path}: data/{key} has {steps} states but {actions} actions")
+    if steps < MIN_EPISODE_FRAMES:
+        raise DatasetError(
+            f"{path}: data/{key} has {steps} states; an episode needs at least {MIN_EPISODE_FRAMES} frames "
+            "(LeRobot's depth video encoder fails on fewer)"
+        )
+
+
 def replay_libero_demos(
     hdf5_path: Path | Sequence[Path],
     root: Path,
@@ -77,32 +134,40 @@ def replay_libero_demos(
     demos: Sequence[str] | None = None,
     progress: bool = True,
 ) -> Path:
-    """Render every demonstration of one or more LIBERO hdf5 files into a new dataset at `root`.
+    """Render every demonstration of one or more LIBERO hdf5 files (or folders of them) into a new
+    dataset at `root`.
 
     One episode per demo, one frame per recorded state: the cameras rendered at that state, the
     robot state read from it, and the action recorded with it. `demos` picks demo groups by name
-    (applied to every file). Returns `root`.
+    (applied to every file). Every file is checked before anything is written. Returns `root`.
     """
+    paths = _demo_files([hdf5_path] if isinstance(hdf5_path, (str, Path)) else hdf5_path)
+    with tempfile.TemporaryDirectory(prefix="g3vla-bddl-") as scratch:
+        # A folder per file: the stored BDDL texts of two files may share a file name.
+        tasks = [_checked_demo_task(path, demos, Path(tempfile.mkdtemp(dir=scratch))) for path in paths]
+        with partial_dataset(Path(root), repo_id, size) as dataset:
+            for path, (bddl, task) in zip(paths, tasks, strict=True):
+                _replay_file(path, bddl, task, demos, size, dataset, progress)
+    return Path(root)
+
+
+def _replay_file(
+    path: Path, bddl: Path, task: str, demos: Sequence[str] | None, size: int, dataset: LeRobotDataset, progress: bool
+) -> None:
+    """Every chosen demo of one file, in one env built once for its task."""
     import h5py
 
-    paths = [Path(hdf5_path)] if isinstance(hdf5_path, (str, Path)) else [Path(p) for p in hdf5_path]
-    with tempfile.TemporaryDirectory(prefix="g3vla-bddl-") as scratch, partial_dataset(
-        Path(root), repo_id, size
-    ) as dataset:
-        for path in paths:
-            with h5py.File(path, "r") as f:
-                data = f["data"]
-                bddl, task = demo_task(data.attrs, Path(scratch))
-                t0 = time.perf_counter()
-                env = simulator.make_env_from_bddl(bddl, size)
-                try:
-                    env.reset()  # builds the simulator once; every frame then sets its full state
-                    log.info("%s: env creation and reset %.1f s", path.name, time.perf_counter() - t0)
-                    for key in tqdm(_demo_keys(data, demos), desc=path.name, unit="demo", disable=not progress):
-                        _replay_demo(env, data[key], task, dataset, progress)
-                finally:
-                    env.close()
-    return Path(root)
+    t0 = time.perf_counter()
+    env = simulator.make_env_from_bddl(bddl, size)
+    try:
+        env.reset()  # builds the simulator once; every frame then sets its full state
+        log.info("%s: env creation and reset %.1f s", path.name, time.perf_counter() - t0)
+        with h5py.File(path, "r") as f:
+            data = f["data"]
+            for key in tqdm(_demo_keys(data, demos), desc=path.name, unit="demo", disable=not progress):
+                _replay_demo(env, data[key], task, dataset, progress)
+    finally:
+        env.close()
 
 
 def _replay_demo(
@@ -110,11 +175,9 @@ def _replay_demo(
 ) -> None:
     """One demo group as one episode: every recorded state rendered, with its recorded action."""
     states, actions = np.asarray(demo["states"]), np.asarray(demo["actions"])
-    if len(states) != len(actions):
-        raise ValueError(f"{demo.name} has {len(states)} states but {len(actions)} actions")
     expected = env.get_sim_state().size
     if states.shape[1] != expected:
-        raise ValueError(
+        raise DatasetError(
             f"{demo.name} stores MuJoCo states of size {states.shape[1]}, but this LIBERO/robosuite "
             f"builds the task with size {expected}: the demonstrations come from another model version"
         )

@@ -6,6 +6,7 @@ them over the shards left to do are in pipeline/executors/.
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.metadata
 import json
 from dataclasses import dataclass
@@ -40,6 +41,15 @@ class BuildConfig:
     def describe_teacher(self) -> TeacherInfo:
         """What the teacher will record, without loading it (for a driver whose workers load it)."""
         return describe_teacher(self.teacher)
+
+    @property
+    def num_views(self) -> int:
+        return len(self.profile.cameras)
+
+    def with_teacher_batch_size(self, batch_size: int) -> BuildConfig:
+        """This build, its teacher built to run `batch_size` view-frames per call."""
+        target = dataclasses.replace(self.teacher.target, batch_size=batch_size)
+        return dataclasses.replace(self, teacher=dataclasses.replace(self.teacher, target=target))
 
 
 def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> dict:

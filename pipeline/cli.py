@@ -1,4 +1,4 @@
-"""`g3vla-cache`: record LIBERO, build a teacher cache, audit it.
+"""`g3vla-cache`: record LIBERO or replay its demonstrations, build a teacher cache, audit it.
 
 Every user-facing failure is a one-line `error: ...` on stderr and exit status 1.
 """
@@ -28,17 +28,36 @@ def main() -> None:
 @exit_on_user_error
 def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: int, seed: int) -> None:
     """Record LIBERO episodes in the simulator into a LeRobot v3 dataset (skipped if it exists)."""
+    from cache_schemas.lerobot_dataset import is_lerobot_dataset
     from pipeline.datasets import embedded_root
     from libero_sim.recorder import record_libero
 
     root = out or embedded_root("libero")
-    if (root / "meta" / "info.json").is_file():
+    if is_lerobot_dataset(root):
         click.echo(f"dataset already recorded at {root}; delete it to record again", err=True)
     else:
         t0 = time.perf_counter()
         record_libero(root, episodes=episodes, suites=tuple(suites.split(",")), max_steps=max_steps, seed=seed)
         click.echo(f"recorded {episodes} episodes in {time.perf_counter() - t0:.1f} s", err=True)
     click.echo(str(root))
+
+
+@main.command("replay-libero")
+@click.argument("demos", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="HDF5_OR_FOLDER...")
+@click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Dataset folder to create (must not exist).")
+@click.option("--size", default=256, show_default=True, help="Rendered image size in pixels (square).")
+@click.option("--quiet", is_flag=True, help="No progress bars.")
+@exit_on_user_error
+def replay_libero_cmd(demos: tuple[Path, ...], out: Path, size: int, quiet: bool) -> None:
+    """Render LIBERO's HDF5 demonstrations (files, or folders of *.hdf5) into a new LeRobot v3 dataset with depth and calibration; prints its path last."""
+    from cache_schemas.lerobot_dataset import info_path
+    from libero_sim.replay import replay_libero_demos
+
+    t0 = time.perf_counter()
+    replay_libero_demos(demos, out, size=size, progress=not quiet)
+    episodes = json.loads(info_path(out).read_text())["total_episodes"]
+    click.echo(f"replayed {episodes} demonstrations in {time.perf_counter() - t0:.1f} s", err=True)
+    click.echo(str(out))
 
 
 @main.command("libero-calibration")
@@ -93,7 +112,7 @@ def _teacher_help() -> str:
 @click.option("--no-rgb", is_flag=True, help="Do not store the frames the teacher saw.")
 @click.option("--device", default="cpu", show_default=True)
 @click.option("--batch-size", default=None, type=int, help="Teacher batch size in view-frames (default: the largest that fits a GPU, found by probing; 16 on the CPU).")
-@click.option("--executor", default="local", type=click.Choice(["local", "ray"]), show_default=True, help="local: stage processes on this machine; ray: a Ray cluster.")
+@click.option("--executor", default="local", type=click.Choice(["serial", "local", "ray"]), show_default=True, help="serial: every step in this process, one shard at a time (for debugging); local: stage processes on this machine; ray: a Ray cluster.")
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option("--workers", default=None, type=click.IntRange(min=1), help="CPU worker processes (local; default one per core) or Ray workers (default: one per GPU, else one per CPU).")
 @click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
@@ -102,6 +121,8 @@ def _teacher_help() -> str:
 @exit_on_user_error
 def build(dataset: str, teacher: str, out: Path, profile_file: str | None, cameras: str | None, output_transform: str, shard_size: int, no_rgb: bool, device: str, batch_size: int | None, executor: str, address: str | None, workers: int | None, num_gpus_per_worker: float, repair: bool, quiet: bool, **teacher_options) -> None:
     """Build (or resume) a teacher cache; prints a short audit, then the cache path last."""
+    from cache_schemas.format import open_cache
+    from diagnostics.audit import audit_cache, format_report
     from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
     from pipeline.executors.base import make_executor
@@ -116,7 +137,7 @@ def build(dataset: str, teacher: str, out: Path, profile_file: str | None, camer
     report = runner.build()
     if report.frames:
         click.echo(report.summary(), err=True)
-    click.echo(report.audit, err=True)
+    click.echo(format_report(audit_cache(open_cache(out))), err=True)
     click.echo(str(out))
 
 

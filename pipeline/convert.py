@@ -22,13 +22,6 @@ class ConvertedBatch:
     K: np.ndarray  # (n, V, 3, 3) float64
     c2w: np.ndarray  # (n, V, 4, 4) float64
 
-    @property
-    def valid(self) -> np.ndarray:
-        """(n, V) bool, all true: every camera of a profile is in every frame of a LeRobot dataset,
-        so every view the pipeline converts exists. Only padded slots (the trainer's, to fit a
-        policy's view layout) are invalid."""
-        return np.ones(self.rgb.shape[:2], bool)
-
 
 def convert_batch(batch: FrameBatch, profile: DatasetProfile, output_transform: ImageTransform, size: int = RESOLUTION) -> ConvertedBatch:
     n, v = len(batch.index), len(profile.cameras)

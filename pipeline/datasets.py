@@ -7,6 +7,7 @@ import os
 from pathlib import Path
 
 from cache_schemas.errors import DatasetError
+from cache_schemas.lerobot_dataset import info_path, is_lerobot_dataset
 from cache_schemas.profiles import DatasetProfile, builtin_profile_names, load_profile, recorder_profile
 
 # The embedded default: LIBERO episodes this project records itself in the simulator.
@@ -30,15 +31,15 @@ def resolve_dataset(name_or_path: str, profile: str | Path | None = None, camera
     without one, the dataset must be in the recorder's layout."""
     if name_or_path in EMBEDDED:
         root = embedded_root(name_or_path)
-        if not (root / "meta" / "info.json").is_file():
+        if not is_lerobot_dataset(root):
             raise DatasetError(f"the embedded '{name_or_path}' dataset is not recorded yet at {root}; run `g3vla-cache record-libero --out {root}` (or `make cache`)")
     else:
         root = Path(name_or_path)
         if not root.exists():
             raise DatasetError(f"unknown dataset {name_or_path!r}: not a known name ({', '.join(EMBEDDED)}) and no such folder")
-        if not (root / "meta" / "info.json").is_file():
+        if not is_lerobot_dataset(root):
             raise DatasetError(f"{root} is not a LeRobot v3 dataset (meta/info.json missing)")
-    info = json.loads((root / "meta" / "info.json").read_text())
+    info = json.loads(info_path(root).read_text())
     _check_format_version(root, str(info.get("codebase_version", "")))
     if profile is not None:
         chosen = load_profile(profile)

@@ -1,131 +1,136 @@
-"""The build as three small steps over shards, which every executor runs (datatrove-style):
+"""The build as three small steps, which every executor runs (datatrove's shape):
 
-    ReadStep     shard -> ShardFrames        CPU: read rows, decode video, convert to cache frames
-    TeacherStep  frames of many shards -> targets   device: the teacher, batched across shards
-    WriteStep    ShardFrames + targets -> a shard written and marked done   CPU: encode, compress, fsync
+    ReadStep     CPU      todo records -> frames: read rows, decode video, convert to cache frames
+    TeacherStep  device   frames -> + targets, batched across shards into the teacher's batch size
+    WriteStep    CPU      + targets -> the shard written, fsynced and marked done
+
+Every step has one contract: a list of `ShardRecord`s in, the same records (advanced) out. Each
+declares where it runs (`on_device`: the teacher's device, else one CPU core) and how many rows it
+takes per call (`rows_per_call`: None is one whole shard). A step is built from the build's config
+(it pickles small) and opens what it needs with `open()` in the process that runs it.
 
 A shard is the unit that is written and marked done (cache_schemas/shard_writes.py: data, fsync,
-then the mark), so an executor may cut the teacher's batches across shards however it likes: the
-bytes of a shard depend only on its frames (the teachers are batch-invariant; tests check it).
+then the mark), so an executor may cut the teacher's batches across shards however it likes.
 """
 
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
-
-import numpy as np
+from abc import ABC, abstractmethod
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import RESOLUTION, Cache, open_cache
 from pipeline.build import BuildConfig
-from pipeline.convert import ConvertedBatch, convert_batch
-from pipeline.sources.lerobot_source import FrameBatch
+from pipeline.convert import convert_batch
+from pipeline.teacher_batch import TeacherBatching, choose_batch_size
+from pipeline.record import ShardRecord, join
 from pipeline.writer import write_shard
-from teacher.base import Teacher, TeacherBatch
 
 
-@dataclass
-class StageTimes:
-    """Seconds spent per stage, summed over shards (for the build report)."""
+class Step(ABC):
+    on_device: bool = False  # runs where the teacher runs; else on one CPU core
 
-    read: float = 0.0
-    convert: float = 0.0
-    teacher: float = 0.0
-    write: float = 0.0
-    frames: int = 0
-    extra: dict[str, float] = field(default_factory=dict)
-
-    def add(self, other: StageTimes) -> None:
-        self.read += other.read
-        self.convert += other.convert
-        self.teacher += other.teacher
-        self.write += other.write
-        self.frames += other.frames
-
-
-@dataclass
-class ShardFrames:
-    """One shard read and converted: the rows' indices and their frames in the cache's convention."""
-
-    shard: int
-    rows: FrameBatch  # the rows' indices; the decoded frames are dropped once converted
-    frames: ConvertedBatch
-    times: StageTimes
+    def __init__(self, config: BuildConfig):
+        self.config = config
 
     @property
-    def num_rows(self) -> int:
-        return len(self.rows.index)
+    def rows_per_call(self) -> int | None:
+        """Rows per call, cut across shards; None: one whole shard per call."""
+        return None
 
-    def teacher_batch(self) -> TeacherBatch:
-        """What the teacher sees (the stored-image rule: exactly the cache's frames)."""
-        f = self.frames
-        return TeacherBatch(rgb=f.rgb, K=f.K, depth=f.depth, valid=f.valid)
+    def open(self, cache: Cache | None = None) -> None:
+        """Open what the step needs, in the process that runs it (`cache`: one already open)."""
+
+    @abstractmethod
+    def __call__(self, records: list[ShardRecord]) -> list[ShardRecord]:
+        """The records, advanced by this step."""
 
 
-class ReadStep:
-    """shard -> ShardFrames. Opens the dataset once per process."""
+def _open_for_writing(config: BuildConfig, cache: Cache | None) -> Cache:
+    return cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
 
-    def __init__(self, config: BuildConfig, cache: Cache | None = None):
-        self.config = config
-        self.source = config.make_source()
-        self.cache = cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
-        self.output_transform = ImageTransform.parse(config.output_transform)
 
-    def __call__(self, shard: int, with_depth: bool) -> ShardFrames:
-        times = StageTimes()
+class ReadStep(Step):
+    """todo -> frames in the cache's convention (depth too, for a teacher that needs it)."""
+
+    def open(self, cache: Cache | None = None) -> None:
+        self.source = self.config.make_source()
+        self.cache = _open_for_writing(self.config, cache)
+        self.output_transform = ImageTransform.parse(self.config.output_transform)
+        self.with_depth = self.config.teacher.plugin.needs_depth
+
+    def __call__(self, records: list[ShardRecord]) -> list[ShardRecord]:
+        return [self._read(r) for r in records]
+
+    def _read(self, record: ShardRecord) -> ShardRecord:
         t0 = time.perf_counter()
-        start, stop = self.cache.shard_bounds(shard)
-        batch = self.source.read(start, stop, with_depth=with_depth)
+        batch = self.source.read(record.start, record.stop, with_depth=self.with_depth)
         t1 = time.perf_counter()
         frames = convert_batch(batch, self.config.profile, self.output_transform, RESOLUTION)
-        times.read, times.convert = t1 - t0, time.perf_counter() - t1
-        rows = FrameBatch(batch.index, batch.episode_index, batch.frame_index, cameras={})
-        return ShardFrames(shard, rows, frames, times)
+        record.times.read, record.times.convert = t1 - t0, time.perf_counter() - t1
+        record.index, record.episode_index, record.frame_index = batch.index, batch.episode_index, batch.frame_index
+        record.rgb, record.depth, record.K, record.c2w = frames.rgb, frames.depth, frames.K, frames.c2w
+        return record
 
 
-class TeacherStep:
-    """Frames of one or many shards -> their targets, in one teacher call per batch."""
+class TeacherStep(Step):
+    """frames -> + targets, in one teacher call for all the records given (runs of many shards'
+    rows); the depth, the teacher's input only, is dropped."""
 
-    def __init__(self, teacher: Teacher):
-        self.teacher = teacher
+    on_device = True
 
-    def __call__(self, batch: TeacherBatch) -> np.ndarray:
-        """(B, V, ...) frames -> float32 targets (B, V, 4, H, W)."""
-        return self.teacher.predict(batch)
+    def __init__(self, config: BuildConfig, batch_size: int | None = None):
+        """`batch_size`: view-frames per call (None: probed on a GPU, a default on the CPU)."""
+        super().__init__(config)
+        self.batch_size = batch_size
+        self.batching: TeacherBatching | None = None
 
+    @property
+    def rows_per_call(self) -> int:
+        size = self.batching.size if self.batching is not None else self.batch_size
+        if size is None:
+            raise RuntimeError("the teacher's batch size is known once it is opened")
+        return max(1, size // self.config.num_views)
 
-class WriteStep:
-    """ShardFrames + targets -> the shard written, fsynced and marked done."""
+    def open(self, cache: Cache | None = None) -> None:
+        self.batching = choose_batch_size(self.config, self.batch_size)
 
-    def __init__(self, config: BuildConfig, cache: Cache | None = None):
-        self.cache = cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
-
-    def __call__(self, item: ShardFrames, targets: np.ndarray) -> StageTimes:
+    def __call__(self, records: list[ShardRecord]) -> list[ShardRecord]:
         t0 = time.perf_counter()
-        write_shard(self.cache, item.shard, item.rows, item.frames, targets)
-        item.times.write += time.perf_counter() - t0
-        item.times.frames += item.num_rows
-        return item.times
+        targets = self.batching.predict(join(records))
+        seconds, rows = time.perf_counter() - t0, sum(r.num_rows for r in records)
+        at = 0
+        for r in records:
+            r.targets, r.depth = targets[at : at + r.num_rows], None
+            r.times.teacher += seconds * r.num_rows / rows
+            at += r.num_rows
+        return records
 
 
-def concat_batches(batches: list[TeacherBatch]) -> TeacherBatch:
-    """Frames of several shards as one teacher batch (the order kept)."""
-    if len(batches) == 1:
-        return batches[0]
-    depth = None if batches[0].depth is None else np.concatenate([b.depth for b in batches])
-    return TeacherBatch(
-        rgb=np.concatenate([b.rgb for b in batches]),
-        K=np.concatenate([b.K for b in batches]),
-        depth=depth,
-        valid=np.concatenate([b.valid for b in batches]),
-    )
+class WriteStep(Step):
+    """+ targets -> the shard written, fsynced and marked done; the record keeps only its times."""
+
+    def open(self, cache: Cache | None = None) -> None:
+        self.cache = _open_for_writing(self.config, cache)
+
+    def __call__(self, records: list[ShardRecord]) -> list[ShardRecord]:
+        return [self._write(r) for r in records]
+
+    def _write(self, record: ShardRecord) -> ShardRecord:
+        t0 = time.perf_counter()
+        write_shard(self.cache, record)
+        record.times.write += time.perf_counter() - t0
+        record.times.frames += record.num_rows
+        return ShardRecord(record.shard, record.start, record.stop, times=record.times)
 
 
-def slice_batch(batch: TeacherBatch, start: int, stop: int) -> TeacherBatch:
-    return TeacherBatch(
-        rgb=batch.rgb[start:stop],
-        K=batch.K[start:stop],
-        depth=None if batch.depth is None else batch.depth[start:stop],
-        valid=batch.valid[start:stop],
-    )
+def build_steps(config: BuildConfig, batch_size: int | None = None) -> list[Step]:
+    return [ReadStep(config), TeacherStep(config, batch_size), WriteStep(config)]
+
+
+def run_records(steps: list[Step], records: list[ShardRecord]) -> list[ShardRecord]:
+    """Records through every step in turn, in this process (the steps already open)."""
+    for step in steps:
+        records = step(records)
+    return records
+

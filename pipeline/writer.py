@@ -9,26 +9,26 @@ import torch
 from cache_schemas.errors import CacheError
 from cache_schemas.format import Cache
 from cache_schemas.shard_writes import write_shard_arrays
-from pipeline.convert import ConvertedBatch
-from pipeline.sources.lerobot_source import FrameBatch
+from pipeline.record import ShardRecord
 
 
-def write_shard(cache: Cache, shard: int, batch: FrameBatch, frames: ConvertedBatch, targets: np.ndarray) -> None:
-    start, stop = cache.shard_bounds(shard)
-    if not np.array_equal(batch.index, np.arange(start, stop)):
-        raise CacheError(f"shard {shard}: frames {batch.index[:1]}..{batch.index[-1:]} do not match rows {start}..{stop - 1}")
-    if not np.all(np.isfinite(targets)):
+def write_shard(cache: Cache, record: ShardRecord) -> None:
+    """Write a whole shard's record (frames and targets) and mark the shard done."""
+    shard, (start, stop) = record.shard, cache.shard_bounds(record.shard)
+    if not np.array_equal(record.index, np.arange(start, stop)):
+        raise CacheError(f"shard {shard}: frames {record.index[:1]}..{record.index[-1:]} do not match rows {start}..{stop - 1}")
+    if not np.all(np.isfinite(record.targets)):
         raise CacheError(f"shard {shard}: the teacher produced non-finite targets")
     values = {
-        "targets": to_float16(targets),
-        "K": frames.K.astype(np.float32),
-        "c2w": frames.c2w.astype(np.float32),
-        "valid": frames.valid,
-        "episode_index": batch.episode_index,
-        "frame_index": batch.frame_index,
+        "targets": to_float16(record.targets),
+        "K": record.K.astype(np.float32),
+        "c2w": record.c2w.astype(np.float32),
+        "valid": record.valid,
+        "episode_index": record.episode_index,
+        "frame_index": record.frame_index,
     }
     if cache.attrs["has_rgb"]:
-        values["rgb"] = np.ascontiguousarray(frames.rgb.transpose(0, 1, 4, 2, 3))
+        values["rgb"] = np.ascontiguousarray(record.rgb.transpose(0, 1, 4, 2, 3))
     write_shard_arrays(cache, shard, values)
 
 

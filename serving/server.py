@@ -1,4 +1,5 @@
-"""The policy server: openpi's websocket protocol (FACTS.md) over `websockets`, with dynamic batching.
+"""The policy server: openpi's websocket protocol (docs/design.md, "Facts the code relies on") over
+`websockets`, with dynamic batching.
 
 Serves any policy object with
     .metadata                                  dict with at least cameras, state_dim, action_dim, action_horizon

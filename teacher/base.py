@@ -17,7 +17,6 @@ from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
@@ -41,6 +40,22 @@ class TeacherBatch:
     @property
     def num_views(self) -> int:
         return int(self.valid.shape[1])
+
+    def rows(self, a: int, b: int) -> TeacherBatch:
+        """Frames [a, b) of the batch."""
+        return TeacherBatch(self.rgb[a:b], self.K[a:b], None if self.depth is None else self.depth[a:b], self.valid[a:b])
+
+    @staticmethod
+    def concat(batches: list[TeacherBatch]) -> TeacherBatch:
+        """The frames of several batches as one, in order."""
+        if len(batches) == 1:
+            return batches[0]
+        return TeacherBatch(
+            rgb=np.concatenate([b.rgb for b in batches]),
+            K=np.concatenate([b.K for b in batches]),
+            depth=None if batches[0].depth is None else np.concatenate([b.depth for b in batches]),
+            valid=np.concatenate([b.valid for b in batches]),
+        )
 
     def views(self) -> TeacherBatch:
         """The same views as B * V frames of one view each (frame-major), for per-view teachers."""
@@ -77,7 +92,6 @@ class TeacherInfo:
 
 class Teacher(Protocol):
     info: TeacherInfo
-    needs_depth: bool  # the pipeline decodes depth only for teachers that use it
 
     def predict(self, batch: TeacherBatch) -> np.ndarray:
         """float32 targets (B, V, 4, H, W) in CHANNELS order. Invalid views may hold anything."""
@@ -130,8 +144,6 @@ class TeacherPlugin:
     describe: Callable[[Mapping[str, Any], BuildTarget], TeacherInfo]
     # (options, target) -> Teacher; raises TeacherError on bad options.
     build: Callable[[Mapping[str, Any], BuildTarget], Teacher]
-
-
-def option_path(options: Mapping[str, Any], name: str) -> Path | None:
-    value = options.get(name)
-    return None if value is None else Path(value)
+    # Whether the teacher reads the dataset's depth: known before it is built, so the readers
+    # decode depth only for teachers that use it, wherever the teacher itself runs.
+    needs_depth: bool = False

@@ -1,8 +1,10 @@
 """Teachers by name. Adding a teacher: a folder teacher/<name>/ whose package exposes `PLUGIN`
-(a teacher.base.TeacherPlugin), and one line below."""
+(a teacher.base.TeacherPlugin), and one line below. A teacher of one's own that lives outside this
+package is named by where its plugin is: `--teacher my_package.my_module:PLUGIN`."""
 
 from __future__ import annotations
 
+import importlib
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,9 +41,11 @@ class TeacherSpec:
 
     @property
     def plugin(self) -> TeacherPlugin:
-        if self.name not in TEACHERS:
-            raise TeacherError(f"unknown teacher {self.name!r}; expected one of {', '.join(TEACHERS)}")
-        return TEACHERS[self.name]
+        if self.name in TEACHERS:
+            return TEACHERS[self.name]
+        if ":" in self.name:
+            return _import_plugin(self.name)
+        raise TeacherError(f"unknown teacher {self.name!r}; expected one of {', '.join(TEACHERS)}, or MODULE:PLUGIN")
 
     def own_options(self) -> dict[str, Any]:
         """This teacher's options; an option of another teacher that is set is an error."""
@@ -65,3 +69,15 @@ def build_teacher(spec: TeacherSpec) -> Teacher:
 def describe_teacher(spec: TeacherSpec) -> TeacherInfo:
     """The info `build_teacher(spec).info` would give, loading no weights and touching no device."""
     return spec.plugin.describe(spec.own_options(), spec.target)
+
+
+def _import_plugin(path: str) -> TeacherPlugin:
+    """The TeacherPlugin at `module:attribute`."""
+    module, _, attribute = path.partition(":")
+    try:
+        plugin = getattr(importlib.import_module(module), attribute)
+    except (ImportError, AttributeError) as exc:
+        raise TeacherError(f"cannot load teacher {path!r}: {exc}") from None
+    if not isinstance(plugin, TeacherPlugin):
+        raise TeacherError(f"teacher {path!r} is a {type(plugin).__name__}, not a TeacherPlugin")
+    return plugin

@@ -48,6 +48,21 @@ def run_cli(*args: str, check: bool = True, env: dict | None = None) -> subproce
     return proc
 
 
+def build_cache(dataset: str | Path, out: Path, profile: str | Path | None = None, *, executor: str = "serial", teacher: str = "sim_depth",
+                teacher_options: dict | None = None, shard_size: int = 4, output_transform: str = "none", **options):
+    """A build in this process, as `g3vla-cache build` makes it (the serial executor unless told),
+    for tests where the command line is not what is tested; returns the BuildReport."""
+    from pipeline.build import BuildConfig
+    from pipeline.datasets import resolve_dataset
+    from pipeline.executors.base import make_executor
+    from teacher.registry import TeacherSpec
+
+    root, resolved = resolve_dataset(str(dataset), None if profile is None else str(profile), None)
+    config = BuildConfig(dataset_root=root, profile=resolved, out=Path(out), teacher=TeacherSpec(teacher, teacher_options or {}),
+                         shard_size=shard_size, output_transform=output_transform)
+    return make_executor(executor, config, progress=False, **options).build()
+
+
 def cache_digest(path: Path) -> dict[str, str]:
     """sha256 of every file of a cache, except the creation time in the root attributes and the
     build lock: two builds of the same data must agree on everything else, byte for byte."""
@@ -78,7 +93,7 @@ def long_reference(long_dataset, tmp_path_factory):
     """An uninterrupted local build of `long_dataset` and its digest."""
     root, profile = long_dataset
     out = tmp_path_factory.mktemp("reference") / "cache"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet")
+    build_cache(root, out, profile)
     return out, cache_digest(out)
 
 
@@ -147,9 +162,9 @@ def libero_dataset(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def libero_cache(libero_dataset, tmp_path_factory) -> Path:
-    """A simulator-depth cache of `libero_dataset`, built through the CLI."""
+    """A simulator-depth cache of `libero_dataset`."""
     out = tmp_path_factory.mktemp("libero_cache") / "cache"
-    run_cli("build", "--dataset", libero_dataset, "--out", out, "--shard-size", "16", "--quiet")
+    build_cache(libero_dataset, out, shard_size=16)
     return out
 
 

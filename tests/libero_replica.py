@@ -22,7 +22,8 @@ LAYOUTS = {
     "libero_hub": {"agentview": "observation.images.image", "wrist": "observation.images.image2", "state": "observation.state", "action": "action"},
     "libero_openpi": {"agentview": "image", "wrist": "wrist_image", "state": "state", "action": "actions"},
 }
-# Depth keys of a replica that keeps depth (not in any public dataset; no "image" in them, FACTS.md).
+# Depth keys of a replica that keeps depth (not in any public dataset). No "image" in them: LeRobot's
+# stats check takes any key containing "image" for an image (docs/design.md, "Facts the code relies on").
 DEPTH_KEYS = {"agentview": "observation.depth.agentview", "wrist": "observation.depth.wrist"}
 CAMERAS = ("agentview", "wrist")
 

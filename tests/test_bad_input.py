@@ -24,7 +24,7 @@ def dataset(synthetic_dataset):
 
 
 def _build(*args) -> tuple[int, str]:
-    result = CliRunner().invoke(main, ["build", *map(str, args), "--quiet"])
+    result = CliRunner().invoke(main, ["build", *map(str, args), "--quiet", "--executor", "serial"])
     return result.exit_code, result.stderr
 
 

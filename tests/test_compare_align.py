@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import run_cli
+from conftest import build_cache, run_cli
 from matplotlib.image import imread
 
 from cache_schemas.camera import ImageTransform
@@ -35,7 +35,7 @@ def dataset(synthetic_dataset):
 def gt_path(dataset, tmp_path_factory) -> Path:
     root, profile = dataset
     out = tmp_path_factory.mktemp("gt") / "cache"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet")
+    build_cache(root, out, profile)
     return out
 
 
@@ -247,7 +247,7 @@ def test_an_incomplete_cache_is_refused(derive, gt_path):
 def test_a_random_init_pi3x_cache_compares_with_finite_numbers(dataset, gt_path, tmp_path):
     root, profile = dataset
     pi3x = tmp_path / "pi3x"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", pi3x, "--shard-size", "4", "--quiet", "--teacher", "pi3x", "--random-init", "--teacher-size", "tiny")
+    build_cache(root, pi3x, profile, teacher="pi3x", teacher_options={"random_init": True, "teacher_size": "tiny"})
     report = compare_caches(open_cache(pi3x), open_cache(gt_path), out_dir=tmp_path / "report")
     assert np.isfinite(_table(report, "log_ratio")).all() and np.isfinite(_table(report, "si_error")).all()
     assert report["teacher"]["random_init"] and "RANDOM-INIT" in format_comparison(report)

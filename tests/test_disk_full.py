@@ -1,7 +1,8 @@
 """A build onto a small file system (a tmpfs of a few MB mounted by the test; needs root): a build
 that clearly cannot fit stops after its first shard, a disk that fills up mid-build is one line
 naming the shard, the cache and the space; no shard is marked done that is not complete, and a rerun
-with space resumes to the bytes of an uninterrupted build."""
+with space resumes to the bytes of an uninterrupted build. The disk fills between two shards of a
+serial build (a step after the write takes the free space), so the outcome needs no timing."""
 
 from __future__ import annotations
 
@@ -9,9 +10,17 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from conftest import assert_one_line_error, cache_digest, run_cli, start_build, wait_for_done_shards
+from click.testing import CliRunner
+from conftest import assert_one_line_error, cache_digest
 
+from cache_schemas.errors import CacheError
+from cache_schemas.profiles import load_profile
 from diagnostics.verify import verify_cache
+from pipeline.build import BuildConfig
+from pipeline.cli import main
+from pipeline.executors.serial import SerialExecutor
+from pipeline.record import ShardRecord
+from pipeline.steps import Step
 
 
 @pytest.fixture()
@@ -33,9 +42,12 @@ def small_fs(tmp_path):
         subprocess.run(["umount", "-l", str(where)], check=False)
 
 
-def _build(dataset, out: Path, check: bool = True):
+def _build(dataset, out: Path) -> tuple[int, str]:
+    """`g3vla-cache build` in this process (the serial executor: the disk fills between two shards)."""
     root, profile = dataset
-    return run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", check=check)
+    args = ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "4", "--quiet", "--executor", "serial"]
+    result = CliRunner().invoke(main, args)
+    return result.exit_code, result.stderr
 
 
 def _done_shards_are_complete(out: Path) -> None:
@@ -43,34 +55,46 @@ def _done_shards_are_complete(out: Path) -> None:
     assert not report["damaged"], report["damaged"]
 
 
+class FillTheDiskAfter(Step):
+    """A step after the write: once `shards` shards are written, takes every free byte of the disk."""
+
+    def __init__(self, config, shards: int, filler: Path):
+        super().__init__(config)
+        self.shards, self.filler, self.written = shards, filler, 0
+
+    def __call__(self, records: list[ShardRecord]) -> list[ShardRecord]:
+        self.written += len(records)
+        if self.written == self.shards:
+            with open(self.filler, "wb", buffering=0) as f:
+                try:
+                    while True:
+                        f.write(b"\0" * 65536)
+                except OSError:
+                    pass
+        return records
+
+
 def test_a_build_that_cannot_fit_stops_after_its_first_shard(long_dataset, long_reference, small_fs):
     out = small_fs("3M") / "cache"  # the cache takes ~16 MB; one shard ~1 MB
-    proc = _build(long_dataset, out, check=False)
-    assert_one_line_error(proc.returncode, proc.stderr, "not enough disk space", str(out), "estimated from shard 0", "MB free")
+    assert_one_line_error(*_build(long_dataset, out), "not enough disk space", str(out), "estimated from shard 0", "MB free")
     _done_shards_are_complete(out)
     assert verify_cache(out, progress=False)["shards_done"] == 1
 
 
 def test_a_disk_that_fills_up_mid_build(long_dataset, long_reference, small_fs):
-    fs = small_fs("24M")
+    fs = small_fs("24M")  # room for the whole cache: the first shard's space check passes
     out = fs / "cache"
-    proc = start_build(*long_dataset, out)
-    wait_for_done_shards(out, proc, at_least=2)  # the first shard's space check has passed
-    filler = fs / "filler"
-    with open(filler, "wb", buffering=0) as f:  # take every free byte
-        try:
-            while True:
-                f.write(b"\0" * 65536)
-        except OSError:
-            pass
-    _, stderr = proc.communicate(timeout=300)
-    if proc.returncode == 0:
-        pytest.skip("the build finished before the disk filled up")
-    assert_one_line_error(proc.returncode, stderr.decode(), "disk full: shard", str(out), "MB free", "unfinished shards need about")
+    root, profile = long_dataset
+    executor = SerialExecutor(BuildConfig(dataset_root=root, profile=load_profile(profile), out=out, shard_size=4), progress=False)
+    executor.steps.append(FillTheDiskAfter(executor.config, 2, fs / "filler"))
+    with pytest.raises(CacheError) as failure:
+        executor.build()
+    message = str(failure.value)
+    for needle in ("disk full: shard 2", str(out), "MB free", "unfinished shards need about"):
+        assert needle in message, message
     _done_shards_are_complete(out)
-    report = verify_cache(out, progress=False)
-    assert 2 <= report["shards_done"] < 15
-    filler.unlink()
-    rerun = _build(long_dataset, out)
-    assert "resuming" in rerun.stderr
+    assert verify_cache(out, progress=False)["shards_done"] == 2
+    (fs / "filler").unlink()
+    code, stderr = _build(long_dataset, out)
+    assert code == 0 and "resuming: 2 of 15" in stderr, stderr
     assert cache_digest(out) == long_reference[1]

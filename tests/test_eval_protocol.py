@@ -51,7 +51,7 @@ def envs():
 
 
 def test_protocol_constants() -> None:
-    """openpi examples/libero/main.py (FACTS.md)."""
+    """openpi examples/libero/main.py (docs/design.md, "Facts the code relies on")."""
     assert protocol.MAX_STEPS == {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
     assert (protocol.IMAGE_SIZE, protocol.SEED, protocol.WAIT_STEPS, protocol.REPLAN_STEPS, protocol.TRIALS_PER_TASK) == (256, 7, 10, 5, 50)
     np.testing.assert_array_equal(protocol.WAIT_ACTION, [0, 0, 0, 0, 0, 0, -1])

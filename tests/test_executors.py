@@ -9,31 +9,20 @@ import signal
 import time
 from pathlib import Path
 
+import numpy as np
 import psutil
 import pytest
-from conftest import assert_one_line_error, cache_digest, frozen_stage_processes, run_cli, start_build, wait_for_done_shards
+from conftest import assert_one_line_error, build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
 
 from cache_schemas.format import open_cache
-from cache_schemas.profiles import load_profile
-from pipeline.build import BuildConfig, prepare_cache
-from pipeline.executors.local import MAX_IN_FLIGHT, LocalExecutor
-from pipeline.steps import ReadStep, TeacherStep, WriteStep
-from teacher.registry import TeacherSpec
+from pipeline.executors.local import MAX_IN_FLIGHT
+from pipeline.record import ShardRecord
 
-PI3X_TINY = ("--teacher", "pi3x", "--random-init", "--teacher-size", "tiny")
+PI3X_TINY = {"random_init": True, "teacher_size": "tiny"}
 
 
-def serial_build(root: Path, profile: Path, out: Path, teacher: TeacherSpec = TeacherSpec("sim_depth")) -> dict[str, str]:
-    """The steps run as the build ran them before the stage processes: one shard at a time, read,
-    teacher (on that shard alone), write, in this process."""
-    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=out, shard_size=4, teacher=teacher)
-    cache = prepare_cache(config, config.make_source(), config.describe_teacher())
-    read, write = ReadStep(config, cache), WriteStep(config, cache)
-    model = config.make_teacher()
-    step = TeacherStep(model)
-    for shard in range(cache.num_shards):
-        item = read(shard, model.needs_depth)
-        write(item, step(item.teacher_batch()))
+def serial_build(root: Path, profile: Path, out: Path, teacher: str = "sim_depth", teacher_options: dict | None = None) -> dict[str, str]:
+    build_cache(root, out, profile, teacher=teacher, teacher_options=teacher_options)
     return cache_digest(out)
 
 
@@ -50,24 +39,41 @@ def pi3x_dataset(synthetic_dataset):
 @pytest.fixture(scope="module")
 def serial_pi3x(pi3x_dataset, tmp_path_factory):
     out = tmp_path_factory.mktemp("serial_pi3x") / "cache"
-    return serial_build(*pi3x_dataset, out, TeacherSpec("pi3x", {"random_init": True, "teacher_size": "tiny"}))
+    return serial_build(*pi3x_dataset, out, "pi3x", PI3X_TINY)
+
+
+def test_the_serial_build_equals_the_reference_build(serial_sim, long_reference):
+    assert serial_sim == long_reference[1]
 
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_sim_depth_equals_the_serial_build(workers, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
-    out = tmp_path / "cache"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", str(workers))
-    assert cache_digest(out) == serial_sim
+    build_cache(root, tmp_path / "cache", profile, executor="local", workers=workers)
+    assert cache_digest(tmp_path / "cache") == serial_sim
 
 
 @pytest.mark.parametrize("workers", [1, 2])
 def test_pi3x_equals_the_serial_build(workers, pi3x_dataset, serial_pi3x, tmp_path):
     # 16 view-frames per teacher call, 8 per shard: every teacher batch spans two shards.
     root, profile = pi3x_dataset
-    out = tmp_path / "cache"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", str(workers), *PI3X_TINY)
-    assert cache_digest(out) == serial_pi3x
+    build_cache(root, tmp_path / "cache", profile, executor="local", workers=workers, teacher="pi3x", teacher_options=PI3X_TINY)
+    assert cache_digest(tmp_path / "cache") == serial_pi3x
+
+
+def test_the_record_codec_round_trips_every_array():
+    rng = np.random.default_rng(0)
+    record = ShardRecord(3, 12, 16, index=np.arange(12, 16), episode_index=np.zeros(4, np.int64), frame_index=np.arange(4),
+                         rgb=rng.integers(0, 255, (4, 2, 8, 8, 3), dtype=np.uint8), K=rng.random((4, 2, 3, 3)), c2w=rng.random((4, 2, 4, 4)),
+                         targets=rng.random((4, 2, 4, 8, 8), dtype=np.float32))
+    record.times.read, record.times.frames = 0.25, 4
+    back = ShardRecord.from_arrays(record.to_arrays())
+    assert (back.shard, back.start, back.stop, back.times) == (3, 12, 16, record.times) and back.depth is None
+    for name in ("index", "episode_index", "frame_index", "rgb", "K", "c2w", "targets"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(record, name))
+    run = record.rows(1, 3)
+    assert (run.start, run.stop) == (13, 15)
+    np.testing.assert_array_equal(run.rgb, record.rgb[1:3])
 
 
 def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psutil.Process:
@@ -96,18 +102,21 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     _, stderr = build.communicate(timeout=120)  # a hang fails here
     assert_one_line_error(build.returncode, stderr.decode(), f"stage process {victim}", "killed by SIGKILL", "rerun")
     assert not open_cache(out, require_complete=False).is_complete()
-    rerun = run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2")
-    assert "resuming" in rerun.stderr
+    assert build_cache(root, out, profile, executor="local", workers=2).resumed_shards >= 1
     assert cache_digest(out) == serial_sim
 
 
 def test_a_stalled_teacher_holds_the_readers_back(long_dataset, tmp_path):
-    from benchmarks.standin_teacher import FixedRateTeacherFactory
+    from benchmarks.standin_teacher import standin_spec
+
+    from cache_schemas.profiles import load_profile
+    from pipeline.build import BuildConfig
+    from pipeline.executors.local import LocalExecutor
 
     root, profile = long_dataset
-    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4)
+    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4, teacher=standin_spec(8.0, needs_depth=True))
     # 8 view-frames (one shard) per second: the readers could read all 15 shards long before it is done.
-    executor = LocalExecutor(config, workers=2, batch_size=8, progress=False, teacher_factory=FixedRateTeacherFactory(8.0, needs_depth=True))
+    executor = LocalExecutor(config, workers=2, batch_size=8, progress=False)
     report = executor.build()
     assert report.num_shards == 15 and report.frames == 60
     assert MAX_IN_FLIGHT == 2

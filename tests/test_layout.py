@@ -10,18 +10,19 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("cache_schemas", "teacher", "pipeline", "diagnostics", "libero_sim", "trainer", "serving", "evaluation")
+PACKAGES = ("cache_schemas", "runtime", "teacher", "pipeline", "diagnostics", "libero_sim", "trainer", "serving", "evaluation")
 
 # package -> the project packages it may import (itself always allowed).
 ALLOWED: dict[str, set[str]] = {
     "cache_schemas": set(),
+    "runtime": set(),
     "teacher": {"cache_schemas"},
     "diagnostics": {"cache_schemas"},
-    "libero_sim": {"cache_schemas"},
-    "pipeline": {"cache_schemas", "teacher", "diagnostics", "libero_sim"},
-    "trainer": {"cache_schemas"},
+    "libero_sim": {"cache_schemas", "runtime"},
+    "pipeline": {"cache_schemas", "runtime", "teacher", "diagnostics", "libero_sim"},
+    "trainer": {"cache_schemas", "runtime"},
     "serving": {"cache_schemas"},
-    "evaluation": {"cache_schemas", "libero_sim", "serving"},
+    "evaluation": {"cache_schemas", "runtime", "libero_sim", "serving"},
 }
 # The one place where a policy is chosen: `g3vla-serve` loads a trained run or the scripted policy.
 FILE_EXCEPTIONS: dict[str, set[str]] = {"serving/cli.py": {"trainer", "libero_sim"}}

@@ -40,7 +40,8 @@ def test_audit_reports_what_the_cache_holds(libero_cache):
     report = json.loads(result.stdout)
     assert report["complete"] and report["teacher"]["name"] == "sim_depth" and not report["random_init_teacher"]
     agent = report["per_camera"]["agentview"]
-    # FACTS.md: agentview depth 0.68-3.1 m, fovy 45 deg -> f = 309.02 at 256 px, 270.39 at 224.
+    # Agentview depth 0.68-3.1 m, fovy 45 deg -> f = 309.02 at 256 px, 270.39 at 224
+    # (docs/design.md, "Facts the code relies on").
     assert 0.6 < agent["depth_m_percentiles"]["p50"] < 3.2
     assert agent["K"]["fx"]["min"] == pytest.approx(0.5 * 224 / np.tan(np.radians(22.5)), rel=1e-4)
     assert agent["K"]["cx"]["min"] == pytest.approx(112.0)

@@ -42,8 +42,9 @@ def test_regenerated_entries_equal_the_shipped_table(tmp_path):
 
 
 def test_table_holds_the_robot_model_facts():
-    """FACTS.md, from robosuite's sources: the grip site is 0.097 m along the hand's z; the wrist
-    camera sits 0.05 m along the hand's x with fovy 75 degrees; agentview has fovy 45 degrees."""
+    """From robosuite's sources (docs/design.md, "Facts the code relies on"): the grip site is 0.097 m
+    along the hand's z; the wrist camera sits 0.05 m along the hand's x with fovy 75 degrees;
+    agentview has fovy 45 degrees."""
     wrist = _shipped()["hand_eye"]["wrist"]
     np.testing.assert_allclose(wrist["grip_site_in_hand"], [0, 0, 0.097], atol=1e-9)
     np.testing.assert_allclose(np.asarray(wrist["hand_from_camera"])[:3, 3], [0.05, 0, 0], atol=1e-9)

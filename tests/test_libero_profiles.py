@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import assert_one_line_error, run_cli
+from conftest import assert_one_line_error, build_cache
 from libero_replica import DEPTH_KEYS, LAYOUTS, profile_with_depth, write_replica
 
 from cache_schemas.fingerprint import profile_feature_keys
@@ -24,7 +24,8 @@ from diagnostics.audit import audit_cache, format_report
 from pipeline.cli import main
 
 REPLICA_FRAMES = 40  # per episode: enough for the cameras to move, few enough to encode quickly
-# Test tolerances (the issue's): K to 1e-4, position to 1e-4 m, rotation to 1e-4 rad.
+# Test tolerances: K to 1e-4, position to 1e-4 m, rotation to 1e-4 rad: above float32 round-off, far below
+# any convention error (a pixel-centre slip is 0.5 px, a wrong axis a whole rotation).
 K_TOL, POSITION_TOL, ROTATION_TOL = 1e-4, 1e-4, 1e-4
 
 
@@ -93,7 +94,7 @@ def reference_cache(libero_episodes, tmp_path_factory) -> Path:
     """The recorder layout's own calibration, its frames mirrored left-right as the public datasets'
     are (--output-transform flip_x), so a replica's cache must equal it."""
     out = tmp_path_factory.mktemp("reference") / "cache"
-    run_cli("build", "--dataset", libero_episodes, "--output-transform", "flip_x", "--out", out, "--shard-size", "64", "--quiet")
+    build_cache(libero_episodes, out, shard_size=64, output_transform="flip_x")
     return out
 
 
@@ -108,7 +109,7 @@ def replicas(libero_episodes, tmp_path_factory):
             base = tmp_path_factory.mktemp(f"replica_{layout}")
             root = write_replica(libero_episodes, base / "dataset", layout, with_depth=True, frames_per_episode=REPLICA_FRAMES)
             out = base / "cache"
-            run_cli("build", "--dataset", root, "--profile", profile_with_depth(layout, base / "profile.json"), "--out", out, "--shard-size", "64", "--quiet")
+            build_cache(root, out, profile_with_depth(layout, base / "profile.json"), shard_size=64)
             made[layout] = (root, out)
         return made[layout]
 
@@ -210,7 +211,7 @@ def test_audit_cross_view_agreement_fails_with_a_wrong_image_transform(wrong, re
     for cam in data["cameras"]:
         cam["stored_from_pinhole"] = wrong
     (tmp_path / "profile.json").write_text(json.dumps(data))
-    run_cli("build", "--dataset", root, "--profile", tmp_path / "profile.json", "--out", tmp_path / "cache", "--shard-size", "64", "--quiet")
+    build_cache(root, tmp_path / "cache", tmp_path / "profile.json", shard_size=64)
     cross = audit_cache(open_cache(tmp_path / "cache"))["cross_view"]
     print(wrong, {pair: round(e["consistent_frames"], 3) for pair, e in cross.items()})
     assert all(e["consistent_frames"] <= 0.1 for e in cross.values())
@@ -248,7 +249,7 @@ def tiny_replica(libero_episodes, tmp_path_factory):
 
 
 def _build(*args) -> tuple[int, str]:
-    result = CliRunner().invoke(main, ["build", *map(str, args), "--quiet"])
+    result = CliRunner().invoke(main, ["build", *map(str, args), "--quiet", "--executor", "serial"])
     return result.exit_code, result.stderr
 
 

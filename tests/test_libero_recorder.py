@@ -14,6 +14,7 @@ from conftest import assert_one_line_error, record_with_frames, run_cli
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")
 
+from cache_schemas.errors import DatasetError  # noqa: E402
 from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
 
 SIZE = 128  # small renders keep the test cheap on a CPU; the camera math is size-independent
@@ -117,7 +118,7 @@ def test_calibration(recording: tuple[Path, list[dict]]) -> None:
 
 def test_existing_root_is_refused(tmp_path: Path) -> None:
     (tmp_path / "ds").mkdir()
-    with pytest.raises(FileExistsError):
+    with pytest.raises(DatasetError, match="exists"):
         with libero_recorder.partial_dataset(tmp_path / "ds", REPO_ID, SIZE):
             pass
 

@@ -167,7 +167,6 @@ def test_teacher_predict_matches_predict_raw_and_gates_invalid_views() -> None:
 def test_teacher_info_and_seeded_init() -> None:
     a = Pi3XTeacher.random_init(TINY, device="cpu", seed=5)
     b = Pi3XTeacher.random_init(TINY, device="cpu", seed=5)
-    assert a.needs_depth is False
     assert a.info.name == "pi3x" and a.info.random_init and a.info.checkpoint_sha256 is None
     assert a.info.config["decoder_depth"] == TINY.decoder_depth
     assert a.info.config["head_channels"] == list(TINY.head_channels)

@@ -13,7 +13,7 @@ from conftest import cache_digest, start_build, wait_for_done_shards
 from cache_schemas.format import open_cache
 
 
-STAGE_ACTORS = tuple(f"ray::MapWorker(MapBatches({name}))" for name in ("ReadShards", "TeacherShards", "WriteShards"))
+STAGE_ACTORS = ("ray::MapWorker(MapBatches(StepActor)",)  # the actors of every step's pool
 
 
 def _shard_actor_processes(timeout: float = 60) -> list[psutil.Process]:

@@ -8,7 +8,7 @@ import signal
 
 import psutil
 import pytest
-from conftest import cache_digest, frozen_stage_processes, run_cli, start_build, wait_for_done_shards
+from conftest import build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
@@ -55,8 +55,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
         open_cache(out)
     _assert_done_shards_are_good(out, ref_digest)
 
-    rerun = run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2")
-    assert "resuming" in rerun.stderr
+    assert build_cache(root, out, profile, executor="local", workers=2).resumed_shards >= done_shards
     assert cache_digest(out) == ref_digest
 
 
@@ -69,9 +68,8 @@ def test_second_build_on_the_same_cache_is_refused(dataset, tmp_path):
         # Freeze the first build mid-way (it keeps its lock), so the second surely meets it running.
         first.send_signal(signal.SIGSTOP)
         assert first.poll() is None, "first build ended before the second could start"
-        second = run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", check=False)
-        assert second.returncode == 1
-        assert "another build is running" in second.stderr.strip().splitlines()[-1]
+        with pytest.raises(CacheError, match="another build is running"):
+            build_cache(root, out, profile)
     finally:
         first.send_signal(signal.SIGCONT)
         first.wait(timeout=300)

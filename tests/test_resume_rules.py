@@ -34,7 +34,7 @@ def dataset(synthetic_dataset):
 
 
 def build(dataset_root: Path, profile: Path, out: Path, *extra: str) -> tuple[int, str]:
-    args = ["build", "--dataset", str(dataset_root), "--profile", str(profile), "--out", str(out), "--shard-size", str(SHARD_SIZE), "--quiet", *extra]
+    args = ["build", "--dataset", str(dataset_root), "--profile", str(profile), "--out", str(out), "--shard-size", str(SHARD_SIZE), "--quiet", "--executor", "serial", *extra]
     result = CliRunner().invoke(main, args)
     return result.exit_code, result.stderr
 

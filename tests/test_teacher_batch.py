@@ -9,15 +9,12 @@ import pytest
 import torch
 
 from cache_schemas.errors import TeacherError
-from pipeline.executors.teacher_batch import TeacherBatching, dummy_frames, probe_batch_size
-from pipeline.steps import TeacherStep
+from pipeline.teacher_batch import TeacherBatching, dummy_frames, probe_batch_size
 from teacher.base import TeacherBatch
 
 
 class _DeviceOfLimitedMemory:
     """Runs batches of at most `limit` view-frames; returns each frame's mean value as its targets."""
-
-    needs_depth = False
 
     def __init__(self, limit: int):
         self.limit = limit
@@ -33,12 +30,12 @@ class _DeviceOfLimitedMemory:
 
 @pytest.mark.parametrize(("limit", "expected"), [(24, 16), (2, 2), (1000, 512)])
 def test_probe_keeps_the_largest_batch_that_runs(limit, expected):
-    assert probe_batch_size(TeacherStep(_DeviceOfLimitedMemory(limit)), views=2, needs_depth=False) == expected
+    assert probe_batch_size(_DeviceOfLimitedMemory(limit), views=2, needs_depth=False) == expected
 
 
 def test_a_teacher_that_fits_no_frame_is_a_clear_error():
     with pytest.raises(TeacherError, match="does not fit"):
-        probe_batch_size(TeacherStep(_DeviceOfLimitedMemory(1)), views=2, needs_depth=False)
+        probe_batch_size(_DeviceOfLimitedMemory(1), views=2, needs_depth=False)
 
 
 def test_out_of_memory_during_the_build_splits_the_batch_and_keeps_the_smaller_size():
@@ -46,7 +43,7 @@ def test_out_of_memory_during_the_build_splits_the_batch_and_keeps_the_smaller_s
     batching = TeacherBatching(device, size=32, reason="given")
     frames = dummy_frames(16, 2, needs_depth=False)
     frames.rgb[:] = np.arange(16, dtype=np.uint8)[:, None, None, None, None]  # each frame its own value
-    out = batching.predict(TeacherStep(device), frames)
+    out = batching.predict(frames)
     assert batching.size == 16
     np.testing.assert_array_equal(out[:, 0, 0, 0, 0], np.arange(16, dtype=np.float32))  # every frame, in order
 
@@ -57,4 +54,4 @@ def test_other_errors_are_not_taken_for_out_of_memory():
             raise ValueError("bad frames")
 
     with pytest.raises(ValueError, match="bad frames"):
-        TeacherBatching(Broken(100), size=8, reason="given").predict(TeacherStep(Broken(100)), dummy_frames(4, 2, needs_depth=False))
+        TeacherBatching(Broken(100), size=8, reason="given").predict(dummy_frames(4, 2, needs_depth=False))

@@ -164,8 +164,9 @@ def test_output_transform_undoes_the_value_transform_token_by_token():
 
 
 def test_normalised_intrinsics_by_hand():
-    """[[fx/W, 0, cx/W - 0.5], [0, fy/H, cy/H - 0.5], [0, 0, 1]] (FACTS.md, "PRoPE"): a centred camera
-    gets a zero principal point, an off-centre one its offset from the centre in image widths."""
+    """[[fx/W, 0, cx/W - 0.5], [0, fy/H, cy/H - 0.5], [0, 0, 1]] (PRoPE's reference code,
+    prope/per_img_camera.py): a centred camera gets a zero principal point, an off-centre one its
+    offset from the centre in image widths."""
     from trainer.prope import normalise_intrinsics
 
     centred = torch.tensor([[50.0, 0, 32], [0, 60, 24], [0, 0, 1]], dtype=torch.float64)

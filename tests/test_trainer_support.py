@@ -60,7 +60,7 @@ def build_cache(tmp_path_factory, synthetic_dataset, *, rgb: bool = True, episod
     if key not in _BUILT:
         root, profile = synthetic_dataset(ImageTransform.ROT180, episodes=episodes, frames=frames)
         out = tmp_path_factory.mktemp("trainer_cache") / ("cache" if rgb else "cache_norgb")
-        args = ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "4", "--quiet"]
+        args = ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "4", "--quiet", "--executor", "serial"]
         result = CliRunner().invoke(cache_cli, args + ([] if rgb else ["--no-rgb"]))
         assert result.exit_code == 0, result.output
         _BUILT[key] = out

@@ -13,7 +13,7 @@ from pathlib import Path
 import pytest
 from cache_damage import DAMAGES, damage, shard_path
 from click.testing import CliRunner
-from conftest import assert_one_line_error, cache_digest, run_cli
+from conftest import assert_one_line_error, build_cache, cache_digest, run_cli
 from test_trainer_support import tiny_recipe, write_recipe
 
 from cache_schemas.camera import ImageTransform
@@ -38,7 +38,7 @@ def foreign(synthetic_dataset, tmp_path_factory) -> Path:
     """Another cache of the same length and shard size, from another dataset."""
     root, profile = synthetic_dataset(ImageTransform.ROT180, episodes=3, frames=20)
     out = tmp_path_factory.mktemp("foreign") / "cache"
-    run_cli("build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet")
+    build_cache(root, out, profile)
     return out
 
 
@@ -155,5 +155,5 @@ def test_repair_of_a_sound_cache_changes_nothing(reference, tmp_path):
 def _repair(cache: Path):
     """`build --repair` with the options of the cache's build (the synthetic dataset's profile)."""
     dataset = Path(json.loads((cache / "zarr.json").read_text())["attributes"]["g3vla_cache"]["dataset"]["root"])
-    args = ["build", "--dataset", str(dataset), "--profile", str(dataset.parent / "profile.json"), "--out", str(cache), "--shard-size", "4", "--quiet", "--repair"]
+    args = ["build", "--dataset", str(dataset), "--profile", str(dataset.parent / "profile.json"), "--out", str(cache), "--shard-size", "4", "--quiet", "--repair", "--executor", "serial"]
     return CliRunner().invoke(cache_cli, args)

@@ -23,7 +23,6 @@ which is what makes `--resume` exact.
 from __future__ import annotations
 
 import dataclasses
-import logging
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,6 +33,7 @@ import torch
 from cache_schemas.errors import CacheError, DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
 from cache_schemas.format import RESOLUTION, check_fingerprint
+from cache_schemas.lerobot_dataset import is_lerobot_dataset, open_lerobot_dataset
 from cache_schemas.profiles import DatasetProfile
 from cache_schemas.reader import CacheReader
 from trainer.data_spec import DataSpec
@@ -69,7 +69,7 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.attrs = self.cache.attrs
         self.dataset_root = _dataset_root(self.cache, dataset_root)
         check_fingerprint(self.cache.cache, _fingerprint_now(self.dataset_root, self.attrs), str(self.dataset_root), remedy="rebuild the cache")
-        lerobot = _open_lerobot(self.dataset_root, self.attrs["dataset"].get("repo_id"), video_backend)
+        lerobot = open_lerobot_dataset(self.dataset_root, self.attrs["dataset"].get("repo_id"), video_backend)
         profile = DatasetProfile.from_attrs(self.attrs["dataset"]["profile"])
         columns = _read_columns(lerobot, self.dataset_root, profile)
         self.rows = _joined_rows(self.cache, columns, self.dataset_root)
@@ -138,7 +138,7 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
 def _dataset_root(cache: CacheReader, given: Path | None) -> Path:
     """Where the cache's dataset is: --dataset, or where the cache says it was built from."""
     root = Path(given) if given is not None else Path(cache.attrs["dataset"]["root"])
-    if not (root / "meta" / "info.json").is_file():
+    if not is_lerobot_dataset(root):
         hint = "" if given is not None else " (pass --dataset PATH if it has moved)"
         raise DatasetError(f"the dataset of cache {cache.path} is missing: no LeRobot dataset at {root}{hint}")
     return root
@@ -202,18 +202,6 @@ def _batch_tensor(shape: tuple[int, ...], dtype: torch.dtype) -> torch.Tensor:
     numel = int(np.prod(shape))
     storage = torch.empty(0, dtype=dtype)._typed_storage()._new_shared(numel, device="cpu")
     return torch.empty(0, dtype=dtype).new(storage).resize_(shape)
-
-
-def _open_lerobot(root: Path, repo_id: str | None, video_backend: str):
-    from lerobot.datasets import LeRobotDataset
-
-    logging.getLogger("lerobot").setLevel(logging.WARNING)
-    try:
-        # download_videos=False and every file on disk: nothing is fetched.
-        return LeRobotDataset(repo_id or f"local/{root.name}", root=root, download_videos=False, video_backend=video_backend)
-    except Exception as exc:  # noqa: BLE001 -- whatever LeRobot raises becomes one line for the user
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else ""
-        raise DatasetError(f"cannot open the LeRobot dataset at {root}: {type(exc).__name__}: {first}") from None
 
 
 def _episode_ends(episode_index: np.ndarray) -> np.ndarray:

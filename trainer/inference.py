@@ -25,10 +25,10 @@ import torch
 
 from cache_schemas.errors import G3VLAError
 from cache_schemas.observation import Observation
+from trainer.device import autocast, resolve_device
 from trainer.policies import G3Policy, build_policy
 from trainer.policy_file import PolicyFile, PolicyFileError, read_policy_file
 from trainer.recipe import recipe_from_dict
-from trainer.train import autocast, resolve_device
 from trainer.transforms import PolicyTransforms
 
 

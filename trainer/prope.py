@@ -1,11 +1,12 @@
-"""PRoPE: projective positional encoding for attention across calibrated views (Li et al. 2025).
+"""PRoPE: projective positional encoding for attention across calibrated views (Li et al. 2025,
+arXiv 2507.10496; reference code github.com/liruilong940607/prope, `prope/per_img_camera.py`).
 
 Each view has P = lift(K_norm) . w2c (image <- world), with K normalised by the image size
 ([[fx/W, 0, cx/W - 0.5], [0, fy/H, cy/H - 0.5], [0, 0, 1]]) and w2c the inverse of the cache's c2w.
 The head dimension is split: the first half in 4-wide blocks, each transformed by a 4x4 matrix; the
 next quarter RoPE over the patch column; the last quarter RoPE over the patch row (base 100).
 Queries get P^T, keys and values P^-1, the attention output P (and the inverse rotation), so every
-score involves P_i P_j^-1 and nothing depends on the world frame (FACTS.md, "PRoPE").
+score involves P_i P_j^-1 and nothing depends on the world frame.
 
 Padded (invalid) views get an invertible placeholder camera here; the caller masks them out of
 attention as keys (fusion.py).

@@ -10,7 +10,6 @@ of a step is a function of (seed, global step) too, so a resumed run repeats an 
 
 from __future__ import annotations
 
-import contextlib
 import os
 import sys
 import time
@@ -32,6 +31,7 @@ from trainer.checkpoint import (
 )
 from trainer.curriculum import make_optimizer, set_trainable
 from trainer.data import CacheTrainingDataset, make_loader
+from trainer.device import autocast, resolve_device
 from trainer.losses import gated_distillation_loss
 from trainer.metrics import MetricsLog, plot_losses
 from trainer.policies import G3Policy, build_policy
@@ -216,20 +216,3 @@ def resume_point(run: RunConfig, data: CacheTrainingDataset) -> StartPoint:
 
 def step_seed(seed: int, global_step: int) -> int:
     return (seed * 1_000_003 + global_step) % (2**63)
-
-
-def resolve_device(name: str) -> torch.device:
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise G3VLAError("--device cuda asked for, but no CUDA device is available")
-    return device
-
-
-def autocast(device: torch.device, precision: str):
-    """bf16 autocast on a CUDA device that supports it; float32 elsewhere (the CPU)."""
-    if precision == "bf16" and device.type == "cuda" and torch.cuda.is_bf16_supported():
-        return torch.autocast("cuda", dtype=torch.bfloat16)
-    return contextlib.nullcontext()
-

@@ -1,25 +1,48 @@
 """What every executor shares, as datatrove's PipelineExecutor: the orchestration of a build.
 
 `PipelineExecutor.build()` opens the dataset, checks its calibration, creates the cache (or reopens
-it to resume), takes the build lock, skips the shards already marked done, times the rest and
-audits the result. Each executor only implements `run(shards)`: run the steps of pipeline/steps.py
-over the shards it is given. The completion marker is the WriteStep's (the cache's shard-writing
-protocol: data, fsync, then the mark), so no executor can mark a shard it has not made durable.
+it to resume), takes the build lock, skips the shards already marked done and times the rest. Each
+executor only implements `run(records)`: schedule the steps of pipeline/steps.py over the shards'
+todo records. The completion marker is the WriteStep's (the cache's shard-writing protocol: data,
+fsync, then the mark), so no executor can mark a shard it has not made durable.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import os
 import sys
 import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
-from cache_schemas.format import Cache, open_cache
+from cache_schemas.format import Cache
 from pipeline.build import BuildConfig, prepare_cache
 from pipeline.lock import build_lock
-from pipeline.steps import StageTimes
+from pipeline.record import ShardRecord, StageTimes
+from pipeline.steps import Step, build_steps
+
+
+class Tally:
+    """The shards done so far: their summed stage times, a progress bar, and how long the first
+    one took to be done (the stage processes' or actors' start-up is in it)."""
+
+    def __init__(self, todo: list[ShardRecord], desc: str, progress: bool):
+        from tqdm import tqdm
+
+        self.times, self.t0 = StageTimes(), time.perf_counter()
+        self.first_shard_s, self.first_shard_frames = 0.0, 0
+        self.bar = tqdm(total=sum(r.num_rows for r in todo), unit="frame", desc=desc, disable=not progress)
+
+    def done(self, record: ShardRecord) -> None:
+        if not self.times.frames:
+            self.first_shard_s, self.first_shard_frames = time.perf_counter() - self.t0, record.times.frames
+        self.times.add(record.times)
+        self.bar.update(record.num_rows)
+
+    def __enter__(self) -> Tally:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.bar.close()
 
 
 @dataclass
@@ -30,7 +53,8 @@ class BuildReport:
     times: StageTimes
     resumed_shards: int
     num_shards: int
-    audit: str  # the audit's short report of the finished cache
+    first_shard_s: float = 0.0  # from the start of the shards' phase to the first shard done
+    first_shard_frames: int = 0
 
     def summary(self) -> str:
         t = self.times
@@ -42,13 +66,15 @@ class BuildReport:
 
 
 class PipelineExecutor(ABC):
-    """Runs a build's steps over its shards; subclasses say how (processes here, Ray on a cluster)."""
+    """Runs a build's steps over its shards; subclasses say how (here, in processes, on Ray)."""
 
     name: str = "executor"
 
-    def __init__(self, config: BuildConfig, progress: bool = True, repair: bool = False):
-        """`repair`: first verify the cache and clear its damaged shards, so they are rebuilt."""
+    def __init__(self, config: BuildConfig, *, batch_size: int | None = None, progress: bool = True, repair: bool = False):
+        """`batch_size`: the teacher's view-frames per call (None: probed on a GPU, a default on the
+        CPU). `repair`: first verify the cache and clear its damaged shards, so they are rebuilt."""
         self.config = config
+        self.steps: list[Step] = build_steps(config, batch_size)
         self.progress = progress
         self.repair = repair
         self.cache: Cache | None = None
@@ -65,72 +91,48 @@ class PipelineExecutor(ABC):
                 from pipeline.repair import clear_damaged_shards
 
                 self.log(f"repair: rebuilding damaged shards {clear_damaged_shards(self.cache, progress=self.progress) or 'none'}")
-            todo = self.shards_to_do(self.cache)
+            todo = self.todo(self.cache)
             resumed = self.cache.num_shards - len(todo)
             if resumed:
                 self.log(f"resuming: {resumed} of {self.cache.num_shards} shards already done")
             t1 = time.perf_counter()
-            times = self.run(todo) if todo else StageTimes()
+            tally = self.run(todo) if todo else None
             elapsed = time.perf_counter() - t1
-        return BuildReport(times.frames, elapsed, t1 - t0, times, resumed, self.cache.num_shards, _audit(self.config))
+        if tally is None:
+            return BuildReport(0, elapsed, t1 - t0, StageTimes(), resumed, self.cache.num_shards)
+        return BuildReport(tally.times.frames, elapsed, t1 - t0, tally.times, resumed, self.cache.num_shards, tally.first_shard_s, tally.first_shard_frames)
 
     @staticmethod
-    def shards_to_do(cache: Cache) -> list[int]:
-        """Shards not yet marked done, in order (a done shard is never rewritten)."""
-        return [int(s) for s in (~cache.done_mask()).nonzero()[0]]
+    def todo(cache: Cache) -> list[ShardRecord]:
+        """A todo record per shard not yet marked done, in order (a done shard is never rewritten)."""
+        return [ShardRecord.todo(s, *cache.shard_bounds(s)) for s in map(int, (~cache.done_mask()).nonzero()[0])]
 
     @abstractmethod
-    def run(self, shards: list[int]) -> StageTimes:
-        """Read, run the teacher on and write every shard of `shards`, marking each done."""
+    def run(self, todo: list[ShardRecord]) -> Tally:
+        """Run every step over every record of `todo`, each shard written and marked done."""
 
     def log(self, message: str) -> None:
         print(message, file=sys.stderr, flush=True)
 
 
-def one_core_per_process() -> None:
-    """A CPU stage process (or Ray actor) gets one core: lerobot's decoder makes small torch copies
-    per frame, and torch's intra-op pool on every core made them contend with the other stages
-    (measured about 30x slower)."""
-    import torch
-
-    os.environ.setdefault("OMP_NUM_THREADS", "1")
-    torch.set_num_threads(1)
+EXECUTORS = ("serial", "local", "ray")
 
 
-def gpu_replicas(resources: dict[str, float], num_gpus_per_worker: float) -> int:
-    """How many teacher replicas of `num_gpus_per_worker` GPUs each a Ray cluster holds (at least one)."""
-    return max(1, int(resources.get("GPU", 0) / num_gpus_per_worker))
+def make_executor(name: str, config: BuildConfig, *, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False,
+                  address: str | None = None, num_gpus_per_worker: float = 0.0) -> PipelineExecutor:
+    """The executor the command line names: "serial" (this process), "local" (stage processes) or
+    "ray" (a Ray cluster)."""
+    common = {"batch_size": batch_size, "progress": progress, "repair": repair}
+    if name == "serial":
+        from pipeline.executors.serial import SerialExecutor
 
-
-def shard_rows(cache: Cache, shards: list[int]) -> int:
-    return sum(stop - start for start, stop in map(cache.shard_bounds, shards))
-
-
-def _audit(config: BuildConfig) -> str:
-    from diagnostics.audit import audit_cache, format_report
-
-    return format_report(audit_cache(open_cache(config.out)))
-
-
-def with_teacher_batch_size(config: BuildConfig, batch_size: int) -> BuildConfig:
-    """The config whose teacher is built to run `batch_size` view-frames per call."""
-    target = dataclasses.replace(config.teacher.target, batch_size=batch_size)
-    return dataclasses.replace(config, teacher=dataclasses.replace(config.teacher, target=target))
-
-
-def make_executor(name: str, config: BuildConfig, *, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False, address: str | None = None, num_gpus_per_worker: float = 0.0) -> PipelineExecutor:
-    """The executor the command line names: "local" (stage processes) or "ray" (a Ray cluster)."""
+        return SerialExecutor(config, **common)
     if name == "local":
         from pipeline.executors.local import LocalExecutor
 
-        return LocalExecutor(config, workers=workers, batch_size=batch_size, progress=progress, repair=repair)
-    ray_options = {"workers": workers, "batch_size": batch_size, "progress": progress, "repair": repair, "address": address, "num_gpus_per_worker": num_gpus_per_worker}
+        return LocalExecutor(config, workers=workers, **common)
     if name == "ray":
         from pipeline.executors.ray_data import RayDataExecutor
 
-        return RayDataExecutor(config, **ray_options)
-    if name == "ray-actors":  # the hand-made actor pool Ray Data replaced, kept for benchmarks/bench_ray.py
-        from pipeline.executors.ray_executor import RayExecutor
-
-        return RayExecutor(config, **ray_options)
-    raise ValueError(f"unknown executor {name!r}")
+        return RayDataExecutor(config, workers=workers, address=address, num_gpus_per_worker=num_gpus_per_worker, **common)
+    raise ValueError(f"unknown executor {name!r}; expected one of {', '.join(EXECUTORS)}")

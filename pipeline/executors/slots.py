@@ -1,7 +1,8 @@
 """Shared-memory slots for the shards in flight between stage processes.
 
-A worker puts a shard's teacher input (frames, depth) in one of its slots and the teacher writes
-the shard's targets back into the same slot, so the large arrays never go through a pipe: pickling
+A worker puts a shard's record in one of its slots (`put`: the record codec's large arrays, frames
+and depth, go into shared memory, the rest travels as a small message) and the teacher writes the
+shard's targets back into the same slot, so the large arrays never go through a pipe: pickling
 a shard's float32 targets through a multiprocessing queue cost 2.3 ms of CPU per row on the sending
 side alone here, more than compressing them. Only the slot's number and the small arrays travel.
 
@@ -17,6 +18,7 @@ from multiprocessing import shared_memory
 import numpy as np
 
 from cache_schemas.format import CHANNELS, RESOLUTION
+from pipeline.record import LARGE_ARRAYS, ShardRecord
 
 
 @dataclass(frozen=True)
@@ -65,6 +67,23 @@ class Slots:
         if self._arrays is None:
             self._arrays = [self._views(m) for m in self._memories]
         return self._arrays[slot][name][:rows]
+
+    def put(self, slot: int, record: ShardRecord) -> dict[str, np.ndarray]:
+        """The record's large arrays into `slot`; returns the rest of its arrays (the message)."""
+        arrays = record.to_arrays()
+        for name in LARGE_ARRAYS:
+            if name in arrays:
+                self.array(slot, name, record.num_rows)[...] = arrays.pop(name)
+        return arrays
+
+    def get(self, slot: int, message: dict[str, np.ndarray], with_depth: bool) -> ShardRecord:
+        """The record `put` into `slot`: its frames (and depth) views into the slot, its targets
+        the slot's targets region, for the teacher to fill."""
+        record = ShardRecord.from_arrays(message)
+        n = record.num_rows
+        record.rgb, record.targets = self.array(slot, "rgb", n), self.array(slot, "targets", n)
+        record.depth = self.array(slot, "depth", n) if with_depth else None
+        return record
 
     def close(self) -> None:
         self._arrays = None

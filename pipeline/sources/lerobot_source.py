@@ -2,13 +2,12 @@
 
 The unit of reading is a contiguous range of global indices (a shard): each episode's part of the
 range is decoded in order from its video file, which is what makes a batch job fast (random access
-pays for opening and seeking the video per frame; FACTS.md).
+pays for opening and seeking the video per frame; docs/design.md, "Facts the code relies on").
 """
 
 from __future__ import annotations
 
 import functools
-import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -16,6 +15,7 @@ import numpy as np
 
 from cache_schemas.errors import DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
+from cache_schemas.lerobot_dataset import open_lerobot_dataset
 from cache_schemas.video import decode_episode_frames, episode_video
 from cache_schemas.profiles import TASK_INDEX_KEY, CameraProfile, DatasetProfile
 
@@ -42,22 +42,11 @@ class LeRobotSource:
     """A LeRobot v3 dataset on disk plus the profile that says how to read its cameras."""
 
     def __init__(self, root: Path, profile: DatasetProfile, repo_id: str | None = None, video_backend: str = "pyav"):
-        # Imported here so that `g3vla-cache --help` and the trainer's cache reader stay light.
-        from lerobot.datasets import LeRobotDataset
-
         self.root = Path(root)
-        if not (self.root / "meta" / "info.json").is_file():
-            raise DatasetError(f"no LeRobot dataset at {self.root} (meta/info.json missing)")
-        self.repo_id = repo_id or f"local/{self.root.name}"
+        self.dataset = open_lerobot_dataset(self.root, repo_id, video_backend)
+        self.repo_id = self.dataset.repo_id
         self.profile = profile
         self.video_backend = video_backend
-        try:
-            # download_videos=False: everything must already be on disk; nothing is fetched.
-            self.dataset = LeRobotDataset(self.repo_id, root=self.root, download_videos=False, video_backend=video_backend)
-        except DatasetError:
-            raise
-        except Exception as exc:
-            raise DatasetError(f"cannot open LeRobot dataset at {self.root}: {type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}") from None
         self.meta = self.dataset.meta
         if not profile.cameras:
             raise DatasetError(f"profile '{profile.name}' names no camera")
@@ -172,5 +161,3 @@ def _runs(values: np.ndarray) -> list[slice]:
     bounds = [0, *edges.tolist(), len(values)]
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
 
-
-logging.getLogger("lerobot").setLevel(logging.WARNING)

@@ -34,8 +34,6 @@ def compute_dtype(device: torch.device, dtype: torch.dtype | None) -> torch.dtyp
 
 
 class Pi3XTeacher:
-    needs_depth = False
-
     def __init__(
         self,
         net: Pi3XNet,

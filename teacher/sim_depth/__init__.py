@@ -19,6 +19,7 @@ PLUGIN = TeacherPlugin(
     options=(),
     describe=lambda options, target: SimDepthTeacher().info,
     build=_build,
+    needs_depth=True,
 )
 
 __all__ = ["PLUGIN", "SimDepthTeacher"]

@@ -19,8 +19,6 @@ class SimDepthTeacher:
     The depth it receives is already nearest-neighbour resized by the convert step.
     """
 
-    needs_depth = True
-
     def __init__(self) -> None:
         self.info = TeacherInfo(
             name="sim_depth",

@@ -9,7 +9,6 @@ device) is split in halves and the smaller size kept: an out-of-memory error nev
 from __future__ import annotations
 
 import sys
-from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
@@ -17,8 +16,6 @@ import numpy as np
 from cache_schemas.errors import TeacherError
 from cache_schemas.format import RESOLUTION
 from pipeline.build import BuildConfig
-from pipeline.executors.base import with_teacher_batch_size
-from pipeline.steps import TeacherStep, slice_batch
 from teacher.base import Teacher, TeacherBatch
 
 CPU_DEFAULT = 16  # view-frames; on the CPU a bigger batch buys nothing and delays the first write
@@ -36,10 +33,10 @@ class TeacherBatching:
     def announcement(self) -> str:
         return f"teacher batch size: {self.size} view-frames ({self.reason})"
 
-    def predict(self, step: TeacherStep, batch: TeacherBatch) -> np.ndarray:
+    def predict(self, batch: TeacherBatch) -> np.ndarray:
         """The targets of `batch`, halving the batch size for good if the device runs out of memory."""
         try:
-            return step(batch)
+            return self.teacher.predict(batch)
         except Exception as exc:
             rows = int(batch.valid.shape[0])
             if not _is_out_of_memory(exc) or rows == 1:
@@ -49,29 +46,30 @@ class TeacherBatching:
             self.size = max(views, self.size // 2)
             print(f"teacher ran out of device memory at {rows * views} view-frames; batch size now {self.size}", file=sys.stderr, flush=True)
             half = rows // 2
-            return np.concatenate([self.predict(step, slice_batch(batch, 0, half)), self.predict(step, slice_batch(batch, half, rows))])
+            return np.concatenate([self.predict(batch.rows(0, half)), self.predict(batch.rows(half, rows))])
 
 
-def choose_batch_size(config: BuildConfig, given: int | None, factory: Callable[[BuildConfig], Teacher] = BuildConfig.make_teacher) -> TeacherBatching:
+def choose_batch_size(config: BuildConfig, given: int | None) -> TeacherBatching:
+    """The teacher of `config`, built for the batch size it runs at on its device."""
     if given is not None:
         if given < 1:
             raise TeacherError(f"--batch-size must be at least 1, got {given}")
-        return TeacherBatching(factory(with_teacher_batch_size(config, given)), given, "given")
+        return TeacherBatching(config.with_teacher_batch_size(given).make_teacher(), given, "given")
     device = config.teacher.target.device
     if not device.startswith("cuda"):
-        return TeacherBatching(factory(with_teacher_batch_size(config, CPU_DEFAULT)), CPU_DEFAULT, f"default on {device}")
+        return TeacherBatching(config.with_teacher_batch_size(CPU_DEFAULT).make_teacher(), CPU_DEFAULT, f"default on {device}")
     # The teacher's own chunking is set above any probe, so the batch the pipeline hands it is the one that runs.
-    teacher = factory(with_teacher_batch_size(config, PROBE_MAX))
-    size = probe_batch_size(TeacherStep(teacher), len(config.profile.cameras), teacher.needs_depth)
+    teacher = config.with_teacher_batch_size(PROBE_MAX).make_teacher()
+    size = probe_batch_size(teacher, len(config.profile.cameras), config.teacher.plugin.needs_depth)
     return TeacherBatching(teacher, size, f"the largest that fits {device}, probed up to {PROBE_MAX}", probed=True)
 
 
-def probe_batch_size(step: TeacherStep, views: int, needs_depth: bool, limit: int = PROBE_MAX) -> int:
+def probe_batch_size(teacher: Teacher, views: int, needs_depth: bool, limit: int = PROBE_MAX) -> int:
     """The largest power-of-two multiple of `views` view-frames (up to `limit`) the teacher runs."""
     best, rows = 0, 1
     while rows * views <= limit:
         try:
-            step(dummy_frames(rows, views, needs_depth))
+            teacher.predict(dummy_frames(rows, views, needs_depth))
         except Exception as exc:
             if not _is_out_of_memory(exc):
                 raise
