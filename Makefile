@@ -1,5 +1,5 @@
 # make cache dataset=libero   -- set up, record LIBERO in the simulator, build the ground-truth cache
-# make test                   -- set up if needed, run the test suite
+# make test                   -- set up if needed, run the test suite (make test-fast: the tests under a few seconds)
 # make serve policy=RUN_DIR   -- serve a trained policy (openpi's websocket protocol) on 127.0.0.1:$(port)
 SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
@@ -34,7 +34,7 @@ for p in "$$(command -v python3.12 || true)" "$$(pyenv root 2>/dev/null || echo 
 done; echo "error: Python 3.12 not found (install python3.12 or pyenv install 3.12)" >&2; exit 1
 endef
 
-.PHONY: setup cache train serve openpi-client audit test bench eval
+.PHONY: setup cache train serve openpi-client audit test test-fast bench eval
 
 $(VENV)/.installed: pyproject.toml
 	@t0=$$(date +%s); py=$$($(find_python312)); \
@@ -75,6 +75,10 @@ serve: setup
 
 test: setup openpi-client
 	@$(PY) -m pytest -q tests
+
+# The edit loop: every test that takes under a few seconds (those marked slow left out).
+test-fast: setup
+	@$(PY) -m pytest -q -m "not slow" tests
 
 bench: setup
 	@$(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null

@@ -37,9 +37,9 @@ import cache_schemas.shard_writes as shard_writes
 from benchmarks.report import write_json
 from cache_schemas.shard_file import CRC_BYTES
 from diagnostics.verify import is_sound, verify_cache
-from pipeline.build import BuildConfig, prepare_cache
+from pipeline.build import BuildConfig
 from pipeline.datasets import resolve_dataset
-from pipeline.steps import ReadStep, StageTimes, TeacherStep, WriteStep
+from pipeline.executors.serial import SerialExecutor
 from trainer.data import CacheTrainingDataset, batch_rows
 
 
@@ -61,17 +61,11 @@ def without_read_checks() -> Iterator[None]:
 
 
 def build_fps(root: Path, profile, out: Path) -> tuple[float, float]:
-    """(frames/s of the whole build, milliseconds per frame of its write stage). The build's steps
-    run one shard at a time in this process, so the patches above apply to them (the local
-    executor's stage processes would import the modules afresh)."""
-    config = BuildConfig(dataset_root=root, profile=profile, out=out)
-    cache = prepare_cache(config, config.make_source(), config.describe_teacher())
-    read, write, teacher = ReadStep(config, cache), WriteStep(config, cache), config.make_teacher()
-    step, times = TeacherStep(teacher), StageTimes()
+    """(frames/s of the whole build, milliseconds per frame of its write stage). The serial executor
+    runs the steps in this process, so the patches above apply to them (the local executor's stage
+    processes would import the modules afresh)."""
     t0 = time.perf_counter()
-    for shard in range(cache.num_shards):
-        item = read(shard, teacher.needs_depth)
-        times.add(write(item, step(item.teacher_batch())))
+    times = SerialExecutor(BuildConfig(dataset_root=root, profile=profile, out=out), progress=False).build().times
     return times.frames / (time.perf_counter() - t0), 1e3 * times.write / times.frames
 
 

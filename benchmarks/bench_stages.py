@@ -29,7 +29,8 @@ from pipeline.convert import convert_batch
 from pipeline.datasets import resolve_dataset
 from pipeline.executors.slots import SlotLayout, Slots
 from pipeline.sources.lerobot_source import LeRobotSource
-from pipeline.steps import ReadStep, TeacherStep, WriteStep
+from pipeline.record import ShardRecord
+from pipeline.steps import build_steps
 from pipeline.writer import to_float16
 
 
@@ -46,8 +47,10 @@ def stage_costs(root: Path, profile, shard_size: int = 64) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         config = BuildConfig(dataset_root=root, profile=profile, out=Path(tmp) / "cache", shard_size=shard_size)
         cache = prepare_cache(config, config.make_source(), config.describe_teacher())
-        read, write = ReadStep(config, cache), WriteStep(config, cache)
-        teacher = TeacherStep(config.make_teacher())
+        read, teacher, write = build_steps(config)
+        read.open(cache)
+        teacher.open(cache)
+        write.open(cache)
         lerobot_source = LeRobotSource(root, profile, video_backend="lerobot:pyav")
         layout = SlotLayout(shard_size, len(profile.cameras))
         slots = Slots.create(layout, 1)
@@ -71,15 +74,16 @@ def stage_costs(root: Path, profile, shard_size: int = 64) -> dict:
                 add("convert: rgb resize", lambda: [resize_rgb(x, RESOLUTION) for c in cams for x in c.rgb])
                 add("convert: depth resize + float32", lambda: [resize_nearest(x, RESOLUTION).astype(np.float32) for c in cams for x in c.depth])
                 add("convert (all)", lambda: convert_batch(batch, profile, read.output_transform, RESOLUTION))
-                item = read(shard, with_depth=True)
-                targets = add("teacher sim_depth", lambda: teacher(item.teacher_batch()))
+                [item] = read([ShardRecord.todo(shard, start, stop)])
+                targets = add("teacher sim_depth", lambda: teacher.batching.teacher.predict(item.teacher_batch()))
                 add("hand-off, pickled through a pipe (frames + targets)", lambda: _pickle_round_trip(item.teacher_batch(), targets))
                 add("hand-off, shared-memory slot (frames + targets)", lambda: _slot_round_trip(slots, item, targets))
                 add("write: float16 cast", lambda: to_float16(targets))
-                add("write: rgb to channels-first", lambda: np.ascontiguousarray(item.frames.rgb.transpose(0, 1, 4, 2, 3)))
+                add("write: rgb to channels-first", lambda: np.ascontiguousarray(item.rgb.transpose(0, 1, 4, 2, 3)))
                 add("write: targets compress + store", lambda: cache.array("targets").__setitem__(slice(start, stop), to_float16(targets)))
-                add("write: rgb compress + store", lambda: cache.array("rgb").__setitem__(slice(start, stop), np.ascontiguousarray(item.frames.rgb.transpose(0, 1, 4, 2, 3))))
-                add("write (all, with fsync and the done mark)", lambda: write(item, targets))
+                add("write: rgb compress + store", lambda: cache.array("rgb").__setitem__(slice(start, stop), np.ascontiguousarray(item.rgb.transpose(0, 1, 4, 2, 3))))
+                item.targets = targets
+                add("write (all, with fsync and the done mark)", lambda: write([item]))
         finally:
             slots.close()
     per_row = {name: 1000 * seconds / rows for name, seconds in acc.items()}
@@ -103,8 +107,8 @@ def _pickle_round_trip(frames, targets: np.ndarray) -> None:
 
 def _slot_round_trip(slots: Slots, item, targets: np.ndarray) -> None:
     n = item.num_rows
-    slots.array(0, "rgb", n)[...] = item.frames.rgb
-    slots.array(0, "depth", n)[...] = item.frames.depth
+    slots.array(0, "rgb", n)[...] = item.rgb
+    slots.array(0, "depth", n)[...] = item.depth
     slots.array(0, "targets", n)[...] = targets
 
 

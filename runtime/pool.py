@@ -7,6 +7,7 @@ task's result is recorded by the caller's `on_result`, in this process, once."""
 from __future__ import annotations
 
 import multiprocessing as mp
+import sys
 from collections.abc import Callable, Hashable
 from multiprocessing.connection import Connection, wait
 from typing import Any, Protocol
@@ -98,10 +99,13 @@ class TaskPool:
                         task, k = worker.task, pool.index(worker)
                         worker.process.join(timeout=10)
                         why = f"{self.name} process {how_it_ended(worker.process.exitcode or -9)}"
+                        attempts[index[id(task)]] += 1
+                        lost = attempts[index[id(task)]] >= self.max_attempts
+                        print(f"{worker.process.name} (pid {worker.process.pid}) {how_it_ended(worker.process.exitcode or -9)}; "
+                              f"{'its task is given up after ' + str(self.max_attempts) + ' runs' if lost else 'its task is run again'}", file=sys.stderr, flush=True)
                         stop_children([worker.process])
                         pool[k] = worker = self._new_worker(k)
-                        attempts[index[id(task)]] += 1
-                        if attempts[index[id(task)]] >= self.max_attempts:
+                        if lost:
                             on_lost(task, f"{why}, {self.max_attempts} times")
                         else:
                             queue.insert(0, task)

@@ -149,15 +149,25 @@ def record_with_frames(root: Path, **kwargs) -> tuple[Path, list[dict]]:
     return out, frames
 
 
-@pytest.fixture(scope="session")
-def libero_dataset(tmp_path_factory) -> Path:
-    """Two short episodes recorded in the real LIBERO simulator (one libero_object and one
-    libero_spatial task), in the recorder's LeRobot v3 layout."""
-    from libero_sim.recorder import record_libero
+# The test run's one LIBERO recording: two scripted episodes (libero_object, then libero_spatial),
+# LIBERO_STEPS frames each at the recorder's 256 px, recorded once per session in the real simulator.
+LIBERO_SUITES = ("libero_object", "libero_spatial")
+LIBERO_STEPS = 40  # enough for the arm and the wrist camera to move; the simulator renders ~4 frames/s here
+LIBERO_SIZE = 256
 
+
+@pytest.fixture(scope="session")
+def libero_recording(tmp_path_factory) -> tuple[Path, list[dict]]:
+    """The recording's dataset root (the recorder's LeRobot v3 layout) and the exact frames it
+    handed to LeRobot, in order (spied on the way in)."""
+    pytest.importorskip("libero")
     root = tmp_path_factory.mktemp("libero") / "dataset"
-    record_libero(root, episodes=2, max_steps=24, progress=False)
-    return root
+    return record_with_frames(root, episodes=len(LIBERO_SUITES), suites=LIBERO_SUITES, max_steps=LIBERO_STEPS, size=LIBERO_SIZE, seed=0)
+
+
+@pytest.fixture(scope="session")
+def libero_dataset(libero_recording) -> Path:
+    return libero_recording[0]
 
 
 @pytest.fixture(scope="session")

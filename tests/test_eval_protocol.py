@@ -11,7 +11,7 @@ import pytest
 
 pytest.importorskip("libero")
 
-from conftest import record_with_frames  # noqa: E402
+from conftest import LIBERO_SUITES  # noqa: E402
 from fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation import protocol  # noqa: E402
@@ -119,12 +119,12 @@ def test_trial_record_video_and_recorded_failure(envs, tmp_path: Path) -> None:
     assert record["error"].startswith("ValueError: the policy returned actions of shape (2, 6)")
 
 
-def test_observation_equals_the_recorders_frame(envs, tmp_path: Path) -> None:
+def test_observation_equals_the_recorders_frame(envs, libero_recording, tmp_path: Path) -> None:
     """The first request of a trial on init state k is the recorder's first frame of an episode on
     init state k: image exactly, K and pose to 1e-6, the same state."""
-    _, frames = record_with_frames(tmp_path / "rec", episodes=1, suites=(SUITE,), max_steps=libero_recorder.MIN_EPISODE_FRAMES, size=256, seed=0)
-    spec = libero_recorder.episode_schedule((SUITE,), 1, seed=0)[0]
-    recorded = frames[0]
+    _, frames = libero_recording
+    spec = libero_recorder.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)[0]
+    recorded = frames[0]  # the first frame of the first episode
     with FakeServer(KnownActions(horizon=1)) as server, PolicyClient(server.url) as client:
         rollout(envs.get(spec.suite, spec.task_id), client, TrialSpec(spec.suite, spec.task_id, spec.init_index), RunConfig(server="", out=str(tmp_path), max_steps_override=1))
     sent = server.requests[0]

@@ -8,13 +8,12 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import assert_one_line_error, build_cache
+from conftest import LIBERO_STEPS, assert_one_line_error, build_cache
 from libero_replica import DEPTH_KEYS, LAYOUTS, profile_with_depth, write_replica
 
 from cache_schemas.fingerprint import profile_feature_keys
@@ -23,23 +22,17 @@ from cache_schemas.profiles import DatasetProfile, builtin_folder, builtin_table
 from diagnostics.audit import audit_cache, format_report
 from pipeline.cli import main
 
-REPLICA_FRAMES = 40  # per episode: enough for the cameras to move, few enough to encode quickly
+REPLICA_FRAMES = LIBERO_STEPS  # per episode: every frame of the recording
 # Test tolerances: K to 1e-4, position to 1e-4 m, rotation to 1e-4 rad: above float32 round-off, far below
 # any convention error (a pixel-centre slip is 0.5 px, a wrong axis a whole rotation).
 K_TOL, POSITION_TOL, ROTATION_TOL = 1e-4, 1e-4, 1e-4
 
 
 @pytest.fixture(scope="module")
-def libero_episodes(tmp_path_factory) -> Path:
-    """Two whole scripted episodes (libero_object, libero_spatial) in the recorder's layout: the
-    recording at $G3VLA_TEST_LIBERO_RECORDING when given (`g3vla-cache record-libero --episodes 2`
-    makes it), else recorded here (about 90 s)."""
-    given = os.environ.get("G3VLA_TEST_LIBERO_RECORDING")
-    if given:
-        return Path(given)
-    from libero_sim.recorder import record_libero
-
-    return record_libero(tmp_path_factory.mktemp("libero_full") / "dataset", episodes=2, progress=False)
+def libero_episodes(libero_dataset) -> Path:
+    """The session's recording: two scripted episodes (libero_object, libero_spatial) in the
+    recorder's layout."""
+    return libero_dataset
 
 
 def _columns(root: Path, keys: list[str]) -> dict[str, np.ndarray]:

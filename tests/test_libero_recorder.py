@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import assert_one_line_error, record_with_frames, run_cli
+from conftest import LIBERO_SIZE, LIBERO_STEPS, LIBERO_SUITES, assert_one_line_error
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")
@@ -17,20 +17,21 @@ pytest.importorskip("lerobot")
 from cache_schemas.errors import DatasetError  # noqa: E402
 from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
 
-SIZE = 128  # small renders keep the test cheap on a CPU; the camera math is size-independent
-STEPS = 30
-REPO_ID = "g3vla/test_libero_sim"
+SIZE = LIBERO_SIZE
+REPO_ID = "g3vla/libero_sim"  # the recorder's default
 # Vertical fields of view of LIBERO's cameras (the arena and robot XML files).
 FOVY_DEG = {"agentview": 45.0, "wrist": 75.0}
 
 
 @pytest.fixture(scope="session")
-def recording(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, list[dict]]:
-    """A one-episode recording and the exact frames handed to LeRobot (spied on the way in)."""
-    root = tmp_path_factory.mktemp("libero_recorder") / "libero_sim"
-    out, frames = record_with_frames(root, episodes=1, suites=("libero_object",), max_steps=STEPS, size=SIZE, seed=0)
-    assert out == root
-    return root, frames
+def recording(libero_recording: tuple[Path, list[dict]]) -> tuple[Path, list[dict]]:
+    """The session's recording (two episodes) and the exact frames handed to LeRobot."""
+    return libero_recording
+
+
+def _episodes(frames: list[dict]) -> list[list[dict]]:
+    """The frames of each episode (the two episodes are of different tasks)."""
+    return [[f for f in frames if f["task"] == task] for task in dict.fromkeys(f["task"] for f in frames)]
 
 
 @pytest.fixture(scope="session")
@@ -46,7 +47,7 @@ def test_layout_and_features(recording: tuple[Path, list[dict]]) -> None:
     assert root.is_dir() and not root.with_name(root.name + ".partial").exists()
     info = json.loads((root / "meta" / "info.json").read_text())
     assert info["fps"] == libero_recorder.FPS == 20
-    assert info["total_episodes"] == 1 and info["total_frames"] == len(frames) == STEPS
+    assert info["total_episodes"] == len(LIBERO_SUITES) and info["total_frames"] == len(frames) == len(LIBERO_SUITES) * LIBERO_STEPS
     features = info["features"]
     for camera in ("agentview", "wrist"):
         rgb, depth = features[f"observation.images.{camera}"], features[f"observation.depth.{camera}"]
@@ -61,11 +62,12 @@ def test_layout_and_features(recording: tuple[Path, list[dict]]) -> None:
 
 def test_frames_round_trip(recording: tuple[Path, list[dict]], dataset) -> None:
     _, frames = recording
-    spec = libero_recorder.episode_schedule(("libero_object",), 1, seed=0)[0]
+    specs = libero_recorder.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)
     assert len(dataset) == len(frames)
     assert dataset.meta.depth_keys == ["observation.depth.agentview", "observation.depth.wrist"]
     for i in (0, len(frames) // 2, len(frames) - 1):
         item, sent = dataset[i], frames[i]
+        spec = specs[list(dict.fromkeys(f["task"] for f in frames)).index(sent["task"])]  # episodes in schedule order
         assert item["task"] == sent["task"] == simulator.task_language(spec.suite, spec.task_id)
         np.testing.assert_array_equal(item["observation.state"].numpy(), sent["observation.state"])
         np.testing.assert_array_equal(item["action"].numpy(), sent["action"])
@@ -110,10 +112,11 @@ def test_calibration(recording: tuple[Path, list[dict]]) -> None:
         np.testing.assert_allclose(np.linalg.det(R), 1.0, atol=1e-5)
         np.testing.assert_array_equal(poses[:, 3], np.broadcast_to([0, 0, 0, 1], (len(poses), 4)))
         assert np.all(R[:, 2, 2] < -0.3)  # OpenCV z (viewing direction) points down at the scene
-    agent = np.stack([f["observation.calib.agentview.extrinsics"] for f in frames])
-    wrist = np.stack([f["observation.calib.wrist.extrinsics"] for f in frames])
-    assert np.ptp(agent, axis=0).max() == 0  # fixed camera
-    assert np.ptp(wrist[:, [3, 7, 11]], axis=0).max() > 0.02  # the wrist camera moves with the arm
+    for episode in _episodes(frames):
+        agent = np.stack([f["observation.calib.agentview.extrinsics"] for f in episode])
+        wrist = np.stack([f["observation.calib.wrist.extrinsics"] for f in episode])
+        assert np.ptp(agent, axis=0).max() == 0  # fixed camera
+        assert np.ptp(wrist[:, [3, 7, 11]], axis=0).max() > 0.02  # the wrist camera moves with the arm
 
 
 def test_existing_root_is_refused(tmp_path: Path) -> None:
@@ -134,8 +137,12 @@ def test_interrupted_recording_leaves_no_finished_folder(tmp_path: Path) -> None
 def test_too_short_episodes_are_refused_before_anything_is_written(tmp_path: Path) -> None:
     # LeRobot's depth encoder cannot mux a video of 1 or 2 frames: refused up front, not after an
     # episode has been simulated.
-    result = run_cli("record-libero", "--out", tmp_path / "ds", "--max-steps", str(libero_recorder.MIN_EPISODE_FRAMES - 1), check=False)
-    assert_one_line_error(result.returncode, result.stderr, "--max-steps 2", "at least 3 frames")
+    from click.testing import CliRunner
+
+    from pipeline.cli import main
+
+    result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "ds"), "--max-steps", str(libero_recorder.MIN_EPISODE_FRAMES - 1)])
+    assert_one_line_error(result.exit_code, result.stderr, "--max-steps 2", "at least 3 frames")
     assert not any(tmp_path.iterdir())
 
 
@@ -172,4 +179,5 @@ def test_wrist_pose_is_sampled_with_the_robot_state(recording: tuple[Path, list[
         c2w = f["observation.calib.wrist.extrinsics"].reshape(4, 4).astype(np.float64)
         offsets.append(np.concatenate([R_eef.T @ (c2w[:3, 3] - state[:3]), (R_eef.T @ c2w[:3, :3]).ravel()]))
     assert np.ptp(np.stack(offsets), axis=0).max() < 2e-5
-    assert np.ptp([f["observation.state"][:3] for f in frames], axis=0).max() > 0.02  # the arm did move
+    for episode in _episodes(frames):
+        assert np.ptp([f["observation.state"][:3] for f in episode], axis=0).max() > 0.02  # the arm did move

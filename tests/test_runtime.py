@@ -1,0 +1,92 @@
+"""The process runtime: a task pool hands a dead worker's task out again and records every result
+once; a task whose worker always dies is given up after its attempts; a handler's StopRun stops the
+run; a child process is named and dies with its parent."""
+
+from __future__ import annotations
+
+import functools
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import psutil
+import pytest
+
+from runtime.children import how_it_ended
+from runtime.pool import StopRun, TaskPool
+
+
+class _Handler:
+    """Squares numbers; "die-once" kills its worker the first time it is run, "die" every time."""
+
+    def __init__(self, marker: str):
+        self.marker = Path(marker)
+
+    def __call__(self, task):
+        if task == "stop":
+            raise StopRun("the server went away")
+        if task == "die" or (task == "die-once" and not self.marker.exists()):
+            self.marker.touch()
+            os._exit(3)
+        return ("ran", task, os.getpid())
+
+    def close(self) -> None:
+        pass
+
+
+def _run(tasks, tmp_path, workers=2):
+    results, lost = [], []
+    pool = TaskPool(functools.partial(_Handler, str(tmp_path / "died")), workers, max_attempts=2)
+    pool.run(tasks, results.append, lambda task, why: lost.append((task, why)))
+    return results, lost
+
+
+def test_a_dead_workers_task_runs_again_and_every_result_is_recorded_once(tmp_path, capfd):
+    results, lost = _run([1, 2, "die-once", 3, 4], tmp_path)
+    assert sorted(str(r[1]) for r in results) == ["1", "2", "3", "4", "die-once"] and not lost
+    err = capfd.readouterr().err
+    assert "exited with status 3; its task is run again" in err and "worker-" in err, err
+
+
+def test_a_task_whose_worker_always_dies_is_given_up_with_its_reason(tmp_path):
+    results, lost = _run([1, "die", 2], tmp_path)
+    assert sorted(r[1] for r in results) == [1, 2]
+    assert lost == [("die", "worker process exited with status 3, 2 times")]
+
+
+def test_stop_run_stops_the_pool_with_its_message(tmp_path):
+    with pytest.raises(StopRun, match="the server went away"):
+        _run(["stop", 1, 2, 3], tmp_path, workers=1)
+
+
+def test_how_it_ended():
+    assert how_it_ended(-9) == "was killed by SIGKILL" and how_it_ended(2) == "exited with status 2"
+
+
+PARENT = """
+import multiprocessing as mp, sys, time
+from runtime.children import start_child
+def sleep():
+    time.sleep(600)
+if __name__ == "__main__":
+    child = start_child(mp.get_context("spawn"), "sleeper", sleep)
+    print(child.pid, flush=True)
+    time.sleep(600)
+"""
+
+
+def test_a_child_dies_with_its_parent(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(PARENT)
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parent.parent)
+    child = psutil.Process(int(parent.stdout.readline()))
+    deadline = time.monotonic() + 30
+    while child.name() != "g3vla-sleeper" and time.monotonic() < deadline:  # named once it runs
+        time.sleep(0.05)
+    assert child.name() == "g3vla-sleeper"
+    parent.kill()
+    parent.wait()
+    gone, _ = psutil.wait_procs([child], timeout=20)
+    assert gone, "the child outlived its killed parent"
