@@ -64,9 +64,8 @@ def build_fps(root: Path, profile, out: Path) -> tuple[float, float]:
     """(frames/s of the whole build, milliseconds per frame of its write stage). The serial executor
     runs the steps in this process, so the patches above apply to them (the local executor's stage
     processes would import the modules afresh)."""
-    t0 = time.perf_counter()
-    times = SerialExecutor(BuildConfig(dataset_root=root, profile=profile, out=out), progress=False).build().times
-    return times.frames / (time.perf_counter() - t0), 1e3 * times.write / times.frames
+    report = SerialExecutor(BuildConfig(dataset_root=root, profile=profile, out=out), progress=False).build()
+    return report.frames / report.elapsed_s, 1e3 * report.times.write / report.frames
 
 
 def cache_bytes(path: Path) -> int:

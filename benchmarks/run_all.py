@@ -4,6 +4,9 @@ Each figure is a ratio measured side by side in one run, so machine noise hits b
 The JSON lands in benchmarks/results.json (override with --json).
 
     python -m benchmarks.run_all [--dataset libero] [--json PATH] [--only build,ray,...]
+
+With --only, the named benchmarks' results replace theirs in the JSON and the others' are kept, so
+a change that touches one part of the code reruns that part's figures.
 """
 
 from __future__ import annotations
@@ -62,7 +65,7 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("  after", get("stages", "stages", "sim_depth_total_after"), "PyAV decode + shared-memory hand-offs", "{:.1f}")
     add("CPU ms/row with an RGB-only GPU teacher", get("stages", "stages", "rgb_teacher_host_ms_per_row"), "decode rgb + resize + write + hand-off", "{:.1f}")
     add("cores an H100 pi3X build needs", get("stages", "stages", "h100_cores"), "that CPU cost x 450 rows/s (900 view-frames/s, 2 views), under 5% teacher waiting", "{:.1f}")
-    add("build / decode-only rows/s", get("build", "throughput", "ratio"), "sim_depth build (2 workers, dataset x4, first read to last write) vs plain PyAV over the same files, threads on")
+    add("build / decode-only rows/s", get("build", "throughput", "ratio"), "sim_depth build (2 workers, dataset x4, first shard written to the last) vs plain PyAV over the same files, threads on")
     add("build rows/s", get("build", "throughput", "build_rows_per_s"), "local executor, 2 workers, 2 cameras", "{:.1f}")
     for rate, frac in (get("build", "teacher", "waiting_fraction") or {}).items():
         add(f"stand-in teacher at {rate} view-frames/s: waiting", frac, "fraction of its time with no input (2 workers, RGB only)")
@@ -73,7 +76,7 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     for ch, v in (get("build", "size", "per_channel_ratio_vs_float32") or {}).items():
         add(f"  channel {ch} / float32", v, "that channel alone, cache codec, sampled frames", "{:.3f}")
     add("peak memory 4x / 1x frames", get("build", "memory", "ratio"), "summed PSS of the build's processes; dataset aggregated 4x with lerobot")
-    add("Ray Data / Ray actor pool frames/s", get("ray", "ray", "ratio"), "same data, 2 workers, one Ray session")
+    add("Ray / local executor frames/s", get("ray", "ray", "ratio"), "same data, 2 workers, one Ray session, start-up included")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
     add("eval trials/min: 2 clients / 1 client", get("eval", "trials_per_min_ratio_2_vs_1"), "LIBERO trials cut to 40 steps, one server, chunks of 8 executing 5")
@@ -105,9 +108,10 @@ def main() -> None:
     parser.add_argument("--json", type=Path, default=Path("benchmarks/results.json"))
     parser.add_argument("--only", default=",".join(BENCHMARKS))
     args = parser.parse_args()
-    results = {}
+    chosen = args.only.split(",")
+    results = json.loads(args.json.read_text()) if set(chosen) != set(BENCHMARKS) and args.json.is_file() else {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name in args.only.split(","):
+        for name in chosen:
             results[name] = run(name, args.dataset, Path(tmp))
     args.json.write_text(json.dumps(results, indent=2))
     print(markdown(rows(results)))

@@ -114,19 +114,25 @@ def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeo
 
 
 @contextlib.contextmanager
-def frozen_stage_processes(build: subprocess.Popen) -> Iterator[list[psutil.Process]]:
-    """The build's stage processes stopped (SIGSTOP) while the test acts, then continued: on a fast
-    machine an unfrozen build of 15 shards can finish between "a shard is done" and the kill."""
-    children = psutil.Process(build.pid).children(recursive=True)
-    assert children, "no stage process to act on"
-    for child in children:
-        child.suspend()
+def frozen(processes: list[psutil.Process]) -> Iterator[list[psutil.Process]]:
+    """The processes stopped (SIGSTOP) while the test acts, then continued, so what the test saw
+    still holds when it acts, however fast the machine is."""
+    for p in processes:
+        p.suspend()
     try:
-        yield children
+        yield processes
     finally:
-        for child in children:
+        for p in processes:
             with contextlib.suppress(psutil.NoSuchProcess):
-                child.resume()
+                p.resume()
+
+
+def frozen_stage_processes(build_pid: int):
+    """The stage processes of the build in process `build_pid` frozen: on a fast machine an
+    unfrozen build of 15 shards can finish between "a shard is done" and the kill."""
+    children = [p for p in psutil.Process(build_pid).children(recursive=True) if p.name().startswith("g3vla-")]
+    assert children, "no stage process to act on"
+    return frozen(children)
 
 
 def record_with_frames(root: Path, **kwargs) -> tuple[Path, list[dict]]:
@@ -152,7 +158,7 @@ def record_with_frames(root: Path, **kwargs) -> tuple[Path, list[dict]]:
 # The test run's one LIBERO recording: two scripted episodes (libero_object, then libero_spatial),
 # LIBERO_STEPS frames each at the recorder's 256 px, recorded once per session in the real simulator.
 LIBERO_SUITES = ("libero_object", "libero_spatial")
-LIBERO_STEPS = 40  # enough for the arm and the wrist camera to move; the simulator renders ~4 frames/s here
+LIBERO_STEPS = 50  # enough for the arm to move and the gripper to start closing
 LIBERO_SIZE = 256
 
 

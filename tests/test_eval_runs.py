@@ -20,6 +20,7 @@ import pytest
 
 pytest.importorskip("libero")
 
+from conftest import frozen  # noqa: E402
 from fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation.results import read_results  # noqa: E402
@@ -54,6 +55,14 @@ def _wait_for_lines(out: Path, proc: subprocess.Popen, at_least: int, timeout: f
             return
         time.sleep(0.2)
     raise AssertionError(f"no {at_least} finished trials in {out} (exit {proc.poll()})")
+
+
+def _wait_for_a_request(server: FakeServer, proc: subprocess.Popen, timeout: float = 300) -> None:
+    """Until the policy server has been asked for actions: a trial is past its env's start-up."""
+    deadline = time.monotonic() + timeout
+    while not server.requests and time.monotonic() < deadline and proc.poll() is None:
+        time.sleep(0.05)
+    assert server.requests, f"no request reached the policy server (exit {proc.poll()})"
 
 
 def _keys(out: Path) -> list[tuple]:
@@ -109,18 +118,20 @@ def _client_processes(pid: int) -> list[psutil.Process]:
 def test_killed_client_process_has_its_trial_run_again(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     with FakeServer(KnownActions(horizon=8)) as server:
-        proc = start_eval("libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "40", "--out", out, *SMOKE)
+        proc = start_eval("libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
         deadline = time.monotonic() + 300
         while len(clients := _client_processes(proc.pid)) < 2 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert len(clients) >= 2, "no client processes found"
-        time.sleep(8)  # inside a trial, not before it
-        assert len(read_results(out)) < 3
-        clients[0].send_signal(signal.SIGKILL)
+        _wait_for_a_request(server, proc)
+        # Both clients hold a trial from the start; frozen while no trial is finished, each is inside one.
+        with frozen(clients):
+            assert not read_results(out), "a trial finished before a client could be killed inside one"
+            clients[0].send_signal(signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr.decode()[-2000:]
     assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # the killed client's trial ran again, once
-    assert all(r["error"] is None and r["steps"] == 40 for r in read_results(out))
+    assert all(r["error"] is None and r["steps"] == 12 for r in read_results(out))
 
 
 def _ray_trial_processes() -> list[psutil.Process]:
@@ -130,18 +141,19 @@ def _ray_trial_processes() -> list[psutil.Process]:
 def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     with FakeServer(KnownActions(horizon=8)) as server:
-        proc = start_eval("libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "40", "--out", out, *SMOKE)
+        proc = start_eval("libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
         deadline = time.monotonic() + 300
         while not (victims := _ray_trial_processes()) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert victims, "no Ray trial worker found"
-        time.sleep(8)  # inside the trial (env built, stepping), not before it
-        assert not read_results(out) or len(read_results(out)) < 3
-        victims[0].send_signal(signal.SIGKILL)
+        _wait_for_a_request(server, proc)  # a trial is stepping: its env is built
+        with frozen(victims):
+            assert not read_results(out), "a trial finished before a worker could be killed inside one"
+            victims[0].send_signal(signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr.decode()[-2000:]
     assert _keys(out) == [("libero_object", 0, k) for k in range(3)]
-    assert all(r["error"] is None and r["steps"] == 40 for r in read_results(out))
+    assert all(r["error"] is None and r["steps"] == 12 for r in read_results(out))
 
 
 def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:

@@ -1,21 +1,23 @@
 """The stage-process executor: the same bytes as the build's steps run one shard at a time in one
 process, for 1 and 2 CPU workers and both teachers; a killed stage process is one clear error, never
-a hang, and the rerun completes the cache byte for byte (a SIGKILL of the whole build is
-test_resume.py's); the queues bound how far readers run ahead of a stalled teacher."""
+a hang, and the rerun completes the cache byte for byte (a SIGKILL of the whole build, in its own
+process, is test_resume.py's); the queues bound how far readers run ahead of a stalled teacher."""
 
 from __future__ import annotations
 
+import os
 import signal
+import threading
 import time
 from pathlib import Path
 
 import numpy as np
 import psutil
 import pytest
-from conftest import assert_one_line_error, build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
+from conftest import build_cache, cache_digest, frozen_stage_processes
 
 from cache_schemas.format import open_cache
-from pipeline.executors.local import MAX_IN_FLIGHT
+from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError
 from pipeline.record import ShardRecord
 
 PI3X_TINY = {"random_init": True, "teacher_size": "tiny"}
@@ -76,6 +78,29 @@ def test_the_record_codec_round_trips_every_array():
     np.testing.assert_array_equal(run.rgb, record.rgb[1:3])
 
 
+class _BuildInAThread(threading.Thread):
+    """A build in this process, in a thread, so the test can act on its stage processes."""
+
+    def __init__(self, build):
+        super().__init__(daemon=True)
+        self.build, self.error = build, None
+        self.start()
+
+    def run(self) -> None:
+        try:
+            self.build()
+        except BaseException as exc:  # noqa: BLE001 -- the test looks at it
+            self.error = exc
+
+
+def _wait_for_done_shards(out: Path, build: _BuildInAThread, timeout: float = 180) -> None:
+    deadline = time.monotonic() + timeout
+    done = out / "shard_done" / "c"
+    while build.is_alive() and time.monotonic() < deadline and not (done.is_dir() and any(done.iterdir())):
+        time.sleep(0.005)
+    assert build.is_alive(), f"the build ended before a stage process could be killed ({build.error})"
+
+
 def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psutil.Process:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -93,14 +118,16 @@ def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psu
 def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
     out = tmp_path / "cache"
-    build = start_build(root, profile, out, "--workers", "2")
-    wait_for_done_shards(out, build, at_least=1)
-    assert build.poll() is None, "the build ended before a stage process could be killed"
-    target = _stage_process(psutil.Process(build.pid), victim)
-    with frozen_stage_processes(build):
+    build = _BuildInAThread(lambda: build_cache(root, out, profile, executor="local", workers=2))
+    target = _stage_process(psutil.Process(), victim)  # named as it starts, before any shard is done
+    _wait_for_done_shards(out, build)
+    with frozen_stage_processes(os.getpid()):
         target.send_signal(signal.SIGKILL)
-    _, stderr = build.communicate(timeout=120)  # a hang fails here
-    assert_one_line_error(build.returncode, stderr.decode(), f"stage process {victim}", "killed by SIGKILL", "rerun")
+    build.join(timeout=120)  # a hang fails here
+    assert isinstance(build.error, StageProcessError), build.error
+    message = str(build.error)
+    assert f"build stage process {victim} (pid {target.pid}) was killed by SIGKILL" in message and "rerun the build to resume" in message
+    assert "\n" not in message  # one line, as `g3vla-cache build` prints it
     assert not open_cache(out, require_complete=False).is_complete()
     assert build_cache(root, out, profile, executor="local", workers=2).resumed_shards >= 1
     assert cache_digest(out) == serial_sim
@@ -114,8 +141,8 @@ def test_a_stalled_teacher_holds_the_readers_back(long_dataset, tmp_path):
     from pipeline.executors.local import LocalExecutor
 
     root, profile = long_dataset
-    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4, teacher=standin_spec(8.0, needs_depth=True))
-    # 8 view-frames (one shard) per second: the readers could read all 15 shards long before it is done.
+    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4, teacher=standin_spec(32.0, needs_depth=True))
+    # 32 view-frames (four shards) per second: the readers could read all 15 shards long before it is done.
     executor = LocalExecutor(config, workers=2, batch_size=8, progress=False)
     report = executor.build()
     assert report.num_shards == 15 and report.frames == 60

@@ -12,6 +12,11 @@ from conftest import build_cache, cache_digest, frozen_stage_processes, start_bu
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
+from cache_schemas.profiles import load_profile
+from pipeline.build import BuildConfig
+from pipeline.executors.serial import SerialExecutor
+from pipeline.record import ShardRecord
+from pipeline.steps import Step
 
 
 @pytest.fixture(scope="module")
@@ -44,7 +49,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     assert proc.poll() is None, "the build ended before it could be killed"
     # The stage processes are stopped wherever they are (reading, at the teacher, mid-write) while
     # the build is killed, so the kill lands part-way however fast the machine is.
-    with frozen_stage_processes(proc) as children:
+    with frozen_stage_processes(proc.pid) as children:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
     _, alive = psutil.wait_procs(children, timeout=10)
@@ -59,19 +64,28 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     assert cache_digest(out) == ref_digest
 
 
-def test_second_build_on_the_same_cache_is_refused(dataset, tmp_path):
+class SecondBuildAfterTheFirstShard(Step):
+    """A step after the write that, once the first shard is written, starts a second build of
+    the same cache while the first still runs (and holds its lock)."""
+
+    def __init__(self, config, dataset):
+        super().__init__(config)
+        self.dataset, self.refusal = dataset, None
+
+    def __call__(self, records: list[ShardRecord]) -> list[ShardRecord]:
+        if self.refusal is None:
+            root, profile = self.dataset
+            with pytest.raises(CacheError, match="another build is running") as refusal:
+                build_cache(root, self.config.out, profile)
+            self.refusal = str(refusal.value)
+        return records
+
+
+def test_second_build_on_the_same_cache_is_refused(dataset, reference, tmp_path):
     root, profile = dataset
-    out = tmp_path / "cache"
-    first = start_build(root, profile, out)
-    try:
-        wait_for_done_shards(out, first, at_least=1)
-        # Freeze the first build mid-way (it keeps its lock), so the second surely meets it running.
-        first.send_signal(signal.SIGSTOP)
-        assert first.poll() is None, "first build ended before the second could start"
-        with pytest.raises(CacheError, match="another build is running"):
-            build_cache(root, out, profile)
-    finally:
-        first.send_signal(signal.SIGCONT)
-        first.wait(timeout=300)
-    assert first.returncode == 0
-    assert open_cache(out).is_complete()
+    first = SerialExecutor(BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4), progress=False)
+    second = SecondBuildAfterTheFirstShard(first.config, dataset)
+    first.steps.append(second)
+    first.build()
+    assert second.refusal is not None and str(tmp_path / "cache") in second.refusal
+    assert open_cache(tmp_path / "cache").is_complete() and cache_digest(tmp_path / "cache") == reference[1]
