@@ -73,12 +73,13 @@ train: setup
 serve: setup
 	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port)
 
+# One pytest worker per core (pytest-xdist); tests that must not overlap share an xdist_group.
 test: setup openpi-client
-	@$(PY) -m pytest -q tests
+	@$(PY) -m pytest -q -n auto --dist loadgroup tests
 
 # The edit loop: every test that takes under a few seconds (those marked slow left out).
 test-fast: setup
-	@$(PY) -m pytest -q -m "not slow" tests
+	@$(PY) -m pytest -q -n auto --dist loadgroup -m "not slow" tests
 
 bench: setup
 	@$(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null

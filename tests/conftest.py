@@ -16,6 +16,14 @@ import pytest
 from cache_schemas.camera import ImageTransform
 
 REPO = Path(__file__).resolve().parent.parent
+# Fixtures that run the LIBERO simulator (once per test run): every test that asks for one is slow.
+SIMULATOR_FIXTURES = {"libero_recording", "libero_dataset", "libero_cache"}
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    for item in items:
+        if SIMULATOR_FIXTURES & set(getattr(item, "fixturenames", ())):
+            item.add_marker(pytest.mark.slow)
 CLI = [sys.executable, "-m", "pipeline.cli"]
 
 
@@ -165,10 +173,28 @@ LIBERO_SIZE = 256
 @pytest.fixture(scope="session")
 def libero_recording(tmp_path_factory) -> tuple[Path, list[dict]]:
     """The recording's dataset root (the recorder's LeRobot v3 layout) and the exact frames it
-    handed to LeRobot, in order (spied on the way in)."""
+    handed to LeRobot, in order (spied on the way in). Made by the first pytest-xdist worker that
+    asks for it; the others wait for it and read it."""
+    import pickle
+
+    from filelock import FileLock
+
     pytest.importorskip("libero")
-    root = tmp_path_factory.mktemp("libero") / "dataset"
-    return record_with_frames(root, episodes=len(LIBERO_SUITES), suites=LIBERO_SUITES, max_steps=LIBERO_STEPS, size=LIBERO_SIZE, seed=0)
+    shared = run_folder(tmp_path_factory) / "libero"
+    shared.mkdir(exist_ok=True)
+    root, frames_file = shared / "dataset", shared / "frames.pickle"
+    with FileLock(str(shared / ".lock")):
+        if not frames_file.is_file():
+            _, frames = record_with_frames(root, episodes=len(LIBERO_SUITES), suites=LIBERO_SUITES, max_steps=LIBERO_STEPS, size=LIBERO_SIZE, seed=0)
+            frames_file.write_bytes(pickle.dumps(frames))  # the test run's own data, read back by this run only
+    return root, pickle.loads(frames_file.read_bytes())
+
+
+def run_folder(tmp_path_factory) -> Path:
+    """The temporary folder of this test run, shared by its pytest-xdist workers (each has its own
+    folder below it)."""
+    base = tmp_path_factory.getbasetemp()
+    return base.parent if os.environ.get("PYTEST_XDIST_WORKER") else base
 
 
 @pytest.fixture(scope="session")

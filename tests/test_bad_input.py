@@ -47,6 +47,7 @@ def test_missing_camera_key(tmp_path, dataset):
     assert not (tmp_path / "c").exists()
 
 
+@pytest.mark.slow
 def test_unknown_camera_name(tmp_path, dataset):
     assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top")
 
@@ -85,6 +86,7 @@ def test_output_path_that_is_a_file(tmp_path, dataset):
     assert out.read_text() == "not a cache"
 
 
+@pytest.mark.slow
 def test_cache_built_from_another_dataset(tmp_path, dataset, synthetic_dataset):
     other_root, other_profile = synthetic_dataset(ImageTransform.NONE)
     out = tmp_path / "c"

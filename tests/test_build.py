@@ -13,6 +13,8 @@ from cache_schemas.format import open_cache
 from cache_schemas.gate import gate_mask
 from diagnostics.consistency import cross_view_agreement
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 T = ImageTransform
 
 

@@ -244,6 +244,7 @@ def test_an_incomplete_cache_is_refused(derive, gt_path):
         compare_caches(partial, open_cache(gt_path))
 
 
+@pytest.mark.slow
 def test_a_random_init_pi3x_cache_compares_with_finite_numbers(dataset, gt_path, tmp_path):
     root, profile = dataset
     pi3x = tmp_path / "pi3x"

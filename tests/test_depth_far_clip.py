@@ -76,6 +76,7 @@ def test_decoded_depth_at_and_beyond_the_far_clip_is_nan(dataset):
             np.testing.assert_allclose(decoded[f][surface], written[surface], rtol=3e-3)
 
 
+@pytest.mark.slow
 def test_far_clip_depth_is_gated_off_in_a_sim_depth_cache(dataset, tmp_path):
     from pipeline.cli import main
 

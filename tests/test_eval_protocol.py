@@ -20,6 +20,8 @@ from evaluation.trial import EnvPool, RunConfig, rollout, run_trial  # noqa: E40
 from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
 from serving.client import PolicyClient  # noqa: E402
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 SUITE, TASK = "libero_object", 0
 
 

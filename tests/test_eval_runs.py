@@ -25,6 +25,8 @@ from fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation.results import read_results  # noqa: E402
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 REPO = Path(__file__).resolve().parent.parent
 EVAL = [sys.executable, "-m", "evaluation.cli"]
 SMOKE = ["--suites", "libero_object", "--tasks", "0", "--videos-per-task", "0", "--quiet"]
@@ -138,6 +140,7 @@ def _ray_trial_processes() -> list[psutil.Process]:
     return [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith("ray::_ray_trial")]
 
 
+@pytest.mark.xdist_group("ray")  # one Ray instance at a time on the machine
 def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     with FakeServer(KnownActions(horizon=8)) as server:

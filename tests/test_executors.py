@@ -20,6 +20,8 @@ from cache_schemas.format import open_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError
 from pipeline.record import ShardRecord
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 PI3X_TINY = {"random_init": True, "teacher_size": "tiny"}
 
 

@@ -16,6 +16,9 @@ from cache_schemas.profiles import builtin_table_path, load_profile
 from cache_schemas.task_calibration import normalise_instruction
 from libero_sim import simulator
 from libero_sim.calibration_tables import TABLE_NAME
+import pytest
+
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 # Different scene classes: floor (libero_object), kitchen-style tabletop (libero_goal), study (libero_10).
 REGENERATED = [("libero_object", 4), ("libero_goal", 7), ("libero_10", 5)]

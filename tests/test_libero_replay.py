@@ -22,6 +22,8 @@ from libero_sim import recorder as libero_recorder, replay as libero_replay, sim
 from pipeline.cli import main  # noqa: E402
 from pipeline.datasets import resolve_dataset  # noqa: E402
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 SIZE = 128
 STEPS = 20
 SUITE, TASK_ID = "libero_object", 0

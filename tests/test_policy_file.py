@@ -25,6 +25,7 @@ def run_dir(tmp_path_factory, synthetic_dataset):
     return train_tiny(build_cache(tmp_path_factory, synthetic_dataset), tmp_path_factory.mktemp("policy_file") / "run")
 
 
+@pytest.mark.slow
 def test_the_file_holds_everything_to_act(run_dir):
     meta = read_policy_file(run_dir).metadata
     assert (meta["format"], meta["format_version"], meta["policy"]) == ("g3vla_policy", 1, "small")

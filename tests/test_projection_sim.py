@@ -25,6 +25,8 @@ from cache_schemas.camera import ImageTransform, backproject, project, resize_ne
 from cache_schemas.frames import convert_view  # noqa: E402
 from libero_sim import simulator  # noqa: E402
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 RENDER = 256  # the dataset's image size
 STORED = 224  # the cache's image size
 VARIANTS = (ImageTransform.NONE, ImageTransform.FLIP_X, ImageTransform.ROT180)

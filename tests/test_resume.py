@@ -18,6 +18,8 @@ from pipeline.executors.serial import SerialExecutor
 from pipeline.record import ShardRecord
 from pipeline.steps import Step
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 
 @pytest.fixture(scope="module")
 def dataset(long_dataset):

@@ -69,6 +69,7 @@ def shard_files(cache: Path, shard: int) -> list[Path]:
     return files
 
 
+@pytest.mark.slow
 def test_every_frame_is_built_when_the_frame_count_is_not_a_multiple_of_the_shard_size(dataset, reference):
     from lerobot.datasets import LeRobotDataset
 

@@ -13,6 +13,8 @@ from test_trainer_support import build_cache, tiny_recipe, write_recipe
 from trainer.cli import main
 from trainer.schedule import learning_rate
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 # warmup 4 of 10 steps, peak 1.0, end 0.1. Warmup: 1/5 + (4/5) * k / 4 = 0.2 (k + 1).
 # Decay over the 6 steps after warmup: 0.1 + 0.9 * (1 + cos(pi * (k - 4) / 6)) / 2.
 HAND = {

@@ -63,6 +63,7 @@ def make_observation(cameras: list[str], i: int, size: tuple[int, int] = (96, 12
     )
 
 
+@pytest.mark.slow
 def test_round_trip_metadata_and_healthz(server, policy):
     with urllib.request.urlopen(f"http://{server.address}/healthz", timeout=30) as reply:
         assert reply.status == 200
@@ -158,6 +159,7 @@ BAD_REQUESTS = {
 }
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("case", list(BAD_REQUESTS))
 def test_bad_request_gets_one_error_line_and_the_connection_goes_on(server, case):
     payload, needle = BAD_REQUESTS[case]

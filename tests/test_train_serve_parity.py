@@ -23,6 +23,8 @@ from serving.server import PolicyServer, ServerConfig
 from trainer.data import CacheTrainingDataset
 from trainer.inference import load_policy, noise_from_seed
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 MODEL_KEYS = ("rgb", "K", "c2w", "valid", "state", "tokens", "token_mask")
 
 

@@ -83,6 +83,7 @@ def test_pi0_is_lerobots_model_with_geometry_between_siglip_and_projector(batch)
     assert policy.pi0.paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight.grad is not None
 
 
+@pytest.mark.slow
 def test_pi0_stage_1_leaves_pi0_bit_identical(trainer_cache, tmp_path):
     recipe = pi0_recipe(stage1_steps=2, stage2_steps=1, checkpoint_every=100)
     data = CacheTrainingDataset(trainer_cache, chunk_size=4)

@@ -19,6 +19,8 @@ from trainer.data_spec import DataSpec
 from trainer.policies import build_policy
 from trainer.recipe import recipe_from_dict, with_overrides
 
+pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+
 
 @pytest.fixture(scope="module")
 def trainer_cache(tmp_path_factory, synthetic_dataset):

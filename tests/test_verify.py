@@ -56,6 +56,7 @@ def test_an_intact_cache_verifies(reference):
     assert is_sound(report) and report["frames_checked"] == 60, report
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("how", DAMAGES)
 @pytest.mark.parametrize("array", ARRAYS)
 def test_damage_is_found_and_named(array, how, reference, foreign, tmp_path):
@@ -123,6 +124,7 @@ def test_the_trainer_stops_with_one_line_in_a_loader_worker(reference, tmp_path)
     assert not (tmp_path / "run" / "policy.safetensors").exists()
 
 
+@pytest.mark.slow
 def test_repair_restores_the_original_bytes(reference, foreign, tmp_path):
     """Every (array, damage) pair at once, each on its own shard file; `build --repair` rebuilds
     exactly the damaged shards. Compared: every file of the cache (each array's shard files and
