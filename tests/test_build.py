@@ -13,7 +13,9 @@ from cache_schemas.format import open_cache
 from cache_schemas.gate import gate_mask
 from diagnostics.consistency import cross_view_agreement
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
+# runs the whole module, so its module fixtures are made once.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_build")]
 
 T = ImageTransform
 

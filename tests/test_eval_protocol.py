@@ -20,7 +20,9 @@ from evaluation.trial import EnvPool, RunConfig, rollout, run_trial  # noqa: E40
 from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
 from serving.client import PolicyClient  # noqa: E402
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
+# runs the whole module, so its module fixtures are made once.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_eval_protocol")]
 
 SUITE, TASK = "libero_object", 0
 

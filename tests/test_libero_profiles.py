@@ -22,7 +22,9 @@ from cache_schemas.profiles import DatasetProfile, builtin_folder, builtin_table
 from diagnostics.audit import audit_cache, format_report
 from pipeline.cli import main
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
+# runs the whole module, so its module fixtures are made once.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_libero_profiles")]
 
 REPLICA_FRAMES = LIBERO_STEPS  # per episode: every frame of the recording
 # Test tolerances: K to 1e-4, position to 1e-4 m, rotation to 1e-4 rad: above float32 round-off, far below

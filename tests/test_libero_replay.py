@@ -22,7 +22,9 @@ from libero_sim import recorder as libero_recorder, replay as libero_replay, sim
 from pipeline.cli import main  # noqa: E402
 from pipeline.datasets import resolve_dataset  # noqa: E402
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
+# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
+# runs the whole module, so its module fixtures are made once.
+pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_libero_replay")]
 
 SIZE = 128
 STEPS = 20
