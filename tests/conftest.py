@@ -20,6 +20,32 @@ REPO = Path(__file__).resolve().parent.parent
 SIMULATOR_FIXTURES = {"libero_recording", "libero_dataset", "libero_cache"}
 
 
+_TORCH_DEFAULT_THREADS: list[int] = []
+
+
+@pytest.fixture(scope="session", autouse=True)
+def torch_default_threads() -> int:
+    """torch's thread count in a fresh process, read before any test (the trainer's in-process
+    runs among them) changes this process's."""
+    import torch
+
+    if not _TORCH_DEFAULT_THREADS:
+        _TORCH_DEFAULT_THREADS.append(torch.get_num_threads())
+    return _TORCH_DEFAULT_THREADS[0]
+
+
+@contextlib.contextmanager
+def torch_threads(n: int) -> Iterator[None]:
+    import torch
+
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     for item in items:
         if SIMULATOR_FIXTURES & set(getattr(item, "fixturenames", ())):

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from conftest import build_cache, cache_digest, frozen_stage_processes
+from conftest import build_cache, cache_digest, frozen_stage_processes, torch_threads
 
 from cache_schemas.format import open_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError
@@ -41,9 +41,13 @@ def pi3x_dataset(synthetic_dataset):
 
 
 @pytest.fixture(scope="module")
-def serial_pi3x(pi3x_dataset, tmp_path_factory):
+def serial_pi3x(pi3x_dataset, tmp_path_factory, torch_default_threads):
+    # pi3x's float32 CPU targets change in the last bit with torch's thread count: the reference is
+    # made at the count a local build's fresh teacher process runs at, whatever an earlier test in
+    # this process (an in-process training run) set.
     out = tmp_path_factory.mktemp("serial_pi3x") / "cache"
-    return serial_build(*pi3x_dataset, out, "pi3x", PI3X_TINY)
+    with torch_threads(torch_default_threads):
+        return serial_build(*pi3x_dataset, out, "pi3x", PI3X_TINY)
 
 
 def test_the_serial_build_equals_the_reference_build(serial_sim, long_reference):
