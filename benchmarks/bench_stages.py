@@ -48,7 +48,7 @@ def stage_costs(root: Path, profile, shard_size: int = 64) -> dict:
         config = BuildConfig(dataset_root=root, profile=profile, out=Path(tmp) / "cache", shard_size=shard_size)
         cache = prepare_cache(config, config.make_source(), config.describe_teacher())
         read, teacher, write = build_steps(config)
-        read.open(cache)
+        read.open()
         teacher.open(cache)
         write.open(cache)
         lerobot_source = LeRobotSource(root, profile, video_backend="lerobot:pyav")

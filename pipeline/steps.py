@@ -19,6 +19,7 @@ import time
 from abc import ABC, abstractmethod
 
 from cache_schemas.camera import ImageTransform
+from cache_schemas.errors import TeacherError
 from cache_schemas.format import RESOLUTION, Cache, open_cache
 from pipeline.build import BuildConfig
 from pipeline.convert import convert_batch
@@ -46,16 +47,11 @@ class Step(ABC):
         """The records, advanced by this step."""
 
 
-def _open_for_writing(config: BuildConfig, cache: Cache | None) -> Cache:
-    return cache if cache is not None else open_cache(config.out, mode="r+", require_complete=False)
-
-
 class ReadStep(Step):
     """todo -> frames in the cache's convention (depth too, for a teacher that needs it)."""
 
     def open(self, cache: Cache | None = None) -> None:
         self.source = self.config.make_source()
-        self.cache = _open_for_writing(self.config, cache)
         self.output_transform = ImageTransform.parse(self.config.output_transform)
         self.with_depth = self.config.teacher.plugin.needs_depth
 
@@ -80,7 +76,10 @@ class TeacherStep(Step):
     on_device = True
 
     def __init__(self, config: BuildConfig, batch_size: int | None = None):
-        """`batch_size`: view-frames per call (None: probed on a GPU, a default on the CPU)."""
+        """`batch_size`: view-frames per call (None: probed on a GPU, a default on the CPU). Checked
+        here, when the executor is made, so a bad one is refused before the cache is created."""
+        if batch_size is not None and batch_size < 1:
+            raise TeacherError(f"--batch-size must be at least 1, got {batch_size}")
         super().__init__(config)
         self.batch_size = batch_size
         self.batching: TeacherBatching | None = None
@@ -111,7 +110,7 @@ class WriteStep(Step):
     """+ targets -> the shard written, fsynced and marked done; the record keeps only its times."""
 
     def open(self, cache: Cache | None = None) -> None:
-        self.cache = _open_for_writing(self.config, cache)
+        self.cache = cache if cache is not None else open_cache(self.config.out, mode="r+", require_complete=False)
 
     def __call__(self, records: list[ShardRecord]) -> list[ShardRecord]:
         return [self._write(r) for r in records]

@@ -52,8 +52,6 @@ class TeacherBatching:
 def choose_batch_size(config: BuildConfig, given: int | None) -> TeacherBatching:
     """The teacher of `config`, built for the batch size it runs at on its device."""
     if given is not None:
-        if given < 1:
-            raise TeacherError(f"--batch-size must be at least 1, got {given}")
         return TeacherBatching(config.with_teacher_batch_size(given).make_teacher(), given, "given")
     device = config.teacher.target.device
     if not device.startswith("cuda"):

@@ -52,11 +52,11 @@ class _Worker:
         self.conn, child = ctx.Pipe()
         self.process = start_child(ctx, name, _worker_main, child, make_handler)
         child.close()
-        self.task: Any = None
+        self.task: int | None = None  # the place of its task in the run's task list
         self.affinity: Hashable = None
 
-    def give(self, task: Any, affinity: Hashable) -> None:
-        self.task, self.affinity = task, affinity
+    def give(self, i: int, task: Any, affinity: Hashable) -> None:
+        self.task, self.affinity = i, affinity
         self.conn.send(task)
 
     def reply(self) -> tuple[str, Any] | None:
@@ -78,12 +78,11 @@ class TaskPool:
     def run(self, tasks: list[Any], on_result: Callable[[Any], None], on_lost: Callable[[Any, str], None]) -> None:
         """Run every task; `on_result(result)` for each, or `on_lost(task, why)` for one whose worker
         died `max_attempts` times."""
-        queue, attempts = list(tasks), [0] * len(tasks)
-        index = {id(t): i for i, t in enumerate(tasks)}
+        queue, attempts = list(range(len(tasks))), [0] * len(tasks)  # tasks by their place in `tasks`
         pool = [self._new_worker(k) for k in range(min(self.workers, len(queue)))]
         try:
             for worker in pool:
-                self._give_next(worker, queue)
+                self._give_next(worker, tasks, queue)
             while any(w.task is not None for w in pool):
                 busy = [w for w in pool if w.task is not None]
                 ready = wait([w.conn for w in busy] + [w.process.sentinel for w in busy])
@@ -96,21 +95,22 @@ class TaskPool:
                         on_result(payload)
                         worker.task = None
                     elif worker.conn in ready or worker.process.sentinel in ready:  # died without a reply
-                        task, k = worker.task, pool.index(worker)
+                        i, k = worker.task, pool.index(worker)
                         worker.process.join(timeout=10)
-                        why = f"{self.name} process {how_it_ended(worker.process.exitcode or -9)}"
-                        attempts[index[id(task)]] += 1
-                        lost = attempts[index[id(task)]] >= self.max_attempts
-                        print(f"{worker.process.name} (pid {worker.process.pid}) {how_it_ended(worker.process.exitcode or -9)}; "
-                              f"{'its task is given up after ' + str(self.max_attempts) + ' runs' if lost else 'its task is run again'}", file=sys.stderr, flush=True)
+                        code = worker.process.exitcode
+                        ended = how_it_ended(code) if code is not None else "closed its pipe"
+                        attempts[i] += 1
+                        lost = attempts[i] >= self.max_attempts
+                        then = f"its task is given up after {self.max_attempts} runs" if lost else "its task is run again"
+                        print(f"{worker.process.name} (pid {worker.process.pid}) {ended}; {then}", file=sys.stderr, flush=True)
                         stop_children([worker.process])
                         pool[k] = worker = self._new_worker(k)
                         if lost:
-                            on_lost(task, f"{why}, {self.max_attempts} times")
+                            on_lost(tasks[i], f"{self.name} process {ended}, {self.max_attempts} times")
                         else:
-                            queue.insert(0, task)
+                            queue.insert(0, i)
                     if worker.task is None and queue:
-                        self._give_next(worker, queue)
+                        self._give_next(worker, tasks, queue)
             for worker in pool:
                 worker.conn.send(None)
         finally:
@@ -119,8 +119,8 @@ class TaskPool:
     def _new_worker(self, k: int) -> _Worker:
         return _Worker(self.ctx, f"{self.name}-{k}", self.make_handler)
 
-    def _give_next(self, worker: _Worker, queue: list[Any]) -> None:
+    def _give_next(self, worker: _Worker, tasks: list[Any], queue: list[int]) -> None:
         """The next task of the worker's last key if any (its state is built), else the first."""
-        at = next((i for i, t in enumerate(queue) if worker.affinity is not None and self.affinity(t) == worker.affinity), 0)
-        task = queue.pop(at)
-        worker.give(task, self.affinity(task))
+        at = next((n for n, i in enumerate(queue) if worker.affinity is not None and self.affinity(tasks[i]) == worker.affinity), 0)
+        i = queue.pop(at)
+        worker.give(i, tasks[i], self.affinity(tasks[i]))

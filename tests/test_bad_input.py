@@ -160,3 +160,17 @@ def test_non_finite_and_zero_depth_are_gated_off_not_a_crash():
     # An invalid view gates off everything, even valid depth.
     out = SimDepthTeacher().predict(TeacherBatch(np.zeros((1, 1, 1, 6, 3), np.uint8), K[None], depth[None], np.zeros((1, 1), bool)))[:, 0]
     assert np.all(1 / (1 + np.exp(-out[0, 3])) < 0.1)
+
+
+@pytest.mark.parametrize(("teacher", "needle"), [
+    ("no_such_module:PLUGIN", "cannot load teacher 'no_such_module:PLUGIN': No module named 'no_such_module'"),
+    ("os:path", "teacher 'os:path' is a module, not a TeacherPlugin"),
+])
+def test_a_teacher_by_import_path_that_is_no_plugin(tmp_path, dataset, teacher, needle):
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", teacher, "--out", tmp_path / "c"), needle)
+    assert not (tmp_path / "c").exists()
+
+
+def test_a_zero_batch_size_is_refused_before_the_cache_is_made(tmp_path, dataset):
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--batch-size", "0", "--out", tmp_path / "c"), "--batch-size must be at least 1, got 0")
+    assert not (tmp_path / "c").exists()

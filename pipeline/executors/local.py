@@ -26,7 +26,6 @@ from collections.abc import Callable
 from dataclasses import dataclass
 
 from cache_schemas.errors import G3VLAError
-from cache_schemas.format import open_cache
 from pipeline.build import BuildConfig
 from pipeline.executors.base import PipelineExecutor, Tally
 from pipeline.executors.slots import SlotLayout, Slots
@@ -168,9 +167,8 @@ def _portable(exc: BaseException) -> BaseException:
 
 def _worker(ch: _Channels, read: ReadStep, write: WriteStep, worker: int) -> None:
     one_core_per_process()
-    cache = open_cache(read.config.out, mode="r+", require_complete=False)
-    read.open(cache)
-    write.open(cache)
+    read.open()
+    write.open()
     slots = ch.slots()
     free = [worker * MAX_IN_FLIGHT + k for k in range(MAX_IN_FLIGHT)]
     pending: dict[int, ShardRecord] = {}  # by slot: shards read and not yet written
