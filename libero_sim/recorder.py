@@ -1,21 +1,40 @@
-"""Record LIBERO episodes in the real simulator into a LeRobot v3 dataset, with depth and calibration.
+"""Record scripted LIBERO demonstrations in the real simulator into a LeRobot v3 dataset, with
+depth and calibration.
 
-A scripted pick-and-place policy drives LIBERO's packaged tasks from their packaged initial states,
-using the ground-truth object geometry (move above, descend, close, lift, carry, lower, release).
-Every control step becomes one frame, at the control frequency (20 fps): observation before the
-step, the action taken. Images and depth are pinhole-upright; per-frame K and camera-to-world follow
-the camera contract, so a reader needs no flip for this source (stored_from_pinhole = none).
+A scripted pick-and-place policy drives LIBERO's packaged tasks using the ground-truth object
+geometry (move above, descend, close, lift, carry, lower, release). Every control step becomes one
+frame, at the control frequency (20 fps): observation before the step, the action taken. Images and
+depth are pinhole-upright; per-frame K and camera-to-world follow the camera contract, so a reader
+needs no flip for this source (stored_from_pinhole = none).
+
+Where the objects start (`placements`): `fresh` samples them with the environment's own reset (the
+task's BDDL regions through robosuite's placement sampler) from a seed of (recording seed, task,
+episode, attempt), never from one of the packaged init states that evaluation starts from; so an
+evaluation of a policy trained on it measures generalisation, not memorisation. `benchmark` starts
+from the packaged init states.
+
+A recording is a list of episodes, each recorded on its own into a finalized one-episode dataset
+under `<root>.parts/` (by one process, or by N worker processes); when all are there, LeRobot's own
+`aggregate_datasets` merges them, in the list's order, into `root`. An interrupted recording
+resumes: the finished parts are kept and only the missing episodes are recorded. An episode's frames
+depend only on its own seed, not on the worker that recorded it.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
+import io
+import json
 import logging
+import multiprocessing
 import os
 import shutil
+import sys
 import time
+import zlib
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -25,6 +44,7 @@ from tqdm.auto import tqdm
 from cache_schemas.errors import DatasetError
 from libero_sim import simulator
 from libero_sim.scripted_policy import GRIPPER_OPEN, LiveGeometry, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
+from runtime.pool import TaskPool
 
 if TYPE_CHECKING:
     from lerobot.datasets import LeRobotDataset
@@ -86,11 +106,14 @@ def partial_dataset(root: Path, repo_id: str, size: int) -> Iterator[LeRobotData
     """A LeRobot dataset written under `<root>.partial` and renamed to `root` once finalized, so an
     interrupted recording never leaves a folder that looks finished."""
     import av.logging
+    from datasets import disable_progress_bars
     from lerobot.configs.video import DepthEncoderConfig
     from lerobot.datasets import LeRobotDataset
 
-    # FFmpeg, x265 and SVT-AV1 report every encoded file on stderr, burying the progress bars.
+    # FFmpeg, x265 and SVT-AV1 report every encoded file on stderr, and Hugging Face datasets draws
+    # a bar for every episode it writes, burying the progress bars.
     av.logging.set_level(av.logging.ERROR)
+    disable_progress_bars()
     os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
     depth_encoder = DepthEncoderConfig()
     depth_encoder.extra_options["x265-params"] += ":log-level=error"
@@ -141,14 +164,13 @@ def start_episode(env: OffScreenRenderEnv, spec: EpisodeSpec, seed: int) -> dict
     """Reset to the spec's packaged init state and let it settle; returns the first observation.
     This is also the evaluation protocol's start of a trial (openpi's: reset, init state, 10 no-op
     steps with the gripper open), so recorded frames and evaluation observations match."""
+    return settle(env, place_from_init_state(env, spec.suite, spec.task_id, spec.init_index, seed))
+
+
+def place_from_init_state(env: OffScreenRenderEnv, suite: str, task_id: int, init_index: int, seed: int) -> dict[str, np.ndarray]:
     env.seed(seed)
     env.reset()
-    obs = env.set_init_state(simulator.init_states(spec.suite, spec.task_id)[spec.init_index])
-    idle = np.zeros(simulator.ACTION_DIM)
-    idle[-1] = GRIPPER_OPEN
-    for _ in range(SETTLE_STEPS):
-        obs, _, _, _ = env.step(idle)
-    return obs
+    return env.set_init_state(simulator.init_states(suite, task_id)[init_index])
 
 
 @dataclass(frozen=True)
@@ -173,65 +195,367 @@ def scripted_episode(
             return
 
 
+
+
+PLACEMENTS = ("fresh", "benchmark")
+KEEP = ("successful", "all")
+MAX_ATTEMPTS = 10  # placements tried per episode under --keep successful before it is given up
+# A fresh placement closer than this (every object, metres) to a packaged init state's counts as
+# that init state; sampled positions are continuous, so this only catches a sampler that replays them.
+SAME_PLACEMENT_M = 1e-3
+RECORDING_FILE = "meta/g3vla_recording.json"  # beside LeRobot's metadata; LeRobot never reads it
+
+
+@dataclass(frozen=True)
+class Episode:
+    """One episode of a recording: its task, its place among the recording's episodes of that task
+    (`slot`), and where its objects start: a packaged init state, or None for a fresh placement."""
+
+    suite: str
+    task_id: int
+    slot: int
+    init_index: int | None
+
+    @property
+    def name(self) -> str:
+        return f"{self.suite}-task{self.task_id:02d}-ep{self.slot:04d}"
+
+
+@dataclass(frozen=True)
+class Recording:
+    """What to record; two recordings are the same when these are (a rerun must match)."""
+
+    episodes: tuple[Episode, ...]
+    max_steps: int = 220
+    size: int = 256
+    seed: int = 0
+    keep: str = "successful"
+    repo_id: str = "g3vla/libero_sim"
+
+    def as_dict(self) -> dict:
+        return json.loads(json.dumps(asdict(self)))
+
+
+@dataclass(frozen=True)
+class EpisodeResult:
+    episode: Episode
+    frames: int  # 0: no attempt succeeded (under --keep successful), nothing kept
+    success: bool
+    failures: int  # attempts that failed before the kept one
+    placement_seed: int | None  # the fresh placement's env seed, None for a packaged init state
+    objects_start: dict[str, list[float]]  # free-body positions at the first frame
+    seconds: float
+
+
+def parse_tasks(text: str) -> list[tuple[str, int]]:
+    """'libero_object:0,libero_object:1' -> [(suite, task_id), ...], checked against LIBERO: the
+    suite exists, the task id is in range and the task is one the scripted policy can do."""
+    tasks = []
+    for item in (t.strip() for t in text.split(",") if t.strip()):
+        suite, sep, task = item.partition(":")
+        if not sep or not task.isdigit():
+            raise DatasetError(f"--tasks {item!r}: expected SUITE:ID, e.g. libero_object:0")
+        tasks.append(check_task(suite, int(task)))
+    if not tasks:
+        raise DatasetError("--tasks names no task")
+    if len(set(tasks)) != len(tasks):
+        raise DatasetError(f"--tasks {text!r} names a task twice")
+    return tasks
+
+
+def check_task(suite: str, task_id: int) -> tuple[str, int]:
+    if suite not in simulator.PACKAGED_SUITES:
+        raise DatasetError(f"unknown LIBERO suite '{suite}' (known: {', '.join(simulator.PACKAGED_SUITES)})")
+    n = simulator.num_tasks(suite)
+    if not 0 <= task_id < n:
+        raise DatasetError(f"{suite} has tasks 0-{n - 1}, not {task_id}")
+    if pick_place_goal(suite, task_id) is None:
+        raise DatasetError(f"{suite}:{task_id} ('{simulator.task_language(suite, task_id)}') is not one pick-and-place; the scripted recorder cannot do it")
+    return suite, task_id
+
+
+def task_episodes(tasks: Sequence[tuple[str, int]], per_task: int, placements: str) -> list[Episode]:
+    """`per_task` episodes of each task, task by task; benchmark placements take the packaged init
+    states in order."""
+    episodes = []
+    for suite, task_id in tasks:
+        n_init = len(simulator.init_states(suite, task_id)) if placements == "benchmark" else 0
+        episodes += [Episode(suite, task_id, k, k % n_init if n_init else None) for k in range(per_task)]
+    return episodes
+
+
+def scheduled_episodes(suites: Sequence[str], episodes: int, seed: int, placements: str) -> list[Episode]:
+    """`--episodes N --suites ...`: the tasks of `episode_schedule`, each episode's slot counted per
+    task; benchmark placements keep the schedule's init states."""
+    out, seen = [], {}
+    for spec in episode_schedule(suites, episodes, seed):
+        key = (spec.suite, spec.task_id)
+        slot = seen[key] = seen.get(key, -1) + 1
+        out.append(Episode(spec.suite, spec.task_id, slot, spec.init_index if placements == "benchmark" else None))
+    return out
+
+
+def placement_seed(seed: int, episode: Episode, attempt: int) -> int:
+    """The env seed of a fresh placement: a function of the recording seed, the task, the slot and
+    the attempt alone, so the episode is the same whichever worker records it."""
+    entropy = [seed, zlib.crc32(episode.suite.encode()), episode.task_id, episode.slot, attempt]
+    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+
+
+def place_fresh(env: OffScreenRenderEnv, env_seed: int) -> dict[str, np.ndarray]:
+    """Reset with the environment's own placement sampler, seeded (LIBERO's `seed` seeds NumPy's
+    global generator, which the samplers draw from; the env is rebuilt at every reset)."""
+    env.seed(env_seed)
+    return env.reset()
+
+
+def settle(env: OffScreenRenderEnv, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+    """No-op steps with the gripper open; returns the observation after them."""
+    idle = np.zeros(simulator.ACTION_DIM)
+    idle[-1] = GRIPPER_OPEN
+    for _ in range(SETTLE_STEPS):
+        obs, _, _, _ = env.step(idle)
+    return obs
+
+
+def matching_init_state(env: OffScreenRenderEnv, state: np.ndarray, suite: str, task_id: int) -> int | None:
+    """The packaged init state whose objects all sit within SAME_PLACEMENT_M of `state`'s, if any."""
+    now = simulator.free_body_positions(env, state)
+    for k, packaged in enumerate(simulator.init_states(suite, task_id)):
+        then = simulator.free_body_positions(env, packaged)
+        if all(np.linalg.norm(now[b] - then[b]) < SAME_PLACEMENT_M for b in now):
+            return k
+    return None
+
+
+class EpisodeRecorder:
+    """Records episodes into their part datasets; keeps the env of the task it last recorded."""
+
+    def __init__(self, recording: Recording, parts: Path, progress: bool = False) -> None:
+        self.recording, self.parts, self.progress = recording, Path(parts), progress
+        self.env: OffScreenRenderEnv | None = None
+        self.task: tuple[str, int] | None = None
+
+    def __call__(self, episode: Episode) -> EpisodeResult:
+        t0 = time.perf_counter()
+        if self.task != (episode.suite, episode.task_id):
+            self.close()
+            self.env, self.task = simulator.make_env(episode.suite, episode.task_id, self.recording.size), (episode.suite, episode.task_id)
+        failures = 0
+        for attempt in range(MAX_ATTEMPTS if episode.init_index is None else 1):
+            env_seed = placement_seed(self.recording.seed, episode, attempt) if episode.init_index is None else None
+            frames, objects, success = self._attempt(episode, env_seed)
+            if success or self.recording.keep == "all":
+                break
+            failures += 1
+            log.info("%s: attempt %d failed; trying a new placement", episode.name, attempt)
+        keep = success or self.recording.keep == "all"
+        result = EpisodeResult(episode, len(frames) if keep else 0, success, failures, env_seed, objects, time.perf_counter() - t0)
+        write_part(self.parts, self.recording, result, frames if keep else [])
+        return result
+
+    def _attempt(self, episode: Episode, env_seed: int | None) -> tuple[list[dict], dict[str, list[float]], bool]:
+        env = self.env
+        if env_seed is None:
+            placed = place_from_init_state(env, episode.suite, episode.task_id, episode.init_index, self.recording.seed)
+        else:
+            placed = place_fresh(env, env_seed)
+            same = matching_init_state(env, env.get_sim_state(), episode.suite, episode.task_id)
+            if same is not None:
+                raise RuntimeError(f"{episode.name}: the fresh placement of seed {env_seed} is packaged init state {same}")
+        objects = {b: p.round(6).tolist() for b, p in simulator.free_body_positions(env, env.get_sim_state()).items()}
+        obs = settle(env, placed)
+        task = simulator.task_language(episode.suite, episode.task_id)
+        frames = []
+        for step in tqdm(scripted_episode(env, pick_place_goal(episode.suite, episode.task_id), obs, self.recording.max_steps),
+                         desc=episode.name, total=self.recording.max_steps, unit="step", leave=False, disable=not self.progress):
+            views = simulator.camera_frames(env, step.obs)
+            frames.append(dataset_frame(views, simulator.robot_state(step.obs), step.action, task))
+        return frames, objects, bool(env.check_success())
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = self.task = None
+
+
+def write_part(parts: Path, recording: Recording, result: EpisodeResult, frames: list[dict]) -> None:
+    """The episode's one-episode dataset (none when nothing is kept) and its result file, which
+    marks the episode done: written last, so a part without it is recorded again."""
+    part = parts / result.episode.name
+    shutil.rmtree(part, ignore_errors=True)  # a dataset left by a run killed before its result file
+    if frames:
+        with partial_dataset(part, recording.repo_id, recording.size) as dataset:
+            for frame in frames:
+                dataset.add_frame(frame)
+            # A pool worker is a daemon process, which may not start the encoders' processes; the
+            # workers already encode side by side.
+            dataset.save_episode(parallel_encoding=not multiprocessing.current_process().daemon)
+    result_file = parts / f"{result.episode.name}.json"
+    tmp = result_file.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(asdict(result)))
+    tmp.replace(result_file)
+
+
+def read_result(parts: Path, episode: Episode) -> EpisodeResult | None:
+    path = parts / f"{episode.name}.json"
+    if not path.is_file():
+        return None
+    d = json.loads(path.read_text())
+    return EpisodeResult(**{**d, "episode": Episode(**d["episode"])})
+
+
 def record_libero(
     root: Path,
-    episodes: int,
+    episodes: int = 2,
     suites: Sequence[str] = ("libero_object", "libero_spatial"),
     max_steps: int = 220,
     size: int = 256,
     seed: int = 0,
     repo_id: str = "g3vla/libero_sim",
     progress: bool = True,
+    *,
+    tasks: Sequence[tuple[str, int]] | None = None,
+    episodes_per_task: int | None = None,
+    placements: str = "fresh",
+    keep: str = "successful",
+    workers: int = 1,
 ) -> Path:
-    """Record `episodes` scripted pick-and-place episodes into a new LeRobot dataset at `root`.
+    """Record scripted pick-and-place episodes into a new LeRobot dataset at `root` and return it.
 
-    Tasks and init states cycle deterministically from `seed` (see `episode_schedule`); every
-    episode is kept, successful or not (the geometry is valid either way), and the success rate is
-    logged. Returns `root`.
+    The episodes are `episodes_per_task` of each of `tasks`, or else `episodes` cycling over the
+    pick-and-place tasks of `suites` in a seeded order (`episode_schedule`). Under `keep`
+    "successful" a failed episode is tried again from a new fresh placement (up to MAX_ATTEMPTS;
+    benchmark placements have one each, and a failure there is dropped); "all" keeps every episode.
     """
+    if placements not in PLACEMENTS:
+        raise DatasetError(f"--placements {placements!r}: expected one of {', '.join(PLACEMENTS)}")
+    if keep not in KEEP:
+        raise DatasetError(f"--keep {keep!r}: expected one of {', '.join(KEEP)}")
     if max_steps < MIN_EPISODE_FRAMES:
         raise DatasetError(f"--max-steps {max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames (LeRobot's depth video encoder fails on fewer)")
+    if workers < 1:
+        raise DatasetError(f"--workers {workers}: need at least 1")
+    if tasks is not None:
+        if episodes_per_task is None or episodes_per_task < 1:
+            raise DatasetError("--episodes-per-task must be at least 1")
+        plan = task_episodes([check_task(s, t) for s, t in tasks], episodes_per_task, placements)
+    else:
+        if episodes < 1:
+            raise DatasetError(f"--episodes {episodes}: need at least 1")
+        for suite in suites:
+            check_suite(suite)
+        plan = scheduled_episodes(suites, episodes, seed, placements)
+    recording = Recording(tuple(plan), max_steps=max_steps, size=size, seed=seed, keep=keep, repo_id=repo_id)
+    return record(root, recording, workers=workers, progress=progress)
+
+
+def check_suite(suite: str) -> None:
+    if suite not in simulator.PACKAGED_SUITES:
+        raise DatasetError(f"unknown LIBERO suite '{suite}' (known: {', '.join(simulator.PACKAGED_SUITES)})")
+
+
+def record(root: Path, recording: Recording, workers: int = 1, progress: bool = True) -> Path:
+    """Record the episodes not yet in `<root>.parts`, then merge the parts into `root`."""
     root = Path(root)
-    schedule = episode_schedule(suites, episodes, seed)
-    env: OffScreenRenderEnv | None = None
-    current: tuple[str, int] | None = None
-    successes = 0
-    try:
-        with partial_dataset(root, repo_id, size) as dataset:
-            bar = tqdm(schedule, desc="episodes", unit="ep", disable=not progress)
-            for k, spec in enumerate(bar):
-                t0 = time.perf_counter()
-                if current != (spec.suite, spec.task_id):
-                    if env is not None:
-                        env.close()
-                    env, current = simulator.make_env(spec.suite, spec.task_id, size), (spec.suite, spec.task_id)
-                t1 = time.perf_counter()
-                obs = start_episode(env, spec, seed)
-                t2 = time.perf_counter()
-                task = simulator.task_language(spec.suite, spec.task_id)
-                goal = pick_place_goal(spec.suite, spec.task_id)
-                n_frames = 0
-                for step in tqdm(
-                    scripted_episode(env, goal, obs, max_steps),
-                    desc="steps", total=max_steps, unit="step", leave=False, disable=not progress,
-                ):
-                    frames = simulator.camera_frames(env, step.obs)
-                    dataset.add_frame(dataset_frame(frames, simulator.robot_state(step.obs), step.action, task))
-                    n_frames += 1
-                success = env.check_success()
-                t3 = time.perf_counter()
-                dataset.save_episode()
-                t4 = time.perf_counter()
-                successes += success
-                bar.set_postfix(success=f"{successes}/{k + 1}")
-                log.info(
-                    "episode %d %s task %d init %d: %d frames, success %s; env %.1f s, reset %.1f s, "
-                    "steps %.1f s (%.0f ms/step), save %.1f s",
-                    k, spec.suite, spec.task_id, spec.init_index, n_frames, success,
-                    t1 - t0, t2 - t1, t3 - t2, 1000 * (t3 - t2) / max(n_frames, 1), t4 - t3,
-                )
-    finally:
-        if env is not None:
-            env.close()
-    log.info("recorded %d episodes into %s; scripted policy succeeded in %d", episodes, root, successes)
+    if root.exists():
+        raise DatasetError(f"{root} exists; a dataset is only written to a new folder (delete it or choose another)")
+    parts = root.with_name(root.name + ".parts")
+    claim_parts(parts, recording)
+    todo = [e for e in recording.episodes if read_result(parts, e) is None]
+    results = {e: r for e in recording.episodes if (r := read_result(parts, e)) is not None}
+    t0 = time.perf_counter()
+    bar = tqdm(total=len(recording.episodes), initial=len(results), desc="episodes", unit="ep", disable=not progress)
+    kept = sum(r.frames > 0 for r in results.values())
+
+    def done(result: EpisodeResult) -> None:
+        nonlocal kept
+        results[result.episode] = result
+        kept += result.frames > 0
+        failures = sum(r.failures + (r.frames == 0) for r in results.values())
+        bar.set_postfix(success=f"{sum(r.success for r in results.values())}/{len(results)}", failed_attempts=failures, refresh=False)
+        bar.update(1)
+        log.info("%s: %d frames, success %s after %d failed attempts, %.1f s", result.episode.name, result.frames, result.success, result.failures, result.seconds)
+
+    if workers == 1 or len(todo) <= 1:
+        recorder = EpisodeRecorder(recording, parts, progress)
+        try:
+            for episode in todo:
+                done(recorder(episode))
+        finally:
+            recorder.close()
+    else:
+        pool = TaskPool(functools.partial(EpisodeRecorder, recording, parts), min(workers, len(todo)), name="recorder",
+                        affinity=lambda e: (e.suite, e.task_id))
+
+        def lost(episode: Episode, why: str) -> None:
+            raise DatasetError(f"{episode.name}: {why}; rerun to record the missing episodes")
+
+        pool.run(todo, done, lost)
+    bar.close()
+    elapsed = time.perf_counter() - t0
+    ordered = [results[e] for e in recording.episodes]
+    merge_parts(root, parts, recording, ordered)
+    attempts = sum(r.failures + 1 for r in ordered)
+    successes = sum(r.success for r in ordered)
+    rate = len(todo) / elapsed * 60 if todo and elapsed > 0 else 0.0
+    print(f"recorded {len(todo)} episodes in {elapsed:.0f} s ({rate:.1f} episodes/min; {len(ordered) - len(todo)} were already there); "
+          f"kept {kept} of {len(ordered)}, {successes} successful; scripted success {successes}/{attempts} attempts -> {root}", file=sys.stderr)
     return root
+
+
+def claim_parts(parts: Path, recording: Recording) -> None:
+    """`parts` for this recording: made with its request, or left by an interrupted run of the same
+    request; a different request there is an error (its parts are other episodes)."""
+    request = parts / "request.json"
+    if parts.is_dir() and request.is_file():
+        if json.loads(request.read_text()) != recording.as_dict():
+            raise DatasetError(f"{parts} holds an interrupted recording with other options; rerun it with those, or delete {parts}")
+        return
+    parts.mkdir(parents=True, exist_ok=True)
+    tmp = request.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(recording.as_dict()))
+    tmp.replace(request)
+
+
+def merge_parts(root: Path, parts: Path, recording: Recording, results: list[EpisodeResult]) -> None:
+    """LeRobot's `aggregate_datasets` over the kept parts in the recording's order, written under
+    `<root>.partial` and renamed, with the per-episode record beside LeRobot's metadata."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    kept = [r for r in results if r.frames > 0]
+    if not kept:
+        raise DatasetError(f"no episode of the recording was kept (all {len(results)} failed); nothing written to {root}")
+    partial = root.with_name(root.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    names = [r.episode.name for r in kept]
+    with _quiet_lerobot():
+        aggregate_datasets([recording.repo_id] * len(kept), recording.repo_id, roots=[parts / n for n in names], aggr_root=partial)
+    record_file = partial / RECORDING_FILE
+    record_file.write_text(json.dumps({"recording": recording.as_dict(), "episodes": [asdict(r) for r in kept],
+                                       "dropped": [asdict(r) for r in results if r.frames == 0]}, indent=1))
+    partial.rename(root)
+    shutil.rmtree(parts)
+
+
+@contextlib.contextmanager
+def _quiet_lerobot() -> Iterator[None]:
+    """aggregate_datasets logs at INFO and draws a tqdm bar of its own for every step of the merge
+    (this module's bar already counted the episodes); FFmpeg reports every remux."""
+    import av.logging
+
+    logger = logging.getLogger("lerobot")
+    level = logger.level
+    logger.setLevel(logging.WARNING)
+    av.logging.set_level(av.logging.ERROR)
+    try:
+        with contextlib.redirect_stderr(io.StringIO()):
+            yield
+    finally:
+        logger.setLevel(level)
+
+
+def recording_record(root: Path) -> dict | None:
+    """What `record` wrote beside the dataset (the request, each kept episode's placement), if any."""
+    path = Path(root) / RECORDING_FILE
+    return json.loads(path.read_text()) if path.is_file() else None

@@ -410,3 +410,19 @@ def segmentation(env: OffScreenRenderEnv, camera: str, size: int) -> np.ndarray:
             lookup[geom.segid + 1] = geom.objid
     code[code > scene.ngeom] = 0
     return pinhole_from_raw(lookup[code])
+
+
+def free_body_positions(env: OffScreenRenderEnv, flat_state: np.ndarray) -> dict[str, np.ndarray]:
+    """World positions of the bodies on free joints (the task's movable objects) in a flattened
+    MuJoCo state (time, qpos, qvel; what `get_sim_state` returns and LIBERO's init states hold)."""
+    import mujoco
+
+    model = env.sim.model._model
+    qpos = np.asarray(flat_state)[1 : 1 + model.nq]
+    positions = {}
+    for j in range(model.njnt):
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_FREE:
+            body = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, model.jnt_bodyid[j])
+            adr = model.jnt_qposadr[j]
+            positions[body] = qpos[adr : adr + 3].copy()
+    return positions

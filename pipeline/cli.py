@@ -21,24 +21,36 @@ def main() -> None:
 
 @main.command("record-libero")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Dataset folder (default: the embedded location, data/libero).")
-@click.option("--episodes", default=2, show_default=True, help="Episodes to record.")
+@click.option("--tasks", default=None, metavar="SUITE:ID,...", help="Tasks to record, with --episodes-per-task each (else --episodes over --suites).")
+@click.option("--episodes-per-task", type=int, default=None, help="Episodes of each of --tasks.")
+@click.option("--episodes", default=2, show_default=True, help="Episodes to record, cycling over the pick-and-place tasks of --suites.")
 @click.option("--suites", default="libero_object,libero_spatial", show_default=True)
+@click.option("--placements", type=click.Choice(["fresh", "benchmark"]), default="fresh", show_default=True,
+              help="fresh: objects placed by the env's own seeded reset, never a packaged init state (which evaluation uses); benchmark: the packaged init states.")
+@click.option("--keep", type=click.Choice(["successful", "all"]), default="successful", show_default=True,
+              help="successful: a failed episode is tried again from a new placement; all: every episode is kept.")
+@click.option("--workers", default=1, show_default=True, help="Recording processes.")
 @click.option("--max-steps", default=220, show_default=True)
 @click.option("--seed", default=0, show_default=True)
+@click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
-def record_libero_cmd(out: Path | None, episodes: int, suites: str, max_steps: int, seed: int) -> None:
-    """Record LIBERO episodes in the simulator into a LeRobot v3 dataset (skipped if it exists)."""
+def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: int | None, episodes: int, suites: str, placements: str,
+                      keep: str, workers: int, max_steps: int, seed: int, quiet: bool) -> None:
+    """Record scripted LIBERO demonstrations in the simulator into a LeRobot v3 dataset (skipped if
+    it exists; an interrupted recording resumes)."""
     from cache_schemas.lerobot_dataset import is_lerobot_dataset
+    from libero_sim.recorder import parse_tasks, record_libero
     from pipeline.datasets import embedded_root
-    from libero_sim.recorder import record_libero
 
     root = out or embedded_root("libero")
     if is_lerobot_dataset(root):
         click.echo(f"dataset already recorded at {root}; delete it to record again", err=True)
     else:
-        t0 = time.perf_counter()
-        record_libero(root, episodes=episodes, suites=tuple(suites.split(",")), max_steps=max_steps, seed=seed)
-        click.echo(f"recorded {episodes} episodes in {time.perf_counter() - t0:.1f} s", err=True)
+        if episodes_per_task is not None and tasks is None:
+            raise click.UsageError("--episodes-per-task needs --tasks")
+        record_libero(root, episodes=episodes, suites=tuple(suites.split(",")), max_steps=max_steps, seed=seed, progress=not quiet,
+                      tasks=parse_tasks(tasks) if tasks is not None else None, episodes_per_task=1 if episodes_per_task is None else episodes_per_task,
+                      placements=placements, keep=keep, workers=workers)
     click.echo(str(root))
 
 

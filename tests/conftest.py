@@ -189,7 +189,8 @@ def record_with_frames(root: Path, **kwargs) -> tuple[Path, list[dict]]:
     return out, frames
 
 
-# The test run's one LIBERO recording: two scripted episodes (libero_object, then libero_spatial),
+# The test run's one LIBERO recording: two scripted episodes (libero_object, then libero_spatial)
+# from packaged init states (the evaluation tests compare trials with its frames),
 # LIBERO_STEPS frames each at the recorder's 256 px, recorded once per session in the real simulator.
 LIBERO_SUITES = ("libero_object", "libero_spatial")
 LIBERO_STEPS = 50  # enough for the arm to move and the gripper to start closing
@@ -211,7 +212,8 @@ def libero_recording(tmp_path_factory) -> tuple[Path, list[dict]]:
     root, frames_file = shared / "dataset", shared / "frames.pickle"
     with FileLock(str(shared / ".lock")):
         if not frames_file.is_file():
-            _, frames = record_with_frames(root, episodes=len(LIBERO_SUITES), suites=LIBERO_SUITES, max_steps=LIBERO_STEPS, size=LIBERO_SIZE, seed=0)
+            _, frames = record_with_frames(root, episodes=len(LIBERO_SUITES), suites=LIBERO_SUITES, max_steps=LIBERO_STEPS, size=LIBERO_SIZE, seed=0,
+                                           placements="benchmark", keep="all")
             frames_file.write_bytes(pickle.dumps(frames))  # the test run's own data, read back by this run only
     return root, pickle.loads(frames_file.read_bytes())
 
