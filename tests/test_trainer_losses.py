@@ -113,3 +113,26 @@ def test_flow_matching_loss_leaves_out_padded_chunk_steps():
     actions = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [100.0, 100.0]]])
     is_pad = torch.tensor([[False, False, True]])
     assert flow_matching_loss(velocity, noise, actions, is_pad).item() == pytest.approx((1 + 4) / 2)
+
+
+def test_pooled_ray_targets_are_the_rays_of_the_pooled_camera() -> None:
+    """Pooling by f is the camera K / f (rule 4 at the coarse pixel centres); a block with one
+    gated-out or non-finite pixel is gated out."""
+    import numpy as np
+
+    from cache_schemas.camera import ray_map
+    from trainer.losses import pooled_targets
+
+    K = np.array([[200.0, 0.0, 110.0], [0.0, 190.0, 115.0], [0.0, 0.0, 1.0]])
+    target = torch.zeros(1, 1, 4, 224, 224)
+    target[0, 0, :2] = torch.from_numpy(ray_map(K, 224, 224))
+    target[0, 0, 2] = 0.3
+    target[0, 0, 3] = 5.0
+    target[0, 0, 3, 9, 13] = -5.0  # one fine pixel fails the gate: its block (2, 3) at factor 4
+    target[0, 0, 2, 100, 200] = float("nan")  # block (25, 50)
+    pooled = pooled_targets(target, 56)
+    coarse = np.diag([0.25, 0.25, 1.0]) @ K
+    np.testing.assert_allclose(pooled[0, 0, :2].numpy(), ray_map(coarse, 56, 56), atol=1e-5)
+    gated = pooled[0, 0, 3] > 0
+    assert not gated[2, 3] and not gated[25, 50] and int((~gated).sum()) == 2
+    assert pooled_targets(target, 224) is target

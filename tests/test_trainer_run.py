@@ -117,5 +117,6 @@ def test_ablation_switches():
     assert with_overrides(base, no_prope=True).geometry.prope is False
     one = with_overrides(base, one_stage=True)
     assert [s.train for s in one.stages] == ["all"] and one.stages[0].lambda_distill == 0.05
+    assert one.stages[0].steps == sum(s.steps for s in base.stages)  # the same budget as the curriculum
     steps = with_overrides(base, stage1_steps=7, stage2_steps=9)
     assert [s.steps for s in steps.stages] == [7, 9]

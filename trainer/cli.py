@@ -22,7 +22,7 @@ from cache_schemas.errors import G3VLAError, exit_on_user_error
 @click.option("--resume", is_flag=True, help="Continue the run in --out from its latest checkpoint.")
 @click.option("--no-ray", is_flag=True, help="Ablation: no ray embedding.")
 @click.option("--no-prope", is_flag=True, help="Ablation: cross-view attention without PRoPE's camera matrices.")
-@click.option("--one-stage", is_flag=True, help="Ablation: skip stage 1; train all parameters from the start.")
+@click.option("--one-stage", is_flag=True, help="Ablation: skip stage 1; train all parameters from the start, for the steps of all stages.")
 @click.option("--pretrained", type=click.Path(path_type=Path), default=None, help="pi0: a LeRobot PI0 checkpoint folder (config.json, model.safetensors).")
 @click.option("--dataset", type=click.Path(path_type=Path), default=None, help="The cache's LeRobot dataset, if it moved from where the cache says.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Override the recipe's batch size.")

@@ -37,6 +37,25 @@ def gated_distillation_loss(pred: Tensor, target: Tensor, valid: Tensor, tau: fl
     return per_pixel.sum() / (gate.sum() + eps)
 
 
+def pooled_targets(target: Tensor, size: int) -> Tensor:
+    """(B, V, 4, H, W) targets at (size, size), each coarse pixel the block of fine pixels it covers:
+    ray and log z averaged (the ray map is affine in the pixel, so the block's mean ray is the ray
+    at the coarse pixel's centre, rule 4 at K / factor), the confidence logit its block's minimum,
+    so a coarse pixel is supervised only where all its fine pixels pass the gate. Non-finite
+    values stay inside gated-out blocks (a non-finite pixel's logit fails the gate)."""
+    h = target.shape[-1]
+    if size == h:
+        return target
+    if h % size:
+        raise ValueError(f"targets of side {h} cannot be pooled to {size}")
+    b, v = target.shape[:2]
+    x = target.float().flatten(0, 1)
+    values = torch.nn.functional.avg_pool2d(x[:, : LOG_Z + 1], h // size)
+    conf = -torch.nn.functional.max_pool2d(-x[:, CONF_LOGIT : CONF_LOGIT + 1], h // size)
+    conf = torch.where(torch.isfinite(values).all(dim=1, keepdim=True), conf, torch.full_like(conf, float("-inf")))
+    return torch.cat([values, conf], dim=1).reshape(b, v, len(CHANNELS), size, size)
+
+
 def flow_matching_loss(velocity: Tensor, noise: Tensor, actions: Tensor, is_pad: Tensor | None = None) -> Tensor:
     """pi0's objective: the network predicts u = noise - actions at x_t = t noise + (1 - t) actions.
     Mean squared error over chunk steps and action dimensions, padded steps excluded."""

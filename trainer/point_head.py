@@ -29,12 +29,18 @@ class PointHeadConfig:
     mlp_ratio: float = 4.0
     layerscale: float = 0.01
     channels: tuple[int, ...] = (256, 128, 64)
+    # Output side in pixels; 0: the image size. A smaller one (a divisor) is supervised by the
+    # targets pooled to it (losses.pooled_targets): far cheaper on a CPU.
+    output_size: int = 0
 
 
 class PointHead(nn.Module):
     def __init__(self, in_dim: int, config: PointHeadConfig, grid: int = 16, image_size: int = RESOLUTION):
         super().__init__()
         self.grid, self.image_size = grid, image_size
+        self.output_size = config.output_size or image_size
+        if image_size % self.output_size:
+            raise ValueError(f"point head output size {self.output_size} does not divide the image size {image_size}")
         w = config.width
         self.proj = nn.Linear(in_dim, w)
         self.rope = Rope2D(w // config.heads, grid)
@@ -55,7 +61,7 @@ class PointHead(nn.Module):
             nn.init.zeros_(layer.bias)
 
     def forward(self, tokens: Tensor) -> Tensor:
-        """tokens (B, V, N, D) -> (B, V, 3, 224, 224): ray_x, ray_y, log_z."""
+        """tokens (B, V, N, D) -> (B, V, 3, S, S): ray_x, ray_y, log_z at the output size S."""
         b, v, n, _ = tokens.shape
         x = self.proj(tokens.reshape(b * v, n, -1))
         for block in self.blocks:
@@ -63,7 +69,7 @@ class PointHead(nn.Module):
         x = self.norm(x).transpose(1, 2).reshape(b * v, -1, self.grid, self.grid)
         x = self.upsample(x)
         out = F.interpolate(
-            torch.cat([self.ray_out(x), self.log_z_out(x)], dim=1), size=(self.image_size, self.image_size), mode="bilinear", align_corners=False
+            torch.cat([self.ray_out(x), self.log_z_out(x)], dim=1), size=(self.output_size, self.output_size), mode="bilinear", align_corners=False
         )
-        return out.reshape(b, v, 3, self.image_size, self.image_size)
+        return out.reshape(b, v, 3, self.output_size, self.output_size)
 

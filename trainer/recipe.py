@@ -19,7 +19,7 @@ from cache_schemas.errors import G3VLAError
 from trainer.fusion import GeometryConfig
 from trainer.point_head import PointHeadConfig
 from trainer.policies.pi0 import PI0Options, ReducedSize
-from trainer.policies.small import SmallConfig
+from trainer.policies.small import STEMS, SmallConfig
 
 RECIPES = Path(__file__).parent / "recipes"
 DEFAULT_RECIPE = {"small": RECIPES / "small_cpu.json", "pi0": RECIPES / "paper.json"}
@@ -53,6 +53,7 @@ class Recipe:
     eps: float = 1e-8
     weight_decay: float = 1e-10
     grad_clip: float = 1.0
+    augment_shift: int = 0  # random image shift of up to this many pixels, K moved with it (augment.py)
     log_every: int = 10
     checkpoint_every: int = 1000
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
@@ -120,6 +121,10 @@ def check_recipe(recipe: Recipe, where: str) -> None:
             raise G3VLAError(f"{where}: stage '{s.name}' has negative steps or warmup")
     if recipe.batch_size < 1:
         raise G3VLAError(f"{where}: batch_size must be at least 1")
+    if recipe.augment_shift < 0:
+        raise G3VLAError(f"{where}: augment_shift must not be negative")
+    if recipe.small.stem not in STEMS:
+        raise G3VLAError(f"{where}: small.stem '{recipe.small.stem}' is not one of {', '.join(STEMS)}")
 
 
 def with_overrides(
@@ -137,7 +142,8 @@ def with_overrides(
     pretrained: Path | None = None,
 ) -> Recipe:
     """The recipe as the command line changes it. `--one-stage` drops the geometry-only stage: the
-    run is the last stage alone (all parameters from the start)."""
+    run is the last stage alone (all parameters from the start) for the steps of all stages, so the
+    ablation trains as long as the curriculum it is compared with."""
     stages = list(recipe.stages)
     for i, steps in ((0, stage1_steps), (1, stage2_steps)):
         if steps is not None:
@@ -145,7 +151,7 @@ def with_overrides(
                 raise G3VLAError(f"recipe '{recipe.name}' has no stage {i + 1}")
             stages[i] = dataclasses.replace(stages[i], steps=steps)
     if one_stage:
-        stages = stages[-1:]
+        stages = [dataclasses.replace(stages[-1], steps=sum(s.steps for s in stages))]
     geometry = dataclasses.replace(recipe.geometry, ray_embedding=recipe.geometry.ray_embedding and not no_ray, prope=recipe.geometry.prope and not no_prope)
     pi0 = dataclasses.replace(recipe.pi0, pretrained=pretrained) if pretrained is not None else recipe.pi0
     out = dataclasses.replace(

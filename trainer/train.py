@@ -20,6 +20,7 @@ import torch
 from tqdm import tqdm
 
 from cache_schemas.errors import G3VLAError
+from trainer.augment import random_shift
 from trainer.checkpoint import (
     checkpoint_dir,
     latest_checkpoint,
@@ -32,7 +33,7 @@ from trainer.checkpoint import (
 from trainer.curriculum import make_optimizer, set_trainable
 from trainer.data import CacheTrainingDataset, make_loader
 from trainer.device import autocast, resolve_device
-from trainer.losses import gated_distillation_loss
+from trainer.losses import gated_distillation_loss, pooled_targets
 from trainer.metrics import MetricsLog, plot_losses
 from trainer.policies import G3Policy, build_policy
 from trainer.policy_file import POLICY_FILE, policy_metadata, write_policy_file
@@ -157,6 +158,9 @@ def train_step(policy: G3Policy, optimizer: torch.optim.Optimizer, params: list,
         group["lr"] = lr
     torch.manual_seed(seed)
     batch = {key: value.to(device, non_blocking=True) for key, value in batch.items()}
+    if "targets" in batch:
+        batch["targets"] = pooled_targets(batch["targets"], policy.point_head.output_size)
+    batch = random_shift(batch, recipe.augment_shift)
     with autocast(device, recipe.precision):
         out = policy(batch, with_points=stage.lambda_distill > 0)
         loss_act = out.loss_act.float()

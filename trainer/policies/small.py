@@ -1,7 +1,12 @@
 """`small`: a compact pi0-like policy that trains on a CPU.
 
-Vision: a ViT with patch 14 on 224 x 224 (16 x 16 tokens per view), learned positions, pre-norm
-blocks. Prefix: as pi0's PaliGemma does with its image and text tokens, a transformer over the
+Vision: `stem` "patch" is a ViT patchify (patch 14 on 224 x 224: 16 x 16 tokens per view);
+"conv" is a convolutional stem (a `stem_patch` x `stem_patch` patchify convolution, as ConvNeXt's
+stem, then a stride-2 3x3 convolution per further channel count and a last one to the width),
+which learns from few demonstrations faster than a from-scratch patchify and gives a coarser grid
+(224 / 8 / 2^2 = 7 x 7 with the defaults), so every later attention is cheaper. Either way the tokens tile the whole 224 x 224
+image in a square grid, which is all the ray embedding, PRoPE and the point head assume. Then
+learned positions and `depth` pre-norm blocks. Prefix: as pi0's PaliGemma does with its image and text tokens, a transformer over the
 fused image tokens of the valid views and the task text (bidirectional, padding masked). Action
 expert: pi0's flow matching (x_t = t noise + (1 - t) actions, target u = noise -
 actions, t ~ Beta(1.5, 1) * 0.999 + 0.001 with lerobot's own sampler, sinusoidal time embedding
@@ -41,13 +46,47 @@ class SmallConfig:
     expert_heads: int = 3
     text_length: int = 48
     patch: int = 14
+    stem: str = "patch"  # "patch" (ViT patchify) or "conv"
+    stem_patch: int = 8
+    stem_channels: tuple[int, ...] = (32, 64)
+
+
+STEMS = ("patch", "conv")
+
+
+class ConvStem(nn.Module):
+    """A `patch` x `patch` patchify convolution to channels[0], then a stride-2 3x3 convolution per
+    further channel count and a last one to `width` (GroupNorm and GELU between): a grid of
+    image_size / (patch * 2^len(channels))."""
+
+    def __init__(self, width: int, channels: tuple[int, ...], patch: int, image_size: int):
+        super().__init__()
+        if not channels:
+            raise ValueError("conv stem: stem_channels is empty")
+        stride = patch * 2 ** len(channels)
+        if image_size % stride:
+            raise ValueError(f"conv stem: image size {image_size} is not a multiple of its total stride {stride}")
+        self.grid = image_size // stride
+        layers: list[nn.Module] = [nn.Conv2d(3, channels[0], patch, stride=patch)]
+        for c_in, c in zip(channels, (*channels[1:], width)):
+            layers += [nn.GroupNorm(8 if c_in % 8 == 0 else 1, c_in), nn.GELU(), nn.Conv2d(c_in, c, 3, stride=2, padding=1)]
+        self.layers = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor) -> Tensor:  # (B, 3, H, W) -> (B, width, grid, grid)
+        return self.layers(x)
 
 
 class ViT(nn.Module):
-    def __init__(self, width: int, depth: int, heads: int, patch: int, image_size: int):
+    def __init__(self, width: int, depth: int, heads: int, image_size: int, cfg: SmallConfig):
         super().__init__()
-        self.grid = image_size // patch
-        self.patch_embed = nn.Conv2d(3, width, kernel_size=patch, stride=patch)
+        if cfg.stem not in STEMS:
+            raise ValueError(f"unknown stem '{cfg.stem}' (known: {', '.join(STEMS)})")
+        if cfg.stem == "conv":
+            self.patch_embed = ConvStem(width, tuple(cfg.stem_channels), cfg.stem_patch, image_size)
+            self.grid = self.patch_embed.grid
+        else:
+            self.patch_embed = nn.Conv2d(3, width, kernel_size=cfg.patch, stride=cfg.patch)
+            self.grid = image_size // cfg.patch
         self.pos = nn.Parameter(torch.randn(self.grid * self.grid, width) * 0.02)
         self.blocks = nn.ModuleList(Block(width, heads) for _ in range(depth))
         self.norm = nn.LayerNorm(width)
@@ -124,7 +163,7 @@ class SmallPolicy(G3Policy):
         self.spec, self.config = spec, config
         self.num_views = spec.num_views
         self.tokenizer = ByteTokenizer(config.text_length)
-        self.vision = ViT(config.width, config.depth, config.heads, config.patch, spec.image_size)
+        self.vision = ViT(config.width, config.depth, config.heads, spec.image_size, config)
         grid = self.vision.grid
         self.geometry = GeometricModule(config.width, geometry, grid, spec.image_size)
         self.point_head = PointHead(config.width, point_head, grid, spec.image_size)
