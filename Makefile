@@ -1,6 +1,7 @@
 # make cache dataset=libero   -- set up, record LIBERO in the simulator, build the ground-truth cache
 # make test                   -- set up if needed, run the test suite (make test-fast: the tests under a few seconds)
 # make serve policy=RUN_DIR   -- serve a trained policy (openpi's websocket protocol) on 127.0.0.1:$(port)
+# make experiment spec=experiments/libero_object_small.json -- the ablation: record, cache, train and evaluate every variant
 SHELL := /bin/bash
 .SHELLFLAGS := -eu -o pipefail -c
 
@@ -25,6 +26,11 @@ clients ?= 2
 tasks ?=
 comma := ,
 eval_out ?= runs/eval-$(notdir $(policy))-$(subst $(comma),-,$(suites))
+spec ?= experiments/libero_object_small.json
+# g3vla-experiment run's own flags, e.g. experiment_args="--variants full,baseline --seeds 3"
+experiment_args ?=
+# `out` also names the cache folder above, so only an out= given to make is the experiment's folder.
+experiment_out = $(if $(filter command line environment,$(origin out)),$(out),runs/experiments/$(basename $(notdir $(spec))))
 
 # Python 3.12: python3.12 on PATH (a pyenv shim that has no 3.12 active fails its check), else any
 # pyenv-installed 3.12.
@@ -34,7 +40,7 @@ for p in "$$(command -v python3.12 || true)" "$$(pyenv root 2>/dev/null || echo 
 done; echo "error: Python 3.12 not found (install python3.12 or pyenv install 3.12)" >&2; exit 1
 endef
 
-.PHONY: setup cache train serve openpi-client audit test test-fast bench eval
+.PHONY: setup cache train serve openpi-client audit test test-fast bench eval experiment
 
 $(VENV)/.installed: pyproject.toml
 	@t0=$$(date +%s); py=$$($(find_python312)); \
@@ -89,3 +95,7 @@ bench: setup
 eval: setup
 	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port) & server=$$!; trap 'kill $$server 2>/dev/null' EXIT; \
 	$(VENV)/bin/g3vla-eval libero --server ws://127.0.0.1:$(port) --suites $(suites) --trials-per-task $(trials) $(if $(tasks),--tasks $(tasks),) --clients $(clients) --out $(eval_out)
+
+# make experiment spec=SPEC.json [out=DIR] [experiment_args=...] -- run (or resume) the spec's experiment; results in DIR/results.md
+experiment: setup
+	@$(VENV)/bin/g3vla-experiment run $(spec) --out $(experiment_out) $(experiment_args)

@@ -39,22 +39,6 @@ def _interrupt(signum: int, frame: object) -> None:
     raise KeyboardInterrupt
 
 
-def _server_metadata(server: str, api_key: str | None) -> dict:
-    from evaluation.observation import server_cameras
-    from libero_sim import simulator
-    from serving.client import PolicyClient, PolicyServerError
-
-    try:
-        with PolicyClient(server, api_key, connect_timeout_s=120) as client:
-            metadata = client.metadata
-    except PolicyServerError as exc:
-        raise protocol.EvaluationError(str(exc)) from None
-    server_cameras(metadata)
-    if metadata.get("action_dim", simulator.ACTION_DIM) != simulator.ACTION_DIM:
-        raise protocol.EvaluationError(f"the policy's action_dim is {metadata.get('action_dim')}; LIBERO takes {simulator.ACTION_DIM}")
-    return metadata
-
-
 @main.command()
 @click.option("--server", default="ws://127.0.0.1:8000", show_default=True, help="Policy server address.")
 @click.option("--suites", default=",".join(protocol.SUITES), show_default=True)
@@ -72,42 +56,14 @@ def _server_metadata(server: str, api_key: str | None) -> dict:
 @exit_on_user_error
 def libero(server, suites, tasks, trials_per_task, seed, clients, executor, address, videos_per_task, out, max_steps, api_key, quiet) -> None:
     """Run the LIBERO protocol's trials against a policy server; print the table."""
-    from tqdm.auto import tqdm
-
-    from evaluation import executors, report
-    from evaluation.results import ResultsLog, check_run, pending
-    from evaluation.trial import RunConfig
+    from evaluation import report
+    from evaluation.run import run_trials
 
     # SIGTERM unwinds like Ctrl-C, so client processes are stopped and the results file closed.
     signal.signal(signal.SIGTERM, _interrupt)
     specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task)
-    metadata = _server_metadata(server, api_key)
-    check_run(out, {"seed": seed, "max_steps_override": max_steps, "policy": json.loads(json.dumps(metadata, default=str))})
-    todo = pending(specs, out)
-    click.echo(f"{len(specs) - len(todo)} of {len(specs)} trials already in {out}; running {len(todo)}", err=True)
-    config = RunConfig(server=server, out=str(out), seed=seed, max_steps_override=max_steps, videos_per_task=videos_per_task, api_key=api_key)
-    bar = tqdm(total=len(todo), desc="trials", unit="trial", disable=quiet)
-    wins = [0, 0]
-    with ResultsLog(out) as log:
-
-        def on_result(record: dict) -> None:
-            log.append(record)
-            wins[0] += bool(record["success"])
-            wins[1] += 1
-            bar.set_postfix(success=f"{wins[0]}/{wins[1]} ({wins[0] / wins[1]:.0%})")
-            bar.update()
-
-        try:
-            if executor == "ray":
-                executors.run_ray(todo, config, on_result, address)
-            elif clients == 1:
-                executors.run_in_process(todo, config, on_result)
-            else:
-                executors.run_client_processes(todo, config, clients, on_result)
-        finally:
-            bar.close()
-    summary = report.load_summary(out)
-    report.plot(summary, out / "report.png")
+    summary = run_trials(specs, out, server=server, seed=seed, clients=clients, executor=executor, address=address,
+                         videos_per_task=videos_per_task, max_steps=max_steps, api_key=api_key, progress=not quiet)
     click.echo(report.format_table(summary))
 
 

@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("cache_schemas", "runtime", "teacher", "pipeline", "diagnostics", "libero_sim", "trainer", "serving", "evaluation")
+PACKAGES = ("cache_schemas", "runtime", "teacher", "pipeline", "diagnostics", "libero_sim", "trainer", "serving", "evaluation", "experiment")
 
 # package -> the project packages it may import (itself always allowed).
 ALLOWED: dict[str, set[str]] = {
@@ -23,6 +23,8 @@ ALLOWED: dict[str, set[str]] = {
     "trainer": {"cache_schemas", "runtime"},
     "serving": {"cache_schemas"},
     "evaluation": {"cache_schemas", "runtime", "libero_sim", "serving"},
+    # The top floor (`g3vla-experiment`): every other package's functions; nothing imports it.
+    "experiment": {"cache_schemas", "runtime", "teacher", "pipeline", "diagnostics", "libero_sim", "trainer", "serving", "evaluation"},
 }
 # The one place where a policy is chosen: `g3vla-serve` loads a trained run or the scripted policy.
 FILE_EXCEPTIONS: dict[str, set[str]] = {"serving/cli.py": {"trainer", "libero_sim"}}
@@ -68,7 +70,7 @@ def test_packages_import_only_what_the_design_allows():
     assert violations() == []
 
 
-@pytest.mark.parametrize("package", [p for p in PACKAGES if (ROOT / p).is_dir()])
+@pytest.mark.parametrize("package", [p for p in PACKAGES if (ROOT / p).is_dir() and set(PACKAGES) - ALLOWED[p] - {p}])
 def test_checker_sees_a_forbidden_import(tmp_path, package):
     """The checker itself: a forbidden import planted in a copy of each package is reported, both
     as `import` inside a function and as a relative `from` import."""
@@ -80,6 +82,15 @@ def test_checker_sees_a_forbidden_import(tmp_path, package):
     found = violations(tmp_path)
     assert f"{package}/planted.py imports {forbidden}.x" in found
     assert f"{package}/planted_rel.py imports {forbidden}" in found
+
+
+@pytest.mark.parametrize("package", [p for p in PACKAGES if p != "experiment" and (ROOT / p).is_dir()])
+def test_nothing_imports_the_experiment_package(tmp_path, package):
+    """`experiment` may import every package, and no package may import it."""
+    assert ALLOWED["experiment"] == set(PACKAGES) - {"experiment"}
+    shutil.copytree(ROOT / package, tmp_path / package, ignore=shutil.ignore_patterns("__pycache__"))
+    (tmp_path / package / "planted.py").write_text("from experiment.plan import plan_experiment\n")
+    assert violations(tmp_path) == [f"{package}/planted.py imports experiment.plan"]
 
 
 def test_importing_the_simulator_package_writes_no_file(tmp_path):

@@ -1,0 +1,101 @@
+"""`g3vla-experiment`: run an experiment spec, or report an experiment folder.
+
+    g3vla-experiment run SPEC.json --out DIR [--variants full,baseline,...] [--tasks SUITE:ID,...]
+                         [--trials-per-task N] [--seeds N] [--executor local|ray [--address auto]] [--num-gpus G]
+                         [--parallel] [--quiet]
+    g3vla-experiment report DIR [--json]
+
+Every user error is one `error: ...` line and exit status 1, found before any step runs.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import signal
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import click
+
+from cache_schemas.errors import exit_on_user_error
+
+
+@click.group()
+def main() -> None:
+    """The paper's ablation as one command: recording, caches, a training run per variant and seed, evaluations, results."""
+
+
+def _interrupt(signum: int, frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+@main.command()
+@click.argument("spec_file", type=click.Path(path_type=Path), metavar="SPEC.json")
+@click.option("--out", type=click.Path(path_type=Path), required=True, help="Experiment folder (a rerun resumes it; new variants and seeds add to it).")
+@click.option("--variants", default=None, help="Comma-separated variants to run (default: the spec's).")
+@click.option("--tasks", default=None, metavar="SUITE:ID,...", help="Tasks to record and evaluate (default: the spec's).")
+@click.option("--trials-per-task", type=int, default=None, help="Evaluation trials per task (default: the spec's).")
+@click.option("--seeds", type=int, default=None, help="Seeds 0..N-1 of every variant (default: the spec's).")
+@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
+              help="local: this machine; ray: cache build, training runs and evaluation trials on a Ray cluster.")
+@click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
+@click.option("--num-gpus", type=float, default=0.0, show_default=True, help="GPUs per training run under --executor ray.")
+@click.option("--parallel", is_flag=True, help="Run steps side by side (an evaluation while the next variant trains) on a machine with few cores too.")
+@click.option("--quiet", is_flag=True, help="No progress bars inside the steps (the step lines stay).")
+@exit_on_user_error
+def run(spec_file: Path, out: Path, variants: str | None, tasks: str | None, trials_per_task: int | None, seeds: int | None, executor: str,
+        address: str | None, num_gpus: float, parallel: bool, quiet: bool) -> None:
+    """Run (or resume) every step of the experiment, then write DIR/results.md, results.json and ablation.png."""
+    from experiment.context import Context
+    from experiment.index import write_index
+    from experiment.plan import plan_experiment
+    from experiment.report import RESULTS_MD, write_report
+    from experiment.scheduler import run_plan, side_by_side
+    from experiment.spec import load_spec, with_overrides
+
+    # SIGTERM unwinds like Ctrl-C: the step in progress stops its server and client processes.
+    signal.signal(signal.SIGTERM, _interrupt)
+    out = out.resolve()
+    spec = with_overrides(load_spec(spec_file), variants=variants, tasks=tasks, trials_per_task=trials_per_task, seeds=seeds)
+    plan = plan_experiment(spec, out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_index(plan, out)
+    try:
+        with _ray(executor, address):
+            run_plan(Context(out, plan, progress=not quiet, executor=executor, address=address, num_gpus=num_gpus), side_by_side(parallel, executor))
+    except KeyboardInterrupt:
+        click.echo("interrupted; the same command resumes it (finished steps are kept)", err=True)
+        raise SystemExit(130) from None
+    write_report(out)
+    click.echo(f"results: {out / RESULTS_MD}", err=True)
+    click.echo(str(out))
+
+
+@contextlib.contextmanager
+def _ray(executor: str, address: str | None) -> Iterator[Any]:
+    """One Ray session for the whole run (the steps' own sessions join it)."""
+    if executor != "ray":
+        yield None
+        return
+    from runtime.ray_session import ray_session
+
+    with ray_session(address) as ray:
+        yield ray
+
+
+@main.command("report")
+@click.argument("out", type=click.Path(path_type=Path))
+@click.option("--json", "as_json", is_flag=True, help="Print results.json instead of results.md.")
+@exit_on_user_error
+def report_cmd(out: Path, as_json: bool) -> None:
+    """Write OUT/results.md, results.json and the figures from the experiment folder, and print them."""
+    from experiment.report import format_markdown, write_report
+
+    summary = write_report(out)
+    click.echo(json.dumps(summary, indent=2) if as_json else format_markdown(summary))
+
+
+if __name__ == "__main__":
+    main()

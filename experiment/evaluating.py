@@ -1,0 +1,45 @@
+"""The evaluation step: serve the run's policy (its end, or a checkpoint's policy file) with
+`g3vla-serve` on a free port, run `g3vla-eval libero`'s code path against it (evaluation/run.py)
+with the step's folder as the results folder, so `g3vla-eval report STEP_DIR` reads it and a rerun
+resumes its trials; the server is stopped however the step ends."""
+
+from __future__ import annotations
+
+import secrets
+
+from experiment.context import Context
+from experiment.server import policy_server
+from experiment.steps import Step
+from experiment.training import checkpoint_policy_path
+
+SERVER_LOG = "server.log"
+
+
+def eval_step(step: Step, ctx: Context) -> None:
+    from evaluation.run import run_trials
+    from trainer.policy_file import POLICY_FILE
+
+    i = step.inputs
+    run = ctx.dep_folder(step)
+    policy = run / POLICY_FILE if i["checkpoint"] is None else checkpoint_policy_path(run, i["checkpoint"])
+    out = ctx.folder(step.key)
+    host, api_key = server_address(ctx)
+    with policy_server(policy, out / SERVER_LOG, host=host, device=i["device"], api_key=api_key) as url:
+        run_trials(trial_specs(i["tasks"], i["trials_per_task"]), out, server=url, seed=i["seed"], clients=step.options["clients"],
+                   executor=ctx.executor, address=ctx.address, videos_per_task=i["videos_per_task"], max_steps=i["max_steps"],
+                   api_key=api_key, progress=ctx.progress)
+
+
+def trial_specs(tasks: list[list], trials_per_task: int) -> list:
+    """The trials of `tasks` ([suite, id] pairs, any suites), in the protocol's order per task."""
+    from evaluation.protocol import trial_specs as protocol_specs
+
+    return [spec for suite, task_id in tasks for spec in protocol_specs([suite], [task_id], trials_per_task)]
+
+
+def server_address(ctx: Context) -> tuple[str, str | None]:
+    """Where the server listens: 127.0.0.1 for clients on this machine; for Ray clients on other
+    machines of a cluster, this node's address, behind a one-off API key."""
+    if ctx.executor != "ray" or ctx.address is None:
+        return "127.0.0.1", None
+    return ctx.ray().util.get_node_ip_address(), secrets.token_hex(16)

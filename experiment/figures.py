@@ -1,0 +1,93 @@
+"""The experiment's figures (matplotlib, Agg): the ablation in the shape of the paper's figure (one
+bar per variant with its 95% Wilson interval, dashed lines at the baseline's and the full model's
+rates), the training loss of every run, and success against training step when checkpoints were
+evaluated."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+ABLATION, LOSSES, SUCCESS_VS_STEP = "ablation.png", "loss_curves.png", "success_vs_step.png"
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def ablation_figure(summary: dict[str, Any], path: Path) -> Path:
+    plt = _pyplot()
+    shown = [v for v in summary["variants"] if v["pooled"]]
+    rates = [v["pooled"]["rate"] for v in shown]
+    # Clipped: at 0 or n successes the interval's end equals the rate up to rounding.
+    errors = [[max(0.0, v["pooled"]["rate"] - v["pooled"]["ci95"][0]) for v in shown], [max(0.0, v["pooled"]["ci95"][1] - v["pooled"]["rate"]) for v in shown]]
+    fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(shown) + 2), 4.2))
+    colours = ["tab:gray" if v["name"] == summary["baseline"] else "tab:blue" for v in shown]
+    ax.bar(range(len(shown)), rates, yerr=errors, capsize=4, color=colours)
+    for name, style in ((summary["baseline"], "tab:gray"), ("full", "tab:red")):
+        row = next((v for v in shown if v["name"] == name), None)
+        if row is not None:
+            ax.axhline(row["pooled"]["rate"], linestyle="--", linewidth=1, color=style, label=f"{name} {row['pooled']['rate']:.1%}")
+    ax.set_xticks(range(len(shown)), [f"{v['name']}\n{v['pooled']['successes']}/{v['pooled']['trials']}" for v in shown], fontsize=8)
+    ax.set_ylim(0, 1.05)
+    ax.set_ylabel("success rate (95% Wilson interval)")
+    ax.set_title(f"{summary['experiment']}: ablation")
+    if ax.get_legend_handles_labels()[0]:
+        ax.legend(loc="upper right", fontsize=8)
+    return _save(fig, plt, path)
+
+
+def loss_figure(summary: dict[str, Any], out: Path, path: Path) -> Path | None:
+    """Total loss against step of every run, one colour per variant; None when no run logged any."""
+    from trainer.metrics import read_metrics
+
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    drawn = False
+    for i, variant in enumerate(summary["variants"]):
+        for run in variant["training"]:
+            records = read_metrics(out / run["run"] / "metrics.jsonl")
+            if records:
+                label = variant["name"] if run is variant["training"][0] else None
+                ax.plot([r["step"] for r in records], [r["loss"] for r in records], color=f"C{i}", linewidth=1, label=label)
+                drawn = True
+    if not drawn:
+        plt.close(fig)
+        return None
+    ax.set_yscale("log")
+    ax.set_xlabel("step")
+    ax.set_ylabel("loss (lambda_act L_act + lambda_distill L_distill)")
+    ax.set_title(f"{summary['experiment']}: training loss")
+    ax.legend(fontsize=8)
+    return _save(fig, plt, path)
+
+
+def success_vs_step_figure(summary: dict[str, Any], path: Path) -> Path | None:
+    """Success (pooled over seeds) at each evaluated checkpoint; None without intermediate checkpoints."""
+    curves = [v for v in summary["variants"] if len(v["checkpoints"]) > 1]
+    if not curves:
+        return None
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(7, 4.2))
+    for i, v in enumerate(curves):
+        steps = [c["step"] for c in v["checkpoints"]]
+        ax.errorbar(steps, [c["rate"] for c in v["checkpoints"]], capsize=3, marker="o", color=f"C{i}", label=v["name"],
+                    yerr=[[max(0.0, c["rate"] - c["ci95"][0]) for c in v["checkpoints"]], [max(0.0, c["ci95"][1] - c["rate"]) for c in v["checkpoints"]]])
+    ax.set_ylim(0, 1.05)
+    ax.set_xlabel("training step")
+    ax.set_ylabel("success rate (95% Wilson interval)")
+    ax.set_title(f"{summary['experiment']}: success during training")
+    ax.legend(fontsize=8)
+    return _save(fig, plt, path)
+
+
+def _save(fig, plt, path: Path) -> Path:
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,243 @@
+"""A spec -> the experiment's steps, each keyed by its inputs (experiment/steps.py), in an order
+where every step comes after the steps it reads:
+
+    record                              (data.record; none for data.dataset)
+    cache <teacher>                     the spec's cache; pi3x (and the sim_depth one it is aligned
+    align pi3x                          to) when a pi3x variant is asked for
+    train <variant>-seed<k>             one per (variant, seed)
+    eval <variant>-seed<k>[-step<N>]    the run's policy, and its checkpoints at evaluation.checkpoints
+
+Everything that can be checked is checked here, before any step runs: the tasks against LIBERO, each
+variant's recipe by `trainer.recipe.recipe_from_dict`, the checkpoint steps, the teacher options.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from cache_schemas.errors import G3VLAError
+from experiment.spec import DatasetData, ExperimentSpec, RecordData, Task, resolve_path
+from experiment.steps import Step
+from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant_recipe
+
+# Recipe keys that change how a run goes, not what it computes (trainer.train.resume_point ignores
+# them too): a spec that changes them keeps its runs.
+RUN_ONLY_RECIPE_KEYS = ("workers", "log_every", "checkpoint_every")
+BASELINE = "baseline"
+
+
+@dataclass(frozen=True)
+class Run:
+    """One (variant, seed): its training step and its evaluation steps by checkpoint (None: the end)."""
+
+    variant: str
+    seed: int
+    train: str
+    evals: dict[int | None, str]
+
+
+@dataclass
+class Plan:
+    spec: ExperimentSpec
+    dataset_root: Path  # where the training data is, or will be once recorded
+    steps: dict[str, Step] = field(default_factory=dict)  # by key, in run order
+    runs: list[Run] = field(default_factory=list)
+
+    def add(self, step: Step) -> Step:
+        """The step, or the equal one already planned (two variants with one recipe share a run)."""
+        return self.steps.setdefault(step.key, step)
+
+    def folder(self, out: Path, key: str) -> Path:
+        return Path(out) / self.steps[key].folder_name
+
+
+def plan_experiment(spec: ExperimentSpec, out: Path) -> Plan:
+    # The checks that need no LIBERO, dataset or torch first: a typo costs no waiting.
+    _check_variants(spec)
+    recipe = _base_recipe(spec)
+    data_ref, plan = _data(spec, Path(out))
+    caches = _caches(spec, plan, data_ref)
+    tasks = evaluation_tasks(spec)
+    for variant in spec.variants:
+        patched = variant_recipe(recipe, variant)
+        cache = caches[variant_cache(variant)]
+        checkpoints = checkpoints_of(spec, variant.name)
+        for seed in spec.seeds:
+            train = plan.add(_train_step(variant.name, seed, {**patched, "seed": seed}, cache, checkpoints))
+            evals = {k: plan.add(_eval_step(spec, train, k, tasks)).key for k in (None, *checkpoints)}
+            plan.runs.append(Run(variant.name, seed, train.key, evals))
+    return plan
+
+
+def checkpoints_of(spec: ExperimentSpec, variant: str) -> tuple[int, ...]:
+    """The checkpoint steps evaluated for a variant (evaluation.checkpoint_variants; all by default)."""
+    chosen = spec.evaluation.checkpoint_variants
+    return spec.evaluation.checkpoints if chosen is None or variant in chosen else ()
+
+
+def _check_variants(spec: ExperimentSpec) -> None:
+    """Every variant is built in or defined by the spec; the pi3x ones need the teacher's checkpoint."""
+    unknown = sorted(set(spec.evaluation.checkpoint_variants or ()) - {v.name for v in spec.variants})
+    if unknown:
+        raise G3VLAError(f"evaluation.checkpoint_variants names {', '.join(unknown)}, which the experiment does not run")
+    pi3x = sorted(v.name for v in spec.variants if variant_cache(v) != MAIN)
+    if pi3x and spec.pi3x_checkpoint is None:
+        raise G3VLAError(f"variant(s) {', '.join(pi3x)} need \"pi3x_checkpoint\": PATH (the released model.safetensors) in the spec")
+
+
+def evaluation_tasks(spec: ExperimentSpec) -> tuple[Task, ...]:
+    """The evaluation's tasks (default: the recorded ones), checked against LIBERO's task lists."""
+    from evaluation.protocol import trial_specs
+
+    tasks = spec.evaluation.tasks
+    if tasks is None:
+        if not isinstance(spec.data, RecordData):
+            raise G3VLAError("evaluation.tasks is required when the data is an existing dataset")
+        tasks = spec.data.tasks
+    if len(set(tasks)) != len(tasks):
+        raise G3VLAError("evaluation.tasks names a task twice")
+    for suite, task_id in tasks:
+        trial_specs([suite], [task_id], spec.evaluation.trials_per_task)
+    return tasks
+
+
+def _data(spec: ExperimentSpec, out: Path) -> tuple[dict[str, Any], Plan]:
+    """What the caches are built from: the record step's key, or the dataset's identity."""
+    if isinstance(spec.data, RecordData):
+        record = _record_step(spec.data)
+        plan = Plan(spec, (out / record.folder_name / "dataset").resolve())
+        plan.add(record)
+        return {"record": record.key}, plan
+    from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
+    from pipeline.datasets import resolve_dataset
+
+    root, profile = resolve_dataset(str(resolve_path(spec.data.path, spec.folder)), _profile_arg(spec.data, spec.folder))
+    attrs = {k: v for k, v in json.loads(json.dumps(profile.as_attrs())).items() if k != "origin"}  # where its file lies does not matter
+    fingerprint = dataset_fingerprint(root, profile_feature_keys(profile.as_attrs()))
+    return {"dataset": {"path": str(root.resolve()), "fingerprint": fingerprint, "profile": attrs}}, Plan(spec, root.resolve())
+
+
+def _profile_arg(data: DatasetData, folder: Path) -> str | None:
+    """A built-in profile's name as it is; a profile file resolved like the spec's other paths."""
+    if data.profile is None or not data.profile.endswith(".json"):
+        return data.profile
+    return str(resolve_path(Path(data.profile), folder))
+
+
+def _record_step(data: RecordData) -> Step:
+    from evaluation.protocol import IMAGE_SIZE
+    from libero_sim.recorder import KEEP, MIN_EPISODE_FRAMES, PLACEMENTS, check_task
+
+    tasks = [check_task(suite, task_id) for suite, task_id in data.tasks]
+    if len(set(tasks)) != len(tasks):
+        raise G3VLAError("data.record.tasks names a task twice")
+    if data.placements not in PLACEMENTS:
+        raise G3VLAError(f"data.record.placements {data.placements!r}: expected one of {', '.join(PLACEMENTS)}")
+    if data.keep not in KEEP:
+        raise G3VLAError(f"data.record.keep {data.keep!r}: expected one of {', '.join(KEEP)}")
+    if data.max_steps < MIN_EPISODE_FRAMES:
+        raise G3VLAError(f"data.record.max_steps {data.max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames")
+    # The recorded size is the evaluation's render size, so the policy trains on the images it is tested on.
+    inputs = {"tasks": [list(t) for t in tasks], "episodes_per_task": data.episodes_per_task, "placements": data.placements,
+              "keep": data.keep, "max_steps": data.max_steps, "seed": data.seed, "size": IMAGE_SIZE}
+    return Step("record", "libero", inputs, options={"workers": data.workers})
+
+
+def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any]) -> dict[str, Step]:
+    """The caches the variants train on, by variant_cache's names."""
+    deps = tuple(data_ref.values()) if "record" in data_ref else ()
+    main = plan.add(_cache_step(spec, spec.cache.teacher, spec.cache.options, data_ref, deps))
+    caches = {MAIN: main}
+    wanted = {variant_cache(v) for v in spec.variants}
+    if wanted & {PI3X, PI3X_ALIGNED}:
+        caches[PI3X] = plan.add(_cache_step(spec, "pi3x", {"checkpoint": str(spec.pi3x_checkpoint)}, data_ref, deps))
+    if PI3X_ALIGNED in wanted:
+        # Aligned to simulator depth: the spec's own cache when it is one, else one made for this.
+        gt = main if spec.cache.teacher == "sim_depth" else plan.add(_cache_step(spec, "sim_depth", {}, data_ref, deps))
+        from diagnostics.align import METHOD
+
+        inputs = {"teacher_cache": caches[PI3X].key, "gt_cache": gt.key, "method": METHOD}
+        caches[PI3X_ALIGNED] = plan.add(Step("align", "pi3x", inputs, deps=(caches[PI3X].key, gt.key)))
+    return caches
+
+
+def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], data_ref: dict[str, Any], deps: tuple[str, ...]) -> Step:
+    from teacher.registry import TeacherSpec
+
+    own = TeacherSpec(teacher, options).own_options()  # an unknown option, or another teacher's, is an error here
+    resolved = {name: _file_identity(value, spec.folder) if _is_path_option(teacher, name) and value is not None else value for name, value in own.items()}
+    inputs = {"data": data_ref, "teacher": teacher, "options": resolved, "shard_size": spec.cache.shard_size, "device": spec.cache.device,
+              "with_rgb": True, "output_transform": "none"}
+    profile = _profile_arg(spec.data, spec.folder) if isinstance(spec.data, DatasetData) else None
+    run = {"profile": profile, "executor": spec.cache.executor, "workers": spec.cache.workers, "batch_size": spec.cache.batch_size}
+    return Step("cache", teacher, inputs, deps=deps, options=run)
+
+
+def _is_path_option(teacher: str, name: str) -> bool:
+    from teacher.registry import TeacherSpec
+
+    return any(o.name == name and o.kind == "path" for o in TeacherSpec(teacher).plugin.options)
+
+
+def _file_identity(value: Any, folder: Path) -> dict[str, Any]:
+    """A file option (a checkpoint) as the key sees it: where it is, its size and modification time
+    (hashing gigabytes on every run would cost more than the check is worth; the build itself
+    refuses to resume a cache made from another checkpoint)."""
+    path = resolve_path(Path(value), folder)
+    if not path.is_file():
+        raise G3VLAError(f"no file at {path} (a teacher option of the spec)")
+    stat = path.stat()
+    return {"path": str(path), "size": stat.st_size, "mtime_ns": stat.st_mtime_ns}
+
+
+def _base_recipe(spec: ExperimentSpec) -> dict[str, Any]:
+    from experiment.variants import deep_merge
+
+    path = resolve_path(spec.recipe, spec.folder)
+    try:
+        recipe = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise G3VLAError(f"recipe {spec.recipe} does not exist (looked beside the spec, in the repository and in the working directory)") from None
+    except json.JSONDecodeError as exc:
+        raise G3VLAError(f"recipe {path} is not valid JSON: {exc}") from None
+    if not isinstance(recipe, dict) or not isinstance(recipe.get("stages"), list) or not recipe["stages"]:
+        raise G3VLAError(f"recipe {path}: expected an object with a list of stages")
+    return deep_merge(recipe, spec.recipe_overrides)
+
+
+def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Step, checkpoints: tuple[int, ...]) -> Step:
+    """The recipe's seed is the run's seed."""
+    from trainer.recipe import recipe_from_dict
+
+    name = f"{variant}-seed{seed}"
+    recipe = recipe_from_dict(recipe_dict, f"variant {variant!r}'s recipe")
+    check_checkpoints(recipe, checkpoints, name)
+    full = recipe.as_dict()
+    keyed = {k: v for k, v in full.items() if k not in RUN_ONLY_RECIPE_KEYS}
+    return Step("train", name, {"cache": cache.key, "recipe": keyed, "checkpoints": list(checkpoints)}, deps=(cache.key,),
+                options={"recipe": full}, lane="train")
+
+
+def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
+    """Each checkpoint step must be one the trainer saves (every checkpoint_every steps and at the
+    end of each stage) and come before the run's end, whose policy is evaluated anyway."""
+    ends, total = [], 0
+    for stage in recipe.stages:
+        total += stage.steps
+        ends.append(total)
+    for k in checkpoints:
+        if k >= total or (k % recipe.checkpoint_every and k not in ends):
+            raise G3VLAError(f"evaluation.checkpoints: step {k} is not a checkpoint of run {name} (it saves every {recipe.checkpoint_every} "
+                             f"steps and at its stage ends {ends}, and trains {total} steps)")
+
+
+def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks: tuple[Task, ...]) -> Step:
+    ev = spec.evaluation
+    trials = ev.trials_per_task if checkpoint is None or ev.checkpoint_trials_per_task is None else ev.checkpoint_trials_per_task
+    inputs = {"train": train.key, "checkpoint": checkpoint, "tasks": [list(t) for t in tasks], "trials_per_task": trials,
+              "seed": ev.seed, "max_steps": ev.max_steps, "videos_per_task": ev.videos_per_task, "device": ev.device}
+    name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"
+    return Step("eval", name, inputs, deps=(train.key,), options={"clients": ev.clients}, lane="eval")

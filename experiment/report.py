@@ -1,0 +1,85 @@
+"""`g3vla-experiment report DIR` (and the end of every `run`): DIR/results.json, DIR/results.md and
+the figures, from the experiment folder alone (experiment/results.py)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+from experiment.figures import ABLATION, LOSSES, SUCCESS_VS_STEP, ablation_figure, loss_figure, success_vs_step_figure
+from experiment.results import summarize
+from experiment.scheduler import seconds
+from experiment.steps import write_json_atomic
+
+RESULTS_JSON, RESULTS_MD = "results.json", "results.md"
+
+
+def write_report(out: Path) -> dict[str, Any]:
+    out = Path(out)
+    summary = summarize(out)
+    figures = {}
+    if any(v["pooled"] for v in summary["variants"]):
+        figures["ablation"] = ablation_figure(summary, out / ABLATION).name
+    for name, made in (("losses", loss_figure(summary, out, out / LOSSES)), ("success_vs_step", success_vs_step_figure(summary, out / SUCCESS_VS_STEP))):
+        if made is not None:
+            figures[name] = made.name
+    summary["figures"] = figures
+    write_json_atomic(out / RESULTS_JSON, summary)
+    (out / RESULTS_MD).write_text(format_markdown(summary))
+    return summary
+
+
+def _interval(ci: list[float]) -> str:
+    return f"[{ci[0]:.1%}, {ci[1]:.1%}]"
+
+
+def _seeds(spread: dict[str, Any]) -> str:
+    if not spread["seeds"]:
+        return "-"
+    sd = f" ± {spread['sd']:.1%}" if spread["sd"] is not None else ""
+    return f"{spread['mean']:.1%}{sd} ({spread['seeds']} seed{'s' if spread['seeds'] > 1 else ''})"
+
+
+def _difference(diff: dict[str, Any] | None) -> str:
+    return "-" if diff is None else f"{diff['difference']:+.1%} [{diff['ci95'][0]:+.1%}, {diff['ci95'][1]:+.1%}]"
+
+
+def format_markdown(summary: dict[str, Any]) -> str:
+    variants = summary["variants"]
+    tasks = sorted({(t["suite"], t["task_id"]) for v in variants for t in v["tasks"]})
+    lines = [f"# Experiment {summary['experiment']}", ""]
+    if not summary["protocol_step_limits"]:
+        lines += ["Step limits overridden (evaluation.max_steps): not the paper's protocol.", ""]
+    head = ["variant", "success", "95% Wilson", "over seeds (mean ± sd)", f"vs {summary['baseline'] or 'baseline'} [95%]", *(f"{s} {t}" for s, t in tasks)]
+    lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for v in variants:
+        by_task = {(t["suite"], t["task_id"]): t for t in v["tasks"]}
+        if v["pooled"] is None:
+            lines.append("| " + " | ".join([v["name"], "pending", *["-"] * (len(head) - 2)]) + " |")
+            continue
+        p = v["pooled"]
+        cells = [v["name"] + ("" if v["complete"] else " (partial)"), f"{p['successes']}/{p['trials']} ({p['rate']:.1%})", _interval(p["ci95"]),
+                 _seeds(v["over_seeds"]), _difference(v["vs_baseline"])]
+        cells += [f"{by_task[t]['successes']}/{by_task[t]['trials']} {_interval(by_task[t]['ci95'])}" if t in by_task else "-" for t in tasks]
+        lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", f"Difference to the baseline: {summary['difference_method']}.", ""]
+    for name, title in (("ablation", "Ablation"), ("losses", "Training loss"), ("success_vs_step", "Success during training")):
+        if name in summary.get("figures", {}):
+            lines += [f"![{title}]({summary['figures'][name]})", ""]
+    lines += ["## Training runs", "", "| variant | seed | steps | final loss | wall | loss curve |", "|---|---|---|---|---|---|"]
+    for v in variants:
+        for t in v["training"]:
+            loss = "-" if t["final_loss"] is None else f"{t['final_loss']:.4f}"
+            curve = f"[loss.png]({t['loss_curve']})" if t["loss_curve"] else "-"
+            lines.append(f"| {v['name']} | {t['seed']} | {t['steps']} | {loss} | {seconds(t['wall_s']) if t['wall_s'] is not None else '-'} | {curve} |")
+    checkpointed = [v for v in variants if len(v["checkpoints"]) > 1]
+    if checkpointed:
+        lines += ["", "## Success by training step", "", "| variant | step | success | 95% Wilson |", "|---|---|---|---|"]
+        for v in checkpointed:
+            lines += [f"| {v['name']} | {c['step']} | {c['successes']}/{c['trials']} ({c['rate']:.1%}) | {_interval(c['ci95'])} |" for c in v["checkpoints"]]
+    lines += ["", "## Steps", "", "Wall time of the attempt that finished each step (an interrupted attempt's time is not counted).", "",
+              "| step | folder | status | wall |", "|---|---|---|---|"]
+    for s in summary["steps"]:
+        wall = seconds(s["wall_s"]) + (" (resumed)" if s["resumed"] else "") if s["wall_s"] is not None else "-"
+        lines.append(f"| {s['kind']} {s['name']} | {s['folder']} | {s['status']} | {wall} |")
+    return "\n".join(lines) + "\n"

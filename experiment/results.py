@@ -1,0 +1,111 @@
+"""An experiment's results, from its folder alone (steps.json and the step folders): per variant
+the success per task and pooled over all trials of all seeds with 95% Wilson intervals, the rate of
+each seed and their spread, the difference to the baseline with its interval, success at each
+evaluated checkpoint, and the wall time of every step. Only finished evaluations count (an
+unfinished one would weigh its tasks unevenly); variants without one are listed as pending."""
+
+from __future__ import annotations
+
+import json
+from collections import defaultdict
+from pathlib import Path
+from typing import Any
+
+from evaluation.protocol import MAX_STEPS
+from evaluation.results import read_results
+from experiment.index import EVALS, RUNS, read_index
+from experiment.stats import DIFFERENCE_METHOD, newcombe_difference, rate, seed_spread
+from experiment.steps import STEP_FILE, is_done, read_done
+
+
+def summarize(out: Path) -> dict[str, Any]:
+    out = Path(out)
+    index = read_index(out)
+    steps = [_step_status(out, s) for s in index["steps"]]
+    variants = [_variant(out, index, name) for name in index["variants"]]
+    by_name = {v["name"]: v for v in variants}
+    baseline = by_name.get(index["baseline"]) if index["baseline"] else None
+    for v in variants:
+        v["vs_baseline"] = _difference(v, baseline)
+    records = [r for v in variants for r in v.pop("_records")]
+    return {
+        "experiment": index["experiment"],
+        "baseline": index["baseline"],
+        "difference_method": DIFFERENCE_METHOD,
+        "protocol_step_limits": all(r["max_steps"] == MAX_STEPS.get(r["suite"]) for r in records),
+        "variants": variants,
+        "steps": steps,
+        "spec": index["spec"],
+    }
+
+
+def _step_status(out: Path, step: dict[str, Any]) -> dict[str, Any]:
+    folder = out / step["folder"]
+    done = read_done(folder)
+    status = "done" if done else "started" if (folder / STEP_FILE).is_file() else "pending"
+    return {"kind": step["kind"], "name": step["name"], "folder": step["folder"], "status": status,
+            "wall_s": done["wall_s"] if done else None, "resumed": done["resumed"] if done else None}
+
+
+def _variant(out: Path, index: dict[str, Any], name: str) -> dict[str, Any]:
+    runs = [r for r in index["runs"] if r["variant"] == name]
+    per_seed, checkpoints, records = [], defaultdict(list), []
+    for run in runs:
+        for ev in run["evals"]:
+            if not is_done(out / ev["folder"]):
+                continue
+            found = read_results(out / ev["folder"])
+            step = ev["checkpoint"] if ev["checkpoint"] is not None else _total_steps(out / run["train"])
+            checkpoints[step] += found
+            if ev["checkpoint"] is None:
+                records += found
+                per_seed.append({"seed": run["seed"], **rate(_wins(found), len(found)), "eval": f"{EVALS}/{name}-seed{run['seed']}",
+                                 "eval_wall_s": read_done(out / ev["folder"])["wall_s"]})
+    return {
+        "name": name,
+        "complete": len(per_seed) == len(runs),
+        "pooled": rate(_wins(records), len(records)) if records else None,
+        "tasks": _tasks(records),
+        "per_seed": per_seed,
+        "over_seeds": seed_spread([s["rate"] for s in per_seed]),
+        "checkpoints": [{"step": k, **rate(_wins(rs), len(rs))} for k, rs in sorted(checkpoints.items())],
+        "training": [_training(out, name, run) for run in runs],
+        "_records": records,
+    }
+
+
+def _tasks(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    by_task: dict[tuple[str, int], list] = defaultdict(list)
+    for r in records:
+        by_task[(r["suite"], r["task_id"])].append(r)
+    return [{"suite": s, "task_id": t, "task": rs[0]["task"], **rate(_wins(rs), len(rs))} for (s, t), rs in sorted(by_task.items())]
+
+
+def _training(out: Path, variant: str, run: dict[str, Any]) -> dict[str, Any]:
+    from trainer.metrics import read_metrics
+
+    folder = out / run["train"]
+    done = read_done(folder)
+    metrics = read_metrics(folder / "metrics.jsonl")
+    link = f"{RUNS}/{variant}-seed{run['seed']}"
+    return {"seed": run["seed"], "run": link, "steps": _total_steps(folder), "wall_s": done["wall_s"] if done else None,
+            "final_loss": metrics[-1]["loss"] if metrics else None, "loss_curve": f"{link}/loss.png" if (folder / "loss.png").is_file() else None}
+
+
+def _total_steps(train_folder: Path) -> int | None:
+    """The run's steps, from the recipe in its step.json (None before the step first started)."""
+    path = train_folder / STEP_FILE
+    if not path.is_file():
+        return None
+    return sum(s["steps"] for s in json.loads(path.read_text())["options"]["recipe"]["stages"])
+
+
+def _difference(variant: dict[str, Any], baseline: dict[str, Any] | None) -> dict[str, Any] | None:
+    if baseline is None or variant is baseline or not variant["pooled"] or not baseline["pooled"]:
+        return None
+    a, b = variant["pooled"], baseline["pooled"]
+    return newcombe_difference(a["successes"], a["trials"], b["successes"], b["trials"])
+
+
+def _wins(records: list[dict[str, Any]]) -> int:
+    return sum(bool(r["success"]) for r in records)

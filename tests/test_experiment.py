@@ -1,0 +1,295 @@
+"""`g3vla-experiment` as a user runs it, on a micro spec: 2 recorded episodes of 5 steps, a
+3 + 3-step run of a tiny recipe per variant, one evaluation trial of 5 steps. One experiment folder
+serves the module: it is SIGKILLed in the middle of training, then in the middle of evaluation, and
+run to the end; later tests add a variant to it. Bad input is one `error:` line before anything runs."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import subprocess
+import sys
+import time
+from pathlib import Path
+from types import SimpleNamespace
+
+import psutil
+import pytest
+
+pytest.importorskip("libero")
+
+from click.testing import CliRunner
+from conftest import REPO, assert_one_line_error
+
+from evaluation.results import read_results
+from experiment.cli import main
+
+EXPERIMENT = [sys.executable, "-m", "experiment.cli"]
+TRAIN_STEPS = 6
+
+
+def micro_recipe() -> dict:
+    """trainer/recipes/small_cpu.json shrunk to seconds: tiny sizes, 3 + 3 steps, checkpoints at the stage ends."""
+    recipe = json.loads((REPO / "trainer/recipes/small_cpu.json").read_text())
+    recipe.update(name="micro", batch_size=2, chunk_size=4, log_every=1, checkpoint_every=1000)
+    recipe["stages"][0].update(steps=3, warmup=1)
+    recipe["stages"][1].update(steps=3, warmup=1)
+    recipe["geometry"].update(heads=2)
+    recipe["point_head"] = {"width": 32, "depth": 1, "heads": 2, "mlp_ratio": 4.0, "layerscale": 0.01, "channels": [16, 8, 8]}
+    recipe["small"] = {"width": 32, "depth": 1, "heads": 2, "prefix_depth": 1, "expert_width": 32, "expert_depth": 1, "expert_heads": 2,
+                       "text_length": 24, "patch": 14}
+    return recipe
+
+
+def micro_spec(**changes) -> dict:
+    spec = {
+        "name": "micro",
+        "data": {"record": {"tasks": ["libero_object:0"], "episodes_per_task": 2, "placements": "fresh", "keep": "all", "max_steps": 5, "workers": 1}},
+        "cache": {"teacher": "sim_depth", "shard_size": 8, "executor": "serial"},
+        "recipe": "recipe.json",  # beside the spec
+        "variants": ["full", "baseline"],
+        "seeds": 1,
+        "evaluation": {"trials_per_task": 1, "clients": 1, "max_steps": 5, "videos_per_task": 0},
+    }
+    spec.update(changes)
+    return spec
+
+
+def write_spec(folder: Path, **changes) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "recipe.json").write_text(json.dumps(micro_recipe()))
+    path = folder / "micro.json"
+    path.write_text(json.dumps(micro_spec(**changes)))
+    return path
+
+
+def start(spec: Path, out: Path, log: Path, *args: str) -> subprocess.Popen:
+    with open(log, "w") as sink:
+        return subprocess.Popen([*EXPERIMENT, "run", str(spec), "--out", str(out), "--quiet", *args], cwd=REPO, stdout=subprocess.DEVNULL, stderr=sink)
+
+
+def run_to_end(spec: Path, out: Path, log: Path, *args: str) -> str:
+    proc = start(spec, out, log, *args)
+    assert proc.wait(timeout=900) == 0, log.read_text()[-3000:]
+    return log.read_text()
+
+
+def wait_for(condition, proc: subprocess.Popen, log: Path, what: str, timeout: float = 600) -> None:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if condition():
+            return
+        if proc.poll() is not None:
+            raise AssertionError(f"the experiment exited ({proc.returncode}) before {what}:\n{log.read_text()[-3000:]}")
+        time.sleep(0.05)
+    raise AssertionError(f"no {what} within {timeout} s")
+
+
+def one(out: Path, pattern: str) -> Path:
+    found = list(out.glob(pattern))
+    assert len(found) == 1, (pattern, found)
+    return found[0]
+
+
+def done_mtimes(out: Path) -> dict[str, int]:
+    return {p.parent.name: p.stat().st_mtime_ns for p in out.glob("*/done.json")}
+
+
+@pytest.fixture(scope="module")
+def experiment(tmp_path_factory) -> SimpleNamespace:
+    """The micro experiment, SIGKILLed once in the middle of training and once in the middle of
+    evaluation, then run to the end; with each run's stderr."""
+    from trainer.checkpoint import latest_checkpoint
+
+    base = tmp_path_factory.mktemp("experiment")
+    spec, out = write_spec(base / "spec"), base / "out"
+
+    # 1. Killed in the middle of training: the first checkpoint exists, the run is not finished.
+    proc = start(spec, out, base / "1.log")
+    wait_for(lambda: any(latest_checkpoint(p) for p in out.glob("train-full-seed0-*")), proc, base / "1.log", "a training checkpoint")
+    psutil.Process(proc.pid).suspend()
+    assert not (one(out, "train-full-seed0-*") / "policy.safetensors").exists()
+    proc.kill()
+    proc.wait()
+
+    # 2. Killed in the middle of evaluation: its policy server is up, no trial is finished.
+    proc = start(spec, out, base / "2.log")
+    wait_for(lambda: any("serving" in p.read_text() for p in out.glob("eval-full-seed0-*/server.log")), proc, base / "2.log", "a serving policy server")
+    experiment_process = psutil.Process(proc.pid)
+    experiment_process.suspend()
+    servers = [p for p in experiment_process.children(recursive=True) if "serving.cli" in " ".join(p.cmdline())]
+    assert len(servers) == 1 and read_results(one(out, "eval-full-seed0-*")) == []
+    proc.kill()
+    proc.wait()
+    _, alive = psutil.wait_procs(servers, timeout=30)
+
+    # 3. Run to the end.
+    last = run_to_end(spec, out, base / "3.log")
+    return SimpleNamespace(base=base, spec=spec, out=out, logs=[(base / f"{k}.log").read_text() for k in (1, 2)] + [last], servers_left=alive)
+
+
+@pytest.mark.slow
+def test_results_hold_every_variant_with_wilson_intervals(experiment) -> None:
+    out = experiment.out
+    results = json.loads((out / "results.json").read_text())
+    assert [v["name"] for v in results["variants"]] == ["full", "baseline"]
+    for v in results["variants"]:
+        assert v["complete"] and v["pooled"]["trials"] == 1
+        lo, hi = v["pooled"]["ci95"]
+        assert 0.0 <= lo <= v["pooled"]["rate"] <= hi <= 1.0 and hi > lo
+        assert [(t["suite"], t["task_id"], t["trials"]) for t in v["tasks"]] == [("libero_object", 0, 1)]
+        assert v["training"][0]["steps"] == TRAIN_STEPS and v["training"][0]["loss_curve"] == f"runs/{v['name']}-seed0/loss.png"
+    full = results["variants"][0]
+    assert full["vs_baseline"]["ci95"][0] <= full["vs_baseline"]["difference"] <= full["vs_baseline"]["ci95"][1]
+    assert results["variants"][1]["vs_baseline"] is None
+    assert all(s["status"] == "done" and s["wall_s"] > 0 for s in results["steps"])
+    assert {s["kind"] for s in results["steps"]} == {"record", "cache", "train", "eval"}
+    for figure in ("ablation.png", "loss_curves.png"):
+        assert (out / figure).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    assert "| full |" in (out / "results.md").read_text() and (out / "runs/baseline-seed0/policy.safetensors").is_file()
+
+    from evaluation.cli import main as eval_cli
+
+    report = CliRunner().invoke(eval_cli, ["report", str(out / "evals/full-seed0")])
+    assert report.exit_code == 0 and "libero_object task 0" in report.output, report.output
+    again = CliRunner().invoke(main, ["report", str(out), "--json"])
+    assert again.exit_code == 0 and json.loads(again.stdout)["variants"][0]["pooled"] == full["pooled"]
+
+
+@pytest.mark.slow
+def test_a_sigkilled_experiment_resumes_where_it_was(experiment) -> None:
+    from trainer.metrics import read_metrics
+
+    training_killed, evaluation_killed, last = experiment.logs
+    assert "done  record libero" in training_killed and "done  cache sim_depth" in training_killed
+    # The rerun after the kill in training: the data steps are not redone, training goes on from its checkpoint.
+    assert "skip  record libero" in evaluation_killed and "skip  cache sim_depth" in evaluation_killed
+    assert "start train full-seed0 (resuming)" in evaluation_killed and "resuming train-full-seed0-" in evaluation_killed
+    assert "done  train full-seed0" in evaluation_killed
+    # The rerun after the kill in evaluation: training is not redone, the evaluation step is finished.
+    assert "skip  train full-seed0" in last and "start eval full-seed0 (resuming)" in last and "done  eval full-seed0" in last
+    assert experiment.servers_left == [], "the policy server outlived its SIGKILLed experiment"
+    steps = [r["step"] for r in read_metrics(experiment.out / "runs/full-seed0/metrics.jsonl")]
+    assert steps == list(range(1, TRAIN_STEPS + 1))
+    assert len(read_results(experiment.out / "evals/full-seed0")) == 1
+
+
+@pytest.mark.slow
+def test_an_added_variant_runs_alone(experiment) -> None:
+    out = experiment.out
+    before = done_mtimes(out)
+    log = run_to_end(experiment.spec, out, experiment.base / "added.log", "--variants", "full,baseline,no_ray")
+    after = done_mtimes(out)
+    assert {name: after[name] for name in before} == before
+    assert sorted(set(after) - set(before)) == sorted([one(out, "train-no_ray-seed0-*").name, one(out, "eval-no_ray-seed0-*").name])
+    assert log.count("start ") == 2 and log.count("skip  ") == len(before)
+    results = json.loads((out / "results.json").read_text())
+    assert [v["name"] for v in results["variants"]] == ["full", "baseline", "no_ray"]
+
+
+@pytest.mark.slow
+def test_a_changed_recipe_is_a_new_training_step(experiment) -> None:
+    """The plan of the same experiment with a changed recipe: the same data steps, new training and
+    evaluation folders; a recipe key that does not change what is computed keeps them."""
+    from experiment.plan import plan_experiment
+    from experiment.spec import load_spec
+
+    def folders(spec) -> dict[str, set[str]]:
+        plan = plan_experiment(spec, experiment.out)
+        return {kind: {s.folder_name for s in plan.steps.values() if s.kind == kind} for kind in ("record", "cache", "train", "eval")}
+
+    spec = load_spec(experiment.spec)
+    old = folders(spec)
+    assert all((experiment.out / f).is_dir() for names in old.values() for f in names)
+    new = folders(dataclasses.replace(spec, recipe_overrides={"peak_lr": 5e-3}))
+    assert new["record"] == old["record"] and new["cache"] == old["cache"]
+    assert new["train"].isdisjoint(old["train"]) and new["eval"].isdisjoint(old["eval"])
+    assert not any((experiment.out / f).exists() for f in new["train"] | new["eval"])
+    assert folders(dataclasses.replace(spec, recipe_overrides={"log_every": 7})) == old
+
+
+@pytest.mark.slow
+def test_a_run_evaluated_at_a_checkpoint_trains_as_one_run(experiment, tmp_path) -> None:
+    """With evaluation.checkpoints the run stops at each checkpoint, writes its policy and goes on:
+    a policy the server loads, and the same final weights as the run trained in one go."""
+    from safetensors.torch import load_file
+
+    from experiment.training import checkpoint_policy_path, train_run
+    from trainer.inference import load_policy
+
+    out = experiment.out
+    full = one(out, "train-full-seed0-*")
+    recipe = json.loads((full / "step.json").read_text())["options"]["recipe"]
+    dataset = one(out, "record-libero-*") / "dataset"
+    train_run(tmp_path / "run", one(out, "cache-sim_depth-*") / "cache", dataset, recipe, [3], progress=False)
+    assert load_policy(checkpoint_policy_path(tmp_path / "run", 3), "cpu").metadata["action_dim"] == 7
+    ours, theirs = load_file(str(tmp_path / "run/policy.safetensors")), load_file(str(full / "policy.safetensors"))
+    assert ours.keys() == theirs.keys() and all(ours[k].equal(theirs[k]) for k in ours)
+
+
+def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatch) -> None:
+    """`--parallel`: an evaluation runs while the next variant trains; two runs never train at once
+    on this machine; every step starts after the steps it reads."""
+    from experiment import scheduler
+    from experiment.context import Context
+    from experiment.plan import Plan
+    from experiment.steps import Step, is_done
+
+    spans: dict[str, tuple[float, float]] = {}
+
+    def act(step: Step, ctx) -> None:
+        t0 = time.monotonic()
+        time.sleep(0.3)
+        spans[step.folder_name] = (t0, time.monotonic())
+
+    monkeypatch.setattr(scheduler, "ACTIONS", {"record": act, "train": act, "eval": act})
+    plan = Plan(spec=None, dataset_root=tmp_path)
+    data = plan.add(Step("record", "data", {}))
+    steps = [data]
+    for variant in ("a", "b"):
+        train = plan.add(Step("train", variant, {"v": variant}, deps=(data.key,), lane="train"))
+        steps += [train, plan.add(Step("eval", variant, {"v": variant}, deps=(train.key,), lane="eval"))]
+    scheduler.run_plan(Context(tmp_path, plan, progress=False), parallel=True)
+    _, train_a, eval_a, train_b, eval_b = (spans[s.folder_name] for s in steps)
+    for step in steps:
+        assert is_done(tmp_path / step.folder_name)
+        assert all(spans[step.folder_name][0] >= spans[plan.steps[d].folder_name][1] for d in step.deps)
+    assert train_b[0] >= train_a[1], "two training runs at once"
+    assert eval_a[0] < train_b[1] and train_b[0] < eval_a[1], "the evaluation of a did not run beside the training of b"
+
+
+def test_difference_interval_is_newcombes() -> None:
+    """Newcombe (1998), Table II, method 10: 56/70 - 48/80 and 9/10 - 3/10."""
+    from experiment.stats import newcombe_difference
+
+    assert [round(x, 4) for x in newcombe_difference(56, 70, 48, 80)["ci95"]] == [0.0524, 0.3339]
+    assert [round(x, 4) for x in newcombe_difference(9, 10, 3, 10)["ci95"]] == [0.1705, 0.809]
+
+
+@pytest.fixture(scope="module")
+def libero_loaded() -> None:
+    """LIBERO's task lists loaded once, before CliRunner captures stderr (robosuite logs its
+    warnings there on first import)."""
+    from libero_sim.recorder import check_task
+
+    check_task("libero_object", 0)
+
+
+@pytest.mark.parametrize(
+    ("changes", "args", "needles"),
+    [
+        ({"evaluaton": {}}, [], ["unknown key(s) evaluaton"]),
+        ({}, ["--variants", "full,no_such"], ["unknown variant 'no_such'"]),
+        ({}, ["--trials-per-task", "0"], ["--trials-per-task", "below"]),
+        ({}, ["--variants", "full,pi3x"], ["pi3x", "pi3x_checkpoint"]),
+        ({"recipe": "no_such_recipe.json"}, [], ["recipe no_such_recipe.json does not exist"]),
+        ({}, ["--tasks", "libero_goal:0"], ["libero_goal:0", "the scripted recorder cannot do it"]),
+        ({"evaluation": {"checkpoints": [4]}}, [], ["step 4 is not a checkpoint", "[3, 6]"]),
+    ],
+    ids=["unknown-key", "unknown-variant", "zero-trials", "pi3x-without-checkpoint", "missing-recipe", "task-not-recordable", "not-a-checkpoint"],
+)
+def test_bad_input_is_one_error_line_before_anything_runs(tmp_path, libero_loaded, changes, args, needles) -> None:
+    spec, out = write_spec(tmp_path / "spec", **changes), tmp_path / "out"
+    result = CliRunner().invoke(main, ["run", str(spec), "--out", str(out), *args])
+    assert_one_line_error(result.exit_code, result.stderr, *needles)
+    assert not out.exists()
