@@ -2,9 +2,11 @@
 exit non-zero instead of showing a traceback."""
 
 import functools
+import json
 import sys
 from collections.abc import Callable
-from typing import ParamSpec, TypeVar
+from pathlib import Path
+from typing import Any, ParamSpec, TypeVar
 
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
@@ -34,6 +36,17 @@ class DatasetError(G3VLAError):
 
 class TeacherError(G3VLAError):
     """A teacher cannot be built (unknown name, bad checkpoint)."""
+
+
+def read_json_file(path: Path, what: str, missing: str = "") -> Any:
+    """The JSON in `path`; a missing file or invalid JSON is a G3VLAError naming `what` (e.g.
+    "recipe") and the path, plus `missing` (where it was looked for) when there is no file."""
+    try:
+        return json.loads(Path(path).read_text())
+    except FileNotFoundError:
+        raise G3VLAError(f"{what} {path} does not exist{missing}") from None
+    except json.JSONDecodeError as exc:
+        raise G3VLAError(f"{what} {path} is not valid JSON: {exc}") from None
 
 
 def _users_line(message: str) -> str:

@@ -18,7 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cache_schemas.errors import G3VLAError
+from cache_schemas.errors import G3VLAError, read_json_file
 from experiment.spec import DatasetData, ExperimentSpec, RecordData, Task, resolve_path
 from experiment.steps import Step
 from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant_recipe
@@ -197,12 +197,7 @@ def _base_recipe(spec: ExperimentSpec) -> dict[str, Any]:
     from experiment.variants import deep_merge
 
     path = resolve_path(spec.recipe, spec.folder)
-    try:
-        recipe = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise G3VLAError(f"recipe {spec.recipe} does not exist (looked beside the spec, in the repository and in the working directory)") from None
-    except json.JSONDecodeError as exc:
-        raise G3VLAError(f"recipe {path} is not valid JSON: {exc}") from None
+    recipe = read_json_file(path, "recipe", " (looked beside the spec, in the repository and in the working directory)")
     if not isinstance(recipe, dict) or not isinstance(recipe.get("stages"), list) or not recipe["stages"]:
         raise G3VLAError(f"recipe {path}: expected an object with a list of stages")
     return deep_merge(recipe, spec.recipe_overrides)

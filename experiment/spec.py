@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cache_schemas.errors import G3VLAError
+from cache_schemas.errors import G3VLAError, read_json_file
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -98,13 +98,7 @@ TOP_KEYS = ("name", "data", "cache", "recipe", "recipe_overrides", "variants", "
 
 def load_spec(path: Path) -> ExperimentSpec:
     path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise G3VLAError(f"experiment spec {path} does not exist") from None
-    except json.JSONDecodeError as exc:
-        raise G3VLAError(f"experiment spec {path} is not valid JSON: {exc}") from None
-    return spec_from_dict(data, path.stem, path.resolve().parent)
+    return spec_from_dict(read_json_file(path, "experiment spec"), path.stem, path.resolve().parent)
 
 
 def spec_from_dict(data: Any, default_name: str, folder: Path) -> ExperimentSpec:

@@ -24,6 +24,9 @@ from conftest import REPO, assert_one_line_error
 from evaluation.results import read_results
 from experiment.cli import main
 
+# One worker runs the module: its tests share one experiment folder (a module fixture).
+pytestmark = pytest.mark.xdist_group("experiment")
+
 EXPERIMENT = [sys.executable, "-m", "experiment.cli"]
 TRAIN_STEPS = 6
 
@@ -250,7 +253,7 @@ def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatc
         train = plan.add(Step("train", variant, {"v": variant}, deps=(data.key,), lane="train"))
         steps += [train, plan.add(Step("eval", variant, {"v": variant}, deps=(train.key,), lane="eval"))]
     scheduler.run_plan(Context(tmp_path, plan, progress=False), parallel=True)
-    _, train_a, eval_a, train_b, eval_b = (spans[s.folder_name] for s in steps)
+    _, train_a, eval_a, train_b, _ = (spans[s.folder_name] for s in steps)
     for step in steps:
         assert is_done(tmp_path / step.folder_name)
         assert all(spans[step.folder_name][0] >= spans[plan.steps[d].folder_name][1] for d in step.deps)
@@ -282,7 +285,7 @@ def libero_loaded() -> None:
         ({}, ["--variants", "full,no_such"], ["unknown variant 'no_such'"]),
         ({}, ["--trials-per-task", "0"], ["--trials-per-task", "below"]),
         ({}, ["--variants", "full,pi3x"], ["pi3x", "pi3x_checkpoint"]),
-        ({"recipe": "no_such_recipe.json"}, [], ["recipe no_such_recipe.json does not exist"]),
+        ({"recipe": "no_such_recipe.json"}, [], ["no_such_recipe.json does not exist", "looked beside the spec"]),
         ({}, ["--tasks", "libero_goal:0"], ["libero_goal:0", "the scripted recorder cannot do it"]),
         ({"evaluation": {"checkpoints": [4]}}, [], ["step 4 is not a checkpoint", "[3, 6]"]),
     ],

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cache_schemas.errors import G3VLAError
+from cache_schemas.errors import G3VLAError, read_json_file
 from trainer.fusion import GeometryConfig
 from trainer.point_head import PointHeadConfig
 from trainer.policies.pi0 import PI0Options, ReducedSize
@@ -99,14 +99,7 @@ def recipe_from_dict(data: dict, where: str = "recipe") -> Recipe:
 
 
 def load_recipe(path: Path) -> Recipe:
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise G3VLAError(f"recipe {path} does not exist") from None
-    except json.JSONDecodeError as exc:
-        raise G3VLAError(f"recipe {path} is not valid JSON: {exc}") from None
-    return recipe_from_dict(data, str(path))
+    return recipe_from_dict(read_json_file(path, "recipe"), str(path))
 
 
 def check_recipe(recipe: Recipe, where: str) -> None:
