@@ -83,37 +83,37 @@ def test_frames_do_not_depend_on_workers_or_an_interruption(two_workers: Path, o
     assert len({e["placement_seed"] for e in record_a["episodes"]}) == 4
 
 
-def _distance_to_packaged(env, suite: str, task_id: int, objects: dict[str, list[float]]) -> float:
+def _distance_to_packaged(suite: str, task_id: int, objects: dict[str, list[float]]) -> float:
     """The smallest, over the task's packaged init states, of the largest object displacement."""
-    return min(
-        max(float(np.linalg.norm(np.asarray(objects[b]) - p)) for b, p in simulator.free_body_positions(env, state).items())
-        for state in simulator.init_states(suite, task_id)
-    )
+    env = simulator.make_model_env(suite, task_id)
+    try:
+        return min(
+            max(float(np.linalg.norm(np.asarray(objects[b]) - p)) for b, p in simulator.free_body_positions(env, state).items())
+            for state in simulator.init_states(suite, task_id)
+        )
+    finally:
+        env.close()
 
 
 def test_fresh_placements_never_start_from_a_packaged_init_state(two_workers: Path, libero_recording) -> None:
     """Object positions at reset against all 50 of the task's packaged init states. The session's
     benchmark-placement recording shows the comparison can fail: its episodes sit at distance 0."""
-    env = simulator.make_model_env("libero_object", 0)
-    try:
-        for episode in recorder.recording_record(two_workers)["episodes"]:
-            e = episode["episode"]
-            assert e["init_index"] is None and episode["placement_seed"] is not None
-            assert _distance_to_packaged(env, e["suite"], e["task_id"], episode["objects_start"]) > 5 * recorder.SAME_PLACEMENT_M
-        benchmark = recorder.recording_record(libero_recording[0])["episodes"]
-        object_episode = next(ep for ep in benchmark if ep["episode"]["suite"] == "libero_object")
-        e = object_episode["episode"]
-        model_env = simulator.make_model_env(e["suite"], e["task_id"])
-        try:
-            assert _distance_to_packaged(model_env, e["suite"], e["task_id"], object_episode["objects_start"]) < 1e-6
-        finally:
-            model_env.close()
-    finally:
-        env.close()
+    for episode in recorder.recording_record(two_workers)["episodes"]:
+        e = episode["episode"]
+        assert e["init_index"] is None and episode["placement_seed"] is not None
+        # libero_object's regions are small (the picked object is fixed, others move by millimetres
+        # to 1.5 cm), so a fresh placement can be a few millimetres from a packaged one; the
+        # recorder refuses one whose every object is within SAME_PLACEMENT_M of a packaged state's.
+        assert _distance_to_packaged(e["suite"], e["task_id"], episode["objects_start"]) > recorder.SAME_PLACEMENT_M
+    benchmark = recorder.recording_record(libero_recording[0])["episodes"]
+    assert {ep["episode"]["suite"] for ep in benchmark} == {"libero_object", "libero_spatial"}
+    for episode in benchmark:
+        e = episode["episode"]
+        assert _distance_to_packaged(e["suite"], e["task_id"], episode["objects_start"]) < 1e-6
 
 
 def test_the_progress_summary_names_rate_and_success(one_worker_resumed: tuple[Path, str]) -> None:
-    summary = one_worker_resumed[1].strip().splitlines()[-2]  # the last line is the dataset path
+    summary = one_worker_resumed[1].strip().splitlines()[-1]
     assert "episodes/min" in summary and "scripted success" in summary and "kept 4 of 4" in summary
 
 
