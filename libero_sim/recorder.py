@@ -264,8 +264,7 @@ def parse_tasks(text: str) -> list[tuple[str, int]]:
 
 
 def check_task(suite: str, task_id: int) -> tuple[str, int]:
-    if suite not in simulator.PACKAGED_SUITES:
-        raise DatasetError(f"unknown LIBERO suite '{suite}' (known: {', '.join(simulator.PACKAGED_SUITES)})")
+    check_suite(suite)
     n = simulator.num_tasks(suite)
     if not 0 <= task_id < n:
         raise DatasetError(f"{suite} has tasks 0-{n - 1}, not {task_id}")

@@ -126,6 +126,12 @@ def test_a_different_request_does_not_reuse_the_parts(tmp_path: Path) -> None:
         recorder.record(out, other, progress=False)
 
 
+@pytest.fixture(scope="module")
+def libero_loaded() -> None:
+    """LIBERO's task lists loaded before CliRunner captures stderr (robosuite warns there on first import)."""
+    recorder.check_task("libero_object", 0)
+
+
 @pytest.mark.parametrize(
     ("args", "needles"),
     [
@@ -137,7 +143,7 @@ def test_a_different_request_does_not_reuse_the_parts(tmp_path: Path) -> None:
         (["--workers", "0"], ["--workers 0"]),
     ],
 )
-def test_bad_requests_are_one_line_errors(tmp_path: Path, args: list[str], needles: list[str]) -> None:
+def test_bad_requests_are_one_line_errors(tmp_path: Path, libero_loaded: None, args: list[str], needles: list[str]) -> None:
     result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "ds"), *args])
     assert_one_line_error(result.exit_code, result.stderr, *needles)
     assert not any(tmp_path.iterdir())
