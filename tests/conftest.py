@@ -218,6 +218,16 @@ def libero_recording(tmp_path_factory) -> tuple[Path, list[dict]]:
     return root, pickle.loads(frames_file.read_bytes())
 
 
+@pytest.fixture(scope="session")
+def libero_loaded() -> None:
+    """LIBERO's task lists loaded before a CliRunner captures stderr: robosuite warns there on its
+    first import, which would break a test's one-error-line check."""
+    pytest.importorskip("libero")
+    from libero_sim.recorder import check_task
+
+    check_task("libero_object", 0)
+
+
 def run_folder(tmp_path_factory) -> Path:
     """The temporary folder of this test run, shared by its pytest-xdist workers (each has its own
     folder below it)."""

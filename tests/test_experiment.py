@@ -269,15 +269,6 @@ def test_difference_interval_is_newcombes() -> None:
     assert [round(x, 4) for x in newcombe_difference(9, 10, 3, 10)["ci95"]] == [0.1705, 0.809]
 
 
-@pytest.fixture(scope="module")
-def libero_loaded() -> None:
-    """LIBERO's task lists loaded once, before CliRunner captures stderr (robosuite logs its
-    warnings there on first import)."""
-    from libero_sim.recorder import check_task
-
-    check_task("libero_object", 0)
-
-
 @pytest.mark.parametrize(
     ("changes", "args", "needles"),
     [

@@ -126,12 +126,6 @@ def test_a_different_request_does_not_reuse_the_parts(tmp_path: Path) -> None:
         recorder.record(out, other, progress=False)
 
 
-@pytest.fixture(scope="module")
-def libero_loaded() -> None:
-    """LIBERO's task lists loaded before CliRunner captures stderr (robosuite warns there on first import)."""
-    recorder.check_task("libero_object", 0)
-
-
 @pytest.mark.parametrize(
     ("args", "needles"),
     [
