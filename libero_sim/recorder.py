@@ -359,10 +359,10 @@ class EpisodeRecorder:
             placed = place_from_init_state(env, episode.suite, episode.task_id, episode.init_index, self.recording.seed)
         else:
             placed = place_fresh(env, env_seed)
-            same = matching_init_state(env, env.get_sim_state(), episode.suite, episode.task_id)
-            if same is not None:
-                raise RuntimeError(f"{episode.name}: the fresh placement of seed {env_seed} is packaged init state {same}")
-        objects = {b: p.round(6).tolist() for b, p in simulator.free_body_positions(env, env.get_sim_state()).items()}
+        start = env.get_sim_state()
+        if env_seed is not None and (same := matching_init_state(env, start, episode.suite, episode.task_id)) is not None:
+            raise RuntimeError(f"{episode.name}: the fresh placement of seed {env_seed} is packaged init state {same}")
+        objects = {b: p.round(6).tolist() for b, p in simulator.free_body_positions(env, start).items()}
         obs = settle(env, placed)
         task = simulator.task_language(episode.suite, episode.task_id)
         frames = []
@@ -461,16 +461,13 @@ def record(root: Path, recording: Recording, workers: int = 1, progress: bool = 
         raise DatasetError(f"{root} exists; a dataset is only written to a new folder (delete it or choose another)")
     parts = root.with_name(root.name + ".parts")
     claim_parts(parts, recording)
-    todo = [e for e in recording.episodes if read_result(parts, e) is None]
     results = {e: r for e in recording.episodes if (r := read_result(parts, e)) is not None}
+    todo = [e for e in recording.episodes if e not in results]
     t0 = time.perf_counter()
     bar = tqdm(total=len(recording.episodes), initial=len(results), desc="episodes", unit="ep", disable=not progress)
-    kept = sum(r.frames > 0 for r in results.values())
 
     def done(result: EpisodeResult) -> None:
-        nonlocal kept
         results[result.episode] = result
-        kept += result.frames > 0
         failures = sum(r.failures + (r.frames == 0) for r in results.values())
         bar.set_postfix(success=f"{sum(r.success for r in results.values())}/{len(results)}", failed_attempts=failures, refresh=False)
         bar.update(1)
@@ -495,6 +492,7 @@ def record(root: Path, recording: Recording, workers: int = 1, progress: bool = 
     elapsed = time.perf_counter() - t0
     ordered = [results[e] for e in recording.episodes]
     merge_parts(root, parts, recording, ordered)
+    kept = sum(r.frames > 0 for r in ordered)
     attempts = sum(r.failures + 1 for r in ordered)
     successes = sum(r.success for r in ordered)
     rate = len(todo) / elapsed * 60 if todo and elapsed > 0 else 0.0
