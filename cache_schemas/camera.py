@@ -187,29 +187,70 @@ def backproject(K: np.ndarray, c2w: np.ndarray, depth: np.ndarray) -> np.ndarray
     return cam @ c2w[:3, :3].T + c2w[:3, 3]
 
 
-def check_intrinsics(K: np.ndarray, what: str) -> None:
-    """Raise ValueError unless K is a finite pinhole matrix with fx, fy > 0 and no skew."""
+# A focal length outside [FOCAL_RANGE[0], FOCAL_RANGE[1]] times the image side is no lens (a field
+# of view from about 180 to 0.6 degrees): a unit or typo error, and rays of inf or 0 downstream.
+FOCAL_RANGE = (0.01, 100.0)
+
+
+def check_intrinsics(K: np.ndarray, what: str, image_size: tuple[int, int] | None = None, first_row: int | None = None) -> None:
+    """Raise ValueError unless K (one, or a stack) is a finite pinhole matrix with no skew and fx,
+    fy > 0; given the image's (height, width), also focal lengths within FOCAL_RANGE of its sides
+    and the principal point inside it. For a stack of frames from dataset row `first_row`, the
+    message names the first bad row."""
     K = np.asarray(K)
     if K.shape[-2:] != (3, 3):
         raise ValueError(f"{what}: intrinsics must be 3x3, got shape {K.shape}")
-    if not np.all(np.isfinite(K)):
-        raise ValueError(f"{what}: intrinsics contain non-finite values")
-    if np.any(K[..., 0, 0] <= 0) or np.any(K[..., 1, 1] <= 0):
-        raise ValueError(f"{what}: intrinsics must have fx > 0 and fy > 0 (singular or flipped K)")
-    if np.any(K[..., 0, 1] != 0) or np.any(K[..., 1, 0] != 0) or np.any(K[..., 2, :2] != 0) or np.any(K[..., 2, 2] != 1):
-        raise ValueError(f"{what}: intrinsics must be [[fx,0,cx],[0,fy,cy],[0,0,1]]")
+    bad = _first_bad(~np.isfinite(K).all(axis=(-2, -1)), first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: intrinsics contain non-finite values")
+    bad = _first_bad((K[..., 0, 0] <= 0) | (K[..., 1, 1] <= 0), first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: intrinsics must have fx > 0 and fy > 0 (singular or flipped K)")
+    skewed = (K[..., 0, 1] != 0) | (K[..., 1, 0] != 0) | (K[..., 2, 0] != 0) | (K[..., 2, 1] != 0) | (K[..., 2, 2] != 1)
+    bad = _first_bad(skewed, first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: intrinsics must be [[fx,0,cx],[0,fy,cy],[0,0,1]]")
+    if image_size is None:
+        return
+    height, width = image_size
+    lo, hi = FOCAL_RANGE
+    fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
+    bad = _first_bad((fx < lo * width) | (fx > hi * width) | (fy < lo * height) | (fy > hi * height), first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: focal lengths (fx {np.min(fx):.4g}, fy {np.min(fy):.4g}) are outside {lo:g}-{hi:g} times the "
+                         f"{width}x{height} image's sides: not a camera (wrong units?)")
+    bad = _first_bad((cx < 0) | (cx > width) | (cy < 0) | (cy > height), first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: principal point is outside the {width}x{height} image")
 
 
-def check_pose(c2w: np.ndarray, what: str, tol: float = 1e-3) -> None:
-    """Raise ValueError unless c2w is a finite rigid (or mirrored rigid) 4x4 transform."""
+def check_pose(c2w: np.ndarray, what: str, tol: float = 1e-3, first_row: int | None = None) -> None:
+    """Raise ValueError unless c2w (one, or a stack) is a finite proper rigid transform (det R =
+    +1). Calibration always describes the upright pinhole camera; the mirrored pose of a flipped
+    stored image is derived from it (transform_camera), never read."""
     c2w = np.asarray(c2w, dtype=np.float64)
     if c2w.shape[-2:] != (4, 4):
         raise ValueError(f"{what}: pose must be 4x4, got shape {c2w.shape}")
-    if not np.all(np.isfinite(c2w)):
-        raise ValueError(f"{what}: pose contains non-finite values")
+    bad = _first_bad(~np.isfinite(c2w).all(axis=(-2, -1)), first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: pose contains non-finite values")
     R = c2w[..., :3, :3]
-    eye = np.eye(3)
-    if np.max(np.abs(R @ np.swapaxes(R, -1, -2) - eye)) > tol:
-        raise ValueError(f"{what}: pose rotation is not orthonormal (not a rigid transform)")
-    if np.max(np.abs(c2w[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0]))) > tol:
-        raise ValueError(f"{what}: pose bottom row must be [0, 0, 0, 1]")
+    bad = _first_bad(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1)) > tol, first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: pose rotation is not orthonormal (not a rigid transform)")
+    bad = _first_bad(np.linalg.det(R) < 0, first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: pose rotation has det -1 (a reflection, not a rotation: a flipped axis)")
+    bad = _first_bad(np.abs(c2w[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1) > tol, first_row)
+    if bad is not None:
+        raise ValueError(f"{what}{bad}: pose bottom row must be [0, 0, 0, 1]")
+
+
+def _first_bad(mask: np.ndarray, first_row: int | None) -> str | None:
+    """None where no entry is bad; else "" for one matrix, or " (dataset row N)" for a stack."""
+    mask = np.asarray(mask)
+    if not mask.any():
+        return None
+    if mask.ndim == 0 or first_row is None:
+        return ""
+    return f" (dataset row {first_row + int(np.flatnonzero(mask.reshape(-1))[0])})"

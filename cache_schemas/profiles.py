@@ -24,14 +24,16 @@ import json
 from dataclasses import dataclass, field
 from importlib import resources
 from pathlib import Path
-from typing import Any
+from typing import Annotated, Any, Literal
 
 import numpy as np
+from pydantic import Field
 
 from cache_schemas.camera import ImageTransform, check_intrinsics, check_pose, gl_to_cv_pose, integer_centre_to_half
-from cache_schemas.errors import DatasetError
+from cache_schemas.errors import DatasetError, G3VLAError
 from cache_schemas.hand_eye import HandEye
 from cache_schemas.task_calibration import PerTask, TaskCamera
+from cache_schemas.validation import NonNegative, parse, schema
 
 # Feature-key layout written by the LIBERO recorder (libero_sim/recorder.py).
 RECORDER_RGB_KEY = "observation.images.{camera}"
@@ -43,6 +45,7 @@ TASK_INDEX_KEY = "task_index"
 BUILTIN_FOLDER = "builtin_profiles"
 
 
+@schema
 @dataclass(frozen=True)
 class CameraProfile:
     """One camera of a dataset.
@@ -54,7 +57,7 @@ class CameraProfile:
 
     name: str
     rgb_key: str
-    stored_from_pinhole: str = "none"
+    stored_from_pinhole: Literal["none", "flip_x", "flip_y", "rot180"] = "none"  # ImageTransform's names
     depth_key: str | None = None
     intrinsics_key: str | None = None
     extrinsics_key: str | None = None
@@ -62,8 +65,8 @@ class CameraProfile:
     fixed_c2w: list[list[float]] | None = None
     # 0.5 when K already uses the contract's pixel centres (MuJoCo, robosuite); 0.0 for OpenCV's
     # integer-centre convention, which gets +0.5 on cx and cy when read.
-    pixel_centre: float = 0.5
-    pose_axes: str = "opencv"  # or "opengl": converted with c2w . diag(1, -1, -1, 1)
+    pixel_centre: Literal[0.5, 0.0] = 0.5
+    pose_axes: Literal["opencv", "opengl"] = "opencv"  # opengl: converted with c2w . diag(1, -1, -1, 1)
     per_task: PerTask | None = None
     hand_eye: HandEye | None = None
 
@@ -84,9 +87,15 @@ class CameraProfile:
         for key in (self.rgb_key, self.depth_key, self.intrinsics_key, self.extrinsics_key, self.hand_eye and self.hand_eye.state_key):
             if key is not None and key not in features:
                 raise DatasetError(f"camera '{self.name}': feature '{key}' is not in the dataset")
+        sources = [k for k in ("per_task", "hand_eye") if getattr(self, k) is not None]
         own = [k for k in ("intrinsics_key", "extrinsics_key", "fixed_K", "fixed_c2w") if getattr(self, k) is not None]
-        if (self.per_task is not None) + (self.hand_eye is not None) + bool(own) > 1:
-            raise DatasetError(f"camera '{self.name}' has more than one calibration source; give one of per-frame/fixed values, per_task, hand_eye")
+        twice = [pair for pair in (("intrinsics_key", "fixed_K"), ("extrinsics_key", "fixed_c2w")) if set(pair) <= set(own)]
+        if len(sources) + bool(own) > 1 or twice:
+            given = ", ".join(sources + own)
+            raise DatasetError(f"camera '{self.name}' has more than one calibration source ({given}); give one of: per-frame "
+                               f"features, fixed values, per_task, hand_eye (and for K and the pose, a feature or a fixed value, not both)")
+        if self.depth_key is not None and not (features[self.depth_key].get("info") or {}).get("is_depth_map"):
+            raise DatasetError(f"camera '{self.name}': depth_key '{self.depth_key}' is not a depth map (LeRobot's info.is_depth_map is not true)")
         if self.hand_eye is not None:
             dim = int(np.prod(features[self.hand_eye.state_key].get("shape") or (0,)))
             if dim < self.hand_eye.state_dim_needed:
@@ -99,19 +108,17 @@ class CameraProfile:
                 raise DatasetError(f"camera '{self.name}' has no intrinsics (neither a per-frame feature nor fixed values)")
             if self.extrinsics_key is None and self.fixed_c2w is None:
                 raise DatasetError(f"camera '{self.name}' has no camera pose (neither a per-frame feature nor fixed values)")
-        try:
-            self.transform  # noqa: B018 -- parsing is the check
-        except ValueError as exc:
-            raise DatasetError(f"camera '{self.name}': {exc}") from None
 
-    def to_pinhole_calibration(self, K_raw: np.ndarray, c2w_raw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Bring (n, 3, 3) K and (n, 4, 4) c2w as stored by the source into the contract's
-        pixel-centre and OpenCV-axes conventions, and check them."""
+    def to_pinhole_calibration(self, K_raw: np.ndarray, c2w_raw: np.ndarray, image_size: tuple[int, int],
+                               first_row: int) -> tuple[np.ndarray, np.ndarray]:
+        """Bring (n, 3, 3) K and (n, 4, 4) c2w of dataset rows first_row.. as stored by the source
+        into the contract's pixel-centre and OpenCV-axes conventions, and check them against the
+        (height, width) of the image they calibrate."""
         K = integer_centre_to_half(K_raw) if self.pixel_centre == 0.0 else np.asarray(K_raw, dtype=np.float64)
         c2w = gl_to_cv_pose(c2w_raw) if self.pose_axes == "opengl" else np.asarray(c2w_raw, dtype=np.float64)
         try:
-            check_intrinsics(K, f"camera '{self.name}'")
-            check_pose(c2w, f"camera '{self.name}'")
+            check_intrinsics(K, f"camera '{self.name}'", image_size, first_row)
+            check_pose(c2w, f"camera '{self.name}'", first_row=first_row)
         except ValueError as exc:
             raise DatasetError(str(exc)) from None
         return K, c2w
@@ -213,33 +220,53 @@ def load_profile(name_or_path: str | Path) -> DatasetProfile:
     return _parse_profile(path, origin=str(path.resolve()))
 
 
+@schema
+@dataclass(frozen=True)
+class ProfileFile:
+    """A profile file as written; each camera is then parsed as a CameraProfile."""
+
+    cameras: Annotated[tuple[dict[str, Any], ...], Field(min_length=1)]
+    name: str | None = None
+    version: NonNegative | None = None
+    description: str = ""
+    state_key: str = DatasetProfile.state_key
+    action_key: str = DatasetProfile.action_key
+
+
 def _parse_profile(path: Path, origin: str) -> DatasetProfile:
     raw = path.read_bytes()
+    where = f"profile {path}"
     try:
         data = json.loads(raw)
-        cameras = tuple(_parse_camera(dict(c), path.parent) for c in data["cameras"])
-        version = data.get("version")
-        return DatasetProfile(
-            name=data.get("name", path.stem),
-            cameras=cameras,
-            version=None if version is None else int(version),
-            origin=origin,
-            sha256=hashlib.sha256(raw).hexdigest(),
-            state_key=data.get("state_key", DatasetProfile.state_key),
-            action_key=data.get("action_key", DatasetProfile.action_key),
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise DatasetError(f"{where} is not valid JSON: {exc}") from None
+    try:
+        file = parse(ProfileFile, data, where)
+        cameras = tuple(_parse_camera(dict(c), path.parent, f"{where}: cameras[{i}]") for i, c in enumerate(file.cameras))
+    except G3VLAError as exc:
+        raise DatasetError(str(exc)) from None
+    names = [c.name for c in cameras]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise DatasetError(f"{where}: camera name(s) {', '.join(repeated)} given more than once")
+    return DatasetProfile(name=file.name or path.stem, cameras=cameras, version=file.version, origin=origin,
+                          sha256=hashlib.sha256(raw).hexdigest(), state_key=file.state_key, action_key=file.action_key)
+
+
+def _parse_camera(data: dict[str, Any], folder: Path, where: str) -> CameraProfile:
+    """A camera's plain fields through its schema; its per_task or hand_eye spec through its table."""
+    per_task, hand_eye = data.pop("per_task", None), data.pop("hand_eye", None)
+    camera = parse(CameraProfile, data, where)
+    try:
+        return dataclasses.replace(
+            camera,
+            per_task=None if per_task is None else _parse_per_task(dict(per_task), folder),
+            hand_eye=None if hand_eye is None else _parse_hand_eye(dict(hand_eye), folder),
         )
     except DatasetError:
         raise
-    except (json.JSONDecodeError, KeyError, TypeError, ValueError) as exc:
-        raise DatasetError(f"profile file {path} is malformed: {type(exc).__name__}: {exc}") from None
-
-
-def _parse_camera(data: dict[str, Any], folder: Path) -> CameraProfile:
-    if data.get("per_task") is not None:
-        data["per_task"] = _parse_per_task(dict(data["per_task"]), folder)
-    if data.get("hand_eye") is not None:
-        data["hand_eye"] = _parse_hand_eye(dict(data["hand_eye"]), folder)
-    return CameraProfile(**data)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise DatasetError(f"{where}: malformed per_task or hand_eye calibration: {type(exc).__name__}: {exc}") from None
 
 
 def _table_section(spec: dict[str, Any], kind: str, folder: Path) -> tuple[dict[str, Any], dict[str, Any]]:

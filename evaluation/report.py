@@ -11,7 +11,7 @@ from typing import Any
 
 from evaluation import protocol
 from evaluation.protocol import EvaluationError
-from evaluation.results import read_results
+from evaluation.results import read_trials
 
 Z95 = 1.959963984540054  # two-sided 95% normal quantile
 
@@ -27,7 +27,7 @@ def wilson(successes: int, trials: int, z: float = Z95) -> tuple[float, float]:
 
 
 def _row(name: str, records: list[dict[str, Any]]) -> dict[str, Any]:
-    n, k = len(records), sum(bool(r["success"]) for r in records)
+    n, k = len(records), sum(r["success"] for r in records)  # booleans (results.TrialRecord)
     lo, hi = wilson(k, n)
     return {"name": name, "successes": k, "trials": n, "rate": k / n if n else 0.0, "ci95": [lo, hi],
             "errors": sum(r.get("error") is not None for r in records)}
@@ -53,10 +53,10 @@ def summarize(records: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def load_summary(out: Path) -> dict[str, Any]:
-    records = read_results(out)
-    if not records:
-        raise EvaluationError(f"{out} holds no finished trials ({out}/results.jsonl)")
-    return summarize(records)
+    trials = read_trials(out)
+    if not trials.records:
+        raise EvaluationError(f"{out} holds no finished trials ({out}/results.jsonl)" + (f"; {trials.skipped} line(s) are no trial records" if trials.skipped else ""))
+    return {**summarize(trials.records), "skipped_lines": trials.skipped}
 
 
 def format_table(summary: dict[str, Any]) -> str:
@@ -72,6 +72,8 @@ def format_table(summary: dict[str, Any]) -> str:
         lines.append(line(suite))
     lines.append(line(summary["all"]))
     lines.append(f"{'macro average over suites':44s} {'':11s} {summary['macro_rate']:6.1%}")
+    if summary.get("skipped_lines"):
+        lines.append(f"note: skipped {summary['skipped_lines']} line(s) of results.jsonl that are no trial records")
     if not summary["protocol_step_limits"]:
         lines.append("note: step limits overridden (--max-steps): not the paper's protocol")
     return "\n".join(lines)

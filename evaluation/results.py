@@ -1,16 +1,21 @@
 """Trial results: one JSON line per finished trial in `<out>/results.jsonl`, appended, flushed and
 fsynced when the trial ends, by the one process that collects results (so lines never
 interleave). A killed run leaves at most a torn last line, which reading ignores and the next
-append starts after; a rerun skips the trials already there."""
+append starts after; a rerun skips the trials already there. Reading checks each trial record
+against its schema (TrialRecord) and refuses a trial written twice."""
 
 from __future__ import annotations
 
+import dataclasses
 import fcntl
 import json
 import os
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from cache_schemas.errors import G3VLAError
+from cache_schemas.validation import NonNegative, Positive, parse, schema
 from evaluation.protocol import EvaluationError, TrialSpec
 
 RESULTS = "results.jsonl"
@@ -22,22 +27,67 @@ def results_path(out: Path) -> Path:
     return Path(out) / RESULTS
 
 
-def read_results(out: Path) -> list[dict[str, Any]]:
-    """Finished trials in the order they were written (a torn last line is skipped)."""
+@schema
+@dataclass(frozen=True)
+class TrialRecord:
+    """What a report counts in a trial's line (which holds more: timing, video, seed, ...)."""
+
+    suite: str
+    task_id: NonNegative
+    trial: NonNegative
+    task: str
+    success: bool  # strictly: a 1 or "yes" is no success, and no failure either
+    steps: NonNegative
+    max_steps: Positive
+    error: str | None
+
+
+KEY_FIELDS = ("suite", "task_id", "trial")
+RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(TrialRecord))
+
+
+@dataclass(frozen=True)
+class Trials:
+    records: list[dict[str, Any]]  # in the order they were written
+    skipped: int  # JSON lines that are no trial records (no suite, task_id and trial): not counted
+
+
+def read_trials(out: Path) -> Trials:
+    """The finished trials of a results file. A torn last line (a killed run) is ignored; a line
+    that is no trial record is skipped and counted; a trial record that is malformed (a success
+    that is not a boolean) or repeats an earlier trial is an EvaluationError naming the line."""
     path = results_path(out)
     if not path.is_file():
-        return []
-    records = []
+        return Trials([], 0)
+    records, skipped, first_line = [], 0, {}
     lines = path.read_text().split("\n")
     for i, line in enumerate(lines):
         if not line.strip():
             continue
         try:
-            records.append(json.loads(line))
+            record = json.loads(line)
         except json.JSONDecodeError:
             if i < len(lines) - 1:  # only the last line, written when the run was killed, may be torn
                 raise EvaluationError(f"{path} line {i + 1} is not JSON; it is not a results file of g3vla-eval") from None
-    return records
+            continue
+        if not isinstance(record, dict) or not all(k in record for k in KEY_FIELDS):
+            skipped += 1
+            continue
+        try:
+            parse(TrialRecord, {k: record[k] for k in RECORD_FIELDS if k in record}, f"{path} line {i + 1}")
+        except G3VLAError as exc:
+            raise EvaluationError(str(exc)) from None
+        key = tuple(record[k] for k in KEY_FIELDS)
+        if key in first_line:
+            raise EvaluationError(f"{path} line {i + 1} repeats trial {key} of line {first_line[key]}: each trial is counted once")
+        first_line[key] = i + 1
+        records.append(record)
+    return Trials(records, skipped)
+
+
+def read_results(out: Path) -> list[dict[str, Any]]:
+    """The finished trials' records (read_trials)."""
+    return read_trials(out).records
 
 
 def finished_keys(out: Path) -> set[tuple[str, int, int]]:

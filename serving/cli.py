@@ -2,6 +2,7 @@
 
     g3vla-serve --policy RUN_DIR [--host 127.0.0.1] [--port 8000] [--device cpu|cuda] [--api-key KEY]
                 [--batch-window-ms 5] [--max-batch 16] [--max-message-bytes 33554432]
+                [--max-inflight-bytes 268435456]
 
 `--policy` is a registered name (POLICY_LOADERS below) or else a `g3vla-train --out` folder (or its
 policy.safetensors). This file is the one place in `serving` that may import the trainer or the
@@ -20,7 +21,7 @@ from typing import Any
 import click
 
 from cache_schemas.errors import exit_on_user_error
-from serving.server import DEFAULT_MAX_MESSAGE_BYTES, ServerConfig, run_server
+from serving.server import DEFAULT_MAX_INFLIGHT_BYTES, DEFAULT_MAX_MESSAGE_BYTES, ServerConfig, run_server
 
 
 def _trained_policy(path: str, device: str) -> Any:
@@ -59,10 +60,14 @@ def load(policy: str, device: str) -> Any:
 @click.option("--batch-window-ms", type=click.FloatRange(min=0), default=5.0, show_default=True, help="How long a batch waits for more requests.")
 @click.option("--max-batch", type=click.IntRange(min=1), default=16, show_default=True, help="Largest batch; 1 turns batching off.")
 @click.option("--max-message-bytes", type=click.IntRange(min=1024), default=DEFAULT_MAX_MESSAGE_BYTES, show_default=True, help="Larger requests are refused (connection closed, code 1009).")
+@click.option("--max-inflight-bytes", type=click.IntRange(min=1024), default=DEFAULT_MAX_INFLIGHT_BYTES, show_default=True,
+              help="Requests received and not yet answered may hold this much in all; more are answered 'server busy'.")
 @exit_on_user_error
-def main(policy: str, host: str, port: int, device: str, api_key: str | None, batch_window_ms: float, max_batch: int, max_message_bytes: int) -> None:
+def main(policy: str, host: str, port: int, device: str, api_key: str | None, batch_window_ms: float, max_batch: int, max_message_bytes: int,
+         max_inflight_bytes: int) -> None:
     """Serve a policy over openpi's websocket protocol until interrupted."""
-    config = ServerConfig(host=host, port=port, api_key=api_key, batch_window_ms=batch_window_ms, max_batch=max_batch, max_message_bytes=max_message_bytes)
+    config = ServerConfig(host=host, port=port, api_key=api_key, batch_window_ms=batch_window_ms, max_batch=max_batch,
+                          max_message_bytes=max_message_bytes, max_inflight_bytes=max_inflight_bytes)
     loaded = load(policy, device)
 
     def ready(bound_host: str, bound_port: int) -> None:

@@ -16,7 +16,10 @@ same request gets the same actions whatever else is batched with it. Other keys 
 clients send extra ones). The server converts the images to the policy's trained convention itself
 (flips, resize, K and pose updates), so a client never needs to know how the training data was stored.
 
-Every check raises `ProtocolError` with one line naming the key and the problem.
+Every check raises `ProtocolError` with one line naming the key and the problem. Float inputs are
+checked as the policy computes them (float32: a state of 1e300 is inf there), K also against its
+image (focal lengths of a real lens, the principal point inside), c2w as a proper rigid motion.
+Replies are checked too (`check_actions`): a non-finite action is an error, never an answer.
 """
 
 from __future__ import annotations
@@ -37,10 +40,15 @@ STATE_KEY = "observation/state"
 PROMPT_KEY = "prompt"
 NOISE_SEED_KEY = "noise_seed"
 REQUIRED_METADATA = ("cameras", "state_dim", "action_dim", "action_horizon")
+MODEL_DTYPE = np.float32  # what the policies compute in: float inputs are checked after this cast
 
 
 class ProtocolError(G3VLAError):
     """A request, or a policy's metadata, that does not follow the protocol."""
+
+
+class PolicyOutputError(G3VLAError):
+    """What the policy computed for a request cannot be sent (non-finite actions)."""
 
 
 def observation_keys(cameras: list[str], state_dim: int) -> dict[str, str]:
@@ -86,16 +94,15 @@ def decode_request(message: Any, cameras: list[str], state_dim: int) -> tuple[Ob
     images, intrinsics, extrinsics = {}, {}, {}
     for cam in cameras:
         images[cam] = _image(message, IMAGE_KEY.format(camera=cam), cameras)
-        intrinsics[cam] = _matrix(message, INTRINSICS_KEY.format(camera=cam), (3, 3), check_intrinsics)
+        size = images[cam].shape[:2]
+        intrinsics[cam] = _matrix(message, INTRINSICS_KEY.format(camera=cam), (3, 3), lambda K, key, size=size: check_intrinsics(K, key, size))
         extrinsics[cam] = _matrix(message, EXTRINSICS_KEY.format(camera=cam), (4, 4), check_pose)
     state = _float_array(message, STATE_KEY, (state_dim,))
-    if not np.all(np.isfinite(state)):
-        raise ProtocolError(f"{STATE_KEY} holds non-finite values")
     prompt = message.get(PROMPT_KEY)
     if not isinstance(prompt, str):
         raise ProtocolError(f"{PROMPT_KEY} must be a str, got {'nothing' if prompt is None else type(prompt).__name__}")
     privileged = {k: v for k, v in message.items() if isinstance(k, str) and k.startswith(PRIVILEGED_PREFIX)}
-    return Observation(images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=state.astype(np.float32), prompt=prompt, privileged=privileged), _noise_seed(message)
+    return Observation(images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=state, prompt=prompt, privileged=privileged), _noise_seed(message)
 
 
 def _required(message: dict, key: str, cameras: list[str] | None = None) -> Any:
@@ -124,7 +131,11 @@ def _float_array(message: dict, key: str, shape: tuple[int, ...]) -> np.ndarray:
         raise ProtocolError(f"{key} must be a float array, got {value.dtype}")
     if value.shape != shape:
         raise ProtocolError(f"{key} must have shape {shape}, got {value.shape}")
-    return value.astype(np.float64)
+    with np.errstate(over="ignore", invalid="ignore"):
+        as_computed = value.astype(MODEL_DTYPE)  # checked as the policy will see it: 1e300 is inf in float32
+    if not np.all(np.isfinite(as_computed)):
+        raise ProtocolError(f"{key} holds values that are not finite in {np.dtype(MODEL_DTYPE).name}, the policy's dtype")
+    return as_computed
 
 
 def _matrix(message: dict, key: str, shape: tuple[int, int], check) -> np.ndarray:
@@ -134,6 +145,17 @@ def _matrix(message: dict, key: str, shape: tuple[int, int], check) -> np.ndarra
     except ValueError as exc:
         raise ProtocolError(str(exc)) from None
     return value
+
+
+def check_actions(reply: Any) -> None:
+    """A policy's reply before it is sent: a map whose "actions" are a finite numeric array. A
+    non-finite action is never sent to a robot: PolicyOutputError, the request's error frame."""
+    actions = reply.get("actions") if isinstance(reply, dict) else None
+    if not isinstance(actions, np.ndarray) or actions.dtype.kind not in "fiu":
+        raise PolicyOutputError(f"the policy's reply has no numeric actions array (got {type(actions).__name__}); nothing sent")
+    bad = int(actions.size - np.count_nonzero(np.isfinite(actions)))
+    if bad:
+        raise PolicyOutputError(f"the policy produced non-finite actions ({bad} of {actions.size} values NaN or infinite) for this observation; nothing sent")
 
 
 def _noise_seed(message: dict) -> int | None:

@@ -13,7 +13,8 @@ batch; the noise seed is then not used). trainer/inference.py's TrainedPolicy ha
   ran in, batch_size, queue_ms: waiting for the batch to start, prev_total_ms: the previous request
   of this connection, receive to send, as openpi reports it);
 - a request that fails (not msgpack, not a map, a missing key, wrong dtype or shape, a non-rigid
-  pose, a non-finite state, a text frame) gets one text frame `error: ...` (one line) and the
+  pose, a non-finite state, a text frame, non-finite actions from the policy, too many bytes in
+  flight) gets one text frame `error: ...` (one line) and the
   connection STAYS OPEN for the next request (openpi closes it with 1011; its client raises on the
   text frame either way). A message over the size limit is refused by websockets itself: the
   connection is closed with code 1009, since the frame is never read.
@@ -21,6 +22,10 @@ batch; the noise seed is then not used). trainer/inference.py's TrainedPolicy ha
 HTTP: `GET /healthz` answers 200 while the server runs (the policy is loaded before it listens).
 With an API key, a connection without the header `Authorization: Api-Key KEY` is refused with 401.
 Binds 127.0.0.1 unless told otherwise; never unpickles (serving/codec.py).
+
+Memory: the requests received and not yet answered, over all connections, may hold at most
+`max_inflight_bytes`; one beyond it is answered `error: server busy ...` at once (one request is
+always admitted, so a lone large request is never refused by this bound).
 
 Dynamic batching: requests go into one queue; a batcher takes the first, then whatever arrives
 within `batch_window_ms` (up to `max_batch`), and runs them as one `infer_batch` call in a single
@@ -51,6 +56,7 @@ from serving import codec, protocol
 
 log = logging.getLogger("g3vla.serve")
 DEFAULT_MAX_MESSAGE_BYTES = 32 * 2**20  # two 1024 px cameras with room to spare
+DEFAULT_MAX_INFLIGHT_BYTES = 8 * DEFAULT_MAX_MESSAGE_BYTES
 
 
 @dataclass(frozen=True)
@@ -61,6 +67,7 @@ class ServerConfig:
     batch_window_ms: float = 5.0
     max_batch: int = 16
     max_message_bytes: int = DEFAULT_MAX_MESSAGE_BYTES
+    max_inflight_bytes: int = DEFAULT_MAX_INFLIGHT_BYTES  # requests received and not yet answered, all connections
 
 
 def one_line(exc: BaseException) -> str:
@@ -136,6 +143,10 @@ class Batcher:
                 p.future.set_result((reply, timing))
 
 
+class ServerBusy(G3VLAError):
+    """The requests in flight already hold the memory the server may use for them."""
+
+
 class PolicyServer:
     def __init__(self, policy: Any, config: ServerConfig):
         self.policy, self.config = policy, config
@@ -143,6 +154,7 @@ class PolicyServer:
         self.cameras = list(self.metadata["cameras"])
         self.state_dim = int(self.metadata["state_dim"])
         self.batcher: Batcher | None = None
+        self.inflight_bytes = 0  # of requests being decoded, queued or computed (one event loop: no lock)
 
     def process_request(self, connection: ServerConnection, request: Request) -> Response | None:
         if request.path == "/healthz":
@@ -159,8 +171,14 @@ class PolicyServer:
         try:
             async for message in ws:
                 received = time.perf_counter()
+                size = len(message)
                 try:
-                    reply = await self._answer(message)
+                    self._admit(size)
+                    self.inflight_bytes += size
+                    try:
+                        reply = await self._answer(message)
+                    finally:
+                        self.inflight_bytes -= size
                 except Exception as exc:  # noqa: BLE001 -- every failure of one request is its reply
                     if not isinstance(exc, G3VLAError | codec.CodecError):
                         log.exception("request failed")
@@ -172,6 +190,14 @@ class PolicyServer:
         except ConnectionClosed:
             pass
 
+    def _admit(self, size: int) -> None:
+        """Refuse a request that would take the requests in flight over max_inflight_bytes: the
+        server's memory stays bounded however many clients send large requests at once."""
+        limit = self.config.max_inflight_bytes
+        if self.inflight_bytes and self.inflight_bytes + size > limit:
+            raise ServerBusy(f"server busy: {self.inflight_bytes} bytes of requests in flight, and this one's {size} would pass "
+                             f"--max-inflight-bytes {limit}; retry")
+
     def decode(self, message: str | bytes) -> tuple[Observation, int | None]:
         """A request frame -> the observation the policy gets (and its noise seed), or an error."""
         if isinstance(message, str):
@@ -181,6 +207,7 @@ class PolicyServer:
     async def _answer(self, message: str | bytes) -> dict:
         observation, seed = self.decode(message)
         result, timing = await self.batcher.infer(observation, seed)
+        protocol.check_actions(result)
         return {**result, "server_timing": timing}
 
     async def serve(self, on_ready: Callable[[str, int], None] | None = None, stop: asyncio.Future | None = None) -> None:

@@ -52,31 +52,61 @@ def test_unknown_camera_name(tmp_path, dataset):
     assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top")
 
 
-def test_missing_calibration(tmp_path, dataset):
-    profile = _profile(tmp_path, dataset, intrinsics_key=None)
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "camera 'front' has no intrinsics")
+def _reflection() -> list:
+    pose = np.eye(4)
+    pose[0, 0] = -1.0  # orthonormal, det -1: a flipped x axis
+    return pose.tolist()
+
+
+def _K(fx: float, cx: float = 64.0) -> list:
+    return [[fx, 0, cx], [0, abs(fx) or 100, 64], [0, 0, 1]]
+
+
+# Camera changes of the synthetic profile (128 x 128 images) and what the one error line names.
+BAD_PROFILES = {
+    "no intrinsics": ({"intrinsics_key": None}, ["camera 'front' has no intrinsics"]),
+    "non-finite K": ({"intrinsics_key": None, "fixed_K": _K(float("nan"))}, ["fixed_K[0][0]", "finite number", "nan"]),
+    "singular K": ({"intrinsics_key": None, "fixed_K": _K(0.0)}, ["fx > 0"]),
+    "focal of 1e-30": ({"intrinsics_key": None, "fixed_K": _K(1e-30)}, ["focal lengths", "128x128", "wrong units"]),
+    "principal point outside": ({"intrinsics_key": None, "fixed_K": _K(100.0, cx=500.0)}, ["principal point is outside"]),
+    "pose not rigid": ({"extrinsics_key": None, "fixed_c2w": (2 * np.eye(4) - np.diag([0, 0, 0, 1])).tolist()}, ["not a rigid transform"]),
+    "pose a reflection": ({"extrinsics_key": None, "fixed_c2w": _reflection()}, ["det -1", "reflection"]),
+    "two calibration sources": ({"fixed_K": _K(100.0)}, ["more than one calibration source", "intrinsics_key, extrinsics_key, fixed_K"]),
+    "depth_key names an RGB video": ({"depth_key": "observation.images.front"}, ["depth_key 'observation.images.front' is not a depth map"]),
+    "unknown transform": ({"stored_from_pinhole": "rot90"}, ["stored_from_pinhole", "'rot180'", '"rot90"']),
+    "unknown pose_axes": ({"pose_axes": "gl"}, ["pose_axes", "'opencv' or 'opengl'"]),
+    "unknown pixel_centre": ({"pixel_centre": 0.25}, ["pixel_centre", "0.5 or 0.0", "0.25"]),
+    "unknown key": ({"intrinsic_key": "x"}, ["cameras[0]: unknown key 'intrinsic_key'", "known: name, rgb_key"]),
+    "a number for a key": ({"rgb_key": 3}, ["cameras[0]: rgb_key: input should be a valid string"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_PROFILES))
+def test_bad_profile_is_one_line_before_anything_is_made(tmp_path, dataset, case):
+    change, needles = BAD_PROFILES[case]
+    out = tmp_path / "c"
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **change), "--out", out), *needles)
+    assert not out.exists()
+
+
+def test_a_camera_named_twice(tmp_path, dataset):
+    data = json.loads(dataset[1].read_text())
+    data["cameras"][1]["name"] = data["cameras"][0]["name"]
+    (tmp_path / "profile.json").write_text(json.dumps(data))
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", tmp_path / "profile.json", "--out", tmp_path / "c"), "camera name(s) front given more than once")
     assert not (tmp_path / "c").exists()
 
 
-def test_non_finite_intrinsics(tmp_path, dataset):
-    profile = _profile(tmp_path, dataset, intrinsics_key=None, fixed_K=[[np.nan, 0, 64], [0, 100, 64], [0, 0, 1]])
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "non-finite")
-
-
-def test_singular_intrinsics(tmp_path, dataset):
-    profile = _profile(tmp_path, dataset, intrinsics_key=None, fixed_K=[[0, 0, 64], [0, 100, 64], [0, 0, 1]])
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "fx > 0")
-
-
-def test_pose_that_is_not_rigid(tmp_path, dataset):
-    profile = _profile(tmp_path, dataset, extrinsics_key=None, fixed_c2w=(2 * np.eye(4) - np.diag([0, 0, 0, 1])).tolist())
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "not a rigid transform")
-
-
-def test_unknown_transform_name(tmp_path, dataset):
-    profile = _profile(tmp_path, dataset, stored_from_pinhole="rot90")
-    code, stderr = _build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c")
-    assert_one_line_error(code, stderr, "rot90")
+@pytest.mark.slow
+def test_a_good_build_after_bad_profiles(tmp_path, dataset):
+    """Failed attempts leave nothing in --out that stops the corrected build."""
+    out = tmp_path / "c"
+    for case in ("focal of 1e-30", "pose a reflection", "depth_key names an RGB video"):
+        code, _ = _build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **BAD_PROFILES[case][0]), "--out", out)
+        assert code == 1 and not out.exists()
+    code, stderr = _build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)
+    assert code == 0, stderr
+    assert open_cache(out).is_complete()
 
 
 def test_output_path_that_is_a_file(tmp_path, dataset):

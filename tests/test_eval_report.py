@@ -90,3 +90,43 @@ def test_report_cli(tmp_path: Path) -> None:
     assert (tmp_path / "report.png").is_file()
     empty = subprocess.run([*cli, str(tmp_path / "nothing")], cwd=REPO, capture_output=True, text=True)
     assert empty.returncode == 1 and empty.stderr.startswith("error: ") and len(empty.stderr.strip().splitlines()) == 1
+
+
+def _write_lines(folder: Path, *lines: object) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "results.jsonl").write_text("".join((line if isinstance(line, str) else json.dumps(line)) + "\n" for line in lines))
+    return folder
+
+
+def _report(folder: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "evaluation.cli", "report", str(folder), "--json"], cwd=REPO, capture_output=True, text=True)
+
+
+GOOD = [_record("libero_object", 0, 0, True), _record("libero_object", 0, 1, False)]
+BAD_RESULTS = {
+    "a duplicated trial": ([*GOOD, GOOD[0]], ["line 3 repeats trial ('libero_object', 0, 0) of line 1"]),
+    "a success that is a number": ([GOOD[0], {**GOOD[1], "success": 1}], ["line 2: success: input should be a valid boolean (got 1)"]),
+    "a success that is a string": ([GOOD[0], {**GOOD[1], "success": "yes"}], ["line 2: success", "\"yes\""]),
+    "a trial record without its steps": ([{k: v for k, v in GOOD[0].items() if k != "steps"}], ["line 1: steps: missing"]),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_RESULTS))
+def test_report_refuses_records_that_would_miscount(tmp_path: Path, case: str) -> None:
+    lines, needles = BAD_RESULTS[case]
+    proc = _report(_write_lines(tmp_path / "run", *lines))
+    assert proc.returncode == 1 and len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("error: "), proc.stderr
+    assert all(n in proc.stderr for n in needles), proc.stderr
+    assert not (tmp_path / "run" / "report.png").exists()
+    fixed = _report(_write_lines(tmp_path / "run", *GOOD))  # the corrected file reports
+    assert fixed.returncode == 0 and json.loads(fixed.stdout)["all"]["trials"] == 2
+
+
+def test_report_skips_and_counts_lines_that_are_no_trial_records(tmp_path: Path) -> None:
+    folder = _write_lines(tmp_path, GOOD[0], {"note": "by hand"}, [1, 2], "3", GOOD[1])
+    summary = json.loads(_report(folder).stdout)
+    assert summary["all"]["successes"] == 1 and summary["all"]["trials"] == 2 and summary["skipped_lines"] == 3
+    table = subprocess.run([sys.executable, "-m", "evaluation.cli", "report", str(folder)], cwd=REPO, capture_output=True, text=True).stdout
+    assert "note: skipped 3 line(s) of results.jsonl that are no trial records" in table
+    only_notes = _report(_write_lines(tmp_path / "notes", {"note": 1}))
+    assert only_notes.returncode == 1 and "holds no finished trials" in only_notes.stderr and "1 line(s) are no trial records" in only_notes.stderr

@@ -5,6 +5,7 @@ replies must each be the answer to their own request."""
 
 from __future__ import annotations
 
+import contextlib
 import json
 import subprocess
 import threading
@@ -151,7 +152,11 @@ BAD_REQUESTS = {
     "K of wrong shape": (_bad(observation__intrinsics__front=np.eye(3, 4, dtype=np.float32)), "shape (3, 3)"),
     "integer K": (_bad(observation__intrinsics__front=np.eye(3, dtype=np.int64)), "float array"),
     "non-rigid pose": (_bad(observation__extrinsics__side=_nonrigid()), "not orthonormal"),
-    "NaN state": (_bad(observation__state=np.full(8, np.nan, np.float32)), "non-finite"),
+    "NaN state": (_bad(observation__state=np.full(8, np.nan, np.float32)), "not finite in float32"),
+    "state that overflows float32": (_bad(observation__state=np.full(8, 1e300)), "observation/state holds values that are not finite in float32"),
+    "focal length 1e-30": (_bad(observation__intrinsics__front=np.diag([1e-30, 1e-30, 1.0])), "focal lengths"),
+    "principal point outside the image": (_bad(observation__intrinsics__front=np.array([[100.0, 0, 900], [0, 100, 48], [0, 0, 1]])), "principal point is outside the 128x96"),
+    "mirrored pose": (_bad(observation__extrinsics__side=np.diag([-1.0, 1.0, 1.0, 1.0])), "det -1"),
     "short state": (_bad(observation__state=np.zeros(7, np.float32)), "shape (8,)"),
     "no prompt": (_bad(prompt=None), "prompt must be a str"),
     "bad noise seed": (_bad(noise_seed="x"), "noise_seed"),
@@ -228,18 +233,12 @@ def test_concurrent_clients_each_get_their_own_answer(server, policy, clients):
         assert max(r["server_timing"]["batch_size"] for r in replies.values()) > 1  # batched forward passes happened
 
 
-def test_a_policy_with_only_infer_is_served(policy):
-    """Any object with .metadata and .infer is served (each observation of a batch on its own);
-    here in this process, on an event loop of its own thread."""
+@contextlib.contextmanager
+def in_process_server(served, config=None):
+    """A PolicyServer for `served` on its own event loop thread, on 127.0.0.1; yields its URL."""
     import asyncio
 
     from serving.server import PolicyServer, ServerConfig
-
-    class InferOnly:
-        metadata = policy.metadata
-
-        def infer(self, observation):
-            return policy.infer(observation, noise_seed=0)
 
     loop = asyncio.new_event_loop()
     stop = loop.create_future()
@@ -249,16 +248,87 @@ def test_a_policy_with_only_infer_is_served(policy):
         where["url"] = f"ws://{host}:{port}"
         ready.set()
 
-    thread = threading.Thread(target=loop.run_until_complete, args=(PolicyServer(InferOnly(), ServerConfig(port=0)).serve(on_ready, stop),), daemon=True)
+    server = PolicyServer(served, config or ServerConfig(port=0))
+    thread = threading.Thread(target=loop.run_until_complete, args=(server.serve(on_ready, stop),), daemon=True)
     thread.start()
     assert ready.wait(60)
-    obs = make_observation(policy.metadata["cameras"], 4)
     try:
-        with PolicyClient(where["url"]) as client:
-            reply = client.infer(protocol.encode_observation(obs))
+        yield where["url"]
     finally:
         loop.call_soon_threadsafe(stop.set_result, None)
         thread.join(30)
-    assert not thread.is_alive()
-    loop.close()
+        assert not thread.is_alive()
+        loop.close()
+
+
+def test_a_policy_with_only_infer_is_served(policy):
+    """Any object with .metadata and .infer is served (each observation of a batch on its own)."""
+
+    class InferOnly:
+        metadata = policy.metadata
+
+        def infer(self, observation):
+            return policy.infer(observation, noise_seed=0)
+
+    obs = make_observation(policy.metadata["cameras"], 4)
+    with in_process_server(InferOnly()) as url, PolicyClient(url) as client:
+        reply = client.infer(protocol.encode_observation(obs))
     np.testing.assert_allclose(reply["actions"], policy.infer(obs, noise_seed=0)["actions"], atol=1e-5, rtol=0)
+
+
+def test_non_finite_actions_are_never_sent(policy):
+    """The trained policy, made to answer NaN for one prompt: that request gets an error frame
+    naming the cause, and the next request on the same connection gets its finite actions."""
+
+    class NaNForOnePrompt:
+        metadata = policy.metadata
+
+        def infer(self, observation):
+            reply = policy.infer(observation, noise_seed=0)
+            if observation.prompt == "task number 7":
+                reply["actions"] = np.where(np.arange(reply["actions"].size).reshape(reply["actions"].shape) == 3, np.nan, reply["actions"])
+            return reply
+
+    with in_process_server(NaNForOnePrompt()) as url, connect(url, compression=None, open_timeout=30) as ws:
+        codec.unpackb(ws.recv(timeout=60))
+        ws.send(codec.packb(protocol.encode_observation(make_observation(policy.metadata["cameras"], 7))))
+        reply = ws.recv(timeout=120)
+        assert isinstance(reply, str) and reply.startswith("error: ") and "non-finite actions (1 of 28 values" in reply, reply
+        ws.send(codec.packb(protocol.encode_observation(make_observation(policy.metadata["cameras"], 8))))
+        assert np.isfinite(codec.unpackb(ws.recv(timeout=120))["actions"]).all()
+
+
+def test_requests_beyond_the_inflight_bound_are_told_the_server_is_busy(policy):
+    """Three clients at once against a bound that holds one request: the ones beyond it get
+    `error: server busy` at once, at least one is answered, and the server goes on."""
+    import time
+
+    from serving.server import ServerConfig
+
+    class Slow:
+        metadata = policy.metadata
+
+        def infer(self, observation):
+            time.sleep(1.0)
+            return policy.infer(observation, noise_seed=0)
+
+    payload = codec.packb(protocol.encode_observation(make_observation(policy.metadata["cameras"], 3)))
+    replies: list = []
+
+    def send_one(url: str) -> None:
+        with connect(url, compression=None, open_timeout=30) as ws:
+            ws.recv(timeout=60)
+            ws.send(payload)
+            replies.append(ws.recv(timeout=120))
+
+    with in_process_server(Slow(), ServerConfig(port=0, max_inflight_bytes=int(1.5 * len(payload)), batch_window_ms=0)) as url:
+        threads = [threading.Thread(target=send_one, args=(url,)) for _ in range(3)]
+        for t in threads:
+            t.start()
+        for t in threads:
+            t.join(120)
+        busy = [r for r in replies if isinstance(r, str)]
+        assert len(replies) == 3 and 1 <= len(busy) <= 2, replies
+        assert all(r.startswith("error: server busy") and "--max-inflight-bytes" in r for r in busy), busy
+        send_one(url)  # the bound is free again
+        assert isinstance(replies[-1], bytes)

@@ -88,11 +88,61 @@ def test_fewer_views_than_the_policy_expects(trainer_cache, tmp_path):
 
 
 @pytest.mark.parametrize(
-    ("change", "needle"),
-    [({"stagez": []}, "unknown key(s) stagez"), ({"policy": "big"}, "unknown policy 'big'"), ({"batch_size": 0}, "batch_size")],
+    ("change", "needles"),
+    [
+        ({"stagez": []}, ["unknown key 'stagez'", "known: name, policy, stages"]),
+        ({"policy": "big"}, ["recipe.json: policy: ", "'small' or 'pi0'", '"big"']),
+        ({"batch_size": 0}, ["batch_size", "greater than or equal to 1"]),
+        ({"batch_size": "4"}, ["batch_size", "valid integer", '"4"']),
+        ({"batch_size": 2.5}, ["batch_size", "valid integer", "2.5"]),
+        ({"seed": -1}, ["seed", "greater than or equal to 0"]),
+        ({"chunk_size": 0}, ["chunk_size", "greater than or equal to 1"]),
+        ({"precision": "fp16"}, ["precision", "'bf16' or 'fp32'"]),
+        ({"stage1_steps": 0, "stage2_steps": 0}, ["0 steps in all"]),
+        ({"small": {"stem": "resnet"}}, ["small.stem", "'patch' or 'conv'"]),
+        ({"geometry": {"heads": 0}}, ["geometry.heads"]),
+        ({"peak_lr": float("nan")}, ["recipe.json: peak_lr: input should be a finite number (got nan)"]),
+    ],
 )
-def test_malformed_recipe(trainer_cache, tmp_path, change, needle):
-    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(**change)), needle)
+def test_malformed_recipe(trainer_cache, tmp_path, change, needles):
+    """Each bad recipe is one line naming the field, before the run folder exists."""
+    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(**change)), *needles)
+    assert not (tmp_path / "run").exists()
+
+
+def test_non_finite_loss_stops_the_run(trainer_cache, tmp_path, monkeypatch):
+    """A NaN loss at step 3 stops the run with one line: the checkpoint of step 2 stays, the NaN
+    step is never applied to it, and no policy.safetensors is written. The same run then resumes."""
+    import torch
+
+    import trainer.train
+    from trainer.checkpoint import latest_checkpoint, read_state
+
+    real = trainer.train.gated_distillation_loss
+    calls = []
+
+    def nan_at_third_step(*args, **kwargs):
+        calls.append(1)
+        loss = real(*args, **kwargs)
+        return loss * torch.nan if len(calls) == 3 else loss
+
+    monkeypatch.setattr(trainer.train, "gated_distillation_loss", nan_at_third_step)
+    recipe = tiny_recipe(stage1_steps=4, stage2_steps=0, checkpoint_every=2)
+    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=recipe), "step 3", "non-finite", "distillation loss nan", "no policy was written")
+    kept = latest_checkpoint(tmp_path / "run")
+    assert kept is not None and read_state(kept)["global_step"] == 2
+    assert not (tmp_path / "run" / "policy.safetensors").exists()
+    assert all(torch.isfinite(t).all() for t in _weights(kept).values())
+    monkeypatch.setattr(trainer.train, "gated_distillation_loss", real)
+    code, stderr = _train(tmp_path, trainer_cache, "--resume", recipe=recipe)
+    assert code == 0, stderr
+    assert (tmp_path / "run" / "policy.safetensors").exists()
+
+
+def _weights(checkpoint) -> dict:
+    from safetensors.torch import load_file
+
+    return {k: v for f in checkpoint.glob("*.safetensors") for k, v in load_file(f).items()}
 
 
 def test_pi0_without_pretrained_weights(trainer_cache, tmp_path):

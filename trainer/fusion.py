@@ -23,19 +23,21 @@ import torch
 from torch import Tensor, nn
 
 from cache_schemas.format import RESOLUTION
+from cache_schemas.validation import NonNegativeFloat, Positive, schema
 from trainer.layers import Block
 from trainer.prope import PRoPE, placeholder_cameras
 from trainer.ray_embedding import RayEmbedding
 from trainer.rope import Rope2D
 
 
+@schema
 @dataclass(frozen=True)
 class GeometryConfig:
     enabled: bool = True  # False: no geometric module at all (tokens pass through; benchmarks)
     ray_embedding: bool = True
     prope: bool = True
-    heads: int = 8
-    mlp_ratio: float = 0.0  # attention-only fusion layers: the project's choice (module docstring)
+    heads: Positive = 8
+    mlp_ratio: NonNegativeFloat = 0.0  # attention-only fusion layers: the project's choice (module docstring)
     layerscale: float = 0.01
     qk_norm: bool = False
 

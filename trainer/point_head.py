@@ -17,21 +17,23 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from cache_schemas.format import RESOLUTION
+from cache_schemas.validation import NonNegative, NonNegativeFloat, Positive, schema
 from trainer.layers import Block
 from trainer.rope import Rope2D
 
 
+@schema
 @dataclass(frozen=True)
 class PointHeadConfig:
-    width: int = 512
-    depth: int = 2
-    heads: int = 8
-    mlp_ratio: float = 4.0
+    width: Positive = 512
+    depth: Positive = 2
+    heads: Positive = 8
+    mlp_ratio: NonNegativeFloat = 4.0
     layerscale: float = 0.01
-    channels: tuple[int, ...] = (256, 128, 64)
+    channels: tuple[Positive, ...] = (256, 128, 64)
     # Output side in pixels; 0: the image size. A smaller one (a divisor) is supervised by the
     # targets pooled to it (losses.pooled_targets): far cheaper on a CPU.
-    output_size: int = 0
+    output_size: NonNegative = 0
 
 
 class PointHead(nn.Module):

@@ -2,10 +2,12 @@
 
 Reads top to bottom: `train` opens the data (which validates the cache and its dataset), builds
 the policy, finds where to start (fresh, or the latest checkpoint with --resume), runs each stage
-and saves the inference weights; `run_stage` freezes per the curriculum, makes a fresh AdamW and a
-loader for the stage's global steps, and steps; `train_step` is one optimiser step. Every
-step's randomness (flow-matching noise and time) is seeded by (seed, global step), and the batch
-of a step is a function of (seed, global step) too, so a resumed run repeats an uninterrupted one.
+and saves the inference weights, only for a run that finished; `run_stage` freezes per the
+curriculum, makes a fresh AdamW and a loader for the stage's global steps, and steps; `train_step`
+is one optimiser step, refused (NonFiniteStep: the run stops, its last checkpoint kept) when its
+loss or gradient is not finite. Every step's randomness (flow-matching noise and time) is seeded
+by (seed, global step), and the batch of a step is a function of (seed, global step) too, so a
+resumed run repeats an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -126,7 +128,13 @@ def run_stage(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset, devi
     for batch in loader:
         k = step - first  # step within the stage
         lr = learning_rate(k, warmup=stage.warmup, total=stage.steps, peak=recipe.peak_lr, end=recipe.end_lr)
-        losses = train_step(policy, optimizer, params, batch, device, recipe, stage, lr, step_seed(recipe.seed, step), data.tau)
+        try:
+            losses = train_step(policy, optimizer, params, batch, device, recipe, stage, lr, step_seed(recipe.seed, step), data.tau)
+        except NonFiniteStep as exc:
+            bar.close()
+            kept = latest_checkpoint(run.out)
+            raise NonFiniteStep(f"step {step + 1} of {run.out}: {exc}; training stopped before applying it, "
+                                f"{f'the last checkpoint {kept} is kept' if kept else 'no checkpoint was saved'} and no policy was written") from None
         step += 1
         stage_done = k == stage.steps - 1
         now = time.perf_counter()
@@ -169,8 +177,22 @@ def train_step(policy: G3Policy, optimizer: torch.optim.Optimizer, params: list,
     optimizer.zero_grad(set_to_none=True)
     loss.backward()
     grad_norm = torch.nn.utils.clip_grad_norm_([p for _, p in params], recipe.grad_clip)
+    check_finite(loss_act, loss_distill, grad_norm)
     optimizer.step()
     return {"loss": loss.detach(), "loss_act": loss_act.detach(), "loss_distill": loss_distill.detach(), "grad_norm": grad_norm}
+
+
+class NonFiniteStep(G3VLAError):
+    """A step's loss or gradient is NaN or infinite: the run must stop rather than train on it."""
+
+
+def check_finite(loss_act: torch.Tensor, loss_distill: torch.Tensor, grad_norm: torch.Tensor) -> None:
+    """Raise NonFiniteStep before a step with a non-finite loss or gradient norm is applied. The one
+    device sync per step this costs is a scalar, small beside a step."""
+    values = torch.stack([loss_act.detach().float(), loss_distill.detach().float(), grad_norm.detach().float()])
+    if not bool(torch.isfinite(values).all()):
+        act, distill, norm = values.tolist()
+        raise NonFiniteStep(f"non-finite loss or gradient (action loss {act}, distillation loss {distill}, gradient norm {norm})")
 
 
 def save_policy(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset) -> None:

@@ -142,7 +142,7 @@ class LeRobotSource:
                 c2w = np.asarray(rows[cam.extrinsics_key], dtype=np.float64).reshape(n, 4, 4)
             else:
                 c2w = np.broadcast_to(np.asarray(cam.fixed_c2w, dtype=np.float64), (n, 4, 4))
-        return cam.to_pinhole_calibration(K, c2w)
+        return cam.to_pinhole_calibration(K, c2w, (height, width), first_row=start)
 
     def _decode(self, key: str, rows: dict, depth: bool) -> np.ndarray:
         """Decode `key` for the rows, one in-order pass per episode segment."""

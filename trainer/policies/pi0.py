@@ -21,12 +21,14 @@ import contextlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 from types import SimpleNamespace
 
 import torch
 from torch import Tensor
 
 from cache_schemas.errors import G3VLAError
+from cache_schemas.validation import Positive, schema
 from trainer.data_spec import DataSpec
 from trainer.fusion import GeometricModule, GeometryConfig
 from trainer.point_head import PointHead, PointHeadConfig
@@ -36,31 +38,33 @@ from trainer.text import ByteTokenizer, HFTokenizer
 PALIGEMMA_TOKENIZER = "google/paligemma-3b-pt-224"
 
 
+@schema
 @dataclass(frozen=True)
 class ReducedSize:
     """A small PI0 for CPU tests: Gemma widths/depths for both towers and a small SigLIP."""
 
-    width: int = 64
-    depth: int = 2
-    mlp_dim: int = 128
-    expert_width: int = 64
-    expert_mlp_dim: int = 128
-    head_dim: int = 16
-    vision_width: int = 64
-    vision_depth: int = 2
-    vision_heads: int = 4
-    vision_mlp_dim: int = 128
+    width: Positive = 64
+    depth: Positive = 2
+    mlp_dim: Positive = 128
+    expert_width: Positive = 64
+    expert_mlp_dim: Positive = 128
+    head_dim: Positive = 16
+    vision_width: Positive = 64
+    vision_depth: Positive = 2
+    vision_heads: Positive = 4
+    vision_mlp_dim: Positive = 128
 
 
+@schema
 @dataclass(frozen=True)
 class PI0Options:
     pretrained: Path | None = None
     random_init: bool = False  # tests and benchmarks only
     reduced: ReducedSize | None = None
-    paligemma_variant: str = "gemma_2b"
-    action_expert_variant: str = "gemma_300m"
-    dtype: str = "bfloat16"
-    tokenizer_max_length: int = 48
+    paligemma_variant: Literal["gemma_2b", "gemma_300m"] = "gemma_2b"
+    action_expert_variant: Literal["gemma_2b", "gemma_300m"] = "gemma_300m"
+    dtype: Literal["bfloat16", "float32"] = "bfloat16"
+    tokenizer_max_length: Positive = 48
 
 
 @contextlib.contextmanager

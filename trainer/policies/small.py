@@ -18,10 +18,12 @@ output.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
 
+from cache_schemas.validation import Positive, schema
 from trainer.data_spec import DataSpec
 from trainer.fusion import GeometricModule, GeometryConfig
 from trainer.layers import Block, CrossBlock
@@ -35,23 +37,22 @@ TIME_ALPHA, TIME_BETA, TIME_SCALE, TIME_OFFSET = 1.5, 1.0, 0.999, 0.001
 MIN_PERIOD, MAX_PERIOD = 4e-3, 4.0
 
 
+@schema
 @dataclass(frozen=True)
 class SmallConfig:
-    width: int = 96
-    depth: int = 6
-    heads: int = 3
-    prefix_depth: int = 4
-    expert_width: int = 96
-    expert_depth: int = 4
-    expert_heads: int = 3
-    text_length: int = 48
-    patch: int = 14
-    stem: str = "patch"  # "patch" (ViT patchify) or "conv"
-    stem_patch: int = 8
-    stem_channels: tuple[int, ...] = (32, 64)
+    width: Positive = 96
+    depth: Positive = 6
+    heads: Positive = 3
+    prefix_depth: Positive = 4
+    expert_width: Positive = 96
+    expert_depth: Positive = 4
+    expert_heads: Positive = 3
+    text_length: Positive = 48
+    patch: Positive = 14
+    stem: Literal["patch", "conv"] = "patch"  # ViT patchify, or a small convolutional stem
+    stem_patch: Positive = 8
+    stem_channels: tuple[Positive, ...] = (32, 64)
 
-
-STEMS = ("patch", "conv")
 
 
 class ConvStem(nn.Module):
@@ -79,8 +80,6 @@ class ConvStem(nn.Module):
 class ViT(nn.Module):
     def __init__(self, width: int, depth: int, heads: int, image_size: int, cfg: SmallConfig):
         super().__init__()
-        if cfg.stem not in STEMS:
-            raise ValueError(f"unknown stem '{cfg.stem}' (known: {', '.join(STEMS)})")
         if cfg.stem == "conv":
             self.patch_embed = ConvStem(width, tuple(cfg.stem_channels), cfg.stem_patch, image_size)
             self.grid = self.patch_embed.grid
