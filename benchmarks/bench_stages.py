@@ -24,7 +24,7 @@ import numpy as np
 from benchmarks.report import write_json
 from cache_schemas.camera import resize_nearest, resize_rgb
 from cache_schemas.format import RESOLUTION
-from pipeline.build import BuildConfig, prepare_cache
+from pipeline.build import BuildConfig, create_skeleton, open_for_build
 from pipeline.convert import convert_batch
 from pipeline.datasets import resolve_dataset
 from pipeline.executors.slots import SlotLayout, Slots
@@ -46,7 +46,9 @@ def stage_costs(root: Path, profile, shard_size: int = 64) -> dict:
     torch.set_num_threads(1)  # as in the stage processes
     with tempfile.TemporaryDirectory() as tmp:
         config = BuildConfig(dataset_root=root, profile=profile, out=Path(tmp) / "cache", shard_size=shard_size)
-        cache = prepare_cache(config, config.make_source(), config.describe_teacher())
+        source, teacher_info = config.make_source(), config.describe_teacher()
+        create_skeleton(config, source, teacher_info)
+        cache = open_for_build(config, source, teacher_info)
         read, teacher, write = build_steps(config)
         read.open()
         teacher.open(cache)

@@ -8,6 +8,8 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any, ParamSpec, TypeVar
 
+import click
+
 _P = ParamSpec("_P")
 _R = TypeVar("_R")
 
@@ -72,3 +74,29 @@ def exit_on_user_error(command: Callable[_P, _R]) -> Callable[_P, _R]:
             raise SystemExit(1) from None
 
     return wrapper
+
+
+class _OneLineUsageErrors:
+    """A click command whose argument errors (a bad type or range, an unknown option) are one
+    `error: ...` line and exit status 1, like every other user error, instead of click's usage block."""
+
+    def main(self, *args: Any, **kwargs: Any) -> Any:
+        kwargs.pop("standalone_mode", None)
+        try:
+            return super().main(*args, standalone_mode=False, **kwargs)  # type: ignore[misc]
+        except click.exceptions.Exit as exc:
+            sys.exit(exc.exit_code)
+        except click.ClickException as exc:
+            print(f"error: {' '.join(exc.format_message().split())}", file=sys.stderr)
+            sys.exit(1)
+        except click.Abort:
+            print("error: aborted", file=sys.stderr)
+            sys.exit(1)
+
+
+class OneLineCommand(_OneLineUsageErrors, click.Command):
+    pass
+
+
+class OneLineGroup(_OneLineUsageErrors, click.Group):
+    command_class = click.Command  # a subcommand's errors reach the group's main, which prints them

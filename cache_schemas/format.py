@@ -14,6 +14,7 @@ their bytes cannot be checked, and a cache is derived data that the build reprod
 from __future__ import annotations
 
 import datetime as _dt
+import json
 import os
 import re
 import shutil
@@ -46,6 +47,7 @@ DEPTH_KINDS = (METRIC_DEPTH, TEACHER_DEPTH)
 ATTRS_KEY = "g3vla_cache"
 # A build holds an flock on this file inside the cache folder; it is not a Zarr object.
 LOCK_FILE = ".build.lock"
+STAGING_SUFFIX = ".creating"  # beside the cache while its skeleton is built: <name>.creating-<pid>
 warnings.filterwarnings("ignore", message=rf"Object at {re.escape(LOCK_FILE)} is not recognized")
 
 # Chosen by measurement on recorded LIBERO frames (2 views, per frame; see benchmarks/bench_build.py):
@@ -114,8 +116,18 @@ def create_cache(
         raise CacheError(f"{path} already exists")
     if num_frames <= 0:
         raise CacheError("cannot create a cache of zero frames")
-    staging = path.with_name(path.name + ".creating")
+    if shard_size < 1:
+        raise CacheError(f"the shard size must be at least 1, got {shard_size}")
+    staging = path.with_name(f"{path.name}{STAGING_SUFFIX}-{os.getpid()}")  # one per process: no two creations share it
     shutil.rmtree(staging, ignore_errors=True)
+    try:
+        _create_skeleton(staging, num_frames, cameras, shard_size, with_rgb, attrs)
+        os.replace(staging, path)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # a failed creation leaves nothing
+
+
+def _create_skeleton(staging: Path, num_frames: int, cameras: list[str], shard_size: int, with_rgb: bool, attrs: dict[str, Any]) -> None:
     root = zarr.open_group(zarr.storage.LocalStore(staging), mode="w", zarr_format=3)
     for spec in array_specs(len(cameras), with_rgb):
         shape = (num_frames, *spec.frame_shape)
@@ -165,7 +177,27 @@ def create_cache(
         **attrs,
     }
     root.attrs[ATTRS_KEY] = full_attrs
-    os.replace(staging, path)
+
+
+def is_failed_skeleton(path: Path) -> bool:
+    """Whether `path` is a cache skeleton that cannot be opened and has no shard done: what an
+    interrupted or raced creation of older versions left in place. Nothing of value is in it."""
+    try:
+        attrs = json.loads((Path(path) / "zarr.json").read_text())["attributes"][ATTRS_KEY]
+    except (OSError, ValueError, KeyError, TypeError):
+        return False
+    if not isinstance(attrs, dict) or attrs.get("schema") != SCHEMA_NAME:
+        return False
+    try:
+        open_cache(path, require_complete=False, check_checksums=False)
+        return False
+    except CacheError:
+        pass
+    try:
+        done = zarr.open_array(zarr.storage.LocalStore(Path(path) / "shard_done"), mode="r")[:]
+    except Exception:  # noqa: BLE001 -- no readable marks: none can say a shard was written
+        return True
+    return not bool((done == 1).any())
 
 
 @dataclass

@@ -17,11 +17,11 @@ from pathlib import Path
 
 import click
 
-from cache_schemas.errors import exit_on_user_error
+from cache_schemas.errors import OneLineGroup, exit_on_user_error
 from evaluation import protocol
 
 
-@click.group()
+@click.group(cls=OneLineGroup)
 def main() -> None:
     """LIBERO evaluation of a policy served over the websocket protocol."""
 

@@ -19,10 +19,10 @@ from typing import Any
 
 import click
 
-from cache_schemas.errors import exit_on_user_error
+from cache_schemas.errors import OneLineGroup, exit_on_user_error
 
 
-@click.group()
+@click.group(cls=OneLineGroup)
 def main() -> None:
     """The paper's ablation as one command: recording, caches, a training run per variant and seed, evaluations, results."""
 

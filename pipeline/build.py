@@ -77,19 +77,20 @@ def cache_attrs(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo
     }
 
 
-def prepare_cache(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> Cache:
-    """Create the cache, or reopen it to resume when it was started by the same build."""
-    if config.out.is_file():
-        raise CacheError(f"output path {config.out} is a file; give a folder path for the cache")
-    if not config.out.exists():
-        create_cache(
-            config.out,
-            num_frames=source.num_frames,
-            cameras=[c.name for c in config.profile.cameras],
-            shard_size=config.shard_size,
-            with_rgb=config.with_rgb,
-            attrs=cache_attrs(config, source, teacher),
-        )
+def create_skeleton(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> None:
+    """The empty cache of this build at config.out (pipeline/lock.py calls it under its lock)."""
+    create_cache(
+        config.out,
+        num_frames=source.num_frames,
+        cameras=[c.name for c in config.profile.cameras],
+        shard_size=config.shard_size,
+        with_rgb=config.with_rgb,
+        attrs=cache_attrs(config, source, teacher),
+    )
+
+
+def open_for_build(config: BuildConfig, source: LeRobotSource, teacher: TeacherInfo) -> Cache:
+    """The cache at config.out, to fill or resume, when it was started by the same build."""
     cache = open_cache(config.out, mode="r+", require_complete=False)
     check_fingerprint(cache, source.fingerprint(), str(config.dataset_root))
     _check_same_build(cache, config, teacher)

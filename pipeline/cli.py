@@ -11,10 +11,10 @@ from pathlib import Path
 
 import click
 
-from cache_schemas.errors import exit_on_user_error
+from cache_schemas.errors import OneLineGroup, exit_on_user_error
 
 
-@click.group()
+@click.group(cls=OneLineGroup)
 def main() -> None:
     """Teacher caches of dense geometry targets for VLA training."""
 
@@ -22,16 +22,16 @@ def main() -> None:
 @main.command("record-libero")
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Dataset folder (default: the embedded location, data/libero).")
 @click.option("--tasks", default=None, metavar="SUITE:ID,...", help="Tasks to record, with --episodes-per-task each (else --episodes over --suites).")
-@click.option("--episodes-per-task", type=int, default=None, help="Episodes of each of --tasks.")
-@click.option("--episodes", default=2, show_default=True, help="Episodes to record, cycling over the pick-and-place tasks of --suites.")
+@click.option("--episodes-per-task", type=click.IntRange(min=1), default=None, help="Episodes of each of --tasks.")
+@click.option("--episodes", type=click.IntRange(min=1), default=2, show_default=True, help="Episodes to record, cycling over the pick-and-place tasks of --suites.")
 @click.option("--suites", default="libero_object,libero_spatial", show_default=True)
 @click.option("--placements", type=click.Choice(["fresh", "benchmark"]), default="fresh", show_default=True,
               help="fresh: objects placed by the env's own seeded reset, never a packaged init state (which evaluation uses); benchmark: the packaged init states.")
 @click.option("--keep", type=click.Choice(["successful", "all"]), default="successful", show_default=True,
               help="successful: a failed episode is tried again from a new placement; all: every episode is kept.")
-@click.option("--workers", default=1, show_default=True, help="Recording processes.")
-@click.option("--max-steps", default=220, show_default=True)
-@click.option("--seed", default=0, show_default=True)
+@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Recording processes.")
+@click.option("--max-steps", type=click.IntRange(min=1), default=220, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
 def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: int | None, episodes: int, suites: str, placements: str,
@@ -57,7 +57,7 @@ def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: in
 @main.command("replay-libero")
 @click.argument("demos", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="HDF5_OR_FOLDER...")
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Dataset folder to create (must not exist).")
-@click.option("--size", default=256, show_default=True, help="Rendered image size in pixels (square).")
+@click.option("--size", type=click.IntRange(min=16), default=256, show_default=True, help="Rendered image size in pixels (square).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
 def replay_libero_cmd(demos: tuple[Path, ...], out: Path, size: int, quiet: bool) -> None:
@@ -120,14 +120,14 @@ def _teacher_help() -> str:
 @click.option("--profile", "profile_file", default=None, help="Dataset profile: a built-in name (libero_hub, libero_openpi) or a JSON file (cameras, transforms, calibration).")
 @click.option("--cameras", default=None, help="Comma-separated camera names (default: all in the profile).")
 @click.option("--output-transform", default="none", show_default=True, type=click.Choice(["none", "flip_x", "flip_y", "rot180"]), help="Extra transform of the cache images, to match an existing policy's convention.")
-@click.option("--shard-size", default=64, show_default=True)
+@click.option("--shard-size", type=click.IntRange(min=1), default=64, show_default=True, help="Frames per shard (the unit of work, resume and repair).")
 @click.option("--no-rgb", is_flag=True, help="Do not store the frames the teacher saw.")
 @click.option("--device", default="cpu", show_default=True)
-@click.option("--batch-size", default=None, type=int, help="Teacher batch size in view-frames (default: the largest that fits a GPU, found by probing; 16 on the CPU).")
+@click.option("--batch-size", default=None, type=click.IntRange(min=1), help="Teacher batch size in view-frames (default: the largest that fits a GPU, found by probing; 16 on the CPU).")
 @click.option("--executor", default="local", type=click.Choice(["serial", "local", "ray"]), show_default=True, help="serial: every step in this process, one shard at a time (for debugging); local: stage processes on this machine; ray: a Ray cluster.")
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option("--workers", default=None, type=click.IntRange(min=1), help="CPU worker processes (local; default one per core) or Ray workers (default: one per GPU, else one per CPU).")
-@click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=float)
+@click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=click.FloatRange(min=0))
 @click.option("--repair", is_flag=True, help="First verify the cache and rebuild its damaged shards (g3vla-cache verify).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
@@ -157,7 +157,7 @@ def build(dataset: str, teacher: str, out: Path, profile_file: str | None, camer
 @click.argument("path", type=click.Path(path_type=Path))
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
 @click.option("--tau", default=None, type=float, help="Gate threshold (default: the cache's).")
-@click.option("--max-frames", default=256, show_default=True, help="Frames sampled for statistics.")
+@click.option("--max-frames", type=click.IntRange(min=1), default=256, show_default=True, help="Frames sampled for statistics.")
 @exit_on_user_error
 def audit(path: Path, as_json: bool, tau: float | None, max_frames: int) -> None:
     """What a cache holds, and how trustworthy it is."""
@@ -191,8 +191,8 @@ def verify(path: Path, as_json: bool, workers: int | None, quiet: bool) -> None:
 @click.argument("gt_cache", type=click.Path(path_type=Path))
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Report folder: report.json and PNG plots.")
 @click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
-@click.option("--frame", default=None, type=int, help="Global index of the frame to plot (default: the worst).")
-@click.option("--max-frames", default=None, type=int, help="Compare this many frames spread over the cache (default: all).")
+@click.option("--frame", default=None, type=click.IntRange(min=0), help="Global index of the frame to plot (default: the worst).")
+@click.option("--max-frames", default=None, type=click.IntRange(min=1), help="Compare this many frames spread over the cache (default: all).")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @exit_on_user_error
 def compare(teacher_cache: Path, gt_cache: Path, out: Path, as_json: bool, frame: int | None, max_frames: int | None, quiet: bool) -> None:

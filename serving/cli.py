@@ -20,7 +20,7 @@ from typing import Any
 
 import click
 
-from cache_schemas.errors import exit_on_user_error
+from cache_schemas.errors import OneLineCommand, exit_on_user_error
 from serving.server import DEFAULT_MAX_INFLIGHT_BYTES, DEFAULT_MAX_MESSAGE_BYTES, ServerConfig, run_server
 
 
@@ -51,7 +51,7 @@ def load(policy: str, device: str) -> Any:
     return _trained_policy(policy, device)
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=OneLineCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--policy", required=True, help="A g3vla-train --out folder (or its policy.safetensors), or a registered policy name.")
 @click.option("--host", default="127.0.0.1", show_default=True, help="Address to bind (0.0.0.0 exposes the server to the network).")
 @click.option("--port", type=click.IntRange(0, 65535), default=8000, show_default=True, help="Port; 0 picks a free one.")

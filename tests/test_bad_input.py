@@ -201,6 +201,17 @@ def test_a_teacher_by_import_path_that_is_no_plugin(tmp_path, dataset, teacher, 
     assert not (tmp_path / "c").exists()
 
 
-def test_a_zero_batch_size_is_refused_before_the_cache_is_made(tmp_path, dataset):
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--batch-size", "0", "--out", tmp_path / "c"), "--batch-size must be at least 1, got 0")
-    assert not (tmp_path / "c").exists()
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--batch-size", "0"], "Invalid value for '--batch-size': 0 is not in the range x>=1"),
+    (["--shard-size", "0"], "Invalid value for '--shard-size': 0 is not in the range x>=1"),
+    (["--shard-size", "x"], "'x' is not a valid integer"),
+    (["--shard-size", "100000000"], "needs"),
+    (["--workers", "0"], "--workers"),
+    (["--bogus"], "No such option '--bogus'"),
+])
+def test_bad_build_arguments_are_one_line_before_anything_is_made(tmp_path, dataset, args, needle):
+    executor = "local" if "100000000" in args else "serial"  # the local executor's shards in flight live in /dev/shm
+    result = CliRunner().invoke(main, ["build", "--dataset", str(dataset[0]), "--profile", str(dataset[1]), "--out", str(tmp_path / "c"), "--quiet",
+                                       "--executor", executor, *args])
+    assert_one_line_error(result.exit_code, result.stderr, needle)
+    assert not any(tmp_path.iterdir())

@@ -9,10 +9,10 @@ from pathlib import Path
 
 import click
 
-from cache_schemas.errors import G3VLAError, exit_on_user_error
+from cache_schemas.errors import G3VLAError, OneLineCommand, exit_on_user_error
 
 
-@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.command(cls=OneLineCommand, context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--cache", "cache", type=click.Path(path_type=Path), required=True, help="Teacher cache (built by g3vla-cache build).")
 @click.option("--policy", type=click.Choice(["small", "pi0"]), default=None, help="Policy (default: the recipe's; small without --recipe).")
 @click.option("--recipe", "recipe_file", type=click.Path(path_type=Path), default=None, help="Recipe JSON (default: trainer/recipes/small_cpu.json, or paper.json for pi0).")
@@ -27,7 +27,7 @@ from cache_schemas.errors import G3VLAError, exit_on_user_error
 @click.option("--dataset", type=click.Path(path_type=Path), default=None, help="The cache's LeRobot dataset, if it moved from where the cache says.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Override the recipe's batch size.")
 @click.option("--workers", type=click.IntRange(min=0), default=None, help="DataLoader workers (default: the recipe's).")
-@click.option("--seed", type=int, default=None, help="Override the recipe's seed.")
+@click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the recipe's seed.")
 @click.option("--device", default="auto", show_default=True, help="auto, cpu, cuda, cuda:N.")
 @click.option("--threads", type=click.IntRange(min=1), default=None, help="torch threads on a CPU (default: cores minus loader workers).")
 @click.option("--allow-incomplete", is_flag=True, help="Train on the finished shards of an incomplete cache.")

@@ -1,9 +1,9 @@
 """What every executor shares, as datatrove's PipelineExecutor: the orchestration of a build.
 
-`PipelineExecutor.build()` opens the dataset, checks its calibration, creates the cache (or reopens
-it to resume), takes the build lock, skips the shards already marked done and times the rest. Each
-executor only implements `run(records)`: schedule the steps of pipeline/steps.py over the shards'
-todo records. The completion marker is the WriteStep's (the cache's shard-writing protocol: data,
+`PipelineExecutor.build()` opens the dataset, checks its calibration and the executor's resources,
+takes the build lock (creating the cache under it, or reopening it to resume), skips the shards
+already marked done and times the rest. Each executor only implements `run(records)`: schedule the
+steps of pipeline/steps.py over the shards' todo records. The completion marker is the WriteStep's (the cache's shard-writing protocol: data,
 fsync, then the mark), so no executor can mark a shard it has not made durable.
 """
 
@@ -15,7 +15,7 @@ from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
 from cache_schemas.format import Cache
-from pipeline.build import BuildConfig, prepare_cache
+from pipeline.build import BuildConfig, create_skeleton, open_for_build
 from pipeline.lock import build_lock
 from pipeline.record import ShardRecord, StageTimes
 from pipeline.steps import Step, build_steps
@@ -84,9 +84,11 @@ class PipelineExecutor(ABC):
         source = self.config.make_source()
         source.check_calibration()
         # Only described here: the teacher is loaded where it runs (its own process or Ray actor).
-        self.cache = prepare_cache(self.config, source, self.config.describe_teacher())
-        del source
-        with build_lock(self.config.out):
+        teacher = self.config.describe_teacher()
+        self.check_resources(source.num_frames)
+        with build_lock(self.config.out, create=lambda: create_skeleton(self.config, source, teacher)):
+            self.cache = open_for_build(self.config, source, teacher)
+            del source
             if self.repair:
                 from pipeline.repair import clear_damaged_shards
 
@@ -101,6 +103,10 @@ class PipelineExecutor(ABC):
         if tally is None:
             return BuildReport(0, elapsed, t1 - t0, StageTimes(), resumed, self.cache.num_shards)
         return BuildReport(tally.times.frames, elapsed, t1 - t0, tally.times, resumed, self.cache.num_shards, tally.first_shard_s, tally.first_shard_frames)
+
+    def check_resources(self, num_frames: int) -> None:
+        """Raise a one-line error, before the cache exists, when this machine cannot run the build
+        as configured (an executor's shared memory for the shards in flight)."""
 
     @staticmethod
     def todo(cache: Cache) -> list[ShardRecord]:

@@ -20,12 +20,14 @@ from __future__ import annotations
 import multiprocessing as mp
 import os
 import queue
+import shutil
 import time
 import traceback
 from collections.abc import Callable
 from dataclasses import dataclass
 
-from cache_schemas.errors import G3VLAError
+from cache_schemas.errors import CacheError, G3VLAError
+from cache_schemas.format import num_shards
 from pipeline.build import BuildConfig
 from pipeline.executors.base import PipelineExecutor, Tally
 from pipeline.executors.slots import SlotLayout, Slots
@@ -34,6 +36,7 @@ from pipeline.steps import ReadStep, Step, TeacherStep, WriteStep
 from runtime.children import ChildDied, raise_if_dead, start_child, stop_children
 from runtime.threads import one_core_per_process
 
+SHARED_MEMORY = "/dev/shm"  # where multiprocessing.shared_memory's slots live on Linux
 MAX_IN_FLIGHT = 2  # shards per worker between its read and its write: one at the teacher, one read ahead
 POLL_S = 0.2  # how often the parent looks at its children while it waits
 
@@ -64,6 +67,16 @@ class LocalExecutor(PipelineExecutor):
         super().__init__(config, **options)
         self.workers = workers or max(1, (os.cpu_count() or 2))
         self.peak_in_flight = 0  # the most shards read and not yet written at one time
+
+    def check_resources(self, num_frames: int) -> None:
+        """The shards in flight live in /dev/shm: refuse a shard size whose slots would not fit, before
+        a cache of that shard size exists (a rerun with a smaller one would be another build)."""
+        workers = min(self.workers, num_shards(num_frames, self.config.shard_size))
+        layout = SlotLayout(self.config.shard_size, self.config.num_views)
+        need, free = workers * MAX_IN_FLIGHT * layout.nbytes, shutil.disk_usage(SHARED_MEMORY).free
+        if need > free:
+            raise CacheError(f"--shard-size {self.config.shard_size} needs {need / 2**30:.1f} GiB of shared memory for {workers} worker(s) x "
+                             f"{MAX_IN_FLIGHT} shards in flight, and {SHARED_MEMORY} has {free / 2**30:.1f} GiB free; use a smaller --shard-size or fewer --workers")
 
     def run(self, todo: list[ShardRecord]) -> Tally:
         read, teacher, write = self.steps
