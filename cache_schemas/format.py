@@ -47,6 +47,7 @@ DEPTH_KINDS = (METRIC_DEPTH, TEACHER_DEPTH)
 ATTRS_KEY = "g3vla_cache"
 # A build holds an flock on this file inside the cache folder; it is not a Zarr object.
 LOCK_FILE = ".build.lock"
+_FLOAT16_EXPONENT = 0x7C00
 STAGING_SUFFIX = ".creating"  # beside the cache while its skeleton is built: <name>.creating-<pid>
 warnings.filterwarnings("ignore", message=rf"Object at {re.escape(LOCK_FILE)} is not recognized")
 
@@ -86,6 +87,12 @@ def array_specs(num_views: int, with_rgb: bool) -> list[ArraySpec]:
 def chunk_codecs(compressor: BloscCodec) -> list:
     """Every chunk: compressed, then its crc32c appended (the shard index carries one by default)."""
     return [compressor, Crc32cCodec()]
+
+
+def non_finite_float16(x: np.ndarray) -> np.ndarray:
+    """Where float16 `x` is inf or NaN. np.isfinite on float16 has no fast kernel; the exponent bits
+    (all set: inf or NaN) say the same 10x faster. The writer refuses and verify reports the same."""
+    return (x.view(np.uint16) & _FLOAT16_EXPONENT) == _FLOAT16_EXPONENT
 
 
 def num_shards(num_frames: int, shard_size: int) -> int:

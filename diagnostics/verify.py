@@ -22,13 +22,12 @@ from tqdm import tqdm
 
 from cache_schemas.checksums import CHECKSUMS, columns, expected_crcs, layout_of, read_table_shard, repair_command
 from cache_schemas.errors import DamagedCacheError
-from cache_schemas.format import RESOLUTION, Cache, open_cache
+from cache_schemas.format import RESOLUTION, Cache, non_finite_float16, open_cache
 from cache_schemas.shard_file import ShardDamage, ShardLayout, decode_chunk, read_shard_chunks
 
 Problems = list[str]
 # The arrays whose decoded values are checked against each other and the attributes (small ones).
 _VALUE_CHECKED = ("episode_index", "frame_index", "K", "c2w", "valid")
-_FLOAT16_EXPONENT = 0x7C00  # all exponent bits set: inf or nan
 
 
 def verify_cache(path: Path, workers: int | None = None, progress: bool = True) -> dict[str, Any]:
@@ -94,7 +93,7 @@ def _check_shard(cache: Cache, layouts: dict[str, ShardLayout], shard: int) -> t
         except ShardDamage as exc:
             problems.append(f"{name}: {exc}")
             continue
-        if name == "targets" and any(_has_non_finite_float16(d) for d in decoded):
+        if name == "targets" and any(non_finite_float16(d).any() for d in decoded):
             problems.append("targets: non-finite values")
         if name in _VALUE_CHECKED:
             values[name] = np.concatenate(decoded)[:rows]
@@ -120,11 +119,6 @@ def _value_problems(values: dict[str, np.ndarray]) -> Problems:
         if np.any((K[..., 0, 0] <= 0) & valid) or np.any((K[..., 1, 1] <= 0) & valid):
             problems.append("K: a focal length is not positive")
     return problems
-
-
-def _has_non_finite_float16(x: np.ndarray) -> bool:
-    """np.isfinite on float16 has no fast kernel; the exponent bits say the same 10x faster."""
-    return bool(np.any((x.view(np.uint16) & _FLOAT16_EXPONENT) == _FLOAT16_EXPONENT))
 
 
 def _attribute_problems(cache: Cache, layouts: dict[str, ShardLayout]) -> Problems:

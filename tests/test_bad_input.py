@@ -215,3 +215,37 @@ def test_bad_build_arguments_are_one_line_before_anything_is_made(tmp_path, data
                                        "--executor", executor, *args])
     assert_one_line_error(result.exit_code, result.stderr, needle)
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(("device", "needle"), [("cuda", "--device cuda asked for, but this machine has no CUDA device"),
+                                                ("gpu", "--device 'gpu' is not a device")])
+def test_a_device_this_machine_lacks(tmp_path, dataset, device, needle):
+    if device == "cuda":
+        import torch
+
+        if torch.cuda.is_available():
+            pytest.skip("this machine has a CUDA device")
+    for teacher in (["--teacher", "sim_depth"], ["--teacher", "pi3x", "--random-init"]):
+        assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], *teacher, "--device", device, "--out", tmp_path / "c"), needle)
+        assert not (tmp_path / "c").exists()
+
+
+@pytest.mark.parametrize(("plugin", "needle"), [("NAN_AT_ROW_5", "(a value nan)"), ("HUGE_AT_ROW_5", "(a value 1e+09)")])
+def test_a_teacher_that_produces_non_finite_targets(tmp_path, dataset, plugin, needle):
+    """Row 5 is in shard 1 (shards of 4): the build stops there with one line naming the row; the
+    cache stays incomplete, so nothing downstream takes it, and what was written verifies."""
+    out = tmp_path / "c"
+    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", f"nan_teacher:{plugin}", "--shard-size", "4",
+                                  "--out", out), "dataset row 5, camera 'front'", "ray_x target is not finite in float16", needle, "shard 1 not written")
+    cache = open_cache(out, require_complete=False)
+    assert not cache.is_complete() and not cache.done_mask()[1]
+    result = CliRunner().invoke(main, ["verify", str(out), "--quiet"])
+    assert "damaged shards none" in result.output + result.stderr
+
+
+@pytest.mark.parametrize("args", [["--episodes", "0"], ["--tasks", "libero_object:0", "--episodes-per-task", "0"], ["--workers", "0"],
+                                  ["--max-steps", "0"]])
+def test_recording_nothing_is_refused(tmp_path, args):
+    result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "d"), "--quiet", *args])
+    assert_one_line_error(result.exit_code, result.stderr, "is not in the range x>=1")
+    assert not any(tmp_path.iterdir())

@@ -14,6 +14,7 @@ import time
 from abc import ABC, abstractmethod
 from dataclasses import dataclass
 
+from cache_schemas.errors import TeacherError
 from cache_schemas.format import Cache
 from pipeline.build import BuildConfig, create_skeleton, open_for_build
 from pipeline.lock import build_lock
@@ -69,6 +70,7 @@ class PipelineExecutor(ABC):
     """Runs a build's steps over its shards; subclasses say how (here, in processes, on Ray)."""
 
     name: str = "executor"
+    teacher_runs_here: bool = True  # False where workers elsewhere (a Ray cluster) run the teacher
 
     def __init__(self, config: BuildConfig, *, batch_size: int | None = None, progress: bool = True, repair: bool = False):
         """`batch_size`: the teacher's view-frames per call (None: probed on a GPU, a default on the
@@ -83,9 +85,9 @@ class PipelineExecutor(ABC):
         t0 = time.perf_counter()
         source = self.config.make_source()
         source.check_calibration()
+        self.check_resources(source.num_frames)
         # Only described here: the teacher is loaded where it runs (its own process or Ray actor).
         teacher = self.config.describe_teacher()
-        self.check_resources(source.num_frames)
         with build_lock(self.config.out, create=lambda: create_skeleton(self.config, source, teacher)):
             self.cache = open_for_build(self.config, source, teacher)
             del source
@@ -106,7 +108,10 @@ class PipelineExecutor(ABC):
 
     def check_resources(self, num_frames: int) -> None:
         """Raise a one-line error, before the cache exists, when this machine cannot run the build
-        as configured (an executor's shared memory for the shards in flight)."""
+        as configured: the teacher's device (executors that run it here), an executor's shared
+        memory for the shards in flight."""
+        if self.teacher_runs_here:
+            check_device(self.config.teacher.target.device)
 
     @staticmethod
     def todo(cache: Cache) -> list[ShardRecord]:
@@ -119,6 +124,20 @@ class PipelineExecutor(ABC):
 
     def log(self, message: str) -> None:
         print(message, file=sys.stderr, flush=True)
+
+
+def check_device(device: str) -> None:
+    """The teacher's --device exists on this machine."""
+    import torch
+
+    try:
+        parsed = torch.device(device)
+    except (RuntimeError, ValueError):
+        raise TeacherError(f"--device {device!r} is not a device (cpu, cuda, cuda:N)") from None
+    if parsed.type == "cuda" and not torch.cuda.is_available():
+        raise TeacherError(f"--device {device} asked for, but this machine has no CUDA device")
+    if parsed.type == "cuda" and parsed.index is not None and parsed.index >= torch.cuda.device_count():
+        raise TeacherError(f"--device {device} asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)")
 
 
 EXECUTORS = ("serial", "local", "ray")

@@ -71,6 +71,7 @@ class LocalExecutor(PipelineExecutor):
     def check_resources(self, num_frames: int) -> None:
         """The shards in flight live in /dev/shm: refuse a shard size whose slots would not fit, before
         a cache of that shard size exists (a rerun with a smaller one would be another build)."""
+        super().check_resources(num_frames)
         workers = min(self.workers, num_shards(num_frames, self.config.shard_size))
         layout = SlotLayout(self.config.shard_size, self.config.num_views)
         need, free = workers * MAX_IN_FLIGHT * layout.nbytes, shutil.disk_usage(SHARED_MEMORY).free

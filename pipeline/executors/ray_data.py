@@ -57,6 +57,7 @@ class RayDataExecutor(PipelineExecutor):
     """Ray Data's streaming execution over a Ray cluster (without --address, a local instance)."""
 
     name = "ray"
+    teacher_runs_here = False  # its actors may sit on GPU nodes this driver machine does not have
 
     def __init__(self, config: BuildConfig, workers: int | None = None, address: str | None = None, num_gpus_per_worker: float = 0.0, **options):
         super().__init__(config, **options)
