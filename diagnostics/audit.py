@@ -1,7 +1,9 @@
 """What a cache holds and how trustworthy it is (`g3vla-cache audit`).
 
 Statistics are computed on at most `max_frames` frames spread evenly over the cache, read one frame
-at a time, so auditing a 273k-frame cache takes the same memory as a small one.
+at a time, so auditing a 273k-frame cache takes the same memory as a small one. The report says
+which arrays it read (of those frames) and which it did not: "complete" means every shard is
+marked done, not that every byte is sound, which is `g3vla-cache verify`'s to say.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from diagnostics.consistency import Agreement, cross_view_agreement
 from diagnostics.sampling import spread_rows
 
 _PERCENTILES = (1, 5, 50, 95, 99)
+READ = ("targets", "K", "c2w", "valid")  # what the statistics read, of the sampled frames only
 _AGREEMENT_FRAMES = 16
 
 
@@ -58,7 +61,9 @@ def _summary(cache: Cache, done: np.ndarray, tau: float, sampled: int) -> dict[s
         "profile": _provenance(a["dataset"]["profile"]),
         "shards_done": int(done.sum()),
         "shards": cache.num_shards,
-        "complete": bool(done.all()),
+        "complete": bool(done.all()),  # every shard marked done; its bytes are verify's to check
+        "arrays_read": ["shard_done", *(READ if sampled else ())],
+        "arrays_not_read": sorted(set(cache.group.array_keys()) - {"shard_done", *(READ if sampled else ())}),
         "tau": tau,
         "frames_sampled": sampled,
         "per_camera": {},
@@ -162,7 +167,9 @@ def format_report(report: dict[str, Any]) -> str:
         f"frames     {report['frames']} in {report['episodes']} episodes; cameras {', '.join(report['cameras'])}",
         f"teacher    {report['teacher']['name']} v{report['teacher']['version']}"
         + (f" (checkpoint sha256 {report['teacher']['checkpoint_sha256'][:12]})" if report["teacher"].get("checkpoint_sha256") else ""),
-        f"complete   {'yes' if report['complete'] else 'NO'} ({report['shards_done']}/{report['shards']} shards done)",
+        f"complete   {'yes' if report['complete'] else 'NO'} ({report['shards_done']}/{report['shards']} shards marked done)",
+        f"read       {', '.join(report['arrays_read'])} (of the sampled frames); not read: {', '.join(report['arrays_not_read'])} "
+        f"(g3vla-cache verify reads every byte)",
         _format_profile(report["profile"]),
     ]
     for cam, e in report["profile"]["cameras"].items():

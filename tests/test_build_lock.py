@@ -55,6 +55,7 @@ def _skeleton_without_targets(tmp_path, dataset, done: bool):
     return out
 
 
+@pytest.mark.slow
 def test_a_failed_creations_skeleton_is_replaced(tmp_path, dataset):
     out = _skeleton_without_targets(tmp_path, dataset, done=False)
     (tmp_path / "cache.creating").mkdir()  # an older version's staging folder

@@ -7,6 +7,7 @@ import json
 import subprocess
 import sys
 from pathlib import Path
+from types import SimpleNamespace
 
 import pytest
 
@@ -98,8 +99,14 @@ def _write_lines(folder: Path, *lines: object) -> Path:
     return folder
 
 
-def _report(folder: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "evaluation.cli", "report", str(folder), "--json"], cwd=REPO, capture_output=True, text=True)
+def _report(folder: Path, *extra: str) -> SimpleNamespace:
+    """`g3vla-eval report FOLDER --json` in this process (the command line itself is tested above)."""
+    from click.testing import CliRunner
+
+    from evaluation.cli import main
+
+    result = CliRunner().invoke(main, ["report", str(folder), *extra])
+    return SimpleNamespace(returncode=result.exit_code, stdout=result.stdout, stderr=result.stderr)
 
 
 GOOD = [_record("libero_object", 0, 0, True), _record("libero_object", 0, 1, False)]
@@ -114,19 +121,18 @@ BAD_RESULTS = {
 @pytest.mark.parametrize("case", list(BAD_RESULTS))
 def test_report_refuses_records_that_would_miscount(tmp_path: Path, case: str) -> None:
     lines, needles = BAD_RESULTS[case]
-    proc = _report(_write_lines(tmp_path / "run", *lines))
+    proc = _report(_write_lines(tmp_path / "run", *lines), "--json")
     assert proc.returncode == 1 and len(proc.stderr.strip().splitlines()) == 1 and proc.stderr.startswith("error: "), proc.stderr
     assert all(n in proc.stderr for n in needles), proc.stderr
     assert not (tmp_path / "run" / "report.png").exists()
-    fixed = _report(_write_lines(tmp_path / "run", *GOOD))  # the corrected file reports
+    fixed = _report(_write_lines(tmp_path / "run", *GOOD), "--json")  # the corrected file reports
     assert fixed.returncode == 0 and json.loads(fixed.stdout)["all"]["trials"] == 2
 
 
 def test_report_skips_and_counts_lines_that_are_no_trial_records(tmp_path: Path) -> None:
     folder = _write_lines(tmp_path, GOOD[0], {"note": "by hand"}, [1, 2], "3", GOOD[1])
-    summary = json.loads(_report(folder).stdout)
+    summary = json.loads(_report(folder, "--json").stdout)
     assert summary["all"]["successes"] == 1 and summary["all"]["trials"] == 2 and summary["skipped_lines"] == 3
-    table = subprocess.run([sys.executable, "-m", "evaluation.cli", "report", str(folder)], cwd=REPO, capture_output=True, text=True).stdout
-    assert "note: skipped 3 line(s) of results.jsonl that are no trial records" in table
+    assert "note: skipped 3 line(s) of results.jsonl that are no trial records" in _report(folder).stdout
     only_notes = _report(_write_lines(tmp_path / "notes", {"note": 1}))
     assert only_notes.returncode == 1 and "holds no finished trials" in only_notes.stderr and "1 line(s) are no trial records" in only_notes.stderr

@@ -5,6 +5,7 @@ a second concurrent build is refused."""
 from __future__ import annotations
 
 import signal
+from pathlib import Path
 
 import psutil
 import pytest
@@ -64,6 +65,34 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
 
     assert build_cache(root, out, profile, executor="local", workers=2).resumed_shards >= done_shards
     assert cache_digest(out) == ref_digest
+
+
+def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(dataset, reference, tmp_path):
+    """SIGKILL on the whole process group (Python's resource tracker too) leaves the build's
+    shared-memory slots and its queues' semaphores in /dev/shm; they are named by the cache, so its
+    next build removes them."""
+    import os
+    import subprocess
+
+    from conftest import CLI, REPO
+
+    from pipeline.executors.slots import SHARED_MEMORY, slot_prefix
+
+    root, profile = dataset
+    out = tmp_path / "cache"
+    args = [*CLI, "build", "--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4", "--quiet", "--workers", "2"]
+    proc = subprocess.Popen(list(map(str, args)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    wait_for_done_shards(out, proc, at_least=1)
+    assert proc.poll() is None, "the build ended before it could be killed"
+    os.killpg(proc.pid, signal.SIGKILL)
+    proc.wait()
+    def leftovers(kind: str) -> list[Path]:
+        return sorted(Path(SHARED_MEMORY).glob(f"{kind}{slot_prefix(out)}-*"))
+
+    assert leftovers("") and leftovers("sem."), "the killed build left no slots or semaphores: nothing to test"
+    assert build_cache(root, out, profile, executor="local", workers=2).resumed_shards >= 1
+    assert not leftovers("") and not leftovers("sem.")
+    assert cache_digest(out) == reference[1]
 
 
 class SecondBuildAfterTheFirstShard(Step):

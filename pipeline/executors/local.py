@@ -30,13 +30,12 @@ from cache_schemas.errors import CacheError, G3VLAError
 from cache_schemas.format import num_shards
 from pipeline.build import BuildConfig
 from pipeline.executors.base import PipelineExecutor, Tally
-from pipeline.executors.slots import SlotLayout, Slots
+from pipeline.executors.slots import SHARED_MEMORY, SlotLayout, Slots, named_semaphores, slot_prefix
 from pipeline.record import ShardRecord
 from pipeline.steps import ReadStep, Step, TeacherStep, WriteStep
 from runtime.children import ChildDied, raise_if_dead, start_child, stop_children
 from runtime.threads import one_core_per_process
 
-SHARED_MEMORY = "/dev/shm"  # where multiprocessing.shared_memory's slots live on Linux
 MAX_IN_FLIGHT = 2  # shards per worker between its read and its write: one at the teacher, one read ahead
 POLL_S = 0.2  # how often the parent looks at its children while it waits
 
@@ -85,8 +84,10 @@ class LocalExecutor(PipelineExecutor):
         # The server imports these once; every stage process is forked from it, already warm.
         ctx.set_forkserver_preload(["pipeline.executors.local", "lerobot.datasets", "torch"])
         workers = min(self.workers, len(todo))
-        slots = Slots.create(SlotLayout(self.config.shard_size, self.config.num_views), workers * MAX_IN_FLIGHT)
-        ch = _Channels(ctx.Queue(), ctx.Queue(maxsize=workers), [ctx.Queue() for _ in range(workers)], ctx.Queue(), slots.layout, slots.names)
+        prefix = slot_prefix(self.config.out)
+        slots = Slots.create(SlotLayout(self.config.shard_size, self.config.num_views), workers * MAX_IN_FLIGHT, prefix)
+        with named_semaphores(prefix):
+            ch = _Channels(ctx.Queue(), ctx.Queue(maxsize=workers), [ctx.Queue() for _ in range(workers)], ctx.Queue(), slots.layout, slots.names)
         procs = {"teacher": start_child(ctx, "teacher", _run_stage, _teacher, ch, teacher, workers)}
         for w in range(workers):
             procs[f"worker-{w}"] = start_child(ctx, f"worker-{w}", _run_stage, _worker, ch, read, write, w)

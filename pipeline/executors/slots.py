@@ -7,17 +7,29 @@ a shard's float32 targets through a multiprocessing queue cost 2.3 ms of CPU per
 side alone here, more than compressing them. Only the slot's number and the small arrays travel.
 
 The parent creates every slot before the stage processes start and unlinks them when the build
-ends; a worker owns its slots (MAX_IN_FLIGHT of them), which is what bounds its read-ahead.
+ends; a worker owns its slots (MAX_IN_FLIGHT of them), which is what bounds its read-ahead. Slots
+are named by the cache they build (`slot_prefix`), and so are the semaphores of the build's queues
+(`named_semaphores`): the next build of that cache, holding its build lock, unlinks what a SIGKILL
+of a whole build's process group (Python's resource tracker with it) left in /dev/shm. Nothing else
+can have those names.
 """
 
 from __future__ import annotations
 
+import hashlib
+import multiprocessing as mp
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass
 from multiprocessing import shared_memory
+from pathlib import Path
 
 import numpy as np
 
 from cache_schemas.format import CHANNELS, RESOLUTION
+
+SHARED_MEMORY = "/dev/shm"  # where multiprocessing.shared_memory's slots live on Linux
 from pipeline.record import LARGE_ARRAYS, ShardRecord
 
 
@@ -50,9 +62,14 @@ class Slots:
         self._arrays: list[dict[str, np.ndarray]] | None = None  # made on first use: the parent never maps them
 
     @classmethod
-    def create(cls, layout: SlotLayout, count: int) -> Slots:
+    def create(cls, layout: SlotLayout, count: int, prefix: str | None = None) -> Slots:
+        """`count` slots, named `<prefix>-<k>` (after removing any left under that prefix), or
+        with names of Python's choosing when no prefix is given."""
+        if prefix is not None:
+            remove_leftovers(prefix)
         # Pages of /dev/shm are only allocated when touched: an unused depth region costs nothing.
-        return cls(layout, [shared_memory.SharedMemory(create=True, size=layout.nbytes) for _ in range(count)], owner=True)
+        names = [None if prefix is None else f"{prefix}-{k}" for k in range(count)]
+        return cls(layout, [shared_memory.SharedMemory(name=name, create=True, size=layout.nbytes) for name in names], owner=True)
 
     @classmethod
     def attach(cls, layout: SlotLayout, names: list[str]) -> Slots:
@@ -98,3 +115,43 @@ class Slots:
             views[name] = np.ndarray(shape, dtype, buffer=memory.buf, offset=offset)
             offset += int(np.prod(shape)) * dtype.itemsize
         return views
+
+
+def slot_prefix(cache: Path) -> str:
+    """The name prefix of the slots of builds of `cache` (short: POSIX shm names are limited)."""
+    return "g3vla-" + hashlib.sha256(str(Path(cache).resolve()).encode()).hexdigest()[:16]
+
+
+@contextmanager
+def named_semaphores(prefix: str) -> Iterator[None]:
+    """Semaphores made in the block (a queue's locks) are named `<prefix>-sem-...`, not Python's
+    `mp-...`. multiprocessing keeps that prefix in the process's config ("semprefix"), its only
+    handle on the names; it is restored after the block."""
+    config = mp.current_process()._config
+    previous = config.get("semprefix")
+    config["semprefix"] = f"/{prefix}-sem"
+    try:
+        yield
+    finally:
+        config["semprefix"] = previous
+
+
+def remove_leftovers(prefix: str) -> list[str]:
+    """Unlink the slots (`<prefix>-<k>`) and semaphores (`sem.<prefix>-sem-...`, as glibc names
+    them in /dev/shm) that a killed build left; returns their names."""
+    removed = []
+    for path in sorted(Path(SHARED_MEMORY).glob(f"{prefix}-*")):
+        try:
+            stale = shared_memory.SharedMemory(name=path.name)
+        except FileNotFoundError:
+            continue
+        stale.close()
+        stale.unlink()
+        removed.append(path.name)
+    for path in sorted(Path(SHARED_MEMORY).glob(f"sem.{prefix}-sem-*")):
+        try:
+            os.unlink(path)
+        except FileNotFoundError:
+            continue
+        removed.append(path.name)
+    return removed
