@@ -8,12 +8,20 @@ the shard's data is durable and before its done mark (cache_schemas/shard_writes
 compares a chunk's crc with the table's pays nothing extra: the crc is the chunk's last 4 bytes.
 The table is itself sharded like the data (a writer touches only its own shard) and crc32c-coded.
 
+A shard of another cache copied in together with its table rows would still check out, so each
+shard also gets a seal: `shard_seal[s]` = blake2b of the shard's table rows keyed with the cache's
+own random `seal_key` (made when the cache is created), written with the table rows. Another
+cache's seal was made with another key, so a copied shard, table and seal are told apart (caches
+made before seals have no `shard_seal`; verify says it cannot check that).
+
 Every damaged chunk becomes one `DamagedCacheError` line naming the cache, the array, the shard and
 the command that repairs it.
 """
 
 from __future__ import annotations
 
+import hashlib
+import secrets
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -28,6 +36,8 @@ if TYPE_CHECKING:
 
 CHECKSUMS = "chunk_crc32c"
 COLUMNS_ATTR = "columns"
+SEALS = "shard_seal"
+SEAL_KEY_ATTR = "seal_key"
 _OPEN_THREADS = 8
 
 
@@ -64,6 +74,23 @@ def record_checksums(cache: Cache, shard: int) -> None:
         except ShardDamage as exc:
             raise damaged(cache.path, cache.attrs, name, shard, f"{exc} right after it was written") from None
     cache.array(CHECKSUMS)[start:stop] = rows
+    if has_seals(cache):
+        cache.array(SEALS)[shard] = shard_seal(cache.attrs, shard, rows)
+
+
+def new_seal_key() -> str:
+    return secrets.token_hex(16)
+
+
+def has_seals(cache: Cache) -> bool:
+    return SEALS in cache.group and SEAL_KEY_ATTR in cache.attrs
+
+
+def shard_seal(attrs: dict[str, Any], shard: int, table_rows: np.ndarray) -> int:
+    """The seal of a shard with these table rows, as this cache's key makes it (uint32)."""
+    message = np.int64(shard).tobytes() + np.ascontiguousarray(table_rows, dtype="<u4").tobytes()
+    digest = hashlib.blake2b(message, key=bytes.fromhex(attrs[SEAL_KEY_ATTR]), digest_size=4).digest()
+    return int.from_bytes(digest, "little")
 
 
 def read_table_shard(cache_path: Path, attrs: dict[str, Any], shard: int, layout: ShardLayout) -> np.ndarray:

@@ -2,7 +2,8 @@
 
 Per shard, in parallel over shards: every array's shard file is read whole; its index and each of
 its chunks are checked against their crc32c and against the cache's checksum table
-(cache_schemas/checksums.py, which catches a shard file copied in from another cache), each chunk
+(cache_schemas/checksums.py, which catches a shard file copied in from another cache) and the
+table rows against the shard's seal (which catches one copied in with its table rows), each chunk
 is decoded and checked against the array's shape, and the values against the attributes (episode
 and frame indices within the dataset's episodes and in order, finite K, poses and targets). The
 done marks must be 0 or 1, and the attributes must agree with the arrays' layout. Shards not done
@@ -20,7 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from cache_schemas.checksums import CHECKSUMS, columns, expected_crcs, layout_of, read_table_shard, repair_command
+from cache_schemas.checksums import CHECKSUMS, SEALS, columns, expected_crcs, has_seals, layout_of, read_table_shard, repair_command, shard_seal
 from cache_schemas.errors import DamagedCacheError
 from cache_schemas.format import RESOLUTION, Cache, non_finite_float16, open_cache
 from cache_schemas.shard_file import ShardDamage, ShardLayout, decode_chunk, read_shard_chunks
@@ -36,13 +37,14 @@ def verify_cache(path: Path, workers: int | None = None, progress: bool = True) 
     names = columns(cache)
     layouts = {name: layout_of(cache.path, name) for name in [*names, CHECKSUMS]}
     marks = cache.array("shard_done")[:]
+    seals = cache.array(SEALS)[:] if has_seals(cache) else None
     done = np.flatnonzero(marks == 1)
     damaged: dict[int, Problems] = {int(s): [f"done mark is {int(marks[s])}, neither 0 nor 1"] for s in np.flatnonzero(marks > 1)}
     frames = 0
     workers = workers or len(os.sched_getaffinity(0))
     bar = tqdm(total=int(sum(np.diff(cache.shard_bounds(int(s)))[0] for s in done)), unit="frame", desc="verify", disable=not progress)
     with ThreadPoolExecutor(workers, thread_name_prefix="verify") as pool:
-        for shard, problems, episodes in pool.map(lambda s: _check_shard(cache, layouts, int(s)), done):
+        for shard, problems, episodes in pool.map(lambda s: _check_shard(cache, layouts, int(s), seals), done):
             start, stop = cache.shard_bounds(shard)
             frames += stop - start
             bar.update(stop - start)
@@ -60,6 +62,9 @@ def verify_cache(path: Path, workers: int | None = None, progress: bool = True) 
         "not_done": [int(s) for s in np.flatnonzero(marks != 1) if int(s) not in damaged],
         "damaged": {str(s): damaged[s] for s in sorted(damaged)},
         "attribute_problems": _attribute_problems(cache, layouts),
+        # What this cache cannot show (not damage): an older cache has no seals.
+        "unchecked": [] if seals is not None else [f"no {SEALS}: the cache predates shard seals, so a shard of another cache copied in "
+                                                   "together with its checksums cannot be told (a rebuild adds them)"],
         "frames_checked": frames,
         "seconds": seconds,
         "frames_per_s": frames / seconds if seconds > 0 else 0.0,
@@ -75,7 +80,7 @@ def is_sound(report: dict[str, Any]) -> bool:
     return not report["damaged"] and not report["not_done"] and not report["attribute_problems"]
 
 
-def _check_shard(cache: Cache, layouts: dict[str, ShardLayout], shard: int) -> tuple[int, Problems, np.ndarray | None]:
+def _check_shard(cache: Cache, layouts: dict[str, ShardLayout], shard: int, seals: np.ndarray | None) -> tuple[int, Problems, np.ndarray | None]:
     """(shard, what is wrong with it, its episode indices when they decode)."""
     problems: Problems = []
     try:
@@ -83,6 +88,8 @@ def _check_shard(cache: Cache, layouts: dict[str, ShardLayout], shard: int) -> t
     except DamagedCacheError:
         table = None  # the chunks are still checked against their own crc32c
         problems.append(f"{CHECKSUMS}: its shard does not read back")
+    if table is not None and seals is not None and int(seals[shard]) != shard_seal(cache.attrs, shard, table):
+        problems.append(f"{SEALS}: the shard's checksums are not sealed by this cache's key (a shard of another cache copied in?)")
     values = {}
     rows = np.diff(cache.shard_bounds(shard))[0]
     for a, name in enumerate(columns(cache)):
@@ -145,6 +152,8 @@ def format_verify(report: dict[str, Any]) -> str:
         lines.append(f"DAMAGED    shard {shard}: {'; '.join(problems)}")
     if report["not_done"]:
         lines.append(f"not done   shards {', '.join(map(str, report['not_done']))} (a rerun of the build finishes them)")
+    for note in report["unchecked"]:
+        lines.append(f"unchecked  {note}")
     if not report["damaged"] and not report["attribute_problems"]:
         lines.append("sound      every chunk of every done shard checks out")
     return "\n".join(lines)

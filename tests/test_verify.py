@@ -159,3 +159,30 @@ def _repair(cache: Path):
     dataset = Path(json.loads((cache / "zarr.json").read_text())["attributes"]["g3vla_cache"]["dataset"]["root"])
     args = ["build", "--dataset", str(dataset), "--profile", str(dataset.parent / "profile.json"), "--out", str(cache), "--shard-size", "4", "--quiet", "--repair", "--executor", "serial"]
     return CliRunner().invoke(cache_cli, args)
+
+
+def test_a_foreign_shard_copied_in_with_its_checksums_and_seal(reference, foreign, tmp_path):
+    """Another cache's shard files of every array, its checksum-table rows and its seal, all
+    copied in: each checks out by its own crc32c and the table, but the seal was made with the
+    other cache's key. Verify names that shard, and a repair rebuilds it to the original bytes."""
+    from cache_schemas.checksums import SEALS
+
+    cache = _copy(reference, tmp_path / "cache")
+    for array in ARRAYS:
+        damage(cache, array, SHARD, "foreign", other=foreign)
+    shutil.copyfile(foreign / SEALS / "c" / str(SHARD), cache / SEALS / "c" / str(SHARD))
+    report = verify_cache(cache, progress=False)
+    assert damaged_shards(report) == [SHARD], report["damaged"]
+    assert any(SEALS in p and "another cache" in p for p in report["damaged"][str(SHARD)]), report["damaged"]
+    result = _repair(cache)
+    assert result.exit_code == 0 and f"rebuilding damaged shards [{SHARD}]" in result.stderr, result.output
+    assert cache_digest(cache) == reference[1]
+
+
+def test_a_cache_without_seals_is_sound_and_says_what_it_cannot_check(reference, tmp_path):
+    from cache_schemas.checksums import SEALS
+
+    cache = _copy(reference, tmp_path / "cache")
+    shutil.rmtree(cache / SEALS)
+    report = verify_cache(cache, progress=False)
+    assert is_sound(report) and report["unchecked"] and "predates shard seals" in report["unchecked"][0]
