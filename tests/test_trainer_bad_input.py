@@ -110,6 +110,16 @@ def test_malformed_recipe(trainer_cache, tmp_path, change, needles):
     assert not (tmp_path / "run").exists()
 
 
+def test_a_good_run_after_bad_recipes(trainer_cache, tmp_path):
+    """Refused recipes leave nothing in --out that stops the corrected run."""
+    for change in ({"batch_size": "4"}, {"chunk_size": 0}, {"precision": "fp16"}):
+        code, _ = _train(tmp_path, trainer_cache, recipe=tiny_recipe(**change))
+        assert code == 1 and not (tmp_path / "run").exists()
+    code, stderr = _train(tmp_path, trainer_cache)
+    assert code == 0, stderr
+    assert (tmp_path / "run" / "policy.safetensors").is_file()
+
+
 def test_non_finite_loss_stops_the_run(trainer_cache, tmp_path, monkeypatch):
     """A NaN loss at step 3 stops the run with one line: the checkpoint of step 2 stays, the NaN
     step is never applied to it, and no policy.safetensors is written. The same run then resumes."""
