@@ -10,7 +10,7 @@ The table is itself sharded like the data (a writer touches only its own shard) 
 
 A shard of another cache copied in together with its table rows would still check out, so each
 shard also gets a seal: `shard_seal[s]` = blake2b of the shard's table rows keyed with the cache's
-own random `seal_key` (made when the cache is created), written with the table rows. Another
+`seal_key` (a hash of its attributes: what it is made from), written with the table rows. Another
 cache's seal was made with another key, so a copied shard, table and seal are told apart (caches
 made before seals have no `shard_seal`; verify says it cannot check that).
 
@@ -21,7 +21,7 @@ the command that repairs it.
 from __future__ import annotations
 
 import hashlib
-import secrets
+import json
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -78,8 +78,17 @@ def record_checksums(cache: Cache, shard: int) -> None:
         cache.array(SEALS)[shard] = shard_seal(cache.attrs, shard, rows)
 
 
-def new_seal_key() -> str:
-    return secrets.token_hex(16)
+def seal_key(attrs: dict[str, Any]) -> str:
+    """The key a cache seals its shards with: a hash of what it is made from (its attributes: the
+    dataset's fingerprint, the teacher, the profile, the layout), not of when or where. Builds of the same
+    data agree byte for byte; a cache of anything else has another key. (A shard of a cache of the
+    same build is the same bytes, so it has nothing to catch.)"""
+    identity = json.loads(json.dumps({k: v for k, v in attrs.items() if k != "created_at"}, default=str))
+    dataset = identity.get("dataset", {})
+    dataset.pop("root", None)  # where the dataset and its profile file lie changes no byte
+    if isinstance(dataset.get("profile"), dict):
+        dataset["profile"].pop("origin", None)
+    return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
 
 
 def has_seals(cache: Cache) -> bool:

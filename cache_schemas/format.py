@@ -27,7 +27,7 @@ import numpy as np
 import zarr
 from zarr.codecs import BloscCodec, Crc32cCodec
 
-from cache_schemas.checksums import CHECKSUMS, COLUMNS_ATTR, SEAL_KEY_ATTR, SEALS, check_one_chunk_arrays, layout_of, new_seal_key
+from cache_schemas.checksums import CHECKSUMS, COLUMNS_ATTR, SEAL_KEY_ATTR, SEALS, check_one_chunk_arrays, layout_of, seal_key
 from cache_schemas.errors import CacheError
 
 SCHEMA_NAME = "g3vla_cache"
@@ -181,10 +181,10 @@ def _create_skeleton(staging: Path, num_frames: int, cameras: list[str], shard_s
         "num_frames": num_frames,
         "gate_tau": DEFAULT_TAU,
         "has_rgb": with_rgb,
-        SEAL_KEY_ATTR: new_seal_key(),
         "created_at": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
         **attrs,
     }
+    full_attrs[SEAL_KEY_ATTR] = seal_key(full_attrs)
     root.attrs[ATTRS_KEY] = full_attrs
 
 

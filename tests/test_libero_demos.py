@@ -132,10 +132,7 @@ def test_a_different_request_does_not_reuse_the_parts(tmp_path: Path) -> None:
         (["--tasks", "libero_goal:0", "--episodes-per-task", "1"], ["libero_goal:0", "not one pick-and-place"]),
         (["--tasks", "libero_object:99", "--episodes-per-task", "1"], ["libero_object has tasks 0-9"]),
         (["--tasks", "object0"], ["expected SUITE:ID"]),
-        (["--tasks", "libero_object:0", "--episodes-per-task", "0"], ["--episodes-per-task must be at least 1"]),
-        (["--episodes", "0"], ["--episodes 0"]),
-        (["--workers", "0"], ["--workers 0"]),
-    ],
+    ],  # counts of 0 are refused by the command line itself (tests/test_bad_input.py)
 )
 def test_bad_requests_are_one_line_errors(tmp_path: Path, libero_loaded: None, args: list[str], needles: list[str]) -> None:
     result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "ds"), *args])
