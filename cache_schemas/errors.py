@@ -95,8 +95,8 @@ class _OneLineUsageErrors:
 
 
 class OneLineCommand(_OneLineUsageErrors, click.Command):
-    pass
+    """A command (`@click.command(cls=OneLineCommand)`) with one-line argument errors."""
 
 
 class OneLineGroup(_OneLineUsageErrors, click.Group):
-    command_class = click.Command  # a subcommand's errors reach the group's main, which prints them
+    """A group whose subcommands' argument errors, raised up to its `main`, are one line too."""
