@@ -83,7 +83,7 @@ def seal_key(attrs: dict[str, Any]) -> str:
     dataset's fingerprint, the teacher, the profile, the layout), not of when or where. Builds of the same
     data agree byte for byte; a cache of anything else has another key. (A shard of a cache of the
     same build is the same bytes, so it has nothing to catch.)"""
-    identity = json.loads(json.dumps({k: v for k, v in attrs.items() if k != "created_at"}, default=str))
+    identity = json.loads(json.dumps({k: v for k, v in attrs.items() if k not in ("created_at", SEAL_KEY_ATTR)}, default=str))
     dataset = identity.get("dataset", {})
     dataset.pop("root", None)  # where the dataset and its profile file lie changes no byte
     if isinstance(dataset.get("profile"), dict):

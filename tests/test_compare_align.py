@@ -191,7 +191,8 @@ def test_aligning_a_cache_to_itself_changes_nothing(gt_path, tmp_path):
     aligned = open_cache(align_cache(gt, gt, tmp_path / "self"))
     for name in ("targets", "K", "c2w", "valid", "episode_index", "frame_index", "rgb"):
         assert aligned.array(name)[:].tobytes() == gt.array(name)[:].tobytes(), name
-    assert {k: v for k, v in aligned.attrs.items() if k not in ("created_at", "aligned_to")} == {k: v for k, v in gt.attrs.items() if k != "created_at"}
+    # The seal key is a hash of what a cache is made from, which for the aligned one includes aligned_to.
+    assert {k: v for k, v in aligned.attrs.items() if k not in ("created_at", "aligned_to", "seal_key")} == {k: v for k, v in gt.attrs.items() if k not in ("created_at", "seal_key")}
 
 
 def test_align_leaves_maps_without_joint_pixels_unshifted(distorted, gt_path, tmp_path):
