@@ -200,28 +200,19 @@ def check_intrinsics(K: np.ndarray, what: str, image_size: tuple[int, int] | Non
     K = np.asarray(K)
     if K.shape[-2:] != (3, 3):
         raise ValueError(f"{what}: intrinsics must be 3x3, got shape {K.shape}")
-    bad = _first_bad(~np.isfinite(K).all(axis=(-2, -1)), first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: intrinsics contain non-finite values")
-    bad = _first_bad((K[..., 0, 0] <= 0) | (K[..., 1, 1] <= 0), first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: intrinsics must have fx > 0 and fy > 0 (singular or flipped K)")
+    _refuse(~np.isfinite(K).all(axis=(-2, -1)), first_row, what, "intrinsics contain non-finite values")
+    _refuse((K[..., 0, 0] <= 0) | (K[..., 1, 1] <= 0), first_row, what, "intrinsics must have fx > 0 and fy > 0 (singular or flipped K)")
     skewed = (K[..., 0, 1] != 0) | (K[..., 1, 0] != 0) | (K[..., 2, 0] != 0) | (K[..., 2, 1] != 0) | (K[..., 2, 2] != 1)
-    bad = _first_bad(skewed, first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: intrinsics must be [[fx,0,cx],[0,fy,cy],[0,0,1]]")
+    _refuse(skewed, first_row, what, "intrinsics must be [[fx,0,cx],[0,fy,cy],[0,0,1]]")
     if image_size is None:
         return
     height, width = image_size
     lo, hi = FOCAL_RANGE
     fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
-    bad = _first_bad((fx < lo * width) | (fx > hi * width) | (fy < lo * height) | (fy > hi * height), first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: focal lengths (fx {np.min(fx):.4g}, fy {np.min(fy):.4g}) are outside {lo:g}-{hi:g} times the "
-                         f"{width}x{height} image's sides: not a camera (wrong units?)")
-    bad = _first_bad((cx < 0) | (cx > width) | (cy < 0) | (cy > height), first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: principal point is outside the {width}x{height} image")
+    _refuse((fx < lo * width) | (fx > hi * width) | (fy < lo * height) | (fy > hi * height), first_row, what,
+            f"focal lengths (fx {np.min(fx):.4g}, fy {np.min(fy):.4g}) are outside {lo:g}-{hi:g} times the {width}x{height} image's sides: "
+            "not a camera (wrong units?)")
+    _refuse((cx < 0) | (cx > width) | (cy < 0) | (cy > height), first_row, what, f"principal point is outside the {width}x{height} image")
 
 
 def check_pose(c2w: np.ndarray, what: str, tol: float = 1e-3, first_row: int | None = None) -> None:
@@ -231,26 +222,20 @@ def check_pose(c2w: np.ndarray, what: str, tol: float = 1e-3, first_row: int | N
     c2w = np.asarray(c2w, dtype=np.float64)
     if c2w.shape[-2:] != (4, 4):
         raise ValueError(f"{what}: pose must be 4x4, got shape {c2w.shape}")
-    bad = _first_bad(~np.isfinite(c2w).all(axis=(-2, -1)), first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: pose contains non-finite values")
+    _refuse(~np.isfinite(c2w).all(axis=(-2, -1)), first_row, what, "pose contains non-finite values")
     R = c2w[..., :3, :3]
-    bad = _first_bad(np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1)) > tol, first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: pose rotation is not orthonormal (not a rigid transform)")
-    bad = _first_bad(np.linalg.det(R) < 0, first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: pose rotation has det -1 (a reflection, not a rotation: a flipped axis)")
-    bad = _first_bad(np.abs(c2w[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1) > tol, first_row)
-    if bad is not None:
-        raise ValueError(f"{what}{bad}: pose bottom row must be [0, 0, 0, 1]")
+    orthonormal = np.abs(R @ np.swapaxes(R, -1, -2) - np.eye(3)).max(axis=(-2, -1)) <= tol
+    _refuse(~orthonormal, first_row, what, "pose rotation is not orthonormal (not a rigid transform)")
+    _refuse(np.linalg.det(R) < 0, first_row, what, "pose rotation has det -1 (a reflection, not a rotation: a flipped axis)")
+    bottom = np.abs(c2w[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1)
+    _refuse(bottom > tol, first_row, what, "pose bottom row must be [0, 0, 0, 1]")
 
 
-def _first_bad(mask: np.ndarray, first_row: int | None) -> str | None:
-    """None where no entry is bad; else "" for one matrix, or " (dataset row N)" for a stack."""
+def _refuse(mask: np.ndarray, first_row: int | None, what: str, problem: str) -> None:
+    """ValueError `what: problem` where `mask` has a bad entry, naming the first bad dataset row
+    of a stack read from row `first_row`."""
     mask = np.asarray(mask)
     if not mask.any():
-        return None
-    if mask.ndim == 0 or first_row is None:
-        return ""
-    return f" (dataset row {first_row + int(np.flatnonzero(mask.reshape(-1))[0])})"
+        return
+    row = "" if mask.ndim == 0 or first_row is None else f" (dataset row {first_row + int(np.flatnonzero(mask.reshape(-1))[0])})"
+    raise ValueError(f"{what}{row}: {problem}")

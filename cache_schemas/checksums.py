@@ -74,7 +74,7 @@ def record_checksums(cache: Cache, shard: int) -> None:
         except ShardDamage as exc:
             raise damaged(cache.path, cache.attrs, name, shard, f"{exc} right after it was written") from None
     cache.array(CHECKSUMS)[start:stop] = rows
-    if has_seals(cache):
+    if cache.has_seals:
         cache.array(SEALS)[shard] = shard_seal(cache.attrs, shard, rows)
 
 
@@ -89,10 +89,6 @@ def seal_key(attrs: dict[str, Any]) -> str:
     if isinstance(dataset.get("profile"), dict):
         dataset["profile"].pop("origin", None)
     return hashlib.sha256(json.dumps(identity, sort_keys=True).encode()).hexdigest()[:32]
-
-
-def has_seals(cache: Cache) -> bool:
-    return SEALS in cache.group and SEAL_KEY_ATTR in cache.attrs
 
 
 def shard_seal(attrs: dict[str, Any], shard: int, table_rows: np.ndarray) -> int:

@@ -14,6 +14,7 @@ their bytes cannot be checked, and a cache is derived data that the build reprod
 from __future__ import annotations
 
 import datetime as _dt
+import functools
 import json
 import os
 import re
@@ -246,6 +247,12 @@ class Cache:
         if name not in self._arrays:
             self._arrays[name] = self.group[name].with_config({"write_empty_chunks": True})  # type: ignore[union-attr]
         return self._arrays[name]
+
+    @functools.cached_property
+    def has_seals(self) -> bool:
+        """Whether the cache seals its shards (checksums.py); caches made before seals do not. Asked
+        on every shard write, so looked up once (the lookup reads metadata from disk)."""
+        return SEALS in self.group and SEAL_KEY_ATTR in self.attrs
 
     def done_mask(self) -> np.ndarray:
         return self.array("shard_done")[:] == 1

@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from cache_schemas.checksums import CHECKSUMS, SEALS, columns, has_seals, record_checksums
+from cache_schemas.checksums import CHECKSUMS, SEALS, columns, record_checksums
 from cache_schemas.errors import CacheError
 from cache_schemas.format import Cache
 
@@ -55,7 +55,7 @@ def write_shard_arrays(cache: Cache, shard: int, values: dict[str, np.ndarray]) 
 def _record_checksums(cache: Cache, shard: int) -> None:
     record_checksums(cache, shard)
     _fsync_shard_object(cache, CHECKSUMS, shard)
-    if has_seals(cache):
+    if cache.has_seals:
         _fsync_shard_object(cache, SEALS, shard)
 
 
@@ -65,7 +65,7 @@ def clear_shards(cache: Cache, shards: list[int]) -> None:
     for shard in shards:
         cache.array(DONE)[shard] = 0
         _fsync_shard_object(cache, DONE, shard)
-        for name in [*columns(cache), CHECKSUMS, *([SEALS] if has_seals(cache) else [])]:
+        for name in [*columns(cache), CHECKSUMS, *([SEALS] if cache.has_seals else [])]:
             _shard_object(cache, name, shard).unlink(missing_ok=True)
 
 

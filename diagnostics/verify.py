@@ -21,7 +21,7 @@ from typing import Any
 import numpy as np
 from tqdm import tqdm
 
-from cache_schemas.checksums import CHECKSUMS, SEALS, columns, expected_crcs, has_seals, layout_of, read_table_shard, repair_command, shard_seal
+from cache_schemas.checksums import CHECKSUMS, SEALS, columns, expected_crcs, layout_of, read_table_shard, repair_command, shard_seal
 from cache_schemas.errors import DamagedCacheError
 from cache_schemas.format import RESOLUTION, Cache, non_finite_float16, open_cache
 from cache_schemas.shard_file import ShardDamage, ShardLayout, decode_chunk, read_shard_chunks
@@ -37,7 +37,7 @@ def verify_cache(path: Path, workers: int | None = None, progress: bool = True) 
     names = columns(cache)
     layouts = {name: layout_of(cache.path, name) for name in [*names, CHECKSUMS]}
     marks = cache.array("shard_done")[:]
-    seals = cache.array(SEALS)[:] if has_seals(cache) else None
+    seals = cache.array(SEALS)[:] if cache.has_seals else None
     done = np.flatnonzero(marks == 1)
     damaged: dict[int, Problems] = {int(s): [f"done mark is {int(marks[s])}, neither 0 nor 1"] for s in np.flatnonzero(marks > 1)}
     frames = 0

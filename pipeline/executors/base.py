@@ -3,8 +3,9 @@
 `PipelineExecutor.build()` opens the dataset, checks its calibration and the executor's resources,
 takes the build lock (creating the cache under it, or reopening it to resume), skips the shards
 already marked done and times the rest. Each executor only implements `run(records)`: schedule the
-steps of pipeline/steps.py over the shards' todo records. The completion marker is the WriteStep's (the cache's shard-writing protocol: data,
-fsync, then the mark), so no executor can mark a shard it has not made durable.
+steps of pipeline/steps.py over the shards' todo records. The completion marker is the WriteStep's
+(the cache's shard-writing protocol: data, fsync, then the mark), so no executor can mark a shard
+it has not made durable.
 """
 
 from __future__ import annotations
