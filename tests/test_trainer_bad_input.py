@@ -101,6 +101,7 @@ def test_fewer_views_than_the_policy_expects(trainer_cache, tmp_path):
         ({"stage1_steps": 0, "stage2_steps": 0}, ["0 steps in all"]),
         ({"small": {"stem": "resnet"}}, ["small.stem", "'patch' or 'conv'"]),
         ({"geometry": {"heads": 0}}, ["geometry.heads"]),
+        ({"augment_shift": 10**9}, ["augment_shift", "less than 224"]),
         ({"peak_lr": float("nan")}, ["recipe.json: peak_lr: input should be a finite number (got nan)"]),
     ],
 )

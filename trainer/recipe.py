@@ -19,6 +19,7 @@ from typing import Annotated, Any, Literal
 from pydantic import Field
 
 from cache_schemas.errors import G3VLAError, read_json_file
+from cache_schemas.format import RESOLUTION
 from cache_schemas.validation import Fraction, NonNegative, NonNegativeFloat, Positive, PositiveFloat, parse, schema
 from trainer.fusion import GeometryConfig
 from trainer.point_head import PointHeadConfig
@@ -59,7 +60,9 @@ class Recipe:
     eps: PositiveFloat = 1e-8
     weight_decay: NonNegativeFloat = 1e-10
     grad_clip: PositiveFloat = 1.0
-    augment_shift: NonNegative = 0  # random image shift of up to this many pixels, K moved with it (augment.py)
+    # Random image shift of up to this many pixels, K moved with it (augment.py); a whole image or more
+    # would leave no pixel of it.
+    augment_shift: Annotated[int, Field(ge=0, lt=RESOLUTION)] = 0
     log_every: Positive = 10
     checkpoint_every: Positive = 1000
     geometry: GeometryConfig = field(default_factory=GeometryConfig)
