@@ -27,7 +27,7 @@ import torch
 
 from benchmarks.report import write_json
 from trainer.data_spec import DataSpec
-from trainer.losses import gated_distillation_loss
+from trainer.losses import action_loss, gated_distillation_loss
 from trainer.policies import build_policy
 from trainer.recipe import DEFAULT_RECIPE, load_recipe
 
@@ -101,7 +101,7 @@ def main(argv: list[str] | None = None) -> dict:
 
     def step(policy, optimizer, points: bool) -> None:
         out = policy(batch, with_points=points)
-        loss = out.loss_act + (gated_distillation_loss(out.points, batch["targets"], batch["valid"]) if points else 0.0)
+        loss = action_loss(out.action_errors, batch["action_is_pad"]) + (gated_distillation_loss(out.points, batch["targets"], batch["valid"]) if points else 0.0)
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()

@@ -20,5 +20,5 @@ def write_checkpoint_policy(checkpoint: Path, cache: Path, dataset: Path | None,
     data.tokenizer = policy.tokenizer
     load_weights(policy, checkpoint)
     out.parent.mkdir(parents=True, exist_ok=True)
-    write_policy_file(out, policy, policy_metadata(recipe, data, policy))
+    write_policy_file(out, policy.inference_state_dict(), policy_metadata(recipe, data, policy))
     return out

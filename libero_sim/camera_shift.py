@@ -153,11 +153,14 @@ def resolve_shifts(text: str, where: str) -> list[NamedShift]:
 
 
 def check_bands(shift: CameraShift, where: str) -> CameraShift:
-    """What a shift must be on any scene: bands [min, max] with 0 <= min <= max, and a distance that
-    never reaches the look-at point."""
+    """What a shift must be on any scene: bands [min, max] with 0 <= min <= max, turns of at most
+    180 degrees, and a distance that never reaches the look-at point."""
     for name, (lo, hi) in shift.bands().items():
         if not 0 <= lo <= hi:
             raise G3VLAError(f"{where}: {name}: a band is [min, max] with 0 <= min <= max (got [{lo}, {hi}])")
+    for name in ("azimuth_deg", "roll_deg"):  # a turn by more than 180 degrees either way is a smaller turn the other way
+        if getattr(shift, name)[1] > 180:
+            raise G3VLAError(f"{where}: {name}: at most 180 degrees either way (got {getattr(shift, name)[1]})")
     if shift.distance_fraction[1] >= 1:
         raise G3VLAError(f"{where}: distance_fraction: below 1, or the camera reaches its look-at point (got {shift.distance_fraction[1]})")
     if shift.fovy_deg[1] >= 180:

@@ -9,12 +9,13 @@ from typing import Any
 
 
 @contextmanager
-def ray_session(address: str | None = None) -> Iterator[Any]:
+def ray_session(address: str | None = None, log_to_driver: bool = False) -> Iterator[Any]:
+    """`log_to_driver`: show the workers' output here (a training run's progress bar)."""
     import ray
 
     started_here = not ray.is_initialized()
     if started_here:
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+        ray.init(address=address, include_dashboard=False, log_to_driver=log_to_driver, configure_logging=False)
     try:
         yield ray
     finally:

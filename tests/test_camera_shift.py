@@ -77,9 +77,11 @@ def test_a_band_is_a_size_range_so_a_held_out_level_lies_outside_the_training_on
         ({"roll_deg": [5, 1]}, ["roll_deg", "0 <= min <= max"]),
         ({"distance_fraction": [0, 1.5]}, ["distance_fraction", "look-at point"]),
         ({"fovy_deg": [0, 200]}, ["fovy_deg", "(0, 180)"]),
+        ({"azimuth_deg": [0, 1e300]}, ["azimuth_deg", "at most 180 degrees"]),
+        ({"roll_deg": [0, 181]}, ["roll_deg", "at most 180 degrees"]),
         ({"elevation_deg": [0, "10"]}, ["elevation_deg[1]", "valid number"]),
     ],
-    ids=["unknown-level", "unknown-key", "band-reversed", "distance-through", "fovy-outside", "string-number"],
+    ids=["unknown-level", "unknown-key", "band-reversed", "distance-through", "fovy-outside", "azimuth-huge", "roll-over-half-turn", "string-number"],
 )
 def test_bad_bands_are_one_line(tmp_path, bands, needles) -> None:
     if isinstance(bands, dict):

@@ -129,7 +129,7 @@ def test_non_finite_loss_stops_the_run(trainer_cache, tmp_path, monkeypatch):
     import trainer.train
     from trainer.checkpoint import latest_checkpoint, read_state
 
-    real = trainer.train.gated_distillation_loss
+    real = trainer.train.gated_distillation_sum
     calls = []
 
     def nan_at_third_step(*args, **kwargs):
@@ -137,14 +137,14 @@ def test_non_finite_loss_stops_the_run(trainer_cache, tmp_path, monkeypatch):
         loss = real(*args, **kwargs)
         return loss * torch.nan if len(calls) == 3 else loss
 
-    monkeypatch.setattr(trainer.train, "gated_distillation_loss", nan_at_third_step)
+    monkeypatch.setattr(trainer.train, "gated_distillation_sum", nan_at_third_step)
     recipe = tiny_recipe(stage1_steps=4, stage2_steps=0, checkpoint_every=2)
     assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=recipe), "step 3", "non-finite", "distillation loss nan", "no policy was written")
     kept = latest_checkpoint(tmp_path / "run")
     assert kept is not None and read_state(kept)["global_step"] == 2
     assert not (tmp_path / "run" / "policy.safetensors").exists()
     assert all(torch.isfinite(t).all() for t in _weights(kept).values())
-    monkeypatch.setattr(trainer.train, "gated_distillation_loss", real)
+    monkeypatch.setattr(trainer.train, "gated_distillation_sum", real)
     code, stderr = _train(tmp_path, trainer_cache, "--resume", recipe=recipe)
     assert code == 0, stderr
     assert (tmp_path / "run" / "policy.safetensors").exists()

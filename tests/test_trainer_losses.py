@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.losses import flow_matching_loss, gated_distillation_loss
+from trainer.losses import action_loss, flow_matching_errors, gated_distillation_loss
 
 TAU = 0.1
 LOGIT_TAU = math.log(TAU / (1 - TAU))  # sigmoid(c) > tau  <=>  c > logit(tau)
@@ -112,7 +112,7 @@ def test_flow_matching_loss_leaves_out_padded_chunk_steps():
     noise = torch.zeros(1, 3, 2)
     actions = torch.tensor([[[1.0, 1.0], [2.0, 2.0], [100.0, 100.0]]])
     is_pad = torch.tensor([[False, False, True]])
-    assert flow_matching_loss(velocity, noise, actions, is_pad).item() == pytest.approx((1 + 4) / 2)
+    assert action_loss(flow_matching_errors(velocity, noise, actions), is_pad).item() == pytest.approx((1 + 4) / 2)
 
 
 def test_pooled_ray_targets_are_the_rays_of_the_pooled_camera() -> None:

@@ -74,10 +74,10 @@ def test_pi0_is_lerobots_model_with_geometry_between_siglip_and_projector(batch)
     assert not torch.allclose(seen["geometry_out"], seen["geometry_in"])
     prefix_images = seen["prefix"][:, : v * n]
     assert torch.allclose(prefix_images, seen["projector_out"].reshape(2, v * n, -1))
-    # PI0's loss, a scalar with gradients into PI0 and the geometry; the point head predicts per view.
-    assert out.loss_act.ndim == 0 and torch.isfinite(out.loss_act)
+    # PI0's loss per chunk step, with gradients into PI0 and the geometry; the point head predicts per view.
+    assert out.action_errors.shape == (2, spec.chunk_size) and torch.isfinite(out.action_errors).all()
     assert out.points.shape == (2, v, 3, 224, 224)
-    out.loss_act.backward()
+    out.action_errors.mean().backward()
     assert policy.pi0.action_out_proj.weight.grad is not None
     assert policy.geometry.global_block.attn.q.weight.grad.abs().sum() > 0
     assert policy.pi0.paligemma_with_expert.paligemma.model.vision_tower.vision_model.embeddings.patch_embedding.weight.grad is not None

@@ -35,17 +35,34 @@ def uncovered(h: int, w: int, offsets: Tensor) -> Tensor:
     return ((i < 0) | (i >= h))[..., :, None] | ((j < 0) | (j >= w))[..., None, :]
 
 
+def shift_factor(batch: dict[str, Tensor]) -> int:
+    """Image pixels per target pixel: offsets are drawn in whole target pixels."""
+    return batch["rgb"].shape[-2] // batch["targets"].shape[-2] if "targets" in batch else 1
+
+
+def draw_offsets(n: int, views: int, max_shift: int, factor: int = 1, generator: torch.Generator | None = None) -> Tensor:
+    """(n, views, 2) integer (dx, dy) in [-max_shift, max_shift], multiples of `factor`, on the CPU.
+    The trainer draws them for a whole global batch and hands each rank its slice."""
+    reach = max(max_shift // factor, 1)
+    return factor * torch.randint(-reach, reach + 1, (n, views, 2), generator=generator)
+
+
 def random_shift(batch: dict[str, Tensor], max_shift: int, generator: torch.Generator | None = None) -> dict[str, Tensor]:
     """The batch with every (sample, view) shifted by its own (dx, dy) in [-max_shift, max_shift]:
     `rgb` (B, V, 3, H, W), `targets` (B, V, 4, h, w) when present (at the image size or a divisor
     of it; the offsets are then multiples of the factor), and `K` (B, V, 3, 3)."""
     if max_shift <= 0:
         return batch
+    b, v = batch["rgb"].shape[:2]
+    return apply_shift(batch, draw_offsets(b, v, max_shift, shift_factor(batch), generator))
+
+
+def apply_shift(batch: dict[str, Tensor], offsets: Tensor) -> dict[str, Tensor]:
+    """The batch shifted by `offsets` (B, V, 2) from draw_offsets."""
     rgb = batch["rgb"]
-    b, v, _, h, w = rgb.shape
-    factor = h // batch["targets"].shape[-2] if "targets" in batch else 1
-    reach = max(max_shift // factor, 1)
-    offsets = factor * torch.randint(-reach, reach + 1, (b, v, 2), generator=generator).to(rgb.device)
+    h, w = rgb.shape[-2:]
+    factor = shift_factor(batch)
+    offsets = offsets.to(rgb.device)
     out = dict(batch)
     out["rgb"] = shifted(rgb, offsets)
     K = batch["K"].clone()

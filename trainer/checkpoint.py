@@ -5,10 +5,16 @@
         optimizer.safetensors   AdamW state per parameter name: "<name>/exp_avg", ".../exp_avg_sq", ".../step"
         state.json              global step, stage and step within it, the recipe, the cache
 
+    OUT/checkpoints/step_0000500/       a run sharded by FSDP (--fsdp) instead writes
+        sharded/                torch.distributed.checkpoint: {"model", "optimizer"}, one file a rank
+        state.json
+
 The learning-rate schedule is a function of the step (schedule.py) and each step's randomness is
-seeded by (seed, global step) (train.py), so these three files are the whole state of a run: a
-resumed run repeats exactly what an uninterrupted one does. A checkpoint is written to a temporary
-folder and renamed into place, so a folder that exists is complete.
+seeded by (seed, global step) (train.py), so these files are the whole state of a run: a
+resumed run repeats exactly what an uninterrupted one does. Either kind resumes at any number of
+ranks, sharded or not: torch.distributed.checkpoint reshards on load, and whole files are sharded
+as they load. A checkpoint is written to a temporary folder and renamed into place (by rank 0,
+once every rank has written), so a folder that exists is complete. Rank 0 alone writes whole files.
 """
 
 from __future__ import annotations
@@ -21,26 +27,49 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, load_model, save_file, save_model
 
+from trainer.distributed import Ranks, barrier, is_sharded
+
 CHECKPOINTS = "checkpoints"
+SHARDED = "sharded"
 
 
 def checkpoint_dir(out: Path, global_step: int) -> Path:
     return Path(out) / CHECKPOINTS / f"step_{global_step:07d}"
 
 
-def save_checkpoint(path: Path, policy: torch.nn.Module, optimizer: torch.optim.Optimizer | None, names: list[str], state: dict) -> Path:
+def save_checkpoint(path: Path, policy: torch.nn.Module, optimizer: torch.optim.Optimizer | None, names: list[str], state: dict,
+                    ranks: Ranks = Ranks()) -> Path:
+    """Called by every rank: a sharded policy writes its shards from each, otherwise rank 0 writes."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir(parents=True)
-    save_model(policy, str(tmp / "model.safetensors"))
-    if optimizer is not None:
-        save_file(optimizer_tensors(optimizer, names), str(tmp / "optimizer.safetensors"))
-    (tmp / "state.json").write_text(json.dumps(state, indent=1))
-    if path.exists():
-        shutil.rmtree(path)
-    os.replace(tmp, path)
+    if ranks.is_main:
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+    if is_sharded(policy):
+        barrier()
+        _save_sharded(tmp / SHARDED, policy, optimizer)
+        barrier()
+    elif ranks.is_main:
+        save_model(policy, str(tmp / "model.safetensors"))
+        if optimizer is not None:
+            save_file(optimizer_tensors(optimizer, names), str(tmp / "optimizer.safetensors"))
+    if ranks.is_main:
+        (tmp / "state.json").write_text(json.dumps(state, indent=1))
+        if path.exists():
+            shutil.rmtree(path)
+        os.replace(tmp, path)
+    barrier()
     return path
+
+
+def _save_sharded(folder: Path, policy: torch.nn.Module, optimizer: torch.optim.Optimizer | None) -> None:
+    import torch.distributed.checkpoint as dcp
+    from torch.distributed.checkpoint.state_dict import get_model_state_dict, get_optimizer_state_dict
+
+    state = {"model": get_model_state_dict(policy)}
+    if optimizer is not None:
+        state["optimizer"] = get_optimizer_state_dict(policy, optimizer)
+    dcp.save(state, checkpoint_id=str(folder))
 
 
 def optimizer_tensors(optimizer: torch.optim.Optimizer, names: list[str]) -> dict[str, torch.Tensor]:
@@ -54,7 +83,12 @@ def optimizer_tensors(optimizer: torch.optim.Optimizer, names: list[str]) -> dic
     return out
 
 
-def load_optimizer(optimizer: torch.optim.Optimizer, names: list[str], path: Path) -> None:
+def load_optimizer(optimizer: torch.optim.Optimizer, names: list[str], path: Path, policy: torch.nn.Module | None = None) -> None:
+    """The optimiser state of checkpoint `path` into `optimizer` (over `policy`'s parameters `names`),
+    from either kind of checkpoint into a sharded or a whole policy."""
+    if (Path(path) / SHARDED).is_dir() or (policy is not None and is_sharded(policy)):
+        _load_optimizer_by_name(optimizer, names, Path(path), policy)
+        return
     saved = load_file(str(Path(path) / "optimizer.safetensors"))
     state_dict = optimizer.state_dict()  # param_groups with integer ids, in `names` order
     state: dict[int, dict[str, torch.Tensor]] = {}
@@ -69,8 +103,47 @@ def load_optimizer(optimizer: torch.optim.Optimizer, names: list[str], path: Pat
     optimizer.load_state_dict(state_dict)
 
 
+def _load_optimizer_by_name(optimizer: torch.optim.Optimizer, names: list[str], path: Path, policy: torch.nn.Module) -> None:
+    """Through torch's state-dict API, which keys optimiser state by parameter name and shards or
+    gathers it to fit the policy as it is now."""
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict, set_optimizer_state_dict
+
+    if (path / SHARDED).is_dir():
+        import torch.distributed.checkpoint as dcp
+
+        state = {"optimizer": get_optimizer_state_dict(policy, optimizer)}
+        dcp.load(state, checkpoint_id=str(path / SHARDED), no_dist=not torch.distributed.is_initialized())
+        set_optimizer_state_dict(policy, optimizer, state["optimizer"])
+        return
+    saved = load_file(str(path / "optimizer.safetensors"))
+    by_name: dict[str, dict[str, torch.Tensor]] = {}
+    for key, t in saved.items():
+        name, entry = key.split("/", 1)
+        by_name.setdefault(name, {})[entry] = t
+    groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": names} for g in optimizer.param_groups]
+    set_optimizer_state_dict(policy, optimizer, {"state": by_name, "param_groups": groups}, options=StateDictOptions(full_state_dict=True))
+
+
 def load_weights(policy: torch.nn.Module, path: Path) -> None:
+    """The weights of checkpoint `path` into a whole (not yet sharded) policy."""
+    if (Path(path) / SHARDED).is_dir():
+        import torch.distributed.checkpoint as dcp
+        from torch.distributed.checkpoint.state_dict import get_model_state_dict, set_model_state_dict
+
+        state = {"model": get_model_state_dict(policy)}
+        dcp.load(state, checkpoint_id=str(Path(path) / SHARDED), no_dist=not torch.distributed.is_initialized())
+        set_model_state_dict(policy, state["model"])
+        return
     load_model(policy, str(Path(path) / "model.safetensors"), strict=True)
+
+
+def full_state_dict(policy: torch.nn.Module) -> dict[str, torch.Tensor]:
+    """Every weight whole, on the CPU of rank 0 (called by every rank; gathers a sharded policy)."""
+    if not is_sharded(policy):
+        return policy.state_dict()
+    from torch.distributed.checkpoint.state_dict import StateDictOptions, get_model_state_dict
+
+    return get_model_state_dict(policy, options=StateDictOptions(full_state_dict=True, cpu_offload=True))
 
 
 def read_state(path: Path) -> dict:

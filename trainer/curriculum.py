@@ -15,10 +15,13 @@ from trainer.recipe import Recipe, Stage
 
 
 def set_trainable(policy: G3Policy, stage: Stage) -> list[tuple[str, torch.nn.Parameter]]:
-    """Freeze per the stage; returns the (name, parameter) pairs that train."""
+    """Freeze per the stage; returns the (name, parameter) pairs that train. The point head trains
+    only where the stage has a distillation loss: without one nothing reaches it (and DDP refuses
+    parameters that get no gradient)."""
     trainable = []
     for name, p in policy.named_parameters():
-        p.requires_grad_(stage.train == "all" or policy.is_geometry(name))
+        head_unused = name.startswith("point_head.") and stage.lambda_distill == 0
+        p.requires_grad_((stage.train == "all" or policy.is_geometry(name)) and not head_unused)
         if p.requires_grad:
             trainable.append((name, p))
     return trainable

@@ -17,7 +17,7 @@ the frames are decoded and converted as the pipeline does (video_frames.py).
 
 Batches are read whole (`__getitems__`), so a DataLoader worker reads a batch in one call; the
 big arrays go through the reader's row readers (cache_schemas/rows.py). The batch order is a function of (seed, global step) alone,
-which is what makes `--resume` exact.
+which is what makes `--resume` exact, at any number of ranks: each rank reads its share of it.
 """
 
 from __future__ import annotations
@@ -37,6 +37,7 @@ from cache_schemas.lerobot_dataset import is_lerobot_dataset, open_lerobot_datas
 from cache_schemas.profiles import DatasetProfile
 from cache_schemas.reader import CacheReader
 from trainer.data_spec import DataSpec
+from trainer.distributed import Ranks
 from trainer.transforms import Normalisation, PolicyTransforms, Tokenizer, cameras_from_cache_attrs
 from trainer.video_frames import VideoFrames, cameras_from_attrs
 
@@ -226,17 +227,22 @@ def batch_rows(rows: np.ndarray, batch_size: int, seed: int, step: int) -> np.nd
 
 
 class StepBatches(torch.utils.data.Sampler):
-    """Batches for global steps [start, stop)."""
+    """Batches for global steps [start, stop): of each step's global batch, this rank's contiguous
+    share, as `accum` micro-batches in order (distributed.Ranks.first_position)."""
 
-    def __init__(self, rows: np.ndarray, batch_size: int, seed: int, start: int, stop: int):
+    def __init__(self, rows: np.ndarray, batch_size: int, seed: int, start: int, stop: int, ranks: Ranks = Ranks(), accum: int = 1):
         self.rows, self.batch_size, self.seed, self.start, self.stop = rows, batch_size, seed, start, stop
+        self.ranks, self.accum, self.micro = ranks, accum, ranks.share(batch_size, accum)
 
     def __len__(self) -> int:
-        return max(0, self.stop - self.start)
+        return max(0, self.stop - self.start) * self.accum
 
     def __iter__(self) -> Iterator[list[int]]:
         for step in range(self.start, self.stop):
-            yield batch_rows(self.rows, self.batch_size, self.seed, step).tolist()
+            rows = batch_rows(self.rows, self.batch_size, self.seed, step)
+            for a in range(self.accum):
+                first = self.ranks.first_position(self.batch_size, self.accum, a)
+                yield rows[first : first + self.micro].tolist()
 
 
 def _worker_init(_: int) -> None:
@@ -250,10 +256,12 @@ def _as_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return batch  # __getitems__ already returns the collated batch
 
 
-def make_loader(dataset: CacheTrainingDataset, *, batch_size: int, seed: int, start: int, stop: int, workers: int, pin_memory: bool = False) -> torch.utils.data.DataLoader:
+def make_loader(dataset: CacheTrainingDataset, *, batch_size: int, seed: int, start: int, stop: int, workers: int, pin_memory: bool = False,
+                ranks: Ranks = Ranks(), accum: int = 1) -> torch.utils.data.DataLoader:
+    """Micro-batches of this rank for global steps [start, stop), `accum` of them a step."""
     return torch.utils.data.DataLoader(
         dataset,
-        batch_sampler=StepBatches(dataset.rows, batch_size, seed, start, stop),
+        batch_sampler=StepBatches(dataset.rows, batch_size, seed, start, stop, ranks, accum),
         collate_fn=_as_batch,
         num_workers=workers,
         worker_init_fn=_worker_init if workers else None,

@@ -64,8 +64,9 @@ def policy_metadata(recipe, data, policy) -> dict[str, Any]:
     }
 
 
-def write_policy_file(path: Path, policy, metadata: dict[str, Any]) -> None:
-    save_inference_weights(Path(path), policy.inference_state_dict(), metadata)
+def write_policy_file(path: Path, tensors: dict[str, torch.Tensor], metadata: dict[str, Any]) -> None:
+    """`tensors`: the policy's inference weights (G3Policy.inference_state_dict)."""
+    save_inference_weights(Path(path), tensors, metadata)
 
 
 @dataclass(frozen=True)

@@ -49,7 +49,8 @@ class Recipe:
     policy: Literal["small", "pi0"]
     stages: Annotated[tuple[Stage, ...], Field(min_length=1)]
     seed: NonNegative = 0
-    batch_size: Positive = 32
+    batch_size: Positive = 32  # the global batch, over all ranks and accumulation steps
+    grad_accum: Positive = 1  # micro-steps per optimiser step, so fewer devices reach the global batch
     chunk_size: Positive = 50
     num_views: Positive | None = None  # None: as many as the cache has
     workers: NonNegative = 2
@@ -102,6 +103,7 @@ def with_overrides(
     no_prope: bool = False,
     one_stage: bool = False,
     batch_size: int | None = None,
+    grad_accum: int | None = None,
     workers: int | None = None,
     seed: int | None = None,
     pretrained: Path | None = None,
@@ -126,6 +128,7 @@ def with_overrides(
         geometry=geometry,
         pi0=pi0,
         batch_size=batch_size or recipe.batch_size,
+        grad_accum=grad_accum or recipe.grad_accum,
         workers=recipe.workers if workers is None else workers,
         seed=recipe.seed if seed is None else seed,
     )

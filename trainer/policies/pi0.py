@@ -25,7 +25,7 @@ from typing import Literal
 from types import SimpleNamespace
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from cache_schemas.errors import G3VLAError
 from cache_schemas.validation import Positive, schema
@@ -179,6 +179,14 @@ class PI0G3Policy(G3Policy):
 
     # -- the interface ----------------------------------------------------------------------------
 
+    def shard_units(self) -> list[nn.Module]:
+        """SigLIP's encoder layers, the geometric module and the point head. Not the Gemma layers:
+        LeRobot's PI0 calls their attention and MLP submodules directly (modeling_pi0's layer loop),
+        past the layer's forward, where FSDP gathers a unit, so they stay in the root unit."""
+        tower = self.pi0.paligemma_with_expert.paligemma.model.vision_tower
+        layers = [m for m in tower.modules() if type(m).__name__.endswith("EncoderLayer")]
+        return [*layers, self.geometry, self.point_head]
+
     def encode_views(self, rgb: Tensor) -> Tensor:
         b, v = rgb.shape[:2]
         tower = self.pi0.paligemma_with_expert.paligemma.model.vision_tower
@@ -191,15 +199,20 @@ class PI0G3Policy(G3Policy):
         projected = projector(fused)
         return [projected[:, v] for v in range(projected.shape[1])]
 
-    def action_loss(self, fused: Tensor, batch: dict[str, Tensor]) -> Tensor:
+    def flow_draws(self, n: int) -> dict[str, Tensor]:
+        """Noise over pi0's max_action_dim: the padded dimensions enter x_t too."""
+        noise = self.pi0.sample_noise((n, self.spec.chunk_size, self.pi0_config.max_action_dim), "cpu")
+        return {"noise": noise, "time": self.pi0.sample_time(n, "cpu")}
+
+    def action_errors(self, fused: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        """LeRobot's per-element losses, averaged over the dataset's action dimensions (the padded
+        ones carry no signal)."""
         images = self.project(fused)
         img_masks = [batch["valid"][:, v] for v in range(len(images))]
         state = padded(batch["state"], self.pi0_config.max_state_dim)
         actions = padded(batch["actions"], self.pi0_config.max_action_dim)
-        noise = self.pi0.sample_noise(actions.shape, actions.device)
-        time = self.pi0.sample_time(actions.shape[0], actions.device)
-        losses = self.pi0(images, img_masks, batch["tokens"], batch["token_mask"], state, actions, noise, time)
-        return losses[:, :, : self.spec.action_dim].mean()
+        losses = self.pi0(images, img_masks, batch["tokens"], batch["token_mask"], state, actions, batch["noise"], batch["time"])
+        return losses[:, :, : self.spec.action_dim].float().mean(dim=-1)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], noise: Tensor | None = None) -> Tensor:

@@ -27,7 +27,7 @@ from cache_schemas.validation import Positive, schema
 from trainer.data_spec import DataSpec
 from trainer.fusion import GeometricModule, GeometryConfig
 from trainer.layers import Block, CrossBlock
-from trainer.losses import flow_matching_loss
+from trainer.losses import flow_matching_errors
 from trainer.point_head import PointHead, PointHeadConfig
 from trainer.policies.base import G3Policy, images_to_unit_range
 from trainer.text import ByteTokenizer
@@ -122,6 +122,8 @@ class Prefix(nn.Module):
 
 
 class FlowExpert(nn.Module):
+    forward_methods = ("velocity",)  # called instead of forward: FSDP must gather for it (distributed.shard)
+
     def __init__(self, spec: DataSpec, context_dim: int, cfg: SmallConfig):
         super().__init__()
         w = cfg.expert_width
@@ -174,16 +176,19 @@ class SmallPolicy(G3Policy):
         tokens = self.vision(images_to_unit_range(rgb.flatten(0, 1)))
         return tokens.reshape(b, v, *tokens.shape[1:])
 
-    def action_loss(self, fused: Tensor, batch: dict[str, Tensor]) -> Tensor:
+    def flow_draws(self, n: int) -> dict[str, Tensor]:
         from lerobot.policies.common.flow_matching import sample_noise, sample_time_beta
 
-        actions = batch["actions"]
-        noise = sample_noise(actions.shape, actions.device)
-        time = sample_time_beta(actions.shape[0], actions.device, alpha=TIME_ALPHA, beta=TIME_BETA, scale=TIME_SCALE, offset=TIME_OFFSET)
+        noise = sample_noise((n, self.spec.chunk_size, self.spec.action_dim), "cpu")
+        time = sample_time_beta(n, "cpu", alpha=TIME_ALPHA, beta=TIME_BETA, scale=TIME_SCALE, offset=TIME_OFFSET)
+        return {"noise": noise, "time": time}
+
+    def action_errors(self, fused: Tensor, batch: dict[str, Tensor]) -> Tensor:
+        actions, noise, time = batch["actions"], batch["noise"], batch["time"]
         x_t = time[:, None, None] * noise + (1 - time[:, None, None]) * actions
         context, mask = self.prefix(fused, batch["valid"], batch["tokens"], batch["token_mask"])
         velocity = self.expert.velocity(context, mask, batch["state"], x_t, time)
-        return flow_matching_loss(velocity, noise, actions, batch.get("action_is_pad"))
+        return flow_matching_errors(velocity, noise, actions)
 
     @torch.no_grad()
     def predict_action_chunk(self, batch: dict[str, Tensor], num_steps: int = 10, noise: Tensor | None = None) -> Tensor:
