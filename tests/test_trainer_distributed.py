@@ -5,7 +5,6 @@ does not divide is one line."""
 
 from __future__ import annotations
 
-import json
 import os
 import subprocess
 import sys
@@ -19,6 +18,7 @@ from test_trainer_support import build_cache, run, tiny_recipe, write_recipe
 
 from trainer.cli import main
 from trainer.distributed import Ranks
+from trainer.metrics import read_metrics
 
 slow = pytest.mark.slow  # starts processes, or trains: `make test-fast` leaves it out
 
@@ -42,10 +42,6 @@ def one_rank(cache, tmp_path_factory):
     """The reference: 1 rank, the whole batch of 8 per step."""
     out = tmp_path_factory.mktemp("one_rank") / "run"
     return run(cache, out, RECIPE), out
-
-
-def _records(out: Path) -> list[dict]:
-    return [json.loads(line) for line in (out / "metrics.jsonl").read_text().splitlines()]
 
 
 def _assert_same_run(records: list[dict], reference: list[dict], out: Path, reference_out: Path) -> None:
@@ -72,10 +68,10 @@ def test_two_ranks_under_torchrun_equal_one_rank(cache, one_rank, tmp_path):
     recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "trainer.cli", *_cli_args(cache, recipe, out)]
-    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600)
+    done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().splitlines() == [str(out)]  # rank 0 alone reports
-    _assert_same_run(_records(out), reference.records, out, reference_out)
+    _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)
     # Rank 0 alone writes: one record a step, checkpoints as one rank writes them.
     assert sorted(p.name for p in (out / "checkpoints").iterdir()) == sorted(p.name for p in (reference_out / "checkpoints").iterdir())
 
@@ -102,7 +98,7 @@ def test_two_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path):
     assert max(p.name for p in (out / "checkpoints").iterdir()) == "step_0000004"
     resumed = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--resume"))
     assert resumed.exit_code == 0, resumed.output
-    _assert_same_run(_records(out), reference.records, out, reference_out)
+    _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)
 
 
 @slow
@@ -111,7 +107,7 @@ def test_fsdp_on_two_ranks_equals_one_rank(cache, one_rank, tmp_path):
     recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
     result = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--nproc", "2", "--fsdp"))
     assert result.exit_code == 0, result.output
-    _assert_same_run(_records(out), reference.records, out, reference_out)  # policy.safetensors gathered whole
+    _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)  # policy.safetensors gathered whole
     assert all((p / "sharded" / ".metadata").is_file() and not (p / "model.safetensors").exists() for p in (out / "checkpoints").iterdir())
 
 
@@ -127,7 +123,7 @@ def test_fsdp_interrupted_resumes_on_one_rank_from_its_sharded_checkpoint(cache,
     assert (out / "checkpoints" / "step_0000004" / "sharded").is_dir()  # mid stage 2: weights and optimiser state, resharded on load
     resumed = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--resume"))
     assert resumed.exit_code == 0, resumed.output
-    _assert_same_run(_records(out), reference.records, out, reference_out)
+    _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)
 
 
 @slow
@@ -137,7 +133,7 @@ def test_ray_train_with_two_cpu_workers_equals_one_rank(cache, one_rank, tmp_pat
     result = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--executor", "ray", "--nproc", "2"))
     assert result.exit_code == 0, result.output
     assert result.stdout.strip().splitlines()[-1] == str(out.resolve())
-    _assert_same_run(_records(out), reference.records, out, reference_out)
+    _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)
 
 
 @slow

@@ -27,7 +27,7 @@ from pathlib import Path
 import torch
 from safetensors.torch import load_file, load_model, save_file, save_model
 
-from trainer.distributed import Ranks, barrier, is_sharded
+from trainer.distributed import ONE_RANK, Ranks, barrier, is_sharded
 
 CHECKPOINTS = "checkpoints"
 SHARDED = "sharded"
@@ -38,7 +38,7 @@ def checkpoint_dir(out: Path, global_step: int) -> Path:
 
 
 def save_checkpoint(path: Path, policy: torch.nn.Module, optimizer: torch.optim.Optimizer | None, names: list[str], state: dict,
-                    ranks: Ranks = Ranks()) -> Path:
+                    ranks: Ranks = ONE_RANK) -> Path:
     """Called by every rank: a sharded policy writes its shards from each, otherwise rank 0 writes."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")

@@ -37,7 +37,7 @@ from cache_schemas.lerobot_dataset import is_lerobot_dataset, open_lerobot_datas
 from cache_schemas.profiles import DatasetProfile
 from cache_schemas.reader import CacheReader
 from trainer.data_spec import DataSpec
-from trainer.distributed import Ranks
+from trainer.distributed import ONE_RANK, Ranks
 from trainer.transforms import Normalisation, PolicyTransforms, Tokenizer, cameras_from_cache_attrs
 from trainer.video_frames import VideoFrames, cameras_from_attrs
 
@@ -230,7 +230,7 @@ class StepBatches(torch.utils.data.Sampler):
     """Batches for global steps [start, stop): of each step's global batch, this rank's contiguous
     share, as `accum` micro-batches in order (distributed.Ranks.first_position)."""
 
-    def __init__(self, rows: np.ndarray, batch_size: int, seed: int, start: int, stop: int, ranks: Ranks = Ranks(), accum: int = 1):
+    def __init__(self, rows: np.ndarray, batch_size: int, seed: int, start: int, stop: int, ranks: Ranks = ONE_RANK, accum: int = 1):
         self.rows, self.batch_size, self.seed, self.start, self.stop = rows, batch_size, seed, start, stop
         self.ranks, self.accum, self.micro = ranks, accum, ranks.share(batch_size, accum)
 
@@ -257,7 +257,7 @@ def _as_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
 
 
 def make_loader(dataset: CacheTrainingDataset, *, batch_size: int, seed: int, start: int, stop: int, workers: int, pin_memory: bool = False,
-                ranks: Ranks = Ranks(), accum: int = 1) -> torch.utils.data.DataLoader:
+                ranks: Ranks = ONE_RANK, accum: int = 1) -> torch.utils.data.DataLoader:
     """Micro-batches of this rank for global steps [start, stop), `accum` of them a step."""
     return torch.utils.data.DataLoader(
         dataset,

@@ -48,6 +48,9 @@ class Ranks:
         return self.rank * (global_batch // self.world) + micro * self.share(global_batch, accum)
 
 
+ONE_RANK = Ranks()
+
+
 def ranks_from_env() -> Ranks:
     """What torchrun (or `--nproc`) tells a rank through its environment; one rank without it."""
     world = int(os.environ.get("WORLD_SIZE", "1"))

@@ -25,7 +25,7 @@ def run_local_ranks(run: RunConfig, nproc: int) -> RunResult:
     results = elastic_launch(config, rank_main)(run)
     errors = {r for r in results.values() if isinstance(r, str)}
     if errors:
-        raise G3VLAError(sorted(errors)[0])
+        raise G3VLAError(min(errors))
     return results[0]
 
 

@@ -12,13 +12,13 @@ own run records go to OUT/ray.
 from __future__ import annotations
 
 import dataclasses
-import json
 import socket
 import tempfile
 from pathlib import Path
 
 from cache_schemas.errors import G3VLAError
 from runtime.ray_session import ray_session
+from trainer.metrics import read_metrics
 from trainer.train import RunConfig, RunResult, train
 
 
@@ -38,7 +38,7 @@ def run_ray_ranks(run: RunConfig, nproc: int, gpus_per_worker: float = 0, addres
         report = trainer.fit().metrics or {}
     if "error" in report:
         raise G3VLAError(report["error"])
-    return RunResult(out, report["steps"], report["finished"], _records(out), report["seconds"])
+    return RunResult(out, report["steps"], report["finished"], read_metrics(out / "metrics.jsonl"), report["seconds"])
 
 
 def ray_rank(config: dict) -> None:
@@ -66,7 +66,3 @@ def check_shared_paths(run: RunConfig) -> None:
             raise G3VLAError(f"node {socket.gethostname()} does not see {what} at {path}: every node of the cluster needs the cache, "
                              "its dataset and --out at the same paths (a shared file system)")
 
-
-def _records(out: Path) -> list[dict]:
-    path = out / "metrics.jsonl"
-    return [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []

@@ -23,7 +23,7 @@ from cache_schemas.format import RESOLUTION
 from cache_schemas.validation import Fraction, NonNegative, NonNegativeFloat, Positive, PositiveFloat, parse, schema
 from trainer.fusion import GeometryConfig
 from trainer.point_head import PointHeadConfig
-from trainer.policies.pi0 import PI0Options, ReducedSize
+from trainer.policies.pi0 import PI0Options
 from trainer.policies.small import SmallConfig
 
 RECIPES = Path(__file__).parent / "recipes"

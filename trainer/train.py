@@ -41,7 +41,19 @@ from trainer.curriculum import make_optimizer, set_trainable
 from trainer.data import CacheTrainingDataset, make_loader
 from trainer.data_spec import DataSpec
 from trainer.device import autocast, resolve_device
-from trainer.distributed import Ranks, all_sum, barrier, end_group, gradient_sync, local_tensor, rank_device, ranks_from_env, shard, start_group, wrap
+from trainer.distributed import (
+    Ranks,
+    all_sum,
+    barrier,
+    end_group,
+    gradient_sync,
+    local_tensor,
+    rank_device,
+    ranks_from_env,
+    shard,
+    start_group,
+    wrap,
+)
 from trainer.losses import DISTILL_EPS, distillation_gate, gated_distillation_sum, kept_steps, pooled_targets
 from trainer.metrics import MetricsLog, plot_losses
 from trainer.policies import G3Policy, build_policy

@@ -21,8 +21,8 @@ import contextlib
 import logging
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Literal
 from types import SimpleNamespace
+from typing import Literal
 
 import torch
 from torch import Tensor, nn
