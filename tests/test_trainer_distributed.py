@@ -67,7 +67,8 @@ def test_two_ranks_under_torchrun_equal_one_rank(cache, one_rank, tmp_path):
     reference, reference_out = one_rank
     recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "trainer.cli", *_cli_args(cache, recipe, out)]
+    # Each rank with a DataLoader worker of its own: workers do not change what a rank reads.
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "trainer.cli", *_cli_args(cache, recipe, out, "--workers", "1")]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().splitlines() == [str(out)]  # rank 0 alone reports
