@@ -90,8 +90,11 @@ def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(datas
         return sorted(Path(SHARED_MEMORY).glob(f"{kind}{slot_prefix(out)}-*"))
 
     assert leftovers("") and leftovers("sem."), "the killed build left no slots or semaphores: nothing to test"
+    killed = {*leftovers(""), *leftovers("sem.")}
     assert build_cache(root, out, profile, executor="local", workers=2).resumed_shards >= 1
-    assert not leftovers("") and not leftovers("sem.")
+    # The killed build's names are gone. The next build's own queues may keep theirs until they
+    # are collected (forkserver semaphores are unlinked then), so only the killed ones are checked.
+    assert not killed & {*leftovers(""), *leftovers("sem.")}
     assert cache_digest(out) == reference[1]
 
 
