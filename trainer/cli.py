@@ -29,7 +29,7 @@ from cache_schemas.errors import G3VLAError, OneLineCommand, exit_on_user_error
 @click.option("--dataset", type=click.Path(path_type=Path), default=None, help="The cache's LeRobot dataset, if it moved from where the cache says.")
 @click.option("--batch-size", type=click.IntRange(min=1), default=None, help="Override the recipe's (global) batch size.")
 @click.option("--grad-accum", type=click.IntRange(min=1), default=None, help="Micro-steps per optimiser step (default: the recipe's).")
-@click.option("--nproc", type=click.IntRange(min=1), default=1, show_default=True, help="Ranks to start on this machine (one per GPU; gloo on the CPU).")
+@click.option("--nproc", type=click.IntRange(min=1), default=1, show_default=True, help="Ranks (one per GPU; gloo on the CPU): processes on this machine, or Ray Train workers with --executor ray.")
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="local: --nproc ranks on this machine; ray: --nproc Ray Train workers, on a cluster with --address.")
 @click.option("--address", default=None, help="ray: the cluster to join (e.g. auto); default: a Ray started here.")
