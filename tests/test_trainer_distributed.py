@@ -86,7 +86,8 @@ def test_gradient_accumulation_equals_the_whole_batch(cache, one_rank, tmp_path)
 
 
 @slow
-def test_two_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path):
+@pytest.mark.parametrize("fsdp", [False, True], ids=["ddp", "fsdp"])
+def test_two_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path, fsdp):
     reference, reference_out = one_rank
     recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
     # 2 ranks (started by --nproc), stopped after step 5: the last checkpoint is step 4, in stage 2.
@@ -94,9 +95,13 @@ def test_two_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path):
     from trainer.recipe import recipe_from_dict
     from trainer.train import RunConfig
 
-    part = run_local_ranks(RunConfig(cache=cache, out=out, recipe=recipe_from_dict(RECIPE), progress=False, threads=1, stop_after=5), nproc=2)
+    run = RunConfig(cache=cache, out=out, recipe=recipe_from_dict(RECIPE), progress=False, threads=1, stop_after=5, fsdp=fsdp)
+    part = run_local_ranks(run, nproc=2)
     assert not part.finished and part.steps == 5
     assert max(p.name for p in (out / "checkpoints").iterdir()) == "step_0000004"
+    # Mid stage 2: weights and optimiser state, whole files or (FSDP) shards resharded on load.
+    step4 = out / "checkpoints" / "step_0000004"
+    assert (step4 / "sharded").is_dir() if fsdp else (step4 / "optimizer.safetensors").is_file()
     resumed = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--resume"))
     assert resumed.exit_code == 0, resumed.output
     _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)
@@ -110,21 +115,6 @@ def test_fsdp_on_two_ranks_equals_one_rank(cache, one_rank, tmp_path):
     assert result.exit_code == 0, result.output
     _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)  # policy.safetensors gathered whole
     assert all((p / "sharded" / ".metadata").is_file() and not (p / "model.safetensors").exists() for p in (out / "checkpoints").iterdir())
-
-
-@slow
-def test_fsdp_interrupted_resumes_on_one_rank_from_its_sharded_checkpoint(cache, one_rank, tmp_path):
-    reference, reference_out = one_rank
-    recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
-    from trainer.launch import run_local_ranks
-    from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig
-
-    run_local_ranks(RunConfig(cache=cache, out=out, recipe=recipe_from_dict(RECIPE), progress=False, threads=1, stop_after=5, fsdp=True), nproc=2)
-    assert (out / "checkpoints" / "step_0000004" / "sharded").is_dir()  # mid stage 2: weights and optimiser state, resharded on load
-    resumed = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--resume"))
-    assert resumed.exit_code == 0, resumed.output
-    _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)
 
 
 @slow

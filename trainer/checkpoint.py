@@ -85,29 +85,12 @@ def optimizer_tensors(optimizer: torch.optim.Optimizer, names: list[str]) -> dic
 
 def load_optimizer(optimizer: torch.optim.Optimizer, names: list[str], path: Path, policy: torch.nn.Module | None = None) -> None:
     """The optimiser state of checkpoint `path` into `optimizer` (over `policy`'s parameters `names`),
-    from either kind of checkpoint into a sharded or a whole policy."""
-    if (Path(path) / SHARDED).is_dir() or (policy is not None and is_sharded(policy)):
-        _load_optimizer_by_name(optimizer, names, Path(path), policy)
-        return
-    saved = load_file(str(Path(path) / "optimizer.safetensors"))
-    state_dict = optimizer.state_dict()  # param_groups with integer ids, in `names` order
-    state: dict[int, dict[str, torch.Tensor]] = {}
-    for i, name in enumerate(names):
-        entries = {key.split("/", 1)[1]: t for key, t in saved.items() if key.split("/", 1)[0] == name}
-        if entries:
-            state[i] = entries
-    missing = [n for i, n in enumerate(names) if i not in state]
-    if missing and len(missing) != len(names):
-        raise ValueError(f"optimizer state of {path} lacks {len(missing)} parameters (e.g. {missing[0]})")
-    state_dict["state"] = state
-    optimizer.load_state_dict(state_dict)
-
-
-def _load_optimizer_by_name(optimizer: torch.optim.Optimizer, names: list[str], path: Path, policy: torch.nn.Module) -> None:
-    """Through torch's state-dict API, which keys optimiser state by parameter name and shards or
-    gathers it to fit the policy as it is now."""
+    from either kind of checkpoint into a sharded or a whole policy. A sharded checkpoint, or a
+    sharded policy, goes through torch's state-dict API, which keys optimiser state by parameter
+    name and shards or gathers it to fit the policy as it is now."""
     from torch.distributed.checkpoint.state_dict import StateDictOptions, get_optimizer_state_dict, set_optimizer_state_dict
 
+    path = Path(path)
     if (path / SHARDED).is_dir():
         import torch.distributed.checkpoint as dcp
 
@@ -115,13 +98,27 @@ def _load_optimizer_by_name(optimizer: torch.optim.Optimizer, names: list[str], 
         dcp.load(state, checkpoint_id=str(path / SHARDED), no_dist=not torch.distributed.is_initialized())
         set_optimizer_state_dict(policy, optimizer, state["optimizer"])
         return
-    saved = load_file(str(path / "optimizer.safetensors"))
-    by_name: dict[str, dict[str, torch.Tensor]] = {}
-    for key, t in saved.items():
+    moments = saved_moments(path, names)
+    if policy is not None and is_sharded(policy):
+        groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": names} for g in optimizer.param_groups]
+        set_optimizer_state_dict(policy, optimizer, {"state": moments, "param_groups": groups}, options=StateDictOptions(full_state_dict=True))
+        return
+    state_dict = optimizer.state_dict()  # param_groups with integer ids, in `names` order
+    state_dict["state"] = {i: moments[name] for i, name in enumerate(names) if name in moments}
+    optimizer.load_state_dict(state_dict)
+
+
+def saved_moments(path: Path, names: list[str]) -> dict[str, dict[str, torch.Tensor]]:
+    """optimizer.safetensors of checkpoint `path` by parameter name ("<name>/exp_avg" -> [name]["exp_avg"]):
+    every one of `names`, or none (a stage's first step saved no state)."""
+    moments: dict[str, dict[str, torch.Tensor]] = {}
+    for key, t in load_file(str(Path(path) / "optimizer.safetensors")).items():
         name, entry = key.split("/", 1)
-        by_name.setdefault(name, {})[entry] = t
-    groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": names} for g in optimizer.param_groups]
-    set_optimizer_state_dict(policy, optimizer, {"state": by_name, "param_groups": groups}, options=StateDictOptions(full_state_dict=True))
+        moments.setdefault(name, {})[entry] = t
+    missing = [n for n in names if n not in moments]
+    if missing and len(missing) != len(names):
+        raise ValueError(f"optimizer state of {path} lacks {len(missing)} parameters (e.g. {missing[0]})")
+    return moments
 
 
 def load_weights(policy: torch.nn.Module, path: Path) -> None:
