@@ -160,3 +160,8 @@ def test_a_ray_worker_that_does_not_see_the_cache_names_its_node(tmp_path):
     run = RunConfig(cache=tmp_path / "elsewhere" / "cache", out=tmp_path / "run", recipe=recipe_from_dict(RECIPE))
     with pytest.raises(G3VLAError, match=f"node {socket.gethostname()} does not see the cache at {tmp_path}/elsewhere/cache"):
         check_shared_paths(run)
+
+
+def test_a_gpu_count_that_is_not_finite_is_one_line(tmp_path):
+    result = CliRunner().invoke(main, ["--cache", str(tmp_path / "cache"), "--executor", "ray", "--gpus-per-worker", "nan"])
+    assert result.exit_code == 1 and result.stderr.strip() == "error: --gpus-per-worker nan: a number of GPUs must be finite"

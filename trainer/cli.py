@@ -7,6 +7,7 @@ starts N ranks on this machine itself.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import click
@@ -69,6 +70,8 @@ def _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no
     from trainer.recipe import DEFAULT_RECIPE, load_recipe, with_overrides
     from trainer.train import RunConfig, train
 
+    if not math.isfinite(gpus_per_worker):
+        raise G3VLAError(f"--gpus-per-worker {gpus_per_worker}: a number of GPUs must be finite")
     recipe = load_recipe(recipe_file if recipe_file is not None else DEFAULT_RECIPE[policy or "small"])
     if pretrained is not None and (policy or recipe.policy) != "pi0":
         raise G3VLAError("--pretrained is for --policy pi0")

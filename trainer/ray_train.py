@@ -32,7 +32,10 @@ def run_ray_ranks(run: RunConfig, nproc: int, gpus_per_worker: float = 0, addres
     out.mkdir(parents=True, exist_ok=True)
     scaling = ScalingConfig(num_workers=nproc, use_gpu=gpus_per_worker > 0,
                             resources_per_worker={"GPU": gpus_per_worker} if gpus_per_worker > 0 else {"CPU": 1})
-    with ray_session(address, log_to_driver=True):
+    with ray_session(address, log_to_driver=True) as ray:
+        gpus = ray.cluster_resources().get("GPU", 0)
+        if gpus_per_worker * nproc > gpus:  # Ray would wait for them without end
+            raise G3VLAError(f"{nproc} worker(s) x --gpus-per-worker {gpus_per_worker} need {gpus_per_worker * nproc:g} GPUs; the Ray cluster has {gpus:g}")
         trainer = TorchTrainer(ray_rank, train_loop_config={"run": run}, scaling_config=scaling,
                                run_config=RayRunConfig(storage_path=str(out / "ray"), name="train"))
         report = trainer.fit().metrics or {}
