@@ -165,3 +165,12 @@ def test_a_ray_worker_that_does_not_see_the_cache_names_its_node(tmp_path):
 def test_a_gpu_count_that_is_not_finite_is_one_line(tmp_path):
     result = CliRunner().invoke(main, ["--cache", str(tmp_path / "cache"), "--executor", "ray", "--gpus-per-worker", "nan"])
     assert result.exit_code == 1 and result.stderr.strip() == "error: --gpus-per-worker nan: a number of GPUs must be finite"
+
+
+@slow
+def test_more_gpus_than_the_ray_cluster_has_is_one_line(cache, tmp_path):
+    """Before any worker starts: Ray would otherwise wait for the GPUs without end."""
+    recipe = write_recipe(tmp_path / "recipe.json", RECIPE)
+    result = CliRunner().invoke(main, _cli_args(cache, recipe, tmp_path / "run", "--executor", "ray", "--nproc", "2", "--gpus-per-worker", "1000"))
+    assert result.exit_code == 1
+    assert result.stderr.strip().splitlines()[-1].startswith("error: 2 worker(s) x --gpus-per-worker 1000.0 need 2000 GPUs; the Ray cluster has ")
