@@ -4,7 +4,7 @@
                       [--tasks 0,3] [--trials-per-task 50] [--seed 7] [--clients 4 | --executor ray [--address auto]]
                       [--videos-per-task 2] [--camera-shift none,small,large|SPEC.json] [--out DIR]
     g3vla-eval report DIR [--json]
-    g3vla-eval compare A B [--json] [--figure PATH]
+    g3vla-eval compare A B [--json] [--figure PATH] [--twins-only]
 
 Every user-facing failure is a one-line `error: ...` on stderr and exit status 1.
 """
@@ -93,12 +93,13 @@ def report_cmd(out: Path, as_json: bool) -> None:
 @click.argument("folder_b", type=click.Path(path_type=Path), metavar="B")
 @click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON.")
 @click.option("--figure", type=click.Path(path_type=Path), default=None, help="The PNG to write [default: A/compare-<B's folder name>.png].")
+@click.option("--twins-only", is_flag=True, help="Only the trials with a twin on the other side, so both rates cover the same trials.")
 @exit_on_user_error
-def compare_cmd(folder_a: Path, folder_b: Path, as_json: bool, figure: Path | None) -> None:
+def compare_cmd(folder_a: Path, folder_b: Path, as_json: bool, figure: Path | None, twins_only: bool) -> None:
     """Policy A against policy B from two result folders: A - B over the trials both ran alike (paired) and over all (unpaired)."""
     from evaluation import compare
 
-    summary = compare.compare(folder_a, folder_b)
+    summary = compare.compare(folder_a, folder_b, twins_only)
     figure = figure or folder_a / f"compare-{folder_b.resolve().name}.png"
     figure.parent.mkdir(parents=True, exist_ok=True)
     compare.plot(summary, figure)

@@ -3,7 +3,9 @@ shift, per task and over all trials: each side's rate with its Wilson interval, 
 A - B over the trials both ran alike (Tango's paired interval) and over all of each side's trials
 (Newcombe's), as a table, JSON or a two-panel PNG (success against shift, difference against
 shift). Trials pair when they start alike: the same suite, task, init state, trial index, camera
-shift and evaluation seed; the same seed draws the same camera, so a pair saw the same scene."""
+shift and evaluation seed; the same seed draws the same camera, so a pair saw the same scene.
+`twins_only` keeps only the trials that pair, so both rates are over the same trials when one side
+ran more (more init states, more shifts) than the other."""
 
 from __future__ import annotations
 
@@ -23,10 +25,15 @@ PAIRED_METHOD = "Tango's score interval for the difference of paired proportions
 UNPAIRED_METHOD = "Newcombe's hybrid score interval for the difference of independent proportions (Newcombe 1998, method 10)"
 
 
-def outcomes(records: list[dict[str, Any]], extra: tuple[str, ...] = ()) -> dict[tuple, bool]:
-    """Each trial's success by what starts it (the fields `extra`, then PAIR_FIELDS)."""
+def start(record: dict[str, Any], extra: tuple[str, ...] = ()) -> tuple:
+    """What starts a trial: the fields `extra`, then PAIR_FIELDS."""
     defaults = {"camera_shift": "none"}  # results written before camera shifts ran at the fixed camera
-    return {tuple(r.get(k, defaults.get(k)) for k in (*extra, *PAIR_FIELDS)): bool(r["success"]) for r in records}
+    return tuple(record.get(k, defaults.get(k)) for k in (*extra, *PAIR_FIELDS))
+
+
+def outcomes(records: list[dict[str, Any]], extra: tuple[str, ...] = ()) -> dict[tuple, bool]:
+    """Each trial's success by what starts it."""
+    return {start(r, extra): bool(r["success"]) for r in records}
 
 
 def paired(wins_a: dict[tuple, bool], wins_b: dict[tuple, bool]) -> dict[str, Any] | None:
@@ -72,15 +79,24 @@ def _read(folder: Path) -> list[dict[str, Any]]:
     return trials.records
 
 
-def compare(folder_a: Path, folder_b: Path) -> dict[str, Any]:
+def _twins(records: list[dict[str, Any]], other: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    starts = {start(r) for r in other}
+    return [r for r in records if start(r) in starts]
+
+
+def compare(folder_a: Path, folder_b: Path, twins_only: bool = False) -> dict[str, Any]:
     """Rows by camera shift (when either folder ran several), by task and over all trials."""
     a, b = _read(Path(folder_a)), _read(Path(folder_b))
+    if twins_only:
+        a, b = _twins(a, b), _twins(b, a)
+        if not a:
+            raise EvaluationError(f"no trial of {folder_a} has a twin in {folder_b} (the same {', '.join(PAIR_FIELDS)})")
     shifts = shift_order(_shift(r) for r in a + b)
     shift_a, shift_b, task_a, task_b = _by(a, _shift), _by(b, _shift), _by(a, _task), _by(b, _task)
     tasks = sorted(task_a.keys() | task_b.keys())
     return {
         "a": str(folder_a), "b": str(folder_b), "a_name": Path(folder_a).name, "b_name": Path(folder_b).name,
-        "paired_method": PAIRED_METHOD, "unpaired_method": UNPAIRED_METHOD, "pair_fields": list(PAIR_FIELDS),
+        "paired_method": PAIRED_METHOD, "unpaired_method": UNPAIRED_METHOD, "pair_fields": list(PAIR_FIELDS), "twins_only": twins_only,
         "camera_shifts": [_row(name, shift_a[name], shift_b[name]) for name in shifts] if len(shifts) > 1 else [],
         "tasks": [_row(f"{s} task {t}", task_a[(s, t)], task_b[(s, t)]) for s, t in tasks],
         "all": _row("all trials", a, b),
@@ -110,8 +126,9 @@ def format_table(summary: dict[str, Any]) -> str:
     unmatched = summary["all"]["unmatched"]
     if any(unmatched):
         lines.append(f"note: {unmatched[0]} trial(s) of A and {unmatched[1]} of B have no twin on the other side; they count only in the unpaired interval")
+    over = "the twin trials only (--twins-only)" if summary["twins_only"] else "all trials of each side"
     lines += ["", f"paired: {summary['paired_method']}, over trials matched on {', '.join(summary['pair_fields'])}",
-              f"unpaired: {summary['unpaired_method']}, over all trials of each side"]
+              f"unpaired: {summary['unpaired_method']}, over {over}"]
     return "\n".join(lines)
 
 

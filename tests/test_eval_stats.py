@@ -163,3 +163,18 @@ def test_compare_of_a_folder_without_trials_is_one_error_line(tmp_path: Path) ->
     proc = _compare(str(folder_a), str(tmp_path / "missing"))
     assert proc.returncode == 1 and proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
     assert "missing holds no finished trials" in proc.stderr and not list(folder_a.glob("*.png"))
+
+
+def test_compare_twins_only_rates_both_sides_over_the_same_trials(tmp_path: Path) -> None:
+    """A ran init states 0-9 (wins 0-7), B only 0-4 (wins 0-1): --twins-only rates A over 0-4 (5/5),
+    not 8/10, and an evaluation with no twin at all is one error line."""
+    folder_a = _folder(tmp_path / "a", [_result(0, k, k < 8) for k in range(10)])
+    folder_b = _folder(tmp_path / "b", [_result(0, k, k < 2) for k in range(5)])
+    everything = json.loads(_compare(str(folder_a), str(folder_b), "--json").stdout)["all"]
+    assert everything["a"]["trials"] == 10 and everything["unmatched"] == [5, 0]
+    twins = json.loads(_compare(str(folder_a), str(folder_b), "--json", "--twins-only").stdout)["all"]
+    assert (twins["a"]["successes"], twins["a"]["trials"], twins["b"]["trials"], twins["unmatched"]) == (5, 5, 5, [0, 0])
+    assert twins["unpaired"] == newcombe_difference(5, 5, 2, 5) and twins["paired"] == paired_difference(3, 0, 5)
+    other_seed = _folder(tmp_path / "c", [_result(0, k, True, seed=8) for k in range(5)])
+    proc = _compare(str(folder_a), str(other_seed), "--twins-only")
+    assert proc.returncode == 1 and proc.stderr.startswith("error: no trial of ") and len(proc.stderr.strip().splitlines()) == 1
