@@ -19,6 +19,11 @@ import numpy as np
 # Wire keys of simulator ground truth (a scripted policy's privileged input), kept in `privileged`.
 PRIVILEGED_PREFIX = "observation/privileged/"
 
+# Every pixel, every channel, of an image that shows nothing: a camera withheld from the policy at
+# evaluation (evaluation/withhold.py) and every view of a blind policy (trainer/transforms.py). Its K
+# and pose stay the camera's true ones, so only what the image shows is taken away.
+MID_GREY = 128
+
 
 @dataclass(frozen=True)
 class Observation:

@@ -2,9 +2,12 @@
 
     g3vla-eval libero --server ws://127.0.0.1:8000 --suites libero_spatial,libero_object,libero_goal,libero_10
                       [--tasks 0,3] [--trials-per-task 50] [--seed 7] [--clients 4 | --executor ray [--address auto]]
-                      [--videos-per-task 2] [--camera-shift none,small,large|SPEC.json] [--out DIR]
-    g3vla-eval report DIR [--json]
-    g3vla-eval compare A B [--json] [--figure PATH] [--twins-only]
+                      [--videos-per-task 2] [--camera-shift none,small,large|SPEC.json] [--withhold none,wrist,agentview,images]
+                      [--out DIR]
+    g3vla-eval report DIR[,DIR...] [--json] [--figure PATH]
+    g3vla-eval compare A[,A...] B[,B...] [--json] [--figure PATH] [--twins-only] [--a-withheld CAMERAS] [--b-withheld CAMERAS]
+
+Several folders a side are one policy's training seeds, pooled (folder s of A pairs with folder s of B).
 
 Every user-facing failure is a one-line `error: ...` on stderr and exit status 1.
 """
@@ -54,20 +57,24 @@ def _interrupt(signum: int, frame: object) -> None:
 @click.option("--max-steps", default=None, type=click.IntRange(1), help="Override every suite's step limit (smoke tests; not the protocol).")
 @click.option("--camera-shift", "camera_shifts", default="none", show_default=True, metavar="LEVEL|SPEC.json,...",
               help="Move the agentview camera at each trial's reset: levels none, small, medium, large, or JSON files of bands; each is run.")
+@click.option("--withhold", default="none", show_default=True, metavar="none|images|CAMERA[+CAMERA],...",
+              help="Send these cameras as mid-grey images (true K and pose): none, images (every camera), wrist, agentview; each is run.")
 @click.option("--api-key", default=lambda: os.environ.get("G3VLA_API_KEY"), help="Sent as 'Authorization: Api-Key KEY' [env G3VLA_API_KEY].")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @exit_on_user_error
-def libero(server, suites, tasks, trials_per_task, seed, clients, executor, address, videos_per_task, out, max_steps, camera_shifts, api_key,
-           quiet) -> None:
+def libero(server, suites, tasks, trials_per_task, seed, clients, executor, address, videos_per_task, out, max_steps, camera_shifts, withhold,
+           api_key, quiet) -> None:
     """Run the LIBERO protocol's trials against a policy server; print the table."""
     from evaluation import report
     from evaluation.run import run_trials
+    from evaluation.withhold import parse_conditions
     from libero_sim.camera_shift import check_on_scenes, resolve_shifts
 
     # SIGTERM unwinds like Ctrl-C, so client processes are stopped and the results file closed.
     signal.signal(signal.SIGTERM, _interrupt)
     shifts = resolve_shifts(camera_shifts, "--camera-shift")
-    specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task, [s.name for s in shifts])
+    conditions = parse_conditions(withhold.split(","), "--withhold")
+    specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task, [s.name for s in shifts], conditions)
     for shift in shifts:
         check_on_scenes(shift, sorted({(s.suite, s.task_id) for s in specs}), "--camera-shift")
     summary = run_trials(specs, out, server=server, seed=seed, clients=clients, executor=executor, address=address,
@@ -75,32 +82,55 @@ def libero(server, suites, tasks, trials_per_task, seed, clients, executor, addr
     click.echo(report.format_table(summary))
 
 
+def _folders(text: str) -> list[Path]:
+    """FOLDER[,FOLDER...]: one evaluation folder per training seed."""
+    folders = [Path(t.strip()) for t in text.split(",") if t.strip()]
+    if not folders:
+        raise protocol.EvaluationError(f"no evaluation folder in {text!r}")
+    return folders
+
+
 @main.command("report")
-@click.argument("out", type=click.Path(path_type=Path))
+@click.argument("out", metavar="DIR[,DIR...]")
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+@click.option("--figure", type=click.Path(path_type=Path), default=None,
+              help="The PNG to write [default: DIR/report.png; with several seeds' folders, the first's report-seeds.png].")
 @exit_on_user_error
-def report_cmd(out: Path, as_json: bool) -> None:
-    """Successes / trials, rate and 95% Wilson interval per task, per suite and macro; writes OUT/report.png."""
+def report_cmd(out: str, as_json: bool, figure: Path | None) -> None:
+    """Successes / trials, rate and 95% Wilson interval per task, per suite and macro; several
+    folders (one per training seed) pooled, with each seed's rate and their spread."""
     from evaluation import report
 
-    summary = report.load_summary(out)
-    report.plot(summary, out / "report.png")
+    folders = _folders(out)
+    summary = report.load_summary(*folders)
+    figure = figure or folders[0] / ("report.png" if len(folders) == 1 else "report-seeds.png")
+    figure.parent.mkdir(parents=True, exist_ok=True)
+    report.plot(summary, figure)
     click.echo(json.dumps(summary, indent=2) if as_json else report.format_table(summary))
 
 
 @main.command("compare")
-@click.argument("folder_a", type=click.Path(path_type=Path), metavar="A")
-@click.argument("folder_b", type=click.Path(path_type=Path), metavar="B")
+@click.argument("folder_a", metavar="A[,A...]")
+@click.argument("folder_b", metavar="B[,B...]")
 @click.option("--json", "as_json", is_flag=True, help="Print the comparison as JSON.")
 @click.option("--figure", type=click.Path(path_type=Path), default=None, help="The PNG to write [default: A/compare-<B's folder name>.png].")
 @click.option("--twins-only", is_flag=True, help="Only the trials with a twin on the other side, so both rates cover the same trials.")
+@click.option("--a-withheld", default=None, metavar="none|images|CAMERA[+CAMERA]",
+              help="Only A's trials with these cameras withheld, paired across withholdings (B's default: none withheld).")
+@click.option("--b-withheld", default=None, metavar="none|images|CAMERA[+CAMERA]",
+              help="Only B's trials with these cameras withheld, paired across withholdings (A's default: none withheld).")
 @exit_on_user_error
-def compare_cmd(folder_a: Path, folder_b: Path, as_json: bool, figure: Path | None, twins_only: bool) -> None:
-    """Policy A against policy B from two result folders: A - B over the trials both ran alike (paired) and over all (unpaired)."""
+def compare_cmd(folder_a: str, folder_b: str, as_json: bool, figure: Path | None, twins_only: bool, a_withheld: str | None,
+                b_withheld: str | None) -> None:
+    """Policy A against policy B from their result folders: A - B over the trials both ran alike (paired) and over all (unpaired)."""
     from evaluation import compare
+    from evaluation.withhold import parse_condition
 
-    summary = compare.compare(folder_a, folder_b, twins_only)
-    figure = figure or folder_a / f"compare-{folder_b.resolve().name}.png"
+    folders_a, folders_b = _folders(folder_a), _folders(folder_b)
+    withheld = [None if text is None else parse_condition(text, flag)
+                for text, flag in ((a_withheld, "--a-withheld"), (b_withheld, "--b-withheld"))]
+    summary = compare.compare(folders_a, folders_b, twins_only, *withheld)
+    figure = figure or folders_a[0] / f"compare-{folders_b[0].resolve().name}.png"
     figure.parent.mkdir(parents=True, exist_ok=True)
     compare.plot(summary, figure)
     click.echo(json.dumps(summary, indent=2) if as_json else compare.format_table(summary))

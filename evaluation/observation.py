@@ -5,11 +5,12 @@ see the same camera), the 8-dim state as the LIBERO datasets build it, the task'
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Collection, Sequence
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from cache_schemas.observation import MID_GREY
 from evaluation.protocol import EvaluationError
 from libero_sim import simulator
 
@@ -27,14 +28,16 @@ def server_cameras(metadata: dict[str, Any]) -> list[str]:
 
 
 def wire_observation(
-    env: OffScreenRenderEnv, obs: dict[str, np.ndarray], cameras: Sequence[str], prompt: str
+    env: OffScreenRenderEnv, obs: dict[str, np.ndarray], cameras: Sequence[str], prompt: str, withhold: Collection[str] = ()
 ) -> tuple[dict[str, Any], dict[str, simulator.CameraFrame]]:
-    """(the request, the camera frames it was made from) for the env's current observation."""
+    """(the request, the camera frames it was made from) for the env's current observation; each
+    camera in `withhold` is sent as a mid-grey image of its size with its true K and pose
+    (evaluation/withhold.py). The frames stay the rendered ones (videos show the scene)."""
     frames = simulator.camera_frames(env, obs)
     request: dict[str, Any] = {}
     for camera in cameras:
         frame = frames[camera]
-        request[f"observation/images/{camera}"] = frame.rgb
+        request[f"observation/images/{camera}"] = np.full_like(frame.rgb, MID_GREY) if camera in withhold else frame.rgb
         request[f"observation/intrinsics/{camera}"] = frame.K
         request[f"observation/extrinsics/{camera}"] = frame.c2w
     request["observation/state"] = simulator.robot_state(obs)

@@ -34,23 +34,25 @@ class EvaluationError(G3VLAError):
 @dataclass(frozen=True, order=True)
 class TrialSpec:
     """One trial: init state `trial` of a task (openpi: trial k starts from init state k), with the
-    agentview camera moved by the named camera shift (`none`: the protocol's fixed camera)."""
+    agentview camera moved by the named camera shift (`none`: the protocol's fixed camera) and the
+    cameras in `withhold` sent as mid-grey images (evaluation/withhold.py; (): none)."""
 
     suite: str
     task_id: int
     trial: int
     camera_shift: str = "none"
+    withhold: tuple[str, ...] = ()
 
     @property
     def init_state(self) -> int:
         return self.trial
 
     @property
-    def key(self) -> tuple[str, int, int, str]:
-        return (self.suite, self.task_id, self.trial, self.camera_shift)
+    def key(self) -> tuple[str, int, int, str, tuple[str, ...]]:
+        return (self.suite, self.task_id, self.trial, self.camera_shift, self.withhold)
 
     def to_dict(self) -> dict:
-        return asdict(self)
+        return {**asdict(self), "withhold": list(self.withhold)}
 
 
 def max_steps(suite: str, override: int | None = None) -> int:
@@ -62,9 +64,10 @@ def max_steps(suite: str, override: int | None = None) -> int:
     return MAX_STEPS[suite]
 
 
-def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_task: int, camera_shifts: Sequence[str] = ("none",)) -> list[TrialSpec]:
-    """Every trial of the run at each camera shift, ordered by suite, task, shift and trial (so a
-    client keeps its env)."""
+def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_task: int, camera_shifts: Sequence[str] = ("none",),
+                withhold: Sequence[tuple[str, ...]] = ((),)) -> list[TrialSpec]:
+    """Every trial of the run at each camera shift under each withholding, ordered by suite, task,
+    shift, withholding and trial (so a client keeps its env)."""
     from libero_sim import simulator
 
     specs = []
@@ -78,5 +81,5 @@ def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_t
             n_init = len(simulator.init_states(suite, task_id))
             if trials_per_task > n_init:
                 raise EvaluationError(f"{suite} task {task_id} has {n_init} init states; asked for {trials_per_task} trials")
-            specs += [TrialSpec(suite, task_id, k, shift) for shift in camera_shifts for k in range(trials_per_task)]
+            specs += [TrialSpec(suite, task_id, k, shift, tuple(w)) for shift in camera_shifts for w in withhold for k in range(trials_per_task)]
     return specs

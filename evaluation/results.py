@@ -17,6 +17,7 @@ from typing import Any
 from cache_schemas.errors import G3VLAError
 from cache_schemas.validation import NonNegative, Positive, parse, schema
 from evaluation.protocol import EvaluationError, TrialSpec
+from evaluation.withhold import label
 
 RESULTS = "results.jsonl"
 RUN = "run.json"
@@ -42,15 +43,22 @@ class TrialRecord:
     max_steps: Positive
     error: str | None
     camera_shift: str = "none"  # results written before camera shifts have no such key: the fixed camera
+    withhold: tuple[str, ...] = ()  # the cameras sent as mid-grey images; none in results written before withholding
 
 
-KEY_FIELDS = ("suite", "task_id", "trial")  # with camera_shift, a trial's identity
+KEY_FIELDS = ("suite", "task_id", "trial")  # with camera_shift and withhold, a trial's identity
 RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(TrialRecord))
+TrialKey = tuple[str, int, int, str, tuple[str, ...]]
 
 
-def trial_key(record: dict[str, Any]) -> tuple[str, int, int, str]:
+def trial_key(record: dict[str, Any]) -> TrialKey:
     """A record's TrialSpec.key."""
-    return (*(record[k] for k in KEY_FIELDS), record.get("camera_shift", "none"))
+    return (*(record[k] for k in KEY_FIELDS), record.get("camera_shift", "none"), withheld(record))
+
+
+def withheld(record: dict[str, Any]) -> tuple[str, ...]:
+    """The cameras a trial record says were withheld (none in records written before withholding)."""
+    return tuple(record.get("withhold") or ())
 
 
 @dataclass(frozen=True)
@@ -86,8 +94,9 @@ def read_trials(out: Path) -> Trials:
             raise EvaluationError(str(exc)) from None
         key = trial_key(record)
         if key in first_line:
-            raise EvaluationError(f"{path} line {i + 1} repeats trial {key[2]} of {key[0]}:{key[1]} at camera shift {key[3]} (line {first_line[key]}): "
-                                  "each trial is counted once")
+            withheld = f" with {label(key[4])} withheld" if key[4] else ""
+            raise EvaluationError(f"{path} line {i + 1} repeats trial {key[2]} of {key[0]}:{key[1]} at camera shift {key[3]}{withheld} "
+                                  f"(line {first_line[key]}): each trial is counted once")
         first_line[key] = i + 1
         records.append(record)
     return Trials(records, skipped)
@@ -98,7 +107,7 @@ def read_results(out: Path) -> list[dict[str, Any]]:
     return read_trials(out).records
 
 
-def finished_keys(out: Path) -> set[tuple[str, int, int, str]]:
+def finished_keys(out: Path) -> set[TrialKey]:
     return {trial_key(r) for r in read_results(out)}
 
 

@@ -43,8 +43,10 @@ def run_trials(specs: list[TrialSpec], out: Path, *, server: str, seed: int = pr
     from evaluation import executors, report
     from evaluation.results import ResultsLog, check_camera_shifts, check_run, pending
     from evaluation.trial import RunConfig
+    from evaluation.withhold import check_against_server
 
     metadata = server_metadata(server, api_key)
+    check_against_server({s.withhold for s in specs}, metadata["cameras"])
     check_run(out, {"seed": seed, "max_steps_override": max_steps, "policy": json.loads(json.dumps(metadata, default=str))})
     check_camera_shifts(out, {s.name: s.as_dict() for s in camera_shifts})
     todo = pending(specs, out)

@@ -133,7 +133,7 @@ def rollout(
     while outcome.steps < limit:
         if not plan or video is not None:
             t = time.perf_counter()
-            request, frames = wire_observation(env, obs, cameras, prompt)
+            request, frames = wire_observation(env, obs, cameras, prompt, spec.withhold)
             timing.observation += time.perf_counter() - t
             if video is not None:
                 t = time.perf_counter()

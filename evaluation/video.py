@@ -1,6 +1,7 @@
 """MP4 videos of trials with PyAV (the encoder library LeRobot uses): both cameras side by side,
 at the control rate, one file per trial named by suite, task, trial, camera shift (when the camera
-moved) and outcome, so none overwrites another. Written under a `.partial` name and renamed when the trial ends."""
+moved), withheld cameras (`_no-wrist`; the video shows what was rendered) and outcome, so none
+overwrites another. Written under a `.partial` name and renamed when the trial ends."""
 
 from __future__ import annotations
 
@@ -9,12 +10,14 @@ from pathlib import Path
 import numpy as np
 
 from evaluation.protocol import TrialSpec
+from evaluation.withhold import label
 from libero_sim import simulator
 
 
 def video_path(out: Path, spec: TrialSpec, outcome: str) -> Path:
     shift = "" if spec.camera_shift == "none" else f"_{spec.camera_shift}"
-    return Path(out) / "videos" / spec.suite / f"task{spec.task_id:02d}_trial{spec.trial:03d}{shift}_{outcome}.mp4"
+    withheld = f"_no-{label(spec.withhold)}" if spec.withhold else ""
+    return Path(out) / "videos" / spec.suite / f"task{spec.task_id:02d}_trial{spec.trial:03d}{shift}{withheld}_{outcome}.mp4"
 
 
 class TrialVideo:

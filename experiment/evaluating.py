@@ -27,16 +27,18 @@ def eval_step(step: Step, ctx: Context) -> None:
     shifts = [NamedShift.from_dict(s) for s in i.get("camera_shifts", [])]
     host, api_key = server_address(ctx)
     with policy_server(policy, out / SERVER_LOG, host=host, device=i["device"], api_key=api_key) as url:
-        run_trials(trial_specs(i["tasks"], i["trials_per_task"], [s.name for s in shifts] or ["none"]), out, server=url, seed=i["seed"],
+        specs = trial_specs(i["tasks"], i["trials_per_task"], [s.name for s in shifts] or ["none"], [(), *map(tuple, i.get("withhold", []))])
+        run_trials(specs, out, server=url, seed=i["seed"],
                    clients=step.options["clients"], executor=ctx.executor, address=ctx.address, videos_per_task=i["videos_per_task"],
                    max_steps=i["max_steps"], api_key=api_key, progress=ctx.progress, camera_shifts=shifts)
 
 
-def trial_specs(tasks: list[list], trials_per_task: int, camera_shifts: list[str]) -> list:
-    """The trials of `tasks` ([suite, id] pairs, any suites) at each camera shift, in the protocol's order per task."""
+def trial_specs(tasks: list[list], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]]) -> list:
+    """The trials of `tasks` ([suite, id] pairs, any suites) at each camera shift under each
+    withholding (() withholds nothing), in the protocol's order per task."""
     from evaluation.protocol import trial_specs as protocol_specs
 
-    return [spec for suite, task_id in tasks for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts)]
+    return [spec for suite, task_id in tasks for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts, withhold)]
 
 
 def server_address(ctx: Context) -> tuple[str, str | None]:

@@ -1,6 +1,6 @@
 """The experiment's figures (matplotlib, Agg): the ablation in the shape of the paper's figure (one
-bar per variant with its 95% Wilson interval, dashed lines at the baseline's and the full model's
-rates), the training loss of every run, success against training step when checkpoints were
+bar per variant with its 95% Wilson interval and one point per training seed, dashed lines at the
+baseline's and the full model's rates), the training loss of every run, success against training step when checkpoints were
 evaluated, and success against camera shift when policies were evaluated under several."""
 
 from __future__ import annotations
@@ -8,7 +8,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from evaluation.plotting import interval_errors, pyplot, save
+from evaluation.plotting import interval_errors, pyplot, save, seed_points
 
 ABLATION, LOSSES, SUCCESS_VS_STEP, CAMERA_SHIFT = "ablation.png", "loss_curves.png", "success_vs_step.png", "camera_shift.png"
 
@@ -21,6 +21,8 @@ def ablation_figure(summary: dict[str, Any], path: Path) -> Path:
     fig, ax = plt.subplots(figsize=(max(5.0, 1.1 * len(shown) + 2), 4.2))
     colours = ["tab:gray" if v["name"] == summary["baseline"] else "tab:blue" for v in shown]
     ax.bar(range(len(shown)), rates, yerr=errors, capsize=4, color=colours)
+    for k, v in enumerate(shown):
+        seed_points(ax, k, [s["rate"] for s in v["per_seed"]], "one seed" if k == 0 else None)
     for name, style in ((summary["baseline"], "tab:gray"), ("full", "tab:red")):
         row = next((v for v in shown if v["name"] == name), None)
         if row is not None:

@@ -27,6 +27,9 @@ from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant
 # Recipe keys that change how a run goes, not what it computes (trainer.train.resume_point ignores
 # them too): a spec that changes them keeps its runs.
 RUN_ONLY_RECIPE_KEYS = ("workers", "log_every", "checkpoint_every")
+# Recipe keys added after experiments were run, left out of a training key at their default (which
+# trains as before), so those runs keep their keys.
+KEYED_UNLESS_DEFAULT = {"blind": False}
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,7 @@ def plan_experiment(spec: ExperimentSpec, out: Path) -> Plan:
     plan = Plan(spec)
     tasks = evaluation_tasks(spec)
     shifts = camera_shifts(spec, tasks)
+    withhold = withheld_conditions(spec)
     for variant in spec.variants:
         data_ref, root = _data(spec, variant, plan, Path(out))
         caches = _caches(spec, plan, data_ref, root)  # equal steps are planned once (Plan.add)
@@ -69,7 +73,7 @@ def plan_experiment(spec: ExperimentSpec, out: Path) -> Plan:
         checkpoints = checkpoints_of(spec, variant.name)
         for seed in spec.seeds:
             train = plan.add(_train_step(variant.name, seed, {**patched, "seed": seed}, cache, checkpoints, root))
-            evals = {k: plan.add(_eval_step(spec, train, k, tasks, shifts)).key for k in (None, *checkpoints)}
+            evals = {k: plan.add(_eval_step(spec, train, k, tasks, shifts, withhold if k is None else [])).key for k in (None, *checkpoints)}
             plan.runs.append(Run(variant.name, seed, train.key, evals, canonical_json(data_ref)))
     return plan
 
@@ -118,6 +122,18 @@ def camera_shifts(spec: ExperimentSpec, tasks: tuple[Task, ...]) -> list[dict[st
     for shift in shifts:
         check_on_scenes(shift, list(tasks), "evaluation.camera_shifts")
     return [s.as_dict() for s in shifts]
+
+
+def withheld_conditions(spec: ExperimentSpec) -> list[list[str]]:
+    """evaluation.withhold as camera name lists (evaluation/withhold.py), each a set of cameras withheld."""
+    from evaluation.withhold import parse_conditions
+
+    if not spec.evaluation.withhold:
+        return []
+    conditions = parse_conditions(spec.evaluation.withhold, "evaluation.withhold")
+    if () in conditions:
+        raise G3VLAError("evaluation.withhold: 'none' is the evaluation itself, which always runs; list the cameras to withhold")
+    return [list(c) for c in conditions]
 
 
 def _shift_path(text: str, folder: Path) -> str:
@@ -266,7 +282,7 @@ def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Ste
     recipe = recipe_from_dict(recipe_dict, f"variant {variant!r}'s recipe")
     check_checkpoints(recipe, checkpoints, name)
     full = recipe.as_dict()
-    keyed = {k: v for k, v in full.items() if k not in RUN_ONLY_RECIPE_KEYS}
+    keyed = {k: v for k, v in full.items() if k not in RUN_ONLY_RECIPE_KEYS and not (k in KEYED_UNLESS_DEFAULT and v == KEYED_UNLESS_DEFAULT[k])}
     return Step("train", name, {"cache": cache.key, "recipe": keyed, "checkpoints": list(checkpoints)}, deps=(cache.key,),
                 options={"recipe": full, "dataset_root": str(root)}, lane="train")
 
@@ -284,12 +300,15 @@ def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
                              f"steps and at its stage ends {ends}, and trains {total} steps)")
 
 
-def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]]) -> Step:
+def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]],
+               withhold: list[list[str]]) -> Step:
     ev = spec.evaluation
     trials = ev.trials_per_task if checkpoint is None or ev.checkpoint_trials_per_task is None else ev.checkpoint_trials_per_task
     inputs = {"train": train.key, "checkpoint": checkpoint, "tasks": [list(t) for t in tasks], "trials_per_task": trials,
               "seed": ev.seed, "max_steps": ev.max_steps, "videos_per_task": ev.videos_per_task, "device": ev.device}
     if [s["name"] for s in shifts] != ["none"]:  # only then: the key of a fixed-camera evaluation stays what it was
         inputs["camera_shifts"] = shifts
+    if withhold:  # likewise: the key of an evaluation that withholds nothing stays what it was
+        inputs["withhold"] = withhold
     name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"
     return Step("eval", name, inputs, deps=(train.key,), options={"clients": ev.clients}, lane="eval")

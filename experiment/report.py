@@ -73,7 +73,8 @@ def format_markdown(summary: dict[str, Any]) -> str:
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"Difference to the baseline (the baseline trained on the same data): {summary['difference_method']}.",
               f"Paired: {summary['paired_method']}; (k:m of n) counts the n matched trials that only the variant (k) or only the "
-              "baseline (m) succeeded in.", ""]
+              "baseline (m) succeeded in.", "Over seeds: each seed's rate over its own trials, their mean and sample standard deviation.", ""]
+    lines += _blind_notes(summary) + _withheld_table(summary)
     if summary["camera_shifts"] != ["none"] and summary["camera_shifts"]:
         lines += _shift_table(summary)
     for name, title in (("ablation", "Ablation"), ("losses", "Training loss"), ("success_vs_step", "Success during training"),
@@ -97,6 +98,36 @@ def format_markdown(summary: dict[str, Any]) -> str:
         wall = seconds(s["wall_s"]) + (" (resumed)" if s["resumed"] else "") if s["wall_s"] is not None else "-"
         lines.append(f"| {s['kind']} {s['name']} | {s['folder']} | {s['status']} | {wall} |")
     return "\n".join(lines) + "\n"
+
+
+def _blind_notes(summary: dict[str, Any]) -> list[str]:
+    """What each blind control (images constant in training and evaluation) says about the benchmark."""
+    lines = []
+    for b in summary.get("blind_controls", []):
+        p = b["pooled"]
+        said = (f"Blind control: {b['variant']} (every image a constant) succeeds in {p['successes']}/{p['trials']} ({p['rate']:.1%}), "
+                f"{_difference(b['vs_baseline'])} against {b['baseline']}")
+        if b["images_matter"]:
+            lines += [f"{said}: the images matter on these trials.", ""]
+        else:
+            lines += [f"**{said}: the state and the prompt alone do as well as the baseline here, so these trials cannot show what the images "
+                      "are used for, and the differences between variants above say nothing about vision.**", ""]
+    return lines
+
+
+def _withheld_table(summary: dict[str, Any]) -> list[str]:
+    """Success with cameras withheld (a mid-grey image, true calibration) against the same policies
+    on the same trials with nothing withheld."""
+    rows = [(v, w) for v in summary["variants"] for w in v.get("withheld", [])]
+    if not rows:
+        return []
+    lines = ["## Success with cameras withheld", "", "A withheld camera is sent as a mid-grey image with its true K and pose.", "",
+             "| variant | withheld | success | 95% Wilson | over seeds (mean ± sd) | vs nothing withheld, paired [95%] |", "|---|---|---|---|---|---|"]
+    for v, w in rows:
+        seeds = _seeds(w["seeds"]["spread"]) if w["seeds"] else "-"
+        lines.append(f"| {v['name']} | {w['name']} | {w['successes']}/{w['trials']} ({w['rate']:.1%}) | {_interval(w['ci95'])} | {seeds} | "
+                     f"{_paired(w['vs_nothing_withheld_paired'])} |")
+    return [*lines, ""]
 
 
 def _shift_table(summary: dict[str, Any]) -> list[str]:

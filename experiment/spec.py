@@ -87,6 +87,9 @@ class EvaluationSpec:
     checkpoint_variants: tuple[str, ...] | None = None
     # Each run's policy is evaluated at each of these camera shifts (levels or JSON files of bands).
     camera_shifts: tuple[str, ...] = ("none",)
+    # Each run's final policy is evaluated again with these cameras withheld (sent mid-grey, true K
+    # and pose: evaluation/withhold.py), e.g. ["wrist", "agentview", "images"], on the same trials.
+    withhold: tuple[str, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -269,6 +272,7 @@ def _evaluation(value: Any) -> EvaluationSpec:
         checkpoint_variants=None if ev.get("checkpoint_variants") is None
         else tuple(_str(v, "evaluation.checkpoint_variants") for v in _list(ev["checkpoint_variants"], "evaluation.checkpoint_variants")),
         camera_shifts=tuple(_str(v, "evaluation.camera_shifts") for v in _list(ev.get("camera_shifts", ["none"]), "evaluation.camera_shifts")),
+        withhold=tuple(_str(v, "evaluation.withhold") for v in _list(ev.get("withhold", []), "evaluation.withhold")),
     )
 
 

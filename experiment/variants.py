@@ -8,6 +8,9 @@ cache each one trains on. `trainer.recipe.recipe_from_dict` validates what they 
                   stage's lambdas and warmup: the curriculum's budget without the curriculum
     baseline      no geometric module (geometry.enabled false), lambda_distill 0, one stage training
                   all parameters for the same total steps: the paper's pi0 row
+    blind         the baseline with every image a mid-grey constant in training and when served
+                  (`blind`, trainer/transforms.py; K and pose kept): what the state and the prompt
+                  alone achieve, the control every claim about vision needs
     pi3x          the full recipe on a cache of pi3X targets (spec: pi3x_checkpoint)
     pi3x_aligned  the full recipe on the pi3X cache with its log depth shifted, per frame and camera,
                   to the simulator depth's median (`g3vla-cache align`, diagnostics/align.py)
@@ -66,6 +69,10 @@ def baseline(recipe: Recipe) -> Recipe:
     return deep_merge(recipe, {"geometry": {"enabled": False}, "stages": [stage]})
 
 
+def blind(recipe: Recipe) -> Recipe:
+    return deep_merge(baseline(recipe), {"blind": True})
+
+
 def total_steps(recipe: Recipe) -> int:
     return sum(int(s["steps"]) for s in recipe["stages"])
 
@@ -76,6 +83,7 @@ BUILT_IN: dict[str, tuple[Callable[[Recipe], Recipe], str]] = {
     "no_prope": (no_prope, MAIN),
     "one_stage": (one_stage, MAIN),
     "baseline": (baseline, MAIN),
+    "blind": (blind, MAIN),
     PI3X: (full, PI3X),
     PI3X_ALIGNED: (full, PI3X_ALIGNED),
 }

@@ -64,6 +64,7 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         dataset_root: Path | None = None,
         allow_incomplete: bool = False,
         video_backend: str = "pyav",
+        blind: bool = False,
     ):
         self.cache_path = Path(cache_path)
         self.cache = CacheReader(self.cache_path, require_complete=not allow_incomplete)
@@ -79,7 +80,7 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.chunk_size = int(chunk_size)
 
         # The observation-to-model path shared with inference (the policy sets the tokenizer).
-        self.transforms = _training_transforms(self.attrs, lerobot.meta.stats, columns, profile)
+        self.transforms = dataclasses.replace(_training_transforms(self.attrs, lerobot.meta.stats, columns, profile), blind=blind)
         self.state = self.transforms.states(columns.state)
         self.action = self.transforms.actions(columns.action)
         self.task = columns.task

@@ -64,6 +64,10 @@ class Recipe:
     # Random image shift of up to this many pixels, K moved with it (augment.py); a whole image or more
     # would leave no pixel of it.
     augment_shift: Annotated[int, Field(ge=0, lt=RESOLUTION)] = 0
+    # Every image the policy sees is one mid-grey constant, in training and when served (the policy
+    # file holds the recipe; trainer/transforms.py), K and pose kept: the blind control, what the
+    # state and the prompt alone achieve.
+    blind: bool = False
     log_every: Positive = 10
     checkpoint_every: Positive = 1000
     geometry: GeometryConfig = field(default_factory=GeometryConfig)

@@ -59,7 +59,7 @@ from trainer.metrics import MetricsLog, plot_losses
 from trainer.policies import G3Policy, build_policy
 from trainer.policies.base import inference_weights
 from trainer.policy_file import POLICY_FILE, policy_metadata, write_policy_file
-from trainer.recipe import Recipe, Stage
+from trainer.recipe import Recipe, Stage, recipe_from_dict
 from trainer.schedule import learning_rate
 
 
@@ -113,7 +113,8 @@ def train_rank(run: RunConfig, ranks: Ranks, device: torch.device) -> RunResult:
     recipe = run.recipe
 
     # 1. Data: the cache joined with its LeRobot dataset (every consistency check happens here).
-    data = CacheTrainingDataset(run.cache, chunk_size=recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete)
+    data = CacheTrainingDataset(run.cache, chunk_size=recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete,
+                                blind=recipe.blind)
 
     # 2. The policy, seeded, and its tokenizer for the data side.
     torch.manual_seed(recipe.seed)
@@ -309,7 +310,8 @@ def resume_point(run: RunConfig, data: CacheTrainingDataset) -> StartPoint:
         run.out.mkdir(parents=True, exist_ok=True)
         return StartPoint()  # nothing to resume: start
     state = read_state(path)
-    saved, now = state["recipe"], run.recipe.as_dict()
+    # The saved recipe with today's defaults filled in, so a field added since it was saved reads as its default.
+    saved, now = recipe_from_dict(state["recipe"], f"{path} (recipe)").as_dict(), run.recipe.as_dict()
     ignore = {"workers", "log_every", "checkpoint_every", "grad_accum"}  # do not change what is computed
     differs = sorted(k for k in now if k not in ignore and saved.get(k) != now[k])
     if differs:

@@ -16,7 +16,9 @@ Input group, one step each:
   a camera the policy was trained with is required);
 - state: normalised;
 - prompt: tokenised;
-- `model_batch`: the dict every policy takes (rgb, K, c2w, valid, state, tokens, token_mask).
+- `model_batch`: the dict every policy takes (rgb, K, c2w, valid, state, tokens, token_mask); a
+  blind policy's rgb is MID_GREY in every pixel of every view, whatever it was given, with K and
+  c2w untouched (training and serving both pass here, so a blind policy never sees an image).
 Training reads views already converted (the cache's rgb, K and c2w, written by the same
 convert_view), and applies the state, action and prompt steps here to the dataset's columns.
 
@@ -33,7 +35,7 @@ import torch
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.frames import convert_view
-from cache_schemas.observation import Observation
+from cache_schemas.observation import MID_GREY, Observation
 
 STATE_KEY = "observation.state"  # the LeRobot features (and the keys of the normalisation stats)
 ACTION_KEY = "action"
@@ -89,6 +91,7 @@ class PolicyTransforms:
     state: Normalisation
     action: Normalisation
     tokenizer: Tokenizer | None = None
+    blind: bool = False  # the recipe's `blind`: every image replaced by MID_GREY
 
     @property
     def camera_names(self) -> list[str]:
@@ -124,6 +127,8 @@ class PolicyTransforms:
     def model_batch(self, rgb, K, c2w, valid, state, texts: Sequence[str]) -> dict[str, torch.Tensor]:
         """The tensors a policy takes, from views already in the trained layout (batched along axis
         0), normalised states and the task texts."""
+        if self.blind:
+            rgb = torch.full_like(rgb, MID_GREY) if torch.is_tensor(rgb) else np.full_like(rgb, MID_GREY)
         arrays = {"rgb": rgb, "K": K, "c2w": c2w, "valid": valid, "state": state, **self.prompts(texts)}
         return {k: v if torch.is_tensor(v) else torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
 
