@@ -312,6 +312,218 @@ def test_variants_override_keeps_checkpoint_evaluations_only_for_variants_still_
     assert with_overrides(spec, variants="full,no_ray").evaluation.checkpoint_variants == ("full",)
 
 
+# The plan's keys, without running a step: each input of a step, changed alone, gives that step and
+# every step after it new keys (so new folders, never a reused run), and the steps before it the same
+# ones. The evaluation's tasks are given, so a recording's tasks reach the evaluation only through the steps.
+STEP_KINDS = ("record", "cache", "train", "eval")
+
+
+def planned_steps(folder: Path, *edits) -> dict[tuple[str, str], str]:
+    """The micro experiment's planned steps, (kind, name) -> key, its spec and recipe changed by
+    each `edit(spec, recipe)` in turn; written to `folder` (a later call there rewrites them)."""
+    from experiment.plan import plan_experiment
+    from experiment.spec import load_spec
+
+    spec, recipe = micro_spec(), micro_recipe()
+    spec["evaluation"]["tasks"] = ["libero_object:0"]
+    for edit in edits:
+        edit(spec, recipe)
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "recipe.json").write_text(json.dumps(recipe))
+    (folder / "micro.json").write_text(json.dumps(spec))
+    plan = plan_experiment(load_spec(folder / "micro.json"), folder / "out")
+    return {(s.kind, s.name): s.key for s in plan.steps.values()}
+
+
+def planned_keys(folder: Path, *edits) -> dict[str, set[str]]:
+    """planned_steps' keys by step kind."""
+    steps = planned_steps(folder, *edits)
+    return {kind: {key for (k, _), key in steps.items() if k == kind} for kind in STEP_KINDS}
+
+
+def assert_new_from(first: str, before: dict[str, set[str]], after: dict[str, set[str]]) -> None:
+    """The steps before kind `first` kept their keys; every step of `first` and after it has a new one."""
+    k = STEP_KINDS.index(first)
+    for kind in STEP_KINDS[:k]:
+        assert after[kind] == before[kind], f"the {kind} steps changed"
+    for kind in STEP_KINDS[k:]:
+        assert after[kind] and after[kind].isdisjoint(before[kind]), f"a {kind} step kept its key: it would be reused"
+
+
+def record_change(**changes):
+    return lambda spec, recipe: spec["data"]["record"].update(changes)
+
+
+def cache_change(**changes):
+    return lambda spec, recipe: spec["cache"].update(changes)
+
+
+def evaluation_change(**changes):
+    return lambda spec, recipe: spec["evaluation"].update(changes)
+
+
+def spec_change(**changes):
+    return lambda spec, recipe: spec.update(changes)
+
+
+TINY_DA3 = {"random_init": True, "teacher_size": "tiny"}
+OWN_VARIANT = {"name": "mine", "like": "full", "overrides": {"peak_lr": 2e-3}}
+
+# name: (the spec as it was, the change); None: the micro spec
+RECORDING_CHANGES = {
+    "more tasks": (None, record_change(tasks=["libero_object:0", "libero_object:1"])),
+    "more episodes": (None, record_change(episodes_per_task=3)),
+    "benchmark placements": (None, record_change(placements="benchmark")),
+    "keep successful": (None, record_change(keep="successful")),
+    "longer episodes": (None, record_change(max_steps=6)),
+    "another seed": (None, record_change(seed=1)),
+    "a moving camera": (None, record_change(camera_randomization="small")),
+    "another moving camera": (record_change(camera_randomization="small"), record_change(camera_randomization="medium")),
+}
+CACHE_CHANGES = {
+    "another teacher": (None, cache_change(teacher="da3", options=TINY_DA3)),
+    "a teacher option": (cache_change(teacher="da3", options=TINY_DA3), cache_change(options={**TINY_DA3, "da3_resolution": 518})),
+    "another shard size": (None, cache_change(shard_size=16)),
+    "another device": (None, cache_change(device="cuda")),
+}
+TRAINING_CHANGES = {
+    "a recipe override": (None, spec_change(recipe_overrides={"peak_lr": 5e-3})),
+    "the recipe file": (None, lambda spec, recipe: recipe["stages"][1].update(steps=4)),
+    "another seed": (None, spec_change(seeds=[1])),
+    "checkpoints evaluated": (spec_change(variants=["full"]), evaluation_change(checkpoints=[3])),  # the baseline is one stage: no step 3
+    "a variant's overrides": (spec_change(variants=[OWN_VARIANT]), spec_change(variants=[{**OWN_VARIANT, "overrides": {"peak_lr": 3e-3}}])),
+    "blind images": (None, spec_change(recipe_overrides={"blind": True})),
+}
+EVALUATION_CHANGES = {
+    "another task": (None, evaluation_change(tasks=["libero_object:1"])),
+    "more trials": (None, evaluation_change(trials_per_task=2)),
+    "another seed": (None, evaluation_change(seed=8)),
+    "another step limit": (None, evaluation_change(max_steps=6)),
+    "videos": (None, evaluation_change(videos_per_task=1)),
+    "another server device": (None, evaluation_change(device="cuda")),
+    "camera shifts": (None, evaluation_change(camera_shifts=["none", "small"])),
+    "withheld cameras": (None, evaluation_change(withhold=["wrist"])),
+}
+
+
+def _planned_before_and_after(folder: Path, case) -> tuple[dict[str, set[str]], dict[str, set[str]]]:
+    base, change = case
+    base = [base] if base is not None else []
+    return planned_keys(folder, *base), planned_keys(folder, *base, change)
+
+
+@pytest.mark.parametrize("change", list(RECORDING_CHANGES))
+def test_a_changed_recording_makes_new_cache_training_and_evaluation_steps(tmp_path, libero_loaded, change) -> None:
+    assert_new_from("record", *_planned_before_and_after(tmp_path, RECORDING_CHANGES[change]))
+
+
+@pytest.mark.parametrize("change", list(CACHE_CHANGES))
+def test_a_changed_cache_makes_new_training_and_evaluation_steps(tmp_path, libero_loaded, change) -> None:
+    assert_new_from("cache", *_planned_before_and_after(tmp_path, CACHE_CHANGES[change]))
+
+
+@pytest.mark.parametrize("change", list(TRAINING_CHANGES))
+def test_a_changed_training_input_makes_new_training_and_evaluation_steps(tmp_path, libero_loaded, change) -> None:
+    assert_new_from("train", *_planned_before_and_after(tmp_path, TRAINING_CHANGES[change]))
+
+
+@pytest.mark.parametrize("change", list(EVALUATION_CHANGES))
+def test_a_changed_evaluation_input_makes_new_evaluation_steps_only(tmp_path, libero_loaded, change) -> None:
+    assert_new_from("eval", *_planned_before_and_after(tmp_path, EVALUATION_CHANGES[change]))
+
+
+def test_a_rewritten_teacher_checkpoint_makes_new_cache_training_and_evaluation_steps(tmp_path, libero_loaded) -> None:
+    """A checkpoint option is keyed by its file's path, size and modification time: new weights at
+    the same path are a new cache."""
+    checkpoint = tmp_path / "model.safetensors"
+    checkpoint.write_bytes(b"old weights")
+    uses_it = cache_change(teacher="da3", options={"checkpoint": checkpoint.name})
+    before = planned_keys(tmp_path, uses_it)
+    assert planned_keys(tmp_path, uses_it) == before
+    checkpoint.write_bytes(b"the new, longer weights")
+    assert_new_from("cache", before, planned_keys(tmp_path, uses_it))
+
+
+def test_a_rewritten_pi3x_checkpoint_makes_new_pi3x_cache_alignment_training_and_evaluation(tmp_path, libero_loaded) -> None:
+    """pi3x_aligned reads the pi3x cache aligned to the simulator-depth one: new pi3x weights make a
+    new pi3x cache, alignment, run and evaluation; the recording and the simulator-depth cache stay."""
+    checkpoint = tmp_path / "pi3x.safetensors"
+    checkpoint.write_bytes(b"old weights")
+    aligned = spec_change(variants=["pi3x_aligned"], pi3x_checkpoint=checkpoint.name)
+    before = planned_steps(tmp_path, aligned)
+    checkpoint.write_bytes(b"the new, longer weights")
+    after = planned_steps(tmp_path, aligned)
+    assert after.keys() == before.keys()
+    changed = {step for step in after if after[step] != before[step]}
+    assert changed == {("cache", "pi3x"), ("align", "pi3x"), ("train", "pi3x_aligned-seed0"), ("eval", "pi3x_aligned-seed0")}
+
+
+def test_what_changes_only_how_a_step_runs_keeps_every_key(tmp_path, libero_loaded) -> None:
+    """Worker counts, executors, batch sizes of the teacher, clients and the recipe keys the
+    trainer's own resume ignores change how a step runs, not what it writes."""
+    before = planned_keys(tmp_path)
+    after = planned_keys(tmp_path, record_change(workers=2), cache_change(executor="local", workers=2, batch_size=4),
+                         evaluation_change(clients=2), lambda spec, recipe: recipe.update(workers=3, log_every=7, checkpoint_every=500))
+    assert after == before
+
+
+def test_a_variants_own_recording_gives_its_run_its_own_data_cache_training_and_evaluation(tmp_path, libero_loaded) -> None:
+    """A variant whose `record` moves the camera trains on its own recording: none of its steps is
+    the full variant's, though the two recipes are the same."""
+    from experiment.plan import plan_experiment
+    from experiment.spec import load_spec
+
+    variants = ["full", {"name": "full_moving", "like": "full", "record": {"camera_randomization": "small"}}]
+    plan = plan_experiment(load_spec(write_spec(tmp_path, variants=variants)), tmp_path / "out")
+
+    def steps(run) -> set[str]:
+        cache = plan.steps[run.train].deps[0]
+        return {plan.steps[cache].deps[0], cache, run.train, *run.evals.values()}
+
+    full, moving = (steps(r) for r in plan.runs)
+    assert len(full) == len(moving) == 4 and full.isdisjoint(moving)
+
+
+@pytest.mark.parametrize("change", ["more episodes", "another profile"])
+def test_a_changed_dataset_makes_new_cache_training_and_evaluation_steps(tmp_path, libero_loaded, synthetic_dataset, change) -> None:
+    """data.dataset: the cache's key holds the dataset's fingerprint and its profile, so a dataset
+    that changed at the same path (more episodes) or is read through another profile is new data."""
+    import shutil
+
+    from cache_schemas.camera import ImageTransform
+    from synthetic_scene import profile_json
+
+    def place(episodes: int, stored: ImageTransform) -> None:
+        root, _ = synthetic_dataset(ImageTransform.ROT180, episodes=episodes, frames=3)
+        shutil.rmtree(tmp_path / "dataset", ignore_errors=True)
+        shutil.copytree(root, tmp_path / "dataset")
+        (tmp_path / "profile.json").write_text(json.dumps(profile_json(stored)))
+
+    reads_it = spec_change(data={"dataset": "dataset", "profile": "profile.json"})
+    place(1, ImageTransform.ROT180)
+    before = planned_keys(tmp_path, reads_it)
+    if change == "more episodes":
+        place(2, ImageTransform.ROT180)
+    else:
+        place(1, ImageTransform.FLIP_X)
+    assert_new_from("cache", before, planned_keys(tmp_path, reads_it))
+
+
+def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
+    """A folder's step.json names its step's whole key; a step whose folder name is the same (a
+    12-digit prefix) but whose key is not must not take the folder over."""
+    from cache_schemas.errors import G3VLAError
+    from experiment.steps import STEP_FILE, Step, claim
+
+    mine, other = Step("train", "full-seed0", {"recipe": 1}), Step("train", "full-seed0", {"recipe": 2})
+    folder = tmp_path / mine.folder_name
+    assert claim(folder, mine) is False and claim(folder, mine) is True  # started, then resumed
+    written = (folder / STEP_FILE).read_text()
+    with pytest.raises(G3VLAError, match="holds another step"):
+        claim(folder, other)
+    assert (folder / STEP_FILE).read_text() == written
+
+
 @pytest.mark.parametrize(
     ("changes", "args", "needles"),
     [
@@ -322,8 +534,17 @@ def test_variants_override_keeps_checkpoint_evaluations_only_for_variants_still_
         ({"recipe": "no_such_recipe.json"}, [], ["no_such_recipe.json does not exist", "looked beside the spec"]),
         ({}, ["--tasks", "libero_goal:0"], ["libero_goal:0", "the scripted recorder cannot do it"]),
         ({"evaluation": {"checkpoints": [4]}}, [], ["step 4 is not a checkpoint", "[3, 6]"]),
+        ({"evaluation": {"tasks": ["libero_object:0", "libero_object:0"]}}, [], ["evaluation.tasks names a task twice"]),
+        ({"data": {"record": {**micro_spec()["data"]["record"], "tasks": ["libero_object:0", "libero_object:0"]}},
+          "evaluation": {"tasks": ["libero_object:0"]}}, [], ["data.record.tasks names a task twice"]),
+        ({"variants": ["full", "baseline", "full"]}, [], ["a variant is named twice"]),
+        ({"seeds": [0, 0]}, [], ["seeds: give distinct seeds"]),
+        ({"evaluation": {"camera_shifts": ["none", "small", "none"]}}, [], ["evaluation.camera_shifts: give distinct shifts"]),
+        ({"evaluation": {"withhold": ["wrist", "agentview", "wrist"]}}, [], ["evaluation.withhold: give distinct conditions"]),
     ],
-    ids=["unknown-key", "unknown-variant", "zero-trials", "pi3x-without-checkpoint", "missing-recipe", "task-not-recordable", "not-a-checkpoint"],
+    ids=["unknown-key", "unknown-variant", "zero-trials", "pi3x-without-checkpoint", "missing-recipe", "task-not-recordable",
+         "not-a-checkpoint", "evaluation-task-twice", "recorded-task-twice", "variant-twice", "seed-twice", "camera-shift-twice",
+         "withheld-camera-twice"],
 )
 def test_bad_input_is_one_error_line_before_anything_runs(tmp_path, libero_loaded, changes, args, needles) -> None:
     spec, out = write_spec(tmp_path / "spec", **changes), tmp_path / "out"
