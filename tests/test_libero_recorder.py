@@ -181,3 +181,43 @@ def test_wrist_pose_is_sampled_with_the_robot_state(recording: tuple[Path, list[
     assert np.ptp(np.stack(offsets), axis=0).max() < 2e-5
     for episode in _episodes(frames):
         assert np.ptp([f["observation.state"][:3] for f in episode], axis=0).max() > 0.02  # the arm did move
+
+
+# The fresh-placement refusal: demonstrations must never start where the evaluation starts.
+PLACED_TASK = ("libero_object", 0)
+
+
+@pytest.fixture(scope="module")
+def placing_env():
+    """An offscreen env of PLACED_TASK, the kind the recorder places objects in, small (no frame is recorded)."""
+    env = simulator.make_env(*PLACED_TASK, size=64)
+    yield env
+    env.close()
+
+
+def test_a_fresh_placement_equal_to_a_packaged_init_state_is_refused(placing_env, tmp_path: Path, monkeypatch) -> None:
+    """A placement sampler that replays the benchmark's init states (planted here in place of
+    LIBERO's own, which never does) stops the recording, naming the init state, before a frame is
+    recorded."""
+    packaged = simulator.init_states(*PLACED_TASK)
+    monkeypatch.setattr(libero_recorder, "place_fresh", lambda env, env_seed, camera=None: env.set_init_state(packaged[3]))
+    episode = libero_recorder.Episode(*PLACED_TASK, slot=0, init_index=None)
+    recorder = libero_recorder.EpisodeRecorder(libero_recorder.Recording(episodes=(episode,), max_steps=5, keep="all"), tmp_path / "parts")
+    recorder.env, recorder.task = placing_env, PLACED_TASK  # the env it keeps for the task
+    with pytest.raises(RuntimeError, match="is packaged init state 3"):
+        recorder(episode)
+    assert not (tmp_path / "parts").exists()
+
+
+def test_fresh_placements_are_none_of_the_packaged_init_states(placing_env) -> None:
+    """LIBERO's own sampler, seeded as the recorder seeds it, places the objects away from every
+    packaged init state (by more than SAME_PLACEMENT_M for some object), so the refusal lets the
+    recording through."""
+    episode = libero_recorder.Episode(*PLACED_TASK, slot=0, init_index=None)
+    libero_recorder.place_fresh(placing_env, libero_recorder.placement_seed(0, episode, attempt=0))
+    assert libero_recorder.matching_init_state(placing_env, placing_env.get_sim_state(), *PLACED_TASK) is None
+
+
+def test_a_task_named_twice_is_refused() -> None:
+    with pytest.raises(DatasetError, match="names a task twice"):
+        libero_recorder.parse_tasks("libero_object:0,libero_object:1,libero_object:0")
