@@ -22,9 +22,9 @@ from cache_schemas.profiles import DatasetProfile, builtin_folder, builtin_table
 from diagnostics.audit import audit_cache, format_report
 from pipeline.cli import main
 
-# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
-# runs the whole module, so its module fixtures are made once.
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_libero_profiles")]
+# The tests of the simulator (conftest marks them), processes or builds are slow (`make test-fast`
+# leaves them out); one pytest-xdist worker runs the whole module, so its module fixtures are made once.
+pytestmark = pytest.mark.xdist_group("test_libero_profiles")
 
 REPLICA_FRAMES = LIBERO_STEPS  # per episode: every frame of the recording
 # Test tolerances: K to 1e-4, position to 1e-4 m, rotation to 1e-4 rad: above float32 round-off, far below
@@ -214,6 +214,7 @@ def test_audit_cross_view_agreement_fails_with_a_wrong_image_transform(wrong, re
     assert all(e["consistent_frames"] <= 0.1 for e in cross.values())
 
 
+@pytest.mark.slow
 def test_fingerprint_covers_what_the_profiles_read():
     hub = profile_feature_keys(load_profile("libero_hub").as_attrs())
     assert hub == ["observation.images.image", "task_index", "observation.images.image2", "observation.state"]
@@ -227,6 +228,20 @@ def test_fingerprint_covers_what_the_profiles_read():
         for cam in ("agentview", "wrist")
         for kind, part in (("images", None), ("depth", None), ("calib", "intrinsics"), ("calib", "extrinsics"))
     ]
+
+
+@pytest.mark.parametrize("profile", ["libero_hub", "libero_openpi"])
+def test_an_instruction_with_a_final_full_stop_finds_its_tasks_camera(profile):
+    """The public datasets' task names and LIBERO's differ by a final full stop: every task the
+    profile's agentview reaches is found under each of its names with a full stop, with its camera."""
+    per_task = _camera(profile, "agentview").per_task
+    reachable = [e for e in per_task.entries if e.suite in per_task.suites]
+    assert reachable
+    for entry in reachable:
+        for instruction in entry.instructions:
+            assert not instruction.endswith(".")
+            _, c2w = per_task.lookup(instruction + ".", 256, 256)
+            np.testing.assert_array_equal(c2w, entry.c2w)
 
 
 # Bad input: one `error:` line, exit status 1, no cache folder left behind.
@@ -286,6 +301,7 @@ def test_unknown_profile_name(tiny_replica, tmp_path):
     assert not (tmp_path / "c").exists()
 
 
+@pytest.mark.slow
 def test_v2_dataset_names_lerobots_converter(tmp_path):
     """openpi's LIBERO copy is LeRobot format v2.0 (its meta/info.json as its converter writes it)."""
     root = tmp_path / "libero_v2"
@@ -311,6 +327,7 @@ def test_replica_has_no_calibration_and_public_keys(tiny_replica):
     assert features["observation.state"]["shape"] == [8] and features["observation.images.image"]["dtype"] == "video"
 
 
+@pytest.mark.slow
 def test_resuming_with_another_profile_is_refused(synthetic_dataset, tmp_path):
     """A cache must not mix calibrations: a resumed build checks the profile (and its tables' hashes)."""
     from cache_schemas.camera import ImageTransform
