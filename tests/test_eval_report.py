@@ -95,6 +95,16 @@ def test_trials_at_several_camera_shifts_are_reported_per_shift(tmp_path: Path) 
         read_results(tmp_path)
 
 
+def test_a_trial_written_before_camera_shifts_and_again_at_shift_none_is_one_trial_repeated(tmp_path: Path) -> None:
+    """A line without the camera_shift key is the fixed camera's trial: the same trial written again
+    under `none` is refused as a repeat, not counted twice."""
+    with ResultsLog(tmp_path) as log:
+        log.append(_record("libero_object", 0, 0, True))  # written before camera shifts: no camera_shift key
+        log.append({**_record("libero_object", 0, 0, True), "camera_shift": "none"})
+    with pytest.raises(EvaluationError, match="line 2 repeats trial 0 of libero_object:0 at camera shift none"):
+        read_results(tmp_path)
+
+
 def test_a_camera_shift_redefined_under_its_name_is_refused(tmp_path: Path) -> None:
     check_camera_shifts(tmp_path, {"tilt": {"name": "tilt", "roll_deg": [0, 5]}})
     check_camera_shifts(tmp_path, {"tilt": {"name": "tilt", "roll_deg": [0, 5]}, "none": {"name": "none"}})  # adding one is fine
