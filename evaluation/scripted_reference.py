@@ -21,6 +21,7 @@ from tqdm.auto import tqdm
 from evaluation import protocol
 from evaluation.results import ResultsLog, pending, read_results, trial_key
 from evaluation.trial import EnvPool, Outcome, RunConfig, trial_record
+from libero_sim import simulator
 from libero_sim.recorder import EpisodeSpec, start_episode
 from libero_sim.scripted_policy import LiveGeometry, ScriptedPickPlace, pick_place_goal
 
@@ -33,7 +34,8 @@ def reference_trial(spec: protocol.TrialSpec, config: RunConfig, envs: EnvPool) 
     policy = ScriptedPickPlace(LiveGeometry(env), pick_place_goal(spec.suite, spec.task_id))
     outcome = Outcome()
     for _ in range(protocol.max_steps(spec.suite, config.max_steps_override)):
-        obs, _, done, _ = env.step(policy(obs).astype(np.float32).astype(np.float64))
+        with simulator.rendering(env, on=False):  # the script reads the simulator's state, never an image
+            obs, _, done, _ = env.step(policy(obs).astype(np.float32).astype(np.float64))
         outcome.steps += 1
         if done:
             outcome.success = True

@@ -1,10 +1,17 @@
 """One trial of the protocol, the unit of work every executor runs: reset to init state k, wait,
 then ask the server for a chunk, execute its first REPLAN_STEPS actions, ask again, until the env
 says done or the suite's step limit. Any exception is a failed trial with its message, except the
-server going away, which stops the run (its trials are not the policy's failures)."""
+server's: a dropped connection runs the trial again from its start, and a server that is gone or
+refuses stops the run (its trials are not the policy's failures).
+
+The cameras render only on the steps whose observation is sent (and on every step of a trial
+whose video is kept), RGB only, and an env resets softly between trials: the same physics and the
+same images as rendering everything and rebuilding the model at each reset, at a fraction of the
+cost (docs/benchmarks.md)."""
 
 from __future__ import annotations
 
+import sys
 import time
 import traceback
 import uuid
@@ -23,10 +30,13 @@ from libero_sim import simulator
 from libero_sim.camera_shift import LEVELS, CameraMove, CameraShift, camera_record, draw
 from libero_sim.recorder import EpisodeSpec, start_episode
 from libero_sim.served_scripted_policy import privileged_observation
-from serving.client import PolicyClient, PolicyRequestError, PolicyServerError
+from serving.client import PolicyClient, PolicyConnectionLost, PolicyRequestError, PolicyServerError
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
+
+
+RECONNECTS = 5  # connections that may drop in one trial, each followed by a rerun from its start
 
 
 @dataclass(frozen=True)
@@ -39,6 +49,7 @@ class RunConfig:
     max_steps_override: int | None = None
     videos_per_task: int = 0
     api_key: str | None = None
+    connect_timeout_s: float = 120.0  # how long a trial waits for the server to accept it, at its start or after a drop
     camera_shifts: dict[str, CameraShift] = field(default_factory=dict)  # the run's shifts by name, besides the levels
 
     def camera_shift(self, name: str) -> CameraShift:
@@ -79,7 +90,9 @@ class EnvPool:
     def get(self, suite: str, task_id: int) -> OffScreenRenderEnv:
         if self._key != (suite, task_id):
             self.close()
-            self._env = simulator.make_env(suite, task_id, protocol.IMAGE_SIZE)
+            # RGB only (no request carries depth), and soft resets: a hard one rebuilds the model
+            # from XML (seconds), and the state a trial starts from is set in full by its init state.
+            self._env = simulator.make_env(suite, task_id, protocol.IMAGE_SIZE, depth=False, hard_reset=False)
             self._key = (suite, task_id)
         return self._env
 
@@ -151,7 +164,10 @@ def rollout(
             timing.requests += 1
             plan.extend(_chunk(reply, simulator.ACTION_DIM)[: protocol.REPLAN_STEPS])
         t = time.perf_counter()
-        obs, _, done, _ = env.step(plan.popleft())
+        # Render only a step whose observation is read: the one before the next request (the chunk's
+        # last action), or every step of a trial whose video is kept.
+        with simulator.rendering(env, on=len(plan) == 1 or video is not None):
+            obs, _, done, _ = env.step(plan.popleft())
         timing.env_step += time.perf_counter() - t
         outcome.steps += 1
         if done:
@@ -163,20 +179,45 @@ def rollout(
 
 
 def run_trial(spec: TrialSpec, config: RunConfig, envs: EnvPool) -> dict[str, Any]:
-    """Run one trial and return its record; raises PolicyServerError when the server is gone."""
+    """Run one trial and return its record; raises PolicyServerError when the server is gone.
+
+    A connection that drops mid-trial (a server restarting, a network blink) is opened again and
+    the trial run again from its start: it is seeded, so it is the same trial, and the drop was not
+    the policy's failure. Only a server that stays unreachable (`PolicyClient`'s connect timeout),
+    or drops one trial RECONNECTS + 1 times, stops the run.
+    """
     started = time.time()
     t0 = time.perf_counter()
-    video = TrialVideo(Path(config.out), spec) if spec.trial < config.videos_per_task else None
-    outcome, error, video_file = Outcome(), None, None
+    lost: PolicyConnectionLost | None = None
+    for drops in range(RECONNECTS + 1):
+        video = TrialVideo(Path(config.out), spec) if spec.trial < config.videos_per_task else None
+        try:
+            outcome, error = _run_once(spec, config, envs, video)
+            break
+        except PolicyServerError as exc:  # gone or refusing: not the policy's failure
+            if video is not None:
+                video.abandon()
+            if lost is not None and not isinstance(exc, PolicyConnectionLost):
+                raise PolicyServerError(f"{lost}; then {exc}") from None
+            if not isinstance(exc, PolicyConnectionLost) or drops == RECONNECTS:
+                raise
+            lost = exc
+            print(f"warning: {exc}; {spec.suite} task {spec.task_id} trial {spec.trial} runs again from its start", file=sys.stderr, flush=True)
+    video_file = None
+    if video is not None:
+        video_file = str(video.finish("success" if outcome.success else "failure").relative_to(config.out))
+    return trial_record(spec, config, outcome, error, time.perf_counter() - t0, started, video_file)
+
+
+def _run_once(spec: TrialSpec, config: RunConfig, envs: EnvPool, video: TrialVideo | None) -> tuple[Outcome, str | None]:
+    """One try at a trial on a fresh connection: its outcome, and the error that ended it, if any."""
     try:
         env = envs.get(spec.suite, spec.task_id)
-        with PolicyClient(config.server, config.api_key) as client:
-            outcome = rollout(env, client, spec, config, video)
+        with PolicyClient(config.server, config.api_key, connect_timeout_s=config.connect_timeout_s) as client:
+            return rollout(env, client, spec, config, video), None
     except PolicyRequestError as exc:  # the policy failed on this request: the trial's failure
-        error = f"the policy server answered: {exc}"
-    except PolicyServerError:  # gone or refusing: not the policy's failure, the run stops
-        if video is not None:
-            video.abandon()
+        return Outcome(), f"the policy server answered: {exc}"
+    except PolicyServerError:
         raise
     except Exception as exc:  # noqa: BLE001 -- every other failure is the trial's, recorded
         error = f"{type(exc).__name__}: {exc}"
@@ -184,9 +225,7 @@ def run_trial(spec: TrialSpec, config: RunConfig, envs: EnvPool) -> dict[str, An
         if tb:
             error += f" (at {Path(tb[-1].filename).name}:{tb[-1].lineno})"
         envs.close()  # a broken env is not reused
-    if video is not None:
-        video_file = str(video.finish("success" if outcome.success else "failure").relative_to(config.out))
-    return trial_record(spec, config, outcome, error, time.perf_counter() - t0, started, video_file)
+        return Outcome(), error
 
 
 def trial_record(

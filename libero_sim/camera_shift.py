@@ -14,9 +14,10 @@ lie wholly outside the training one. The dimensions, about the scene's nominal c
 
 A draw is UNIT_DRAWS unit numbers from a seed (`draw`) mapped into a shift's bands (`CameraShift.change`),
 so the same trial at two levels moves the camera the same way, further at the larger level. The pose
-goes into MuJoCo's model (cam_pos, cam_quat, cam_fovy) after the reset, which rebuilds the model
-from its XML (so the nominal camera is there to start from), and before the settle steps that
-render the first frame. Whoever reads the frames reads K and camera-to-world from the simulator as
+goes into MuJoCo's model (cam_pos, cam_quat, cam_fovy) after the reset and before the settle steps
+that render the first frame. A hard reset rebuilds the model from its XML, so the nominal camera is
+there to start from; a soft reset keeps the model, so the nominal camera, remembered the first time
+an env's camera is moved, is written back first. Whoever reads the frames reads K and camera-to-world from the simulator as
 always (`simulator.camera_frames`), never from the sampled numbers.
 """
 
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import weakref
 import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -258,6 +260,21 @@ def place_camera(env: OffScreenRenderEnv, pose: CameraPose) -> None:
     env.sim.forward()
 
 
+# env -> its camera's nominal (cam_pos, cam_quat, cam_fovy), the XML's values, taken before its first move.
+_NOMINAL: weakref.WeakKeyDictionary = weakref.WeakKeyDictionary()
+
+
+def _restore_nominal(env: OffScreenRenderEnv) -> None:
+    """Write back the nominal camera an earlier episode moved away from (a soft reset keeps the
+    model); the exact values read before the first move, so an unshifted episode after a shifted one
+    renders what it would have on a fresh env."""
+    if env not in _NOMINAL:
+        return
+    cam, model = _camera_id(env), env.sim.model
+    model.cam_pos[cam], model.cam_quat[cam], model.cam_fovy[cam] = (v.copy() for v in _NOMINAL[env])
+    env.sim.forward()
+
+
 @dataclass(frozen=True)
 class CameraMove:
     """What moves an episode's camera: a shift and the episode's draw (`draw`)."""
@@ -266,12 +283,13 @@ class CameraMove:
     unit: np.ndarray
 
     def apply(self, env: OffScreenRenderEnv) -> None:
-        """Move the camera of a freshly reset env; a shift that moves nothing leaves the model
-        untouched (so `none` is exactly today's observation)."""
+        """Move the camera of a freshly reset env, from the nominal pose; a shift that moves nothing
+        leaves the nominal camera in place (so `none` is exactly today's observation)."""
+        _restore_nominal(env)
         if not self.shift.moves:
             return
-        if env.env.hard_reset is not True:
-            raise G3VLAError("the camera is moved from the nominal pose a hard reset restores; this env does not reset hard")
+        cam, model = _camera_id(env), env.sim.model
+        _NOMINAL.setdefault(env, (model.cam_pos[cam].copy(), model.cam_quat[cam].copy(), model.cam_fovy[cam].copy()))
         place_camera(env, moved(nominal_pose(env), surface_height(env), self.shift.change(self.unit)))
 
 

@@ -172,10 +172,11 @@ def start_episode(env: OffScreenRenderEnv, spec: EpisodeSpec, seed: int, camera:
 def place_from_init_state(env: OffScreenRenderEnv, suite: str, task_id: int, init_index: int, seed: int,
                           camera: CameraMove | None = None) -> dict[str, np.ndarray]:
     env.seed(seed)
-    env.reset()
-    if camera is not None:  # after the reset, which rebuilds the model with the nominal camera
-        camera.apply(env)
-    return env.set_init_state(simulator.init_states(suite, task_id)[init_index])
+    with simulator.rendering(env, on=False):  # settle renders the first frame; these images are never read
+        simulator.reset(env)
+        if camera is not None:  # after the reset, from the nominal camera
+            camera.apply(env)
+        return env.set_init_state(simulator.init_states(suite, task_id)[init_index])
 
 
 @dataclass(frozen=True)
@@ -310,21 +311,24 @@ def placement_seed(seed: int, episode: Episode, attempt: int) -> int:
 
 def place_fresh(env: OffScreenRenderEnv, env_seed: int, camera: CameraMove | None = None) -> dict[str, np.ndarray]:
     """Reset with the environment's own placement sampler, seeded (LIBERO's `seed` seeds NumPy's
-    global generator, which the samplers draw from; the env is rebuilt at every reset), then move
-    the camera, if asked."""
+    global generator, which the samplers draw from, and a soft reset draws as a hard one does),
+    then move the camera, if asked."""
     env.seed(env_seed)
-    obs = env.reset()
-    if camera is not None:
-        camera.apply(env)
+    with simulator.rendering(env, on=False):  # settle renders the first frame; these images are never read
+        obs = simulator.reset(env)
+        if camera is not None:
+            camera.apply(env)
     return obs
 
 
 def settle(env: OffScreenRenderEnv, obs: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """No-op steps with the gripper open; returns the observation after them."""
+    """No-op steps with the gripper open; returns the observation after them (only the last step
+    renders the cameras: the others' images are never read)."""
     idle = np.zeros(simulator.ACTION_DIM)
     idle[-1] = GRIPPER_OPEN
-    for _ in range(SETTLE_STEPS):
-        obs, _, _, _ = env.step(idle)
+    for step in range(SETTLE_STEPS):
+        with simulator.rendering(env, on=step == SETTLE_STEPS - 1):
+            obs, _, _, _ = env.step(idle)
     return obs
 
 
@@ -350,7 +354,10 @@ class EpisodeRecorder:
         t0 = time.perf_counter()
         if self.task != (episode.suite, episode.task_id):
             self.close()
-            self.env, self.task = simulator.make_env(episode.suite, episode.task_id, self.recording.size), (episode.suite, episode.task_id)
+            # Soft resets: a hard one rebuilds the model from XML (seconds), and a soft one places
+            # the objects from the same seeded draws (simulator.reset).
+            env = simulator.make_env(episode.suite, episode.task_id, self.recording.size, hard_reset=False)
+            self.env, self.task = env, (episode.suite, episode.task_id)
         failures = 0
         for attempt in range(MAX_ATTEMPTS if episode.init_index is None else 1):
             env_seed = placement_seed(self.recording.seed, episode, attempt) if episode.init_index is None else None

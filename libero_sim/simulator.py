@@ -15,10 +15,12 @@ Camera facts this module relies on, checked by tests/test_projection_sim.py:
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import importlib.metadata
 import importlib.util
 import os
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -197,6 +199,11 @@ def entity_of(suite: str, task_id: int, name: str) -> str:
     return max(owners, key=len)
 
 
+def task_objects(suite: str, task_id: int) -> dict[str, list[str]]:
+    """The task's objects by class, as its BDDL file declares them (e.g. {"basket": ["basket_1"]})."""
+    return {category: list(names) for category, names in _problem(suite, task_id)["objects"].items()}
+
+
 def task_instructions(suite: str, task_id: int) -> tuple[str, ...]:
     """Every name of a task's instruction: the one from its task file name (what LIBERO's benchmark
     and openpi's evaluation send) and its BDDL file's `:language`, when that differs."""
@@ -220,13 +227,18 @@ def make_model_env(suite: str, task_id: int) -> ControlEnv:
     )
 
 
-def make_env(suite: str, task_id: int, size: int = 256) -> OffScreenRenderEnv:
-    """An offscreen LIBERO env for one packaged task, both cameras rendering RGB and depth."""
-    return make_env_from_bddl(bddl_path(suite, task_id), size)
+def make_env(suite: str, task_id: int, size: int = 256, depth: bool = True, hard_reset: bool = True) -> OffScreenRenderEnv:
+    """An offscreen LIBERO env for one packaged task, both cameras rendering RGB (and depth, if asked).
+
+    `hard_reset=False` makes `env.reset()` reset the simulator's state instead of rebuilding the
+    model from its XML (seconds on a CPU); whatever a run wrote into the model (a moved camera) then
+    survives the reset, so whoever writes into it must restore it (`camera_shift.CameraMove`).
+    """
+    return make_env_from_bddl(bddl_path(suite, task_id), size, depth, hard_reset)
 
 
-def make_env_from_bddl(bddl: Path, size: int = 256) -> OffScreenRenderEnv:
-    """An offscreen LIBERO env for a BDDL task file, both cameras rendering RGB and depth."""
+def make_env_from_bddl(bddl: Path, size: int = 256, depth: bool = True, hard_reset: bool = True) -> OffScreenRenderEnv:
+    """An offscreen LIBERO env for a BDDL task file, both cameras rendering RGB (and depth, if asked)."""
     import robosuite.macros
 
     _libero()
@@ -243,11 +255,79 @@ def make_env_from_bddl(bddl: Path, size: int = 256) -> OffScreenRenderEnv:
         camera_names=list(CAMERAS.values()),
         camera_heights=size,
         camera_widths=size,
-        camera_depths=True,
+        camera_depths=depth,
         control_freq=CONTROL_FREQ_HZ,
+        hard_reset=hard_reset,
     )
     _observe_camera_poses(env)
     return env
+
+
+def reset(env: OffScreenRenderEnv) -> dict[str, np.ndarray]:
+    """`env.reset()`, the same episode start whether the env resets hard or softly.
+
+    A soft reset keeps the Python objects a hard one rebuilds from XML; of what they hold, the
+    grippers' commanded opening (robosuite moves it a step per control step towards the action, and
+    a gripper model keeps it in `current_action`) outlives the episode, so the next one would start
+    with the fingers driven as the last one left them. It is cleared as a new model has it.
+    """
+    obs = env.reset()
+    for robot in env.env.robots:
+        if robot.has_gripper:
+            robot.gripper.current_action = np.zeros(robot.gripper.dof)
+    return obs
+
+
+class _SwitchableCamera:
+    """A camera observable's sensor that renders only while `on`.
+
+    robosuite renders every enabled camera at every env.step, though most steps of an evaluation
+    execute a planned action whose image nobody reads. Disabling the observable instead would reset
+    its sampling timer (robosuite's `set_enabled`) and move the substep at which the next image is
+    taken; this sensor stays scheduled, so a step that renders draws the same pixels as before.
+    Off, it returns an empty image (and drops the depth the render would have left), so a frame
+    read from a step that did not render fails loudly instead of showing an old image.
+    """
+
+    def __init__(self, render: Any, depth_key: str) -> None:
+        self.render, self.depth_key, self.on = render, depth_key, True
+        self.__modality__ = render.__modality__
+
+    def __call__(self, obs_cache: dict) -> np.ndarray:
+        if self.on:
+            return self.render(obs_cache)
+        obs_cache.pop(self.depth_key, None)
+        return np.zeros(0, dtype=np.uint8)
+
+
+def _camera_switches(env: OffScreenRenderEnv) -> list[_SwitchableCamera]:
+    """The env's camera sensors as switchable ones, installed where missing: a hard reset gives
+    robosuite's observables fresh sensors. An env without camera observations has none."""
+    switches = []
+    for sim_camera in CAMERAS.values():
+        observable = env.env._observables.get(f"{sim_camera}_image")
+        if observable is None:
+            continue
+        if not isinstance(observable._sensor, _SwitchableCamera):
+            # Assigned directly: robosuite's modify_observable would test the sensor by calling it (a render).
+            observable._sensor = _SwitchableCamera(observable._sensor, f"{sim_camera}_depth")
+        switches.append(observable._sensor)
+    return switches
+
+
+@contextlib.contextmanager
+def rendering(env: OffScreenRenderEnv, on: bool) -> Iterator[None]:
+    """Inside, the env's steps (and resets and `set_init_state`, which also render) render the cameras
+    only if `on`. Rendering reads the simulator and writes nothing to it, so the physics, and the
+    images of the steps that do render, are the same either way."""
+    switches = _camera_switches(env)
+    for switch in switches:
+        switch.on = on
+    try:
+        yield
+    finally:
+        for switch in switches:
+            switch.on = True
 
 
 def _observe_camera_poses(env: OffScreenRenderEnv) -> None:
@@ -276,7 +356,7 @@ class CameraFrame:
     """One camera at one step, in the camera contract's pinhole-upright convention."""
 
     rgb: np.ndarray  # (H, W, 3) uint8
-    depth: np.ndarray  # (H, W) float32, planar z in metres
+    depth: np.ndarray | None  # (H, W) float32, planar z in metres; None where the env renders no depth
     K: np.ndarray  # (3, 3) float64, pixel centres at +0.5
     c2w: np.ndarray  # (4, 4) float64, camera-to-world, OpenCV axes, world frame, metres
 
@@ -293,12 +373,17 @@ def camera_frames(env: OffScreenRenderEnv, obs: dict[str, np.ndarray]) -> dict[s
     sim = env.sim
     frames = {}
     for name, sim_camera in CAMERAS.items():
-        rgb = pinhole_from_raw(obs[f"{sim_camera}_image"])
-        depth = get_real_depth_map(sim, obs[f"{sim_camera}_depth"])[..., 0]
+        raw = obs[f"{sim_camera}_image"]
+        if raw.size == 0:
+            raise RuntimeError(f"the {name} camera was not rendered on this step (simulator.rendering was off)")
+        rgb = pinhole_from_raw(raw)
+        depth = None
+        if f"{sim_camera}_depth" in obs:
+            depth = pinhole_from_raw(get_real_depth_map(sim, obs[f"{sim_camera}_depth"])[..., 0]).astype(np.float32)
         h, w = rgb.shape[:2]
         frames[name] = CameraFrame(
             rgb=rgb,
-            depth=pinhole_from_raw(depth).astype(np.float32),
+            depth=depth,
             K=np.asarray(get_camera_intrinsic_matrix(sim, sim_camera, h, w), dtype=np.float64),
             c2w=np.asarray(obs[f"{sim_camera}_c2w"], dtype=np.float64),
         )
