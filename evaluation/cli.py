@@ -60,10 +60,13 @@ def _interrupt(signum: int, frame: object) -> None:
 @click.option("--withhold", default="none", show_default=True, metavar="none|images|CAMERA[+CAMERA],...",
               help="Send these cameras as mid-grey images (true K and pose): none, images (every camera), wrist, agentview; each is run.")
 @click.option("--api-key", default=lambda: os.environ.get("G3VLA_API_KEY"), help="Sent as 'Authorization: Api-Key KEY' [env G3VLA_API_KEY].")
+@click.option("--connect-timeout", default=120.0, show_default=True, type=click.FloatRange(0, 86400),
+              help="Seconds a client waits for the server to accept a connection (at a trial's start, or after one dropped: "
+                   "the trial then runs again from its start); past it the run stops.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @exit_on_user_error
 def libero(server, suites, tasks, trials_per_task, seed, clients, executor, address, videos_per_task, out, max_steps, camera_shifts, withhold,
-           api_key, quiet) -> None:
+           api_key, connect_timeout, quiet) -> None:
     """Run the LIBERO protocol's trials against a policy server; print the table."""
     from evaluation import report
     from evaluation.run import run_trials
@@ -78,7 +81,8 @@ def libero(server, suites, tasks, trials_per_task, seed, clients, executor, addr
     for shift in shifts:
         check_on_scenes(shift, sorted({(s.suite, s.task_id) for s in specs}), "--camera-shift")
     summary = run_trials(specs, out, server=server, seed=seed, clients=clients, executor=executor, address=address,
-                         videos_per_task=videos_per_task, max_steps=max_steps, api_key=api_key, progress=not quiet, camera_shifts=shifts)
+                         videos_per_task=videos_per_task, max_steps=max_steps, api_key=api_key, progress=not quiet, camera_shifts=shifts,
+                         connect_timeout_s=connect_timeout)
     click.echo(report.format_table(summary))
 
 

@@ -15,14 +15,14 @@ from evaluation.protocol import TrialSpec
 from libero_sim.camera_shift import NamedShift
 
 
-def server_metadata(server: str, api_key: str | None) -> dict:
+def server_metadata(server: str, api_key: str | None, connect_timeout_s: float = 120.0) -> dict:
     """The server's metadata, checked: it serves the cameras and the action size LIBERO needs."""
     from evaluation.observation import server_cameras
     from libero_sim import simulator
     from serving.client import PolicyClient, PolicyServerError
 
     try:
-        with PolicyClient(server, api_key, connect_timeout_s=120) as client:
+        with PolicyClient(server, api_key, connect_timeout_s=connect_timeout_s) as client:
             metadata = client.metadata
     except PolicyServerError as exc:
         raise protocol.EvaluationError(str(exc)) from None
@@ -34,7 +34,7 @@ def server_metadata(server: str, api_key: str | None) -> dict:
 
 def run_trials(specs: list[TrialSpec], out: Path, *, server: str, seed: int = protocol.SEED, clients: int = 1, executor: str = "local",
                address: str | None = None, videos_per_task: int = 2, max_steps: int | None = None, api_key: str | None = None,
-               progress: bool = True, camera_shifts: Sequence[NamedShift] = ()) -> dict[str, Any]:
+               progress: bool = True, camera_shifts: Sequence[NamedShift] = (), connect_timeout_s: float = 120.0) -> dict[str, Any]:
     """Run the trials of `specs` not yet in `out` against `server` and return the run's summary
     (evaluation.report.summarize); writes `out/report.png`. `camera_shifts` defines the shifts
     the specs name that are not levels."""
@@ -45,14 +45,14 @@ def run_trials(specs: list[TrialSpec], out: Path, *, server: str, seed: int = pr
     from evaluation.trial import RunConfig
     from evaluation.withhold import check_against_server
 
-    metadata = server_metadata(server, api_key)
+    metadata = server_metadata(server, api_key, connect_timeout_s)
     check_against_server({s.withhold for s in specs}, metadata["cameras"])
     check_run(out, {"seed": seed, "max_steps_override": max_steps, "policy": json.loads(json.dumps(metadata, default=str))})
     check_camera_shifts(out, {s.name: s.as_dict() for s in camera_shifts})
     todo = pending(specs, out)
     print(f"{len(specs) - len(todo)} of {len(specs)} trials already in {out}; running {len(todo)}", file=sys.stderr)
     config = RunConfig(server=server, out=str(out), seed=seed, max_steps_override=max_steps, videos_per_task=videos_per_task, api_key=api_key,
-                       camera_shifts={s.name: s.shift for s in camera_shifts})
+                       camera_shifts={s.name: s.shift for s in camera_shifts}, connect_timeout_s=connect_timeout_s)
     bar = tqdm(total=len(todo), desc="trials", unit="trial", disable=not progress)
     wins = [0, 0]
     with ResultsLog(out) as log:

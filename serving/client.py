@@ -1,6 +1,8 @@
 """A client of the policy server, speaking the same protocol as openpi_client's
 WebsocketClientPolicy: connect, read the metadata frame, then one binary request and one reply per
-`infer`. A text reply is the server's one-line error and raises `PolicyServerError`."""
+`infer`. A text reply is the server's one-line error and raises `PolicyRequestError`; a connection
+that drops raises `PolicyConnectionLost` (the caller may connect again: a server that restarts, or
+a network that blinks, is not the end of a run)."""
 
 from __future__ import annotations
 
@@ -10,7 +12,9 @@ from typing import Any
 from websockets.exceptions import ConnectionClosed, InvalidHandshake, InvalidStatus
 from websockets.sync.client import ClientConnection, connect
 
-from serving import codec
+from serving import codec, protocol
+
+CONNECT_BACKOFF_S = (0.2, 5.0)  # first and longest wait between two tries to connect
 
 
 class PolicyServerError(RuntimeError):
@@ -19,6 +23,10 @@ class PolicyServerError(RuntimeError):
 
 class PolicyRequestError(PolicyServerError):
     """The server answered this request with an error (text frame) and is still there."""
+
+
+class PolicyConnectionLost(PolicyServerError):
+    """The connection dropped without an answer; the server may accept a new one."""
 
 
 class PolicyClient:
@@ -37,24 +45,27 @@ class PolicyClient:
 
     def _connect(self, headers: dict | None, timeout_s: float) -> ClientConnection:
         deadline = time.monotonic() + timeout_s
+        wait, longest = CONNECT_BACKOFF_S
         while True:
             try:
                 # Entered as a context manager (websockets 17.1 deprecates holding a bare connect());
                 # close() ends it.
-                return connect(self.url, additional_headers=headers, compression=None, max_size=None, open_timeout=10).__enter__()
+                return connect(self.url, additional_headers=headers, compression=None, max_size=None, open_timeout=10,
+                               ping_interval=protocol.PING_INTERVAL_S, ping_timeout=protocol.PING_TIMEOUT_S).__enter__()
             except InvalidStatus as exc:  # the server answered and said no (e.g. 401): final
                 raise PolicyServerError(f"{self.url} refused the connection: HTTP {exc.response.status_code}") from None
             except (OSError, TimeoutError, InvalidHandshake) as exc:
                 if time.monotonic() >= deadline:
                     raise PolicyServerError(f"no policy server at {self.url} after {timeout_s:.0f} s ({type(exc).__name__})") from None
-                time.sleep(0.2)
+                time.sleep(min(wait, max(0.0, deadline - time.monotonic())))
+                wait = min(2 * wait, longest)
 
     def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
         try:
             self._ws.send(codec.packb(observation))
             reply = self._ws.recv(timeout=self.reply_timeout_s)
         except ConnectionClosed as exc:
-            raise PolicyServerError(f"the policy server at {self.url} closed the connection ({exc.rcvd.code if exc.rcvd else 'no close frame'})") from None
+            raise PolicyConnectionLost(f"the policy server at {self.url} closed the connection ({exc.rcvd.code if exc.rcvd else 'no close frame'})") from None
         except TimeoutError:
             raise PolicyServerError(f"the policy server at {self.url} sent no reply within {self.reply_timeout_s} s") from None
         if isinstance(reply, str):

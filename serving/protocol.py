@@ -41,6 +41,15 @@ PROMPT_KEY = "prompt"
 NOISE_SEED_KEY = "noise_seed"
 REQUIRED_METADATA = ("cameras", "state_dim", "action_dim", "action_horizon")
 MODEL_DTYPE = np.float32  # what the policies compute in: float inputs are checked after this cast
+# Keepalive, the same on both ends. The protocol is request/reply, and a peer may go quiet for a
+# long while between two messages: a client building or resetting a simulator, starved of CPU by
+# other work, or frozen (SIGSTOP, a debugger); a server running a long batch. websockets' default
+# (close with 1011 when a ping's pong is 20 s late) ends such a connection, and with it a many-hour
+# evaluation. Pings still go out, keeping idle connections open through proxies, but a late pong
+# closes nothing: a peer that dies closes its socket, which the other end sees at once, and a
+# server that hangs is caught by the client's reply timeout.
+PING_INTERVAL_S = 20.0
+PING_TIMEOUT_S = None
 
 
 class ProtocolError(G3VLAError):

@@ -21,6 +21,7 @@ batch; the noise seed is then not used). trainer/inference.py's TrainedPolicy ha
 
 HTTP: `GET /healthz` answers 200 while the server runs (the policy is loaded before it listens).
 With an API key, a connection without the header `Authorization: Api-Key KEY` is refused with 401.
+Keepalive pings never close a connection whose peer answers late (serving/protocol.py, PING_TIMEOUT_S).
 Binds 127.0.0.1 unless told otherwise; never unpickles (serving/codec.py).
 
 Memory: the requests received and not yet answered, over all connections, may hold at most
@@ -218,6 +219,7 @@ class PolicyServer:
         async with serve(
             self.handle, self.config.host, self.config.port,
             process_request=self.process_request, max_size=self.config.max_message_bytes, compression=None,
+            ping_interval=protocol.PING_INTERVAL_S, ping_timeout=protocol.PING_TIMEOUT_S,
         ) as server:
             host, port = server.sockets[0].getsockname()[:2]
             if on_ready is not None:

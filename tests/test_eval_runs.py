@@ -5,6 +5,7 @@ scripted policy through a server process and 2 client processes succeeds as it d
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import signal
@@ -101,13 +102,16 @@ def test_server_going_away_mid_run(tmp_path: Path) -> None:
     try:
         assert "serving on" in server.stdout.readline()
         out = tmp_path / "eval"
-        proc = run_eval("libero", "--server", f"ws://127.0.0.1:{port}", "--trials-per-task", "3", "--max-steps", "4", "--out", out, *SMOKE)
+        proc = run_eval("libero", "--server", f"ws://127.0.0.1:{port}", "--trials-per-task", "3", "--max-steps", "4", "--out", out,
+                        "--connect-timeout", "1", *SMOKE)
     finally:
         server.kill()
         server.wait()
     assert proc.returncode == 1
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and "closed the connection" in errors[0], proc.stderr[-2000:]
+    # The dropped trial was tried again, and the server, gone for good, accepted no new connection.
+    assert len(errors) == 1 and "closed the connection" in errors[0] and "no policy server" in errors[0], proc.stderr[-2000:]
+    assert "runs again from its start" in proc.stderr
     assert "Traceback" not in proc.stderr
     assert _keys(out) == [("libero_object", 0, 0)]  # the finished trial is kept, the interrupted one is not recorded
 
@@ -159,9 +163,30 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     assert all(r["error"] is None and r["steps"] == 12 for r in read_results(out))
 
 
+# Longer than websockets' default keepalive lets a silent peer live (a ping every 20 s, closed with
+# 1011 when its pong is 20 s late), which ended evaluations whose clients were starved or stopped.
+FREEZE_S = 20 + 20 + 1
+
+
+def _frozen_when_connected(proc: subprocess.Popen, port: int, timeout: float = 300) -> None:
+    """Stop (SIGSTOP) the first client process seen holding a connection to the server for FREEZE_S
+    seconds, then continue it: a trial's connection stays silent all that while."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and proc.poll() is None:
+        for client in _client_processes(proc.pid):
+            with contextlib.suppress(psutil.NoSuchProcess):
+                if any(c.raddr and c.raddr.port == port and c.status == psutil.CONN_ESTABLISHED for c in client.net_connections("tcp")):
+                    with frozen([client]):
+                        time.sleep(FREEZE_S)
+                    return
+        time.sleep(0.05)
+    raise AssertionError(f"no client process connected to the server (exit {proc.poll()})")
+
+
 def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     """The validation in small: two scripted trials served by `g3vla-serve --policy scripted` to
-    two client processes succeed, in the same number of steps as the in-process reference."""
+    two client processes succeed, in the same number of steps as the in-process reference, though
+    one client is stopped mid-trial for longer than a default websocket keepalive would allow."""
     from evaluation.protocol import TrialSpec
     from evaluation.scripted_reference import reference_trial
     from evaluation.trial import EnvPool, RunConfig
@@ -174,12 +199,15 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
         url = ready.split(" on ")[1].split()[0]
         threading.Thread(target=server.stderr.read, daemon=True).start()  # drained, so the server never blocks on it
         out = tmp_path / "eval"
-        proc = run_eval("libero", "--server", url, "--clients", "2", "--trials-per-task", "2", "--out", out,
-                        "--suites", "libero_object", "--tasks", "0", "--videos-per-task", "1", "--quiet", timeout=1500)
+        proc = start_eval("libero", "--server", url, "--clients", "2", "--trials-per-task", "2", "--out", out,
+                          "--suites", "libero_object", "--tasks", "0", "--videos-per-task", "1", "--quiet")
+        _frozen_when_connected(proc, int(url.rsplit(":", 1)[1]))
+        _, stderr = proc.communicate(timeout=1500)
     finally:
         server.terminate()
         server.wait(timeout=30)
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert proc.returncode == 0, stderr.decode()[-3000:]
+    assert b"runs again" not in stderr  # the stopped client's connection was never dropped
     records = {r["trial"]: r for r in read_results(out)}
     assert sorted(records) == [0, 1] and all(r["success"] for r in records.values()), records
     assert all(r["timing"]["requests"] == r["steps"] for r in records.values())  # chunks of one action
