@@ -25,7 +25,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "ray": ("benchmarks.bench_ray", ["--dataset", "{dataset}"]),
     "train_loading": ("benchmarks.bench_train_loading", ["--dataset", "{dataset}"]),
     "train_step": ("benchmarks.bench_train_step", []),
-    "eval": ("benchmarks.bench_eval", ["--steps", "40", "--trials", "2"]),
+    "eval": ("benchmarks.bench_eval", ["--steps", "120", "--trials", "2"]),
     "serve": ("benchmarks.bench_serve", ["--dataset", "{dataset}"]),
     "checksums": ("benchmarks.bench_checksums", ["--dataset", "{dataset}"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
@@ -80,8 +80,14 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     add("Ray / local executor frames/s", get("ray", "ray", "ratio"), "same data, 2 workers, one Ray session, start-up included")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
-    add("eval trials/min: 2 clients / 1 client", get("eval", "trials_per_min_ratio_2_vs_1"), "LIBERO trials cut to 40 steps, one server, chunks of 8 executing 5")
-    add("eval sim steps/s per client", get("eval", "one_client", "sim_steps_per_s_per_client"), "env.step with both cameras at 256, 1 client", "{:.1f}")
+    for clients in (1, 2):
+        add(f"eval trials/min, {clients} client{'s' if clients > 1 else ''}: now / previous loop",
+            get("eval", f"clients_{clients}", "trials_per_min_ratio_now_vs_previous"),
+            "same LIBERO trials cut to 120 steps, chunks of 8 executing 5; previous: every step renders RGB + depth, hard resets")
+    add("eval trials/min: 2 clients / 1 client", get("eval", "trials_per_min_ratio_2_vs_1_clients"), "today's loop, same trials")
+    add("eval loop step / step rendering both cameras", get("eval", "loop_step_vs_rgb_step"), "env.step averaged over a trial (1 client) vs one rendering both cameras' RGB at 256")
+    add("eval trial start s, soft / hard reset", get("eval", "trial_start", "soft_s"), "reset, init state, 10 wait steps; hard (previous) "
+        + ("n/a" if get("eval", "trial_start", "hard_s") is None else f"{get('eval', 'trial_start', 'hard_s'):.2f} s"))
     add("eval full protocol hours on 8 cores", get("eval", "full_protocol", "hours_on_8_cores"), "4 suites x 10 tasks x 50 trials, every trial to its limit", "{:.1f}")
     for row in get("serve", "rows") or []:
         add(f"policy server, {row['clients']} clients: batched / unbatched req/s", row["throughput_ratio"],
