@@ -3,7 +3,7 @@
     g3vla-eval libero --server ws://127.0.0.1:8000 --suites libero_spatial,libero_object,libero_goal,libero_10
                       [--tasks 0,3] [--trials-per-task 50] [--seed 7] [--clients 4 | --executor ray [--address auto]]
                       [--videos-per-task 2] [--camera-shift none,small,large|SPEC.json] [--withhold none,wrist,agentview,images]
-                      [--out DIR]
+                      [--placements benchmark|fresh|wide|RINGS.json [--placement-radius 0.06]] [--out DIR]
     g3vla-eval report DIR[,DIR...] [--json] [--figure PATH]
     g3vla-eval compare A[,A...] B[,B...] [--json] [--figure PATH] [--twins-only] [--a-withheld CAMERAS] [--b-withheld CAMERAS]
 
@@ -23,6 +23,7 @@ import click
 
 from cache_schemas.errors import OneLineGroup, exit_on_user_error
 from evaluation import protocol
+from libero_sim.placements import DEFAULT_RADIUS_M
 
 
 @click.group(cls=OneLineGroup)
@@ -59,6 +60,10 @@ def _interrupt(signum: int, frame: object) -> None:
               help="Move the agentview camera at each trial's reset: levels none, small, medium, large, or JSON files of bands; each is run.")
 @click.option("--withhold", default="none", show_default=True, metavar="none|images|CAMERA[+CAMERA],...",
               help="Send these cameras as mid-grey images (true K and pose): none, images (every camera), wrist, agentview; each is run.")
+@click.option("--placements", default="benchmark", show_default=True, metavar="benchmark|fresh|wide|RINGS.json",
+              help="Where the objects start: trial k's packaged init state k, or trial k's own seeded placement by the env's reset (fresh), "
+                   "within --placement-radius of each region's centre with any yaw (wide), or in a JSON file's rings.")
+@click.option("--placement-radius", type=float, default=None, metavar="METRES", help=f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].")
 @click.option("--api-key", default=lambda: os.environ.get("G3VLA_API_KEY"), help="Sent as 'Authorization: Api-Key KEY' [env G3VLA_API_KEY].")
 @click.option("--connect-timeout", default=120.0, show_default=True, type=click.FloatRange(0, 86400),
               help="Seconds a client waits for the server to accept a connection (at a trial's start, or after one dropped: "
@@ -66,23 +71,28 @@ def _interrupt(signum: int, frame: object) -> None:
 @click.option("--quiet", is_flag=True, help="No progress bar.")
 @exit_on_user_error
 def libero(server, suites, tasks, trials_per_task, seed, clients, executor, address, videos_per_task, out, max_steps, camera_shifts, withhold,
-           api_key, connect_timeout, quiet) -> None:
+           placements, placement_radius, api_key, connect_timeout, quiet) -> None:
     """Run the LIBERO protocol's trials against a policy server; print the table."""
     from evaluation import report
     from evaluation.run import run_trials
     from evaluation.withhold import parse_conditions
+    from libero_sim import placements as placement_choices
     from libero_sim.camera_shift import check_on_scenes, resolve_shifts
 
     # SIGTERM unwinds like Ctrl-C, so client processes are stopped and the results file closed.
     signal.signal(signal.SIGTERM, _interrupt)
     shifts = resolve_shifts(camera_shifts, "--camera-shift")
     conditions = parse_conditions(withhold.split(","), "--withhold")
-    specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task, [s.name for s in shifts], conditions)
+    placement = placement_choices.resolve(placements, placement_radius, "--placements", placement_choices.EVALUATION_CHOICES)
+    specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task, [s.name for s in shifts], conditions,
+                                 placement.name)
+    scenes = sorted({(s.suite, s.task_id) for s in specs})
     for shift in shifts:
-        check_on_scenes(shift, sorted({(s.suite, s.task_id) for s in specs}), "--camera-shift")
+        check_on_scenes(shift, scenes, "--camera-shift")
+    placement_choices.check_on_tasks(placement, scenes, "--placements")
     summary = run_trials(specs, out, server=server, seed=seed, clients=clients, executor=executor, address=address,
                          videos_per_task=videos_per_task, max_steps=max_steps, api_key=api_key, progress=not quiet, camera_shifts=shifts,
-                         connect_timeout_s=connect_timeout)
+                         connect_timeout_s=connect_timeout, placement=placement)
     click.echo(report.format_table(summary))
 
 

@@ -25,8 +25,9 @@ from evaluation.results import withheld
 from evaluation.seeds import SEED_FIELD, SPREAD_METHOD, read_seeds, seed_rates
 from evaluation.stats import newcombe_difference, paired_difference, rate
 from evaluation.withhold import Withhold, in_order, label
+from libero_sim.placements import BENCHMARK
 
-PAIR_FIELDS = ("suite", "task_id", "init_state", "trial", "camera_shift", "seed")
+PAIR_FIELDS = ("suite", "task_id", "init_state", "trial", "camera_shift", "seed", "placements")
 WITHHOLD = "withhold"  # a pair field unless the comparison is across withholdings
 PAIRED_METHOD = "Tango's score interval for the difference of paired proportions (Tango 1998, Statistics in Medicine 17:891)"
 UNPAIRED_METHOD = "Newcombe's hybrid score interval for the difference of independent proportions (Newcombe 1998, method 10)"
@@ -34,7 +35,8 @@ UNPAIRED_METHOD = "Newcombe's hybrid score interval for the difference of indepe
 
 def start(record: dict[str, Any], extra: tuple[str, ...] = ()) -> tuple:
     """What starts a trial: the fields `extra` (the training seed, the withheld cameras), then PAIR_FIELDS."""
-    defaults = {"camera_shift": "none"}  # results written before camera shifts ran at the fixed camera
+    # Results written before camera shifts ran at the fixed camera, and before placements from the init states.
+    defaults = {"camera_shift": "none", "placements": BENCHMARK}
     return tuple(withheld(record) if k == WITHHOLD else record.get(k, defaults.get(k)) for k in (*extra, *PAIR_FIELDS))
 
 

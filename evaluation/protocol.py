@@ -9,6 +9,7 @@ from dataclasses import asdict, dataclass
 import numpy as np
 
 from cache_schemas.errors import G3VLAError
+from libero_sim.placements import BENCHMARK
 
 IMAGE_SIZE = 256  # OffScreenRenderEnv camera_heights = camera_widths
 SEED = 7  # numpy and env.seed
@@ -33,7 +34,8 @@ class EvaluationError(G3VLAError):
 
 @dataclass(frozen=True, order=True)
 class TrialSpec:
-    """One trial: init state `trial` of a task (openpi: trial k starts from init state k), with the
+    """One trial: init state `trial` of a task (openpi: trial k starts from init state k), or under
+    other `placements` (libero_sim/placements.py) the trial's own seeded placement, with the
     agentview camera moved by the named camera shift (`none`: the protocol's fixed camera) and the
     cameras in `withhold` sent as mid-grey images (evaluation/withhold.py; (): none)."""
 
@@ -42,14 +44,15 @@ class TrialSpec:
     trial: int
     camera_shift: str = "none"
     withhold: tuple[str, ...] = ()
+    placements: str = BENCHMARK
 
     @property
-    def init_state(self) -> int:
-        return self.trial
+    def init_state(self) -> int | None:
+        return self.trial if self.placements == BENCHMARK else None
 
     @property
-    def key(self) -> tuple[str, int, int, str, tuple[str, ...]]:
-        return (self.suite, self.task_id, self.trial, self.camera_shift, self.withhold)
+    def key(self) -> tuple[str, int, int, str, tuple[str, ...], str]:
+        return (self.suite, self.task_id, self.trial, self.camera_shift, self.withhold, self.placements)
 
     def to_dict(self) -> dict:
         return {**asdict(self), "withhold": list(self.withhold)}
@@ -65,9 +68,10 @@ def max_steps(suite: str, override: int | None = None) -> int:
 
 
 def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_task: int, camera_shifts: Sequence[str] = ("none",),
-                withhold: Sequence[tuple[str, ...]] = ((),)) -> list[TrialSpec]:
+                withhold: Sequence[tuple[str, ...]] = ((),), placements: str = BENCHMARK) -> list[TrialSpec]:
     """Every trial of the run at each camera shift under each withholding, ordered by suite, task,
-    shift, withholding and trial (so a client keeps its env)."""
+    shift, withholding and trial (so a client keeps its env). Benchmark placements have as many
+    trials as the task has init states; drawn ones any number."""
     from libero_sim import simulator
 
     specs = []
@@ -79,7 +83,8 @@ def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_t
             if not 0 <= task_id < n_tasks:
                 raise EvaluationError(f"{suite} has tasks 0-{n_tasks - 1}; got task {task_id}")
             n_init = len(simulator.init_states(suite, task_id))
-            if trials_per_task > n_init:
+            if placements == BENCHMARK and trials_per_task > n_init:
                 raise EvaluationError(f"{suite} task {task_id} has {n_init} init states; asked for {trials_per_task} trials")
-            specs += [TrialSpec(suite, task_id, k, shift, tuple(w)) for shift in camera_shifts for w in withhold for k in range(trials_per_task)]
+            specs += [TrialSpec(suite, task_id, k, shift, tuple(w), placements)
+                      for shift in camera_shifts for w in withhold for k in range(trials_per_task)]
     return specs

@@ -18,6 +18,7 @@ from cache_schemas.errors import G3VLAError
 from cache_schemas.validation import NonNegative, Positive, parse, schema
 from evaluation.protocol import EvaluationError, TrialSpec
 from evaluation.withhold import label
+from libero_sim.placements import BENCHMARK
 
 RESULTS = "results.jsonl"
 RUN = "run.json"
@@ -44,16 +45,22 @@ class TrialRecord:
     error: str | None
     camera_shift: str = "none"  # results written before camera shifts have no such key: the fixed camera
     withhold: tuple[str, ...] = ()  # the cameras sent as mid-grey images; none in results written before withholding
+    placements: str = BENCHMARK  # where the objects started (libero_sim/placements.py); before placements: the init states
 
 
-KEY_FIELDS = ("suite", "task_id", "trial")  # with camera_shift and withhold, a trial's identity
+KEY_FIELDS = ("suite", "task_id", "trial")  # with camera_shift, withhold and placements, a trial's identity
 RECORD_FIELDS = tuple(f.name for f in dataclasses.fields(TrialRecord))
-TrialKey = tuple[str, int, int, str, tuple[str, ...]]
+TrialKey = tuple[str, int, int, str, tuple[str, ...], str]
 
 
 def trial_key(record: dict[str, Any]) -> TrialKey:
     """A record's TrialSpec.key."""
-    return (*(record[k] for k in KEY_FIELDS), record.get("camera_shift", "none"), withheld(record))
+    return (*(record[k] for k in KEY_FIELDS), record.get("camera_shift", "none"), withheld(record), placed(record))
+
+
+def placed(record: dict[str, Any]) -> str:
+    """The placements a trial record started from (the benchmark's init states in records written before placements)."""
+    return record.get("placements", BENCHMARK)
 
 
 def withheld(record: dict[str, Any]) -> tuple[str, ...]:
@@ -95,6 +102,7 @@ def read_trials(out: Path) -> Trials:
         key = trial_key(record)
         if key in first_line:
             withheld = f" with {label(key[4])} withheld" if key[4] else ""
+            withheld += f" from {key[5]} placements" if key[5] != BENCHMARK else ""
             raise EvaluationError(f"{path} line {i + 1} repeats trial {key[2]} of {key[0]}:{key[1]} at camera shift {key[3]}{withheld} "
                                   f"(line {first_line[key]}): each trial is counted once")
         first_line[key] = i + 1

@@ -28,7 +28,8 @@ from evaluation.protocol import TrialSpec
 from evaluation.video import TrialVideo
 from libero_sim import simulator
 from libero_sim.camera_shift import LEVELS, CameraMove, CameraShift, camera_record, draw
-from libero_sim.recorder import EpisodeSpec, start_episode
+from libero_sim.placements import BENCHMARK, NamedPlacement, objects_start, trial_seed, widened
+from libero_sim.recorder import place_fresh, place_from_init_state, settle
 from libero_sim.served_scripted_policy import privileged_observation
 from serving.client import PolicyClient, PolicyConnectionLost, PolicyRequestError, PolicyServerError
 
@@ -51,6 +52,7 @@ class RunConfig:
     api_key: str | None = None
     connect_timeout_s: float = 120.0  # how long a trial waits for the server to accept it, at its start or after a drop
     camera_shifts: dict[str, CameraShift] = field(default_factory=dict)  # the run's shifts by name, besides the levels
+    placement: NamedPlacement = NamedPlacement(BENCHMARK)  # where every trial's objects start (one per run)
 
     def camera_shift(self, name: str) -> CameraShift:
         return self.camera_shifts[name] if name in self.camera_shifts else LEVELS[name]
@@ -78,6 +80,7 @@ class Outcome:
     steps: int = 0
     timing: Timing = field(default_factory=Timing)
     camera: dict | None = None  # the agentview camera the trial ran with (camera_shift.camera_record)
+    objects_start: dict[str, list[float]] | None = None  # free body -> [x, y, z, yaw] as placed (placements.objects_start)
 
 
 class EnvPool:
@@ -134,11 +137,8 @@ def rollout(
     # Seeded per trial rather than once per task (openpi), so a trial's outcome does not depend on
     # which trials ran before it in the same process: sharding and resuming change nothing.
     np.random.seed(config.seed)
-    # The recorder's start: env.seed, reset, the camera moved, set_init_state(k), WAIT_STEPS no-op
-    # steps (gripper open). The camera's draw depends on (seed, task, trial) alone, not on the shift,
-    # so one trial at two shifts moves the camera the same way, further at the larger.
     camera = CameraMove(config.camera_shift(spec.camera_shift), draw(config.seed, spec.suite, spec.task_id, spec.trial))
-    obs = start_episode(env, EpisodeSpec(spec.suite, spec.task_id, spec.init_state), config.seed, camera)
+    obs, outcome.objects_start = start_trial(env, spec, config, camera)
     outcome.camera = camera_record(env)
     timing.reset = time.perf_counter() - t
     plan: deque[np.ndarray] = deque()
@@ -176,6 +176,23 @@ def rollout(
     if video is not None:
         video.add(simulator.camera_frames(env, obs))
     return outcome
+
+
+def start_trial(env: OffScreenRenderEnv, spec: TrialSpec, config: RunConfig, camera: CameraMove) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
+    """The recorder's start of an episode: env.seed, reset, the camera moved, set_init_state(k)
+    (benchmark placements) or the trial's own seeded placement (placements.trial_seed, never a
+    recording's), then WAIT_STEPS no-op steps (gripper open). Returns the first observation and where
+    the objects were placed. The camera's draw depends on (seed, task, trial) alone, not on the
+    shift, so one trial at two shifts moves the camera the same way, further at the larger."""
+    if spec.placements != config.placement.name:
+        raise ValueError(f"trial of {spec.placements} placements in a run of {config.placement.name} placements")
+    if spec.placements == BENCHMARK:
+        placed = place_from_init_state(env, spec.suite, spec.task_id, spec.init_state, config.seed, camera)
+    else:
+        with widened(env, config.placement.bands):
+            placed = place_fresh(env, trial_seed(config.seed, spec.suite, spec.task_id, spec.trial), camera)
+    objects = objects_start(env)
+    return settle(env, placed), objects
 
 
 def run_trial(spec: TrialSpec, config: RunConfig, envs: EnvPool) -> dict[str, Any]:
@@ -244,6 +261,7 @@ def trial_record(
         "started_at": started,
         "error": error,
         "camera": outcome.camera,
+        "objects_start": outcome.objects_start,
         "video": video,
         "timing": outcome.timing.as_dict(),
     }

@@ -1,6 +1,6 @@
 """MP4 videos of trials with PyAV (the encoder library LeRobot uses): both cameras side by side,
-at the control rate, one file per trial named by suite, task, trial, camera shift (when the camera
-moved), withheld cameras (`_no-wrist`; the video shows what was rendered) and outcome, so none
+at the control rate, one file per trial named by suite, task, trial, placements (when not the init
+states), camera shift (when the camera moved), withheld cameras (`_no-wrist`; the video shows what was rendered) and outcome, so none
 overwrites another. Written under a `.partial` name and renamed when the trial ends."""
 
 from __future__ import annotations
@@ -12,12 +12,14 @@ import numpy as np
 from evaluation.protocol import TrialSpec
 from evaluation.withhold import label
 from libero_sim import simulator
+from libero_sim.placements import BENCHMARK
 
 
 def video_path(out: Path, spec: TrialSpec, outcome: str) -> Path:
+    placed = "" if spec.placements == BENCHMARK else f"_{spec.placements}"
     shift = "" if spec.camera_shift == "none" else f"_{spec.camera_shift}"
     withheld = f"_no-{label(spec.withhold)}" if spec.withhold else ""
-    return Path(out) / "videos" / spec.suite / f"task{spec.task_id:02d}_trial{spec.trial:03d}{shift}{withheld}_{outcome}.mp4"
+    return Path(out) / "videos" / spec.suite / f"task{spec.task_id:02d}_trial{spec.trial:03d}{placed}{shift}{withheld}_{outcome}.mp4"
 
 
 class TrialVideo:

@@ -16,6 +16,7 @@ DATASET, CACHE = "dataset", "cache"
 def record(step: Step, ctx: Context) -> None:
     from cache_schemas.lerobot_dataset import is_lerobot_dataset
     from libero_sim.camera_shift import NamedShift
+    from libero_sim.placements import NamedPlacement
     from libero_sim.recorder import record_libero
 
     root = ctx.folder(step.key) / DATASET
@@ -23,7 +24,8 @@ def record(step: Step, ctx: Context) -> None:
         return
     i = step.inputs
     camera = NamedShift("none") if "camera" not in i else NamedShift.from_dict(i["camera"])
-    record_libero(root, tasks=[tuple(t) for t in i["tasks"]], episodes_per_task=i["episodes_per_task"], placements=i["placements"],
+    placements = NamedPlacement.from_dict(i["placements"]) if isinstance(i["placements"], dict) else i["placements"]  # fresh, benchmark: a name
+    record_libero(root, tasks=[tuple(t) for t in i["tasks"]], episodes_per_task=i["episodes_per_task"], placements=placements,
                   keep=i["keep"], max_steps=i["max_steps"], size=i["size"], seed=i["seed"], workers=step.options["workers"], progress=ctx.progress,
                   camera=camera)
 

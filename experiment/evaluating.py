@@ -11,6 +11,7 @@ from experiment.context import Context
 from experiment.server import policy_server
 from experiment.steps import Step
 from experiment.training import checkpoint_policy_path
+from libero_sim.placements import BENCHMARK
 
 SERVER_LOG = "server.log"
 
@@ -18,6 +19,7 @@ SERVER_LOG = "server.log"
 def eval_step(step: Step, ctx: Context) -> None:
     from evaluation.run import run_trials
     from libero_sim.camera_shift import NamedShift
+    from libero_sim.placements import NamedPlacement
     from trainer.policy_file import POLICY_FILE
 
     i = step.inputs
@@ -25,20 +27,22 @@ def eval_step(step: Step, ctx: Context) -> None:
     policy = run / POLICY_FILE if i["checkpoint"] is None else checkpoint_policy_path(run, i["checkpoint"])
     out = ctx.folder(step.key)
     shifts = [NamedShift.from_dict(s) for s in i.get("camera_shifts", [])]
+    placement = NamedPlacement.from_dict(i["placements"]) if "placements" in i else NamedPlacement(BENCHMARK)
     host, api_key = server_address(ctx)
     with policy_server(policy, out / SERVER_LOG, host=host, device=i["device"], api_key=api_key) as url:
-        specs = trial_specs(i["tasks"], i["trials_per_task"], [s.name for s in shifts] or ["none"], [(), *map(tuple, i.get("withhold", []))])
+        specs = trial_specs(i["tasks"], i["trials_per_task"], [s.name for s in shifts] or ["none"], [(), *map(tuple, i.get("withhold", []))],
+                            placement.name)
         run_trials(specs, out, server=url, seed=i["seed"],
                    clients=step.options["clients"], executor=ctx.executor, address=ctx.address, videos_per_task=i["videos_per_task"],
-                   max_steps=i["max_steps"], api_key=api_key, progress=ctx.progress, camera_shifts=shifts)
+                   max_steps=i["max_steps"], api_key=api_key, progress=ctx.progress, camera_shifts=shifts, placement=placement)
 
 
-def trial_specs(tasks: list[list], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]]) -> list:
+def trial_specs(tasks: list[list], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]], placements: str = BENCHMARK) -> list:
     """The trials of `tasks` ([suite, id] pairs, any suites) at each camera shift under each
-    withholding (() withholds nothing), in the protocol's order per task."""
+    withholding (() withholds nothing), from `placements`, in the protocol's order per task."""
     from evaluation.protocol import trial_specs as protocol_specs
 
-    return [spec for suite, task_id in tasks for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts, withhold)]
+    return [spec for suite, task_id in tasks for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts, withhold, placements)]
 
 
 def server_address(ctx: Context) -> tuple[str, str | None]:

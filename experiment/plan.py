@@ -15,14 +15,18 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from cache_schemas.errors import G3VLAError, read_json_file
 from experiment.spec import DatasetData, ExperimentSpec, RecordData, Task, Variant, record_from_dict, resolve_path
 from experiment.steps import Step, canonical_json
 from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant_recipe
+
+if TYPE_CHECKING:
+    from libero_sim.placements import NamedPlacement
 
 # Recipe keys that change how a run goes, not what it computes (trainer.train.resume_point ignores
 # them too): a spec that changes them keeps its runs.
@@ -65,6 +69,7 @@ def plan_experiment(spec: ExperimentSpec, out: Path) -> Plan:
     tasks = evaluation_tasks(spec)
     shifts = camera_shifts(spec, tasks)
     withhold = withheld_conditions(spec)
+    placement = evaluation_placement(spec, tasks)
     for variant in spec.variants:
         data_ref, root = _data(spec, variant, plan, Path(out))
         caches = _caches(spec, plan, data_ref, root)  # equal steps are planned once (Plan.add)
@@ -73,7 +78,7 @@ def plan_experiment(spec: ExperimentSpec, out: Path) -> Plan:
         checkpoints = checkpoints_of(spec, variant.name)
         for seed in spec.seeds:
             train = plan.add(_train_step(variant.name, seed, {**patched, "seed": seed}, cache, checkpoints, root))
-            evals = {k: plan.add(_eval_step(spec, train, k, tasks, shifts, withhold if k is None else [])).key for k in (None, *checkpoints)}
+            evals = {k: plan.add(_eval_step(spec, train, k, tasks, shifts, withhold if k is None else [], placement)).key for k in (None, *checkpoints)}
             plan.runs.append(Run(variant.name, seed, train.key, evals, canonical_json(data_ref)))
     return plan
 
@@ -106,8 +111,28 @@ def evaluation_tasks(spec: ExperimentSpec) -> tuple[Task, ...]:
     if len(set(tasks)) != len(tasks):
         raise G3VLAError("evaluation.tasks names a task twice")
     for suite, task_id in tasks:
-        trial_specs([suite], [task_id], spec.evaluation.trials_per_task)
+        trial_specs([suite], [task_id], spec.evaluation.trials_per_task, placements=spec.evaluation.placements)  # only benchmark's are counted
     return tasks
+
+
+def evaluation_placement(spec: ExperimentSpec, tasks: tuple[Task, ...]) -> dict[str, Any] | None:
+    """evaluation.placements resolved and checked on the tasks, as its name and rings (None: the init states)."""
+    from libero_sim.placements import BENCHMARK, EVALUATION_CHOICES
+
+    ev = spec.evaluation
+    named = _placements(ev.placements, ev.placement_radius, spec.folder, "evaluation", EVALUATION_CHOICES, tasks)
+    return None if named.name == BENCHMARK else named.as_dict()
+
+
+def _placements(text: str, radius: float | None, folder: Path, where: str, choices: tuple[str, ...], tasks: Sequence[Task]) -> NamedPlacement:
+    """`<where>.placements` (a choice, or a JSON file of rings looked up like the spec's other
+    paths) with `<where>.placement_radius`, checked on the tasks (libero_sim/placements.py)."""
+    from libero_sim.placements import check_on_tasks, resolve
+
+    named = resolve(_shift_path(text, folder), radius, f"{where}.placements", choices, radius_where=f"{where}.placement_radius")
+    check_on_tasks(named, list(tasks), f"{where}.placements")
+    return named
+
 
 
 def camera_shifts(spec: ExperimentSpec, tasks: tuple[Task, ...]) -> list[dict[str, Any]]:
@@ -137,7 +162,7 @@ def withheld_conditions(spec: ExperimentSpec) -> list[list[str]]:
 
 
 def _shift_path(text: str, folder: Path) -> str:
-    """A camera shift level as it is; a JSON file resolved like the spec's other paths."""
+    """A camera shift level (or a placements choice) as it is; a JSON file resolved like the spec's other paths."""
     return str(resolve_path(Path(text), folder)) if text.endswith(".json") else text
 
 
@@ -187,25 +212,31 @@ def _record_dict(data: RecordData) -> dict[str, Any]:
 def _record_step(data: RecordData, folder: Path) -> Step:
     from evaluation.protocol import IMAGE_SIZE
     from libero_sim.camera_shift import check_on_scenes, resolve_shift
-    from libero_sim.recorder import KEEP, MIN_EPISODE_FRAMES, PLACEMENTS, check_task
+    from libero_sim.placements import RECORDING_CHOICES
+    from libero_sim.recorder import KEEP, MIN_EPISODE_FRAMES, check_task
 
     tasks = [check_task(suite, task_id) for suite, task_id in data.tasks]
     if len(set(tasks)) != len(tasks):
         raise G3VLAError("data.record.tasks names a task twice")
-    if data.placements not in PLACEMENTS:
-        raise G3VLAError(f"data.record.placements {data.placements!r}: expected one of {', '.join(PLACEMENTS)}")
+    placement = _placements(data.placements, data.placement_radius, folder, "data.record", RECORDING_CHOICES, tasks)
     if data.keep not in KEEP:
         raise G3VLAError(f"data.record.keep {data.keep!r}: expected one of {', '.join(KEEP)}")
     if data.max_steps < MIN_EPISODE_FRAMES:
         raise G3VLAError(f"data.record.max_steps {data.max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames")
     # The recorded size is the evaluation's render size, so the policy trains on the images it is tested on.
-    inputs = {"tasks": [list(t) for t in tasks], "episodes_per_task": data.episodes_per_task, "placements": data.placements,
+    # A widened placement by its name and rings; fresh and benchmark by name, as keys had them before.
+    inputs = {"tasks": [list(t) for t in tasks], "episodes_per_task": data.episodes_per_task,
+              "placements": placement.name if placement.bands is None else placement.as_dict(),
               "keep": data.keep, "max_steps": data.max_steps, "seed": data.seed, "size": IMAGE_SIZE}
     camera = resolve_shift(_shift_path(data.camera_randomization, folder), "data.record.camera_randomization")
+    name = "libero"
     if camera.shift.moves:  # only then: the key of a fixed-camera recording stays what it was
         check_on_scenes(camera, tasks, "data.record.camera_randomization")
         inputs["camera"] = camera.as_dict()
-    return Step("record", "libero" if not camera.shift.moves else f"libero-camera-{camera.name}", inputs, options={"workers": data.workers})
+        name += f"-camera-{camera.name}"
+    if placement.bands is not None:
+        name += f"-placements-{placement.name}"
+    return Step("record", name, inputs, options={"workers": data.workers})
 
 
 def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Path) -> dict[str, Step]:
@@ -301,7 +332,7 @@ def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
 
 
 def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]],
-               withhold: list[list[str]]) -> Step:
+               withhold: list[list[str]], placement: dict[str, Any] | None) -> Step:
     ev = spec.evaluation
     trials = ev.trials_per_task if checkpoint is None or ev.checkpoint_trials_per_task is None else ev.checkpoint_trials_per_task
     inputs = {"train": train.key, "checkpoint": checkpoint, "tasks": [list(t) for t in tasks], "trials_per_task": trials,
@@ -310,5 +341,7 @@ def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks:
         inputs["camera_shifts"] = shifts
     if withhold:  # likewise: the key of an evaluation that withholds nothing stays what it was
         inputs["withhold"] = withhold
+    if placement is not None:  # and of one from the init states
+        inputs["placements"] = placement
     name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"
     return Step("eval", name, inputs, deps=(train.key,), options={"clients": ev.clients}, lane="eval")

@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from cache_schemas.errors import G3VLAError, read_json_file
+from libero_sim.placements import BENCHMARK, FRESH
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -28,7 +29,8 @@ class RecordData:
 
     tasks: tuple[Task, ...]
     episodes_per_task: int = 50
-    placements: str = "fresh"
+    placements: str = FRESH  # a choice of libero_sim/placements.py or a JSON file of rings
+    placement_radius: float | None = None  # wide placements' half-width (None: the default)
     keep: str = "successful"
     max_steps: int = 280
     seed: int = 0
@@ -90,6 +92,9 @@ class EvaluationSpec:
     # Each run's final policy is evaluated again with these cameras withheld (sent mid-grey, true K
     # and pose: evaluation/withhold.py), e.g. ["wrist", "agentview", "images"], on the same trials.
     withhold: tuple[str, ...] = ()
+    # Where every trial's objects start (libero_sim/placements.py): the init states, or the trial's own draw.
+    placements: str = BENCHMARK
+    placement_radius: float | None = None  # wide placements' half-width (None: the default)
 
 
 @dataclass(frozen=True)
@@ -196,6 +201,7 @@ def record_from_dict(value: Any, where: str) -> RecordData:
         tasks=tuple(parse_task(_str(t, f"{where}.tasks"), f"{where}.tasks") for t in tasks),
         episodes_per_task=_int(record.get("episodes_per_task", RecordData.episodes_per_task), f"{where}.episodes_per_task", 1),
         placements=_str(record.get("placements", RecordData.placements), f"{where}.placements"),
+        placement_radius=_optional_float(record.get("placement_radius"), f"{where}.placement_radius"),
         keep=_str(record.get("keep", RecordData.keep), f"{where}.keep"),
         max_steps=_int(record.get("max_steps", RecordData.max_steps), f"{where}.max_steps", 1),
         seed=_int(record.get("seed", RecordData.seed), f"{where}.seed", 0),
@@ -273,6 +279,8 @@ def _evaluation(value: Any) -> EvaluationSpec:
         else tuple(_str(v, "evaluation.checkpoint_variants") for v in _list(ev["checkpoint_variants"], "evaluation.checkpoint_variants")),
         camera_shifts=tuple(_str(v, "evaluation.camera_shifts") for v in _list(ev.get("camera_shifts", ["none"]), "evaluation.camera_shifts")),
         withhold=tuple(_str(v, "evaluation.withhold") for v in _list(ev.get("withhold", []), "evaluation.withhold")),
+        placements=_str(ev.get("placements", EvaluationSpec.placements), "evaluation.placements"),
+        placement_radius=_optional_float(ev.get("placement_radius"), "evaluation.placement_radius"),
     )
 
 
@@ -300,6 +308,14 @@ def _str(value: Any, where: str) -> str:
     if not isinstance(value, str) or not value:
         raise G3VLAError(f"{where}: expected a non-empty string, got {value!r}")
     return value
+
+
+def _optional_float(value: Any, where: str) -> float | None:
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise G3VLAError(f"{where}: expected a number, got {value!r}")
+    return float(value)
 
 
 def _int(value: Any, where: str, minimum: int) -> int:

@@ -7,11 +7,12 @@ frame, at the control frequency (20 fps): observation before the step, the actio
 depth are pinhole-upright; per-frame K and camera-to-world follow the camera contract, so a reader
 needs no flip for this source (stored_from_pinhole = none).
 
-Where the objects start (`placements`): `fresh` samples them with the environment's own reset (the
-task's BDDL regions through robosuite's placement sampler) from a seed of (recording seed, task,
-episode, attempt), never from one of the packaged init states that evaluation starts from; so an
-evaluation of a policy trained on it measures generalisation, not memorisation. `benchmark` starts
-from the packaged init states.
+Where the objects start (`placements`, libero_sim/placements.py): `fresh` samples them with the
+environment's own reset (the task's BDDL regions through robosuite's placement sampler) from a seed
+of (recording seed, task, episode, attempt), never from one of the packaged init states that
+evaluation starts from; so an evaluation of a policy trained on it measures generalisation, not
+memorisation. `wide` and placement files draw from the same seed with the regions widened, refused
+likewise; `benchmark` starts from the packaged init states.
 
 A recording is a list of episodes, each recorded on its own into a finalized one-episode dataset
 under `<root>.parts/` (by one process, or by N worker processes); when all are there, LeRobot's own
@@ -44,6 +45,7 @@ from tqdm.auto import tqdm
 from cache_schemas.errors import DatasetError
 from libero_sim import simulator
 from libero_sim.camera_shift import CameraMove, NamedShift, camera_record, check_on_scenes, draw
+from libero_sim.placements import BENCHMARK, FRESH, NamedPlacement, check_on_tasks, objects_start, resolve, widened
 from libero_sim.scripted_policy import GRIPPER_OPEN, LiveGeometry, PickPlaceGoal, ScriptedPickPlace, pick_place_goal
 from runtime.pool import TaskPool
 
@@ -203,7 +205,6 @@ def scripted_episode(
 
 
 
-PLACEMENTS = ("fresh", "benchmark")
 KEEP = ("successful", "all")
 MAX_ATTEMPTS = 10  # placements tried per episode under --keep successful before it is given up
 # A fresh placement closer than this (every object, metres) to a packaged init state's counts as
@@ -238,9 +239,14 @@ class Recording:
     keep: str = "successful"
     repo_id: str = "g3vla/libero_sim"
     camera: NamedShift = NamedShift("none")  # the agentview camera's randomization, drawn per episode attempt
+    # Where the objects start; the episodes' init_index already says fresh or benchmark.
+    placements: NamedPlacement = NamedPlacement(FRESH)
 
     def as_dict(self) -> dict:
-        return json.loads(json.dumps(asdict(self)))
+        d = json.loads(json.dumps(asdict(self)))
+        if self.placements.bands is None:  # fresh or benchmark: a request as written before widened placements
+            del d["placements"]
+        return d
 
 
 @dataclass(frozen=True)
@@ -250,7 +256,7 @@ class EpisodeResult:
     success: bool
     failures: int  # attempts that failed before the kept one
     placement_seed: int | None  # the fresh placement's env seed, None for a packaged init state
-    objects_start: dict[str, list[float]]  # free-body positions at the first frame
+    objects_start: dict[str, list[float]]  # free body -> [x, y, z, yaw] as placed (placements.objects_start)
     seconds: float
     camera: dict | None = None  # the moved camera as the simulator held it (camera_shift.camera_record); None: not moved
 
@@ -286,7 +292,7 @@ def task_episodes(tasks: Sequence[tuple[str, int]], per_task: int, placements: s
     states in order."""
     episodes = []
     for suite, task_id in tasks:
-        n_init = len(simulator.init_states(suite, task_id)) if placements == "benchmark" else 0
+        n_init = len(simulator.init_states(suite, task_id)) if placements == BENCHMARK else 0
         episodes += [Episode(suite, task_id, k, k % n_init if n_init else None) for k in range(per_task)]
     return episodes
 
@@ -298,7 +304,7 @@ def scheduled_episodes(suites: Sequence[str], episodes: int, seed: int, placemen
     for spec in episode_schedule(suites, episodes, seed):
         key = (spec.suite, spec.task_id)
         slot = seen[key] = seen.get(key, -1) + 1
-        out.append(Episode(spec.suite, spec.task_id, slot, spec.init_index if placements == "benchmark" else None))
+        out.append(Episode(spec.suite, spec.task_id, slot, spec.init_index if placements == BENCHMARK else None))
     return out
 
 
@@ -378,11 +384,12 @@ class EpisodeRecorder:
         if env_seed is None:
             placed = place_from_init_state(env, episode.suite, episode.task_id, episode.init_index, self.recording.seed, camera)
         else:
-            placed = place_fresh(env, env_seed, camera)
+            with widened(env, self.recording.placements.bands):
+                placed = place_fresh(env, env_seed, camera)
         start = env.get_sim_state()
         if env_seed is not None and (same := matching_init_state(env, start, episode.suite, episode.task_id)) is not None:
             raise RuntimeError(f"{episode.name}: the fresh placement of seed {env_seed} is packaged init state {same}")
-        objects = {b: p.round(6).tolist() for b, p in simulator.free_body_positions(env, start).items()}
+        objects = objects_start(env)
         obs = settle(env, placed)
         task = simulator.task_language(episode.suite, episode.task_id)
         frames = []
@@ -436,7 +443,7 @@ def record_libero(
     *,
     tasks: Sequence[tuple[str, int]] | None = None,
     episodes_per_task: int | None = None,
-    placements: str = "fresh",
+    placements: str | NamedPlacement = FRESH,
     keep: str = "successful",
     workers: int = 1,
     camera: NamedShift = NamedShift("none"),
@@ -448,10 +455,11 @@ def record_libero(
     "successful" a failed episode is tried again from a new fresh placement (up to MAX_ATTEMPTS;
     benchmark placements have one each, and a failure there is dropped); "all" keeps every episode.
     `camera` moves the agentview camera once per episode attempt, drawn from the recording seed and
-    the attempt, after the placement (libero_sim.camera_shift).
+    the attempt, after the placement (libero_sim.camera_shift). `placements` is a choice's name
+    (`wide` at its default radius) or a resolved one (libero_sim.placements).
     """
-    if placements not in PLACEMENTS:
-        raise DatasetError(f"--placements {placements!r}: expected one of {', '.join(PLACEMENTS)}")
+    if isinstance(placements, str):
+        placements = resolve(placements, None, "--placements")
     if keep not in KEEP:
         raise DatasetError(f"--keep {keep!r}: expected one of {', '.join(KEEP)}")
     if max_steps < MIN_EPISODE_FRAMES:
@@ -461,15 +469,17 @@ def record_libero(
     if tasks is not None:
         if episodes_per_task is None or episodes_per_task < 1:
             raise DatasetError("--episodes-per-task must be at least 1")
-        plan = task_episodes([check_task(s, t) for s, t in tasks], episodes_per_task, placements)
+        plan = task_episodes([check_task(s, t) for s, t in tasks], episodes_per_task, placements.name)
     else:
         if episodes < 1:
             raise DatasetError(f"--episodes {episodes}: need at least 1")
         for suite in suites:
             check_suite(suite)
-        plan = scheduled_episodes(suites, episodes, seed, placements)
-    check_on_scenes(camera, sorted({(e.suite, e.task_id) for e in plan}), "--camera-randomization")
-    recording = Recording(tuple(plan), max_steps=max_steps, size=size, seed=seed, keep=keep, repo_id=repo_id, camera=camera)
+        plan = scheduled_episodes(suites, episodes, seed, placements.name)
+    scenes = sorted({(e.suite, e.task_id) for e in plan})
+    check_on_scenes(camera, scenes, "--camera-randomization")
+    check_on_tasks(placements, scenes, "--placements")
+    recording = Recording(tuple(plan), max_steps=max_steps, size=size, seed=seed, keep=keep, repo_id=repo_id, camera=camera, placements=placements)
     return record(root, recording, workers=workers, progress=progress)
 
 

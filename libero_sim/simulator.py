@@ -204,6 +204,14 @@ def task_objects(suite: str, task_id: int) -> dict[str, list[str]]:
     return {category: list(names) for category, names in _problem(suite, task_id)["objects"].items()}
 
 
+def object_classes() -> set[str]:
+    """Every object class LIBERO can put in a scene (its registry: "basket", "cream_cheese", ...)."""
+    _libero()
+    from libero.libero.envs.objects import get_object_dict
+
+    return set(get_object_dict())
+
+
 def task_instructions(suite: str, task_id: int) -> tuple[str, ...]:
     """Every name of a task's instruction: the one from its task file name (what LIBERO's benchmark
     and openpi's evaluation send) and its BDDL file's `:language`, when that differs."""

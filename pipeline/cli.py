@@ -12,6 +12,7 @@ from pathlib import Path
 import click
 
 from cache_schemas.errors import OneLineGroup, exit_on_user_error
+from libero_sim.placements import DEFAULT_RADIUS_M
 
 
 @click.group(cls=OneLineGroup)
@@ -25,8 +26,11 @@ def main() -> None:
 @click.option("--episodes-per-task", type=click.IntRange(min=1), default=None, help="Episodes of each of --tasks.")
 @click.option("--episodes", type=click.IntRange(min=1), default=2, show_default=True, help="Episodes to record, cycling over the pick-and-place tasks of --suites.")
 @click.option("--suites", default="libero_object,libero_spatial", show_default=True)
-@click.option("--placements", type=click.Choice(["fresh", "benchmark"]), default="fresh", show_default=True,
-              help="fresh: objects placed by the env's own seeded reset, never a packaged init state (which evaluation uses); benchmark: the packaged init states.")
+@click.option("--placements", default="fresh", show_default=True, metavar="fresh|benchmark|wide|RINGS.json",
+              help="fresh: objects placed by the env's own seeded reset, never a packaged init state (which evaluation uses); benchmark: the "
+                   "packaged init states; wide: every movable object within --placement-radius of its region's centre, any yaw; or a JSON file of rings.")
+@click.option("--placement-radius", type=float, default=None, metavar="METRES",
+              help=f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].")
 @click.option("--keep", type=click.Choice(["successful", "all"]), default="successful", show_default=True,
               help="successful: a failed episode is tried again from a new placement; all: every episode is kept.")
 @click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Recording processes.")
@@ -37,15 +41,17 @@ def main() -> None:
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
 def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: int | None, episodes: int, suites: str, placements: str,
-                      keep: str, workers: int, camera: str, max_steps: int, seed: int, quiet: bool) -> None:
+                      placement_radius: float | None, keep: str, workers: int, camera: str, max_steps: int, seed: int, quiet: bool) -> None:
     """Record scripted LIBERO demonstrations in the simulator into a LeRobot v3 dataset (skipped if
     it exists; an interrupted recording resumes)."""
     from cache_schemas.lerobot_dataset import is_lerobot_dataset
+    from libero_sim import placements as placement_choices
     from libero_sim.camera_shift import resolve_shift
     from libero_sim.recorder import parse_tasks, record_libero
     from pipeline.datasets import embedded_root
 
     shift = resolve_shift(camera, "--camera-randomization")
+    where = placement_choices.resolve(placements, placement_radius, "--placements")
     root = out or embedded_root("libero")
     if is_lerobot_dataset(root):
         click.echo(f"dataset already recorded at {root}; delete it to record again", err=True)
@@ -54,7 +60,7 @@ def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: in
             raise click.UsageError("--episodes-per-task needs --tasks")
         record_libero(root, episodes=episodes, suites=tuple(suites.split(",")), max_steps=max_steps, seed=seed, progress=not quiet,
                       tasks=parse_tasks(tasks) if tasks is not None else None, episodes_per_task=1 if episodes_per_task is None else episodes_per_task,
-                      placements=placements, keep=keep, workers=workers, camera=shift)
+                      placements=where, keep=keep, workers=workers, camera=shift)
     click.echo(str(root))
 
 

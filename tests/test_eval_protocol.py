@@ -65,10 +65,10 @@ def test_protocol_constants() -> None:
     assert [s.key[:3] for s in specs] == [("libero_object", 0, 0), ("libero_object", 0, 1), ("libero_object", 3, 0), ("libero_object", 3, 1)]
     assert {s.camera_shift for s in specs} == {"none"}
     shifted = protocol.trial_specs(["libero_object"], [0], 2, ["none", "large"])  # each trial at each shift, a task's together
-    assert [s.key for s in shifted] == [("libero_object", 0, 0, "none", ()), ("libero_object", 0, 1, "none", ()),
-                                        ("libero_object", 0, 0, "large", ()), ("libero_object", 0, 1, "large", ())]
+    assert [s.key for s in shifted] == [("libero_object", 0, 0, "none", (), "benchmark"), ("libero_object", 0, 1, "none", (), "benchmark"),
+                                        ("libero_object", 0, 0, "large", (), "benchmark"), ("libero_object", 0, 1, "large", (), "benchmark")]
     withheld = protocol.trial_specs(["libero_object"], [0], 1, ["none"], [(), ("wrist",)])  # each trial under each withholding
-    assert [s.key for s in withheld] == [("libero_object", 0, 0, "none", ()), ("libero_object", 0, 0, "none", ("wrist",))]
+    assert [s.key for s in withheld] == [("libero_object", 0, 0, "none", (), "benchmark"), ("libero_object", 0, 0, "none", ("wrist",), "benchmark")]
     assert all(s.init_state == s.trial for s in specs)
     with pytest.raises(protocol.EvaluationError):
         protocol.trial_specs(["libero_object"], [10], 1)

@@ -88,7 +88,7 @@ def _distance_to_packaged(suite: str, task_id: int, objects: dict[str, list[floa
     env = simulator.make_model_env(suite, task_id)
     try:
         return min(
-            max(float(np.linalg.norm(np.asarray(objects[b]) - p)) for b, p in simulator.free_body_positions(env, state).items())
+            max(float(np.linalg.norm(np.asarray(objects[b][:3]) - p)) for b, p in simulator.free_body_positions(env, state).items())
             for state in simulator.init_states(suite, task_id)
         )
     finally:
