@@ -15,6 +15,7 @@ Every user-facing failure is a one-line `error: ...` on stderr and exit status 1
 from __future__ import annotations
 
 import json
+import math
 import os
 import signal
 from pathlib import Path
@@ -79,6 +80,8 @@ def libero(server, suites, tasks, trials_per_task, seed, clients, executor, addr
     from libero_sim import placements as placement_choices
     from libero_sim.camera_shift import check_on_scenes, resolve_shifts
 
+    if not math.isfinite(connect_timeout):  # click's range lets NaN through
+        raise protocol.EvaluationError(f"--connect-timeout takes seconds; got {connect_timeout}")
     # SIGTERM unwinds like Ctrl-C, so client processes are stopped and the results file closed.
     signal.signal(signal.SIGTERM, _interrupt)
     shifts = resolve_shifts(camera_shifts, "--camera-shift")

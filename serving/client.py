@@ -44,6 +44,8 @@ class PolicyClient:
         self.metadata: dict[str, Any] = codec.unpackb(first)
 
     def _connect(self, headers: dict | None, timeout_s: float) -> ClientConnection:
+        if not timeout_s >= 0:  # NaN too: a deadline never reached would retry forever
+            raise ValueError(f"connect_timeout_s must be a number of seconds >= 0; got {timeout_s}")
         deadline = time.monotonic() + timeout_s
         wait, longest = CONNECT_BACKOFF_S
         while True:

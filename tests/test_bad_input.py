@@ -249,3 +249,13 @@ def test_recording_nothing_is_refused(tmp_path, args):
     result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "d"), "--quiet", *args])
     assert_one_line_error(result.exit_code, result.stderr, "is not in the range x>=1")
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize(("value", "needle"), [("nan", "--connect-timeout takes seconds; got nan"), ("-1", "-1.0 is not in the range 0<=x<=86400")])
+def test_a_connect_timeout_that_is_no_duration_is_refused(tmp_path, value, needle):
+    """NaN passes click's range check, and a deadline of NaN is never reached: the client would retry forever."""
+    from evaluation.cli import main as eval_main
+
+    result = CliRunner().invoke(eval_main, ["libero", "--connect-timeout", value, "--suites", "libero_object", "--out", str(tmp_path / "e"), "--quiet"])
+    assert_one_line_error(result.exit_code, result.stderr, needle)
+    assert not any(tmp_path.iterdir())
