@@ -28,7 +28,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 # (indent, label, "module:function") rows of each table.
 EVAL_PARTS = [
-    (0, "trial start (soft reset, init state, 10 wait steps)", "libero_sim.recorder:start_episode"),
+    (0, "trial start (soft reset, init state, 10 wait steps)", "evaluation.trial:start_trial"),
     (0, "env.step (policy steps and wait steps)", "robosuite.environments.base:MujocoEnv.step"),
     (1, "physics (MjSim.step: MuJoCo substeps)", "robosuite.utils.binding_utils:MjSim.step"),
     (1, "controller (OSC, per substep)", "robosuite.robots.single_arm:SingleArm.control"),
@@ -50,8 +50,8 @@ RECORD_PARTS = [
     (0, "fresh-placement check against the init states", "libero_sim.recorder:matching_init_state"),
     (0, "writing the episode (LeRobot)", "libero_sim.recorder:write_part"),
     (1, "add_frame (frames to PNG files)", "lerobot.datasets.lerobot_dataset:LeRobotDataset.add_frame"),
-    (1, "save_episode (encoding, parquet)", "lerobot.datasets.lerobot_dataset:LeRobotDataset.save_episode"),
-    (2, "video encoding (RGB AV1, depth HEVC)", "lerobot.datasets.video_utils:encode_video_frames"),
+    # LeRobot encodes the videos (RGB AV1, depth HEVC) in worker processes, which cProfile does not see.
+    (1, "save_episode (waiting for the encoders, parquet)", "lerobot.datasets.lerobot_dataset:LeRobotDataset.save_episode"),
 ]
 
 
