@@ -80,6 +80,7 @@ def main() -> None:
     with args.out.open("a") as out:
         if not lines:
             out.write(json.dumps(request) + "\n")
+            lines.append(request)
         for suite, task_id in tasks:
             todo = [k for k in range(args.episodes_per_task) if (suite, task_id, k) not in done]
             if not todo:
