@@ -3,6 +3,7 @@ exit non-zero instead of showing a traceback."""
 
 import functools
 import json
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -100,3 +101,14 @@ class OneLineCommand(_OneLineUsageErrors, click.Command):
 
 class OneLineGroup(_OneLineUsageErrors, click.Group):
     """A group whose subcommands' argument errors, raised up to its `main`, are one line too."""
+
+
+class FiniteFloatRange(click.FloatRange):
+    """click's FloatRange, refusing NaN and infinities too: NaN passes every range comparison, and a
+    NaN timeout or count would make its user wait forever or compute nonsense."""
+
+    def convert(self, value: Any, param: click.Parameter | None, ctx: click.Context | None) -> Any:
+        number = super().convert(value, param, ctx)
+        if not math.isfinite(number):
+            self.fail(f"{number} is not a finite number", param, ctx)
+        return number

@@ -15,14 +15,13 @@ Every user-facing failure is a one-line `error: ...` on stderr and exit status 1
 from __future__ import annotations
 
 import json
-import math
 import os
 import signal
 from pathlib import Path
 
 import click
 
-from cache_schemas.errors import OneLineGroup, exit_on_user_error
+from cache_schemas.errors import FiniteFloatRange, OneLineGroup, exit_on_user_error
 from evaluation import protocol
 from libero_sim.placements import DEFAULT_RADIUS_M
 
@@ -66,7 +65,7 @@ def _interrupt(signum: int, frame: object) -> None:
                    "within --placement-radius of each region's centre with any yaw (wide), or in a JSON file's rings.")
 @click.option("--placement-radius", type=float, default=None, metavar="METRES", help=f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].")
 @click.option("--api-key", default=lambda: os.environ.get("G3VLA_API_KEY"), help="Sent as 'Authorization: Api-Key KEY' [env G3VLA_API_KEY].")
-@click.option("--connect-timeout", default=120.0, show_default=True, type=click.FloatRange(0, 86400),
+@click.option("--connect-timeout", default=120.0, show_default=True, type=FiniteFloatRange(0, 86400),
               help="Seconds a client waits for the server to accept a connection (at a trial's start, or after one dropped: "
                    "the trial then runs again from its start); past it the run stops.")
 @click.option("--quiet", is_flag=True, help="No progress bar.")
@@ -80,8 +79,6 @@ def libero(server, suites, tasks, trials_per_task, seed, clients, executor, addr
     from libero_sim import placements as placement_choices
     from libero_sim.camera_shift import check_on_scenes, resolve_shifts
 
-    if not math.isfinite(connect_timeout):  # click's range lets NaN through
-        raise protocol.EvaluationError(f"--connect-timeout takes seconds; got {connect_timeout}")
     # SIGTERM unwinds like Ctrl-C, so client processes are stopped and the results file closed.
     signal.signal(signal.SIGTERM, _interrupt)
     shifts = resolve_shifts(camera_shifts, "--camera-shift")

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import click
 
-from cache_schemas.errors import OneLineGroup, exit_on_user_error
+from cache_schemas.errors import FiniteFloatRange, OneLineGroup, exit_on_user_error
 from libero_sim.placements import DEFAULT_RADIUS_M
 
 
@@ -137,7 +137,7 @@ def _teacher_help() -> str:
 @click.option("--executor", default="local", type=click.Choice(["serial", "local", "ray"]), show_default=True, help="serial: every step in this process, one shard at a time (for debugging); local: stage processes on this machine; ray: a Ray cluster.")
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option("--workers", default=None, type=click.IntRange(min=1), help="CPU worker processes (local; default one per core) or Ray workers (default: one per GPU, else one per CPU).")
-@click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=click.FloatRange(min=0))
+@click.option("--num-gpus-per-worker", default=0.0, show_default=True, type=FiniteFloatRange(min=0))
 @click.option("--repair", is_flag=True, help="First verify the cache and rebuild its damaged shards (g3vla-cache verify).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error

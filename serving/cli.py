@@ -20,7 +20,7 @@ from typing import Any
 
 import click
 
-from cache_schemas.errors import OneLineCommand, exit_on_user_error
+from cache_schemas.errors import FiniteFloatRange, OneLineCommand, exit_on_user_error
 from serving.server import DEFAULT_MAX_INFLIGHT_BYTES, DEFAULT_MAX_MESSAGE_BYTES, ServerConfig, run_server
 
 
@@ -57,7 +57,7 @@ def load(policy: str, device: str) -> Any:
 @click.option("--port", type=click.IntRange(0, 65535), default=8000, show_default=True, help="Port; 0 picks a free one.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N, auto.")
 @click.option("--api-key", default=None, help="Refuse connections without the header 'Authorization: Api-Key KEY'.")
-@click.option("--batch-window-ms", type=click.FloatRange(min=0), default=5.0, show_default=True, help="How long a batch waits for more requests.")
+@click.option("--batch-window-ms", type=FiniteFloatRange(min=0), default=5.0, show_default=True, help="How long a batch waits for more requests.")
 @click.option("--max-batch", type=click.IntRange(min=1), default=16, show_default=True, help="Largest batch; 1 turns batching off.")
 @click.option("--max-message-bytes", type=click.IntRange(min=1024), default=DEFAULT_MAX_MESSAGE_BYTES, show_default=True, help="Larger requests are refused (connection closed, code 1009).")
 @click.option("--max-inflight-bytes", type=click.IntRange(min=1024), default=DEFAULT_MAX_INFLIGHT_BYTES, show_default=True,

@@ -251,11 +251,23 @@ def test_recording_nothing_is_refused(tmp_path, args):
     assert not any(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize(("value", "needle"), [("nan", "--connect-timeout takes seconds; got nan"), ("-1", "-1.0 is not in the range 0<=x<=86400")])
+@pytest.mark.parametrize(("value", "needle"), [("nan", "'--connect-timeout': nan is not a finite number"), ("-1", "-1.0 is not in the range 0<=x<=86400")])
 def test_a_connect_timeout_that_is_no_duration_is_refused(tmp_path, value, needle):
-    """NaN passes click's range check, and a deadline of NaN is never reached: the client would retry forever."""
+    """NaN passes click's own range check, and a deadline of NaN is never reached: the client would retry forever."""
     from evaluation.cli import main as eval_main
 
     result = CliRunner().invoke(eval_main, ["libero", "--connect-timeout", value, "--suites", "libero_object", "--out", str(tmp_path / "e"), "--quiet"])
     assert_one_line_error(result.exit_code, result.stderr, needle)
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.parametrize("value", ["nan", "inf"])
+def test_a_float_option_that_is_not_finite_is_refused(tmp_path, value):
+    """Every float option goes through FiniteFloatRange: the serving batch window and the build's GPUs per worker too."""
+    from serving.cli import main as serve_main
+
+    served = CliRunner().invoke(serve_main, ["--policy", "scripted", "--batch-window-ms", value])
+    assert_one_line_error(served.exit_code, served.stderr, f"'--batch-window-ms': {value} is not a finite number")
+    built = CliRunner().invoke(main, ["build", "--dataset", str(tmp_path), "--out", str(tmp_path / "c"), "--num-gpus-per-worker", value])
+    assert_one_line_error(built.exit_code, built.stderr, f"'--num-gpus-per-worker': {value} is not a finite number")
+    assert not (tmp_path / "c").exists()

@@ -164,7 +164,7 @@ def test_a_ray_worker_that_does_not_see_the_cache_names_its_node(tmp_path):
 
 def test_a_gpu_count_that_is_not_finite_is_one_line(tmp_path):
     result = CliRunner().invoke(main, ["--cache", str(tmp_path / "cache"), "--executor", "ray", "--gpus-per-worker", "nan"])
-    assert result.exit_code == 1 and result.stderr.strip() == "error: --gpus-per-worker nan: a number of GPUs must be finite"
+    assert result.exit_code == 1 and result.stderr.strip() == "error: Invalid value for '--gpus-per-worker': nan is not a finite number"
 
 
 @slow

@@ -7,12 +7,11 @@ starts N ranks on this machine itself.
 
 from __future__ import annotations
 
-import math
 from pathlib import Path
 
 import click
 
-from cache_schemas.errors import G3VLAError, OneLineCommand, exit_on_user_error
+from cache_schemas.errors import FiniteFloatRange, G3VLAError, OneLineCommand, exit_on_user_error
 
 
 @click.command(cls=OneLineCommand, context_settings={"help_option_names": ["-h", "--help"]})
@@ -34,7 +33,7 @@ from cache_schemas.errors import G3VLAError, OneLineCommand, exit_on_user_error
 @click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
               help="local: --nproc ranks on this machine; ray: --nproc Ray Train workers, on a cluster with --address.")
 @click.option("--address", default=None, help="ray: the cluster to join (e.g. auto); default: a Ray started here.")
-@click.option("--gpus-per-worker", type=click.FloatRange(min=0), default=0, show_default=True, help="ray: GPUs of each worker (0: CPU workers).")
+@click.option("--gpus-per-worker", type=FiniteFloatRange(min=0), default=0, show_default=True, help="ray: GPUs of each worker (0: CPU workers).")
 @click.option("--fsdp", is_flag=True, help="Shard parameters, gradients and optimiser state over the ranks (FSDP); checkpoints are sharded.")
 @click.option("--workers", type=click.IntRange(min=0), default=None, help="DataLoader workers (default: the recipe's).")
 @click.option("--seed", type=click.IntRange(min=0), default=None, help="Override the recipe's seed.")
@@ -70,8 +69,6 @@ def _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no
     from trainer.recipe import DEFAULT_RECIPE, load_recipe, with_overrides
     from trainer.train import RunConfig, train
 
-    if not math.isfinite(gpus_per_worker):
-        raise G3VLAError(f"--gpus-per-worker {gpus_per_worker}: a number of GPUs must be finite")
     recipe = load_recipe(recipe_file if recipe_file is not None else DEFAULT_RECIPE[policy or "small"])
     if pretrained is not None and (policy or recipe.policy) != "pi0":
         raise G3VLAError("--pretrained is for --policy pi0")
