@@ -4,6 +4,7 @@
                          [--trials-per-task N] [--seeds N] [--executor local|ray [--address auto]] [--num-gpus G]
                          [--parallel] [--quiet]
     g3vla-experiment report DIR [--json]
+    g3vla-experiment results RECORDS [--out docs/results.md] [--specs DIR]
 
 Every user error is one `error: ...` line and exit status 1, found before any step runs.
 """
@@ -95,6 +96,21 @@ def report_cmd(out: Path, as_json: bool) -> None:
 
     summary = write_report(out)
     click.echo(json.dumps(summary, indent=2) if as_json else format_markdown(summary))
+
+
+@main.command("results")
+@click.argument("records", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="RECORDS")
+@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=Path("docs/results.md"), show_default=True,
+              help="The document; its figures go into the folder of the same name without the suffix.")
+@click.option("--specs", type=click.Path(path_type=Path, file_okay=False, exists=True), default=None,
+              help="Folder of the experiment specs, <experiment>.json [default: RECORDS' parent].")
+@exit_on_user_error
+def results_cmd(records: Path, out: Path, specs: Path | None) -> None:
+    """Write the results document and its figures from committed trial records: RECORDS/<experiment>/<variant>-seed<k>/results.jsonl."""
+    from experiment.results_document import write_document
+
+    write_document(records, out, specs)
+    click.echo(str(out))
 
 
 if __name__ == "__main__":

@@ -31,23 +31,23 @@ def write_report(out: Path) -> dict[str, Any]:
     return summary
 
 
-def _interval(ci: list[float]) -> str:
+def interval(ci: list[float]) -> str:
     return f"[{ci[0]:.1%}, {ci[1]:.1%}]"
 
 
-def _seeds(spread: dict[str, Any]) -> str:
+def seeds_cell(spread: dict[str, Any]) -> str:
     if not spread["seeds"]:
         return "-"
     sd = f" ± {spread['sd']:.1%}" if spread["sd"] is not None else ""
     return f"{spread['mean']:.1%}{sd} ({spread['seeds']} seed{'s' if spread['seeds'] > 1 else ''})"
 
 
-def _difference(diff: dict[str, Any] | None) -> str:
+def difference_cell(diff: dict[str, Any] | None) -> str:
     return "-" if diff is None else f"{diff['difference']:+.1%} [{diff['ci95'][0]:+.1%}, {diff['ci95'][1]:+.1%}]"
 
 
-def _paired(diff: dict[str, Any] | None) -> str:
-    return "-" if diff is None else f"{_difference(diff)} ({diff['only_a']}:{diff['only_b']} of {diff['pairs']})"
+def paired_cell(diff: dict[str, Any] | None) -> str:
+    return "-" if diff is None else f"{difference_cell(diff)} ({diff['only_a']}:{diff['only_b']} of {diff['pairs']})"
 
 
 def format_markdown(summary: dict[str, Any]) -> str:
@@ -67,9 +67,9 @@ def format_markdown(summary: dict[str, Any]) -> str:
             continue
         p = v["pooled"]
         other = "" if v["vs_baseline"] is None or v["baseline"] == summary["baseline"] else f" vs {v['baseline']}"
-        cells = [v["name"] + ("" if v["complete"] else " (partial)"), f"{p['successes']}/{p['trials']} ({p['rate']:.1%})", _interval(p["ci95"]),
-                 _seeds(v["over_seeds"]), _difference(v["vs_baseline"]) + other, _paired(v["vs_baseline_paired"]) + other]
-        cells += [f"{by_task[t]['successes']}/{by_task[t]['trials']} {_interval(by_task[t]['ci95'])}" if t in by_task else "-" for t in tasks]
+        cells = [v["name"] + ("" if v["complete"] else " (partial)"), f"{p['successes']}/{p['trials']} ({p['rate']:.1%})", interval(p["ci95"]),
+                 seeds_cell(v["over_seeds"]), difference_cell(v["vs_baseline"]) + other, paired_cell(v["vs_baseline_paired"]) + other]
+        cells += [f"{by_task[t]['successes']}/{by_task[t]['trials']} {interval(by_task[t]['ci95'])}" if t in by_task else "-" for t in tasks]
         lines.append("| " + " | ".join(cells) + " |")
     lines += ["", f"Difference to the baseline (the baseline trained on the same data): {summary['difference_method']}.",
               f"Paired: {summary['paired_method']}; (k:m of n) counts the n matched trials that only the variant (k) or only the "
@@ -91,7 +91,7 @@ def format_markdown(summary: dict[str, Any]) -> str:
     if checkpointed:
         lines += ["", "## Success by training step", "", "| variant | step | success | 95% Wilson |", "|---|---|---|---|"]
         for v in checkpointed:
-            lines += [f"| {v['name']} | {c['step']} | {c['successes']}/{c['trials']} ({c['rate']:.1%}) | {_interval(c['ci95'])} |" for c in v["checkpoints"]]
+            lines += [f"| {v['name']} | {c['step']} | {c['successes']}/{c['trials']} ({c['rate']:.1%}) | {interval(c['ci95'])} |" for c in v["checkpoints"]]
     lines += ["", "## Steps", "", "Wall time of the attempt that finished each step (an interrupted attempt's time is not counted).", "",
               "| step | folder | status | wall |", "|---|---|---|---|"]
     for s in summary["steps"]:
@@ -106,7 +106,7 @@ def _blind_notes(summary: dict[str, Any]) -> list[str]:
     for b in summary.get("blind_controls", []):
         p = b["pooled"]
         said = (f"Blind control: {b['variant']} (every image a constant) succeeds in {p['successes']}/{p['trials']} ({p['rate']:.1%}), "
-                f"{_difference(b['vs_baseline'])} against {b['baseline']}")
+                f"{difference_cell(b['vs_baseline'])} against {b['baseline']}")
         if b["images_matter"]:
             lines += [f"{said}: the images matter on these trials.", ""]
         else:
@@ -124,9 +124,9 @@ def _withheld_table(summary: dict[str, Any]) -> list[str]:
     lines = ["## Success with cameras withheld", "", "A withheld camera is sent as a mid-grey image with its true K and pose.", "",
              "| variant | withheld | success | 95% Wilson | over seeds (mean ± sd) | vs nothing withheld, paired [95%] |", "|---|---|---|---|---|---|"]
     for v, w in rows:
-        seeds = _seeds(w["seeds"]["spread"]) if w["seeds"] else "-"
-        lines.append(f"| {v['name']} | {w['name']} | {w['successes']}/{w['trials']} ({w['rate']:.1%}) | {_interval(w['ci95'])} | {seeds} | "
-                     f"{_paired(w['vs_nothing_withheld_paired'])} |")
+        seeds = seeds_cell(w["seeds"]["spread"]) if w["seeds"] else "-"
+        lines.append(f"| {v['name']} | {w['name']} | {w['successes']}/{w['trials']} ({w['rate']:.1%}) | {interval(w['ci95'])} | {seeds} | "
+                     f"{paired_cell(w['vs_nothing_withheld_paired'])} |")
     return [*lines, ""]
 
 
@@ -137,7 +137,7 @@ def _shift_table(summary: dict[str, Any]) -> list[str]:
     lines = ["## Success by camera shift", "", f"| variant | {head} |", "|---|" + "---|" * len(shifts)]
     for v in summary["variants"]:
         rows = [v["by_shift"].get(name) for name in shifts]
-        cells = ["-" if r is None else f"{r['successes']}/{r['trials']} {_interval(r['ci95'])}" for r in rows]
+        cells = ["-" if r is None else f"{r['successes']}/{r['trials']} {interval(r['ci95'])}" for r in rows]
         lines.append(f"| {v['name']} | " + " | ".join(cells) + " |")
     compared = [v for v in summary["variants"] if v["vs_baseline_by_shift"]]
     if compared:
@@ -145,6 +145,6 @@ def _shift_table(summary: dict[str, Any]) -> list[str]:
                   f"| variant | interval | {head} |", "|---|---|" + "---|" * len(shifts)]
         for v in compared:
             pair = f"{v['name']} - {v['baseline']}"
-            lines.append(f"| {pair} | paired | " + " | ".join(_paired(v["vs_baseline_paired_by_shift"].get(name)) for name in shifts) + " |")
-            lines.append(f"| {pair} | Newcombe | " + " | ".join(_difference(v["vs_baseline_by_shift"].get(name)) for name in shifts) + " |")
+            lines.append(f"| {pair} | paired | " + " | ".join(paired_cell(v["vs_baseline_paired_by_shift"].get(name)) for name in shifts) + " |")
+            lines.append(f"| {pair} | Newcombe | " + " | ".join(difference_cell(v["vs_baseline_by_shift"].get(name)) for name in shifts) + " |")
     return [*lines, ""]

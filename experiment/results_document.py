@@ -1,0 +1,348 @@
+"""The results document (docs/results.md) and its figures, from committed records alone:
+`g3vla-experiment results experiments/results --out docs/results.md`.
+
+The records folder holds one folder per experiment, named as its spec (`experiments/<name>.json`),
+with one `g3vla-eval` output folder per variant and training seed (`<variant>-seed<k>/`:
+results.jsonl, run.json), and folders of the scripted policy's episode lines
+(`python -m libero_sim.scripted_success`: a results.jsonl whose first line is the request). Every
+number comes from the statistics the reports share (evaluation/report.py for rates,
+evaluation/compare.py for paired and unpaired differences, evaluation/stats.py underneath), and
+every figure from experiment/figures.py, so the document says what the records say; a test
+regenerates it and compares."""
+
+from __future__ import annotations
+
+import json
+import re
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cache_schemas.errors import G3VLAError
+from evaluation import report as eval_report
+from evaluation.compare import compare
+from evaluation.results import RESULTS, withheld
+from evaluation.seeds import SEED_FIELD, read_seeds
+from evaluation.stats import rate
+from evaluation.withhold import in_order, label
+from experiment.figures import ablation_figure, camera_shift_figure
+from experiment.report import difference_cell, interval, paired_cell, seeds_cell
+from experiment.spec import ExperimentSpec, Variant, load_spec
+from experiment.steps import canonical_json
+from experiment.variants import is_baseline, variant_cache
+
+SEED_FOLDER = re.compile(r"^(?P<variant>.+)-seed(?P<seed>\d+)$")
+COMMAND = "g3vla-experiment results"
+
+
+@dataclass(frozen=True)
+class RecordedExperiment:
+    """An experiment's committed evaluation folders, by variant and training seed."""
+
+    name: str
+    spec: ExperimentSpec | None  # None: no spec of that name
+    folders: dict[str, dict[int, Path]]  # variant -> seed -> folder; variants in the spec's order, then by name
+
+    def seed_folders(self, variant: str, seeds: list[int]) -> list[Path]:
+        return [self.folders[variant][s] for s in seeds]
+
+
+@dataclass(frozen=True)
+class Comparison:
+    """Policy a against policy b on the seeds both were evaluated with."""
+
+    a: str
+    b: str
+    seeds: list[int]
+    twins_only: bool
+    about: str  # what the comparison is, in words
+
+
+def write_document(records: Path, out: Path, specs: Path | None = None) -> str:
+    """Write `out` and its figures (in the folder named as `out` without its suffix); return the text."""
+    records, out = Path(records), Path(out)
+    specs = records.parent if specs is None else Path(specs)
+    experiments, scripted = read_records(records, specs)
+    if not experiments and not scripted:
+        raise G3VLAError(f"{records} holds no trial records (<experiment>/<variant>-seed<k>/{RESULTS}) and no scripted episode lines")
+    figures = out.with_suffix("")
+    figures.mkdir(parents=True, exist_ok=True)
+    lines = _preamble(records)
+    for experiment in experiments:
+        lines += _experiment_section(experiment, figures, out.parent)
+    for name, episodes in scripted.items():
+        lines += _scripted_section(name, episodes, records)
+    text = "\n".join(lines).rstrip("\n") + "\n"
+    out.write_text(text)
+    return text
+
+
+def read_records(records: Path, specs: Path) -> tuple[list[RecordedExperiment], dict[str, list[dict[str, Any]]]]:
+    """The experiments (those with seed folders) and the scripted episode files, by name."""
+    experiments, scripted = [], {}
+    for folder in sorted(p for p in records.iterdir() if p.is_dir()):
+        if (folder / RESULTS).is_file():
+            scripted[folder.name] = _episode_lines(folder / RESULTS)
+            continue
+        found: dict[str, dict[int, Path]] = {}
+        for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
+            if (m := SEED_FOLDER.match(sub.name)) and (sub / RESULTS).is_file():
+                found.setdefault(m["variant"], {})[int(m["seed"])] = sub
+        if found:
+            spec_file = specs / f"{folder.name}.json"
+            spec = load_spec(spec_file) if spec_file.is_file() else None
+            order = [v.name for v in spec.variants] if spec else []
+            names = [n for n in order if n in found] + sorted(set(found) - set(order))
+            experiments.append(RecordedExperiment(folder.name, spec, {n: dict(sorted(found[n].items())) for n in names}))
+    return experiments, scripted
+
+
+def _episode_lines(path: Path) -> list[dict[str, Any]]:
+    lines = [json.loads(t) for t in path.read_text().splitlines() if t.strip()]
+    if not lines or "request" not in lines[0]:
+        raise G3VLAError(f"{path}: not scripted episode lines (the first line holds the request) nor inside a <variant>-seed<k> folder")
+    return lines
+
+
+def baselines(spec: ExperimentSpec | None) -> dict[str, str | None]:
+    """Each spec variant's baseline: the baseline-like variant trained on the same data (as the plan
+    matches them: the same cache kind and the same changes to data.record)."""
+    if spec is None:
+        return {}
+    data = {v.name: _data_of(spec, v) for v in spec.variants}
+    base = {data[v.name]: v.name for v in spec.variants if is_baseline(v)}
+    return {v.name: base.get(data[v.name]) for v in spec.variants}
+
+
+def _data_of(spec: ExperimentSpec, variant: Variant) -> tuple[str, str]:
+    changes = {k: v for k, v in (variant.record or {}).items() if getattr(spec.data, k, None) != v}
+    return variant_cache(variant), canonical_json(changes)
+
+
+def comparisons(experiment: RecordedExperiment) -> list[Comparison]:
+    """Each recorded variant against its recorded baseline, then each variant of the spec's own
+    that changes the recording against the variant it is like, on their twin trials."""
+    found, spec = experiment.folders, experiment.spec
+    out = []
+    for name, base in baselines(spec).items():
+        if name in found and base in found and base != name:
+            out.append(Comparison(name, base, _common(found, name, base), False, f"`{name}` against its baseline `{base}`, trained on the same data"))
+    for v in spec.variants if spec else ():
+        if v.record and v.like in found and v.name in found:
+            out.append(Comparison(v.like, v.name, _common(found, v.like, v.name), True,
+                                  f"`{v.like}` against `{v.name}`, its recipe trained on data recorded with {canonical_json(v.record)}, "
+                                  "over their twin trials only"))
+    return [c for c in out if c.seeds]
+
+
+def _common(found: dict[str, dict[int, Path]], a: str, b: str) -> list[int]:
+    return sorted(found[a].keys() & found[b].keys())
+
+
+def _preamble(records: Path) -> list[str]:
+    return ["# Results", "",
+            f"Generated by `{COMMAND} {records.as_posix()} --out docs/results.md` from the trial records committed under "
+            f"`{records.as_posix()}/`; tests/test_results_document.py regenerates it and compares, so a number here is the records' number. "
+            "Do not edit it by hand.", "",
+            "A rate is successes / trials with its 95% Wilson interval. A difference A - B carries two 95% intervals: paired, Tango's "
+            "score interval over the twin trials (the same training seed, suite, task, init state, trial, camera shift, evaluation seed "
+            "and placements), where (k:m of n) counts the n twin pairs of which A alone won k and B alone m; and unpaired, Newcombe's "
+            "hybrid score interval over all trials of each side. Every number but those of the withheld-camera tables is over the trials "
+            "that withheld nothing.", ""]
+
+
+def _experiment_section(experiment: RecordedExperiment, figures: Path, doc_folder: Path) -> list[str]:
+    spec, found = experiment.spec, experiment.folders
+    trials = {name: _seen(read_seeds(list(seeds.values())).records) for name, seeds in found.items()}
+    summaries = {name: eval_report.summarize(rs) for name, rs in trials.items()}
+    lines = [f"## {experiment.name}", ""]
+    lines += _setting(experiment, trials)
+    lines += _missing(experiment, trials)
+    lines += _variant_table(experiment, summaries)
+    shifts = eval_report.shift_order(r.get("camera_shift", "none") for rs in trials.values() for r in rs)
+    by_shift = {name: {s: eval_report.summarize(rs)["all"] for s, rs in _group(trials[name], "camera_shift").items()} for name in found}
+    if len(shifts) > 1:
+        lines += _shift_table(shifts, by_shift)
+    compared = [(c, _compare(experiment, c)) for c in comparisons(experiment)]
+    lines += _figures(experiment, summaries, by_shift, shifts, compared, figures, doc_folder)
+    for c, summary in compared:
+        lines += _comparison_table(c, summary)
+    lines += _withheld_table(experiment)
+    return lines
+
+
+def _seen(records: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    return [r for r in records if not withheld(r)]
+
+
+def _group(records: list[dict[str, Any]], field: str) -> dict[str, list[dict[str, Any]]]:
+    groups: dict[str, list] = {}
+    for r in records:
+        groups.setdefault(r.get(field, "none"), []).append(r)
+    return groups
+
+
+def _setting(experiment: RecordedExperiment, trials: dict[str, list[dict[str, Any]]]) -> list[str]:
+    records = [r for rs in trials.values() for r in rs]
+    suites = sorted({r["suite"] for r in records})
+    seeds = sorted({r["seed"] for r in records})
+    placements = sorted({r.get("placements", "benchmark") for r in records})
+    limits = "the protocol's step limits" if eval_report.summarize(records)["protocol_step_limits"] else "step limits overridden (not the protocol's)"
+    spec = f"Spec: `experiments/{experiment.name}.json`." if experiment.spec else "No spec of this name is committed."
+    recorded = ", ".join(f"`{n}` (seed {_listed(s)})" for n, s in experiment.folders.items())
+    return [f"{spec} Records: {recorded}. Evaluated on {', '.join(suites)} under openpi's LIBERO protocol with {limits}, evaluation seed {', '.join(map(str, seeds))}, "
+            f"placements {', '.join(placements)}.", ""]
+
+
+def _missing(experiment: RecordedExperiment, trials: dict[str, list[dict[str, Any]]]) -> list[str]:
+    """What the spec asks for that the records do not hold."""
+    spec, found = experiment.spec, experiment.folders
+    if spec is None:
+        return []
+    notes: list[str] = []
+    absent = [v.name for v in spec.variants if v.name not in found]
+    if absent:
+        notes.append(f"no trial records of {_names(absent)}, so no number here involves them")
+    orphans: dict[str, list[str]] = {}
+    for name, base in baselines(spec).items():
+        if name in found and base is not None and base not in found:
+            orphans.setdefault(base, []).append(name)
+    notes += [f"no difference of {_names(names)} to their baseline `{base}`, whose records are not committed" for base, names in orphans.items()]
+    for name, seeds in found.items():
+        if missing := [s for s in spec.seeds if s not in seeds]:
+            notes.append(f"`{name}` lacks the records of seed(s) {_listed(missing)}")
+    asked, short = spec.evaluation.trials_per_task, {}
+    for name, records in trials.items():
+        counts = sorted({len(rs) for rs in _trial_groups(records).values()})
+        if counts != [asked]:
+            short.setdefault("/".join(map(str, counts)), []).append(name)
+    notes += [f"{_names(names)} ran {n} trials per task, seed and camera shift, where the spec asks for {asked}" for n, names in short.items()]
+    if spec.evaluation.checkpoints:
+        notes.append(f"the evaluations at checkpoints {_listed(spec.evaluation.checkpoints)} are not committed")
+    notes.append("training runs (loss curves, wall times) are not part of the records")
+    return ["Not in the records: " + "; ".join(notes) + ".", ""]
+
+
+def _names(names: list[str]) -> str:
+    return ", ".join(f"`{n}`" for n in names)
+
+
+def _trial_groups(records: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
+    groups: dict[tuple, list] = {}
+    for r in records:
+        groups.setdefault((r[SEED_FIELD], r["suite"], r["task_id"], r.get("camera_shift", "none")), []).append(r)
+    return groups
+
+
+def _listed(values) -> str:
+    return ", ".join(map(str, values))
+
+
+def _rate(r: dict[str, Any] | None) -> str:
+    return "-" if r is None else f"{r['successes']}/{r['trials']} ({r['rate']:.1%}) {interval(r['ci95'])}"
+
+
+def _variant_table(experiment: RecordedExperiment, summaries: dict[str, dict[str, Any]]) -> list[str]:
+    tasks = sorted({(t["suite"], t["task_id"]): t["task"] for s in summaries.values() for t in s["tasks"]}.items())
+    head = ["variant", "seeds", "success [95% Wilson]", "over seeds (mean ± sd)", *(f"{s} task {t} ({task})" for (s, t), task in tasks)]
+    lines = ["Success per variant, pooled over seeds and camera shifts:", "", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for name, summary in summaries.items():
+        by_task = {(t["suite"], t["task_id"]): t for t in summary["tasks"]}
+        spread = summary["seeds"]["spread"] if summary["seeds"] else {"seeds": 0}
+        cells = [f"`{name}`", ", ".join(map(str, experiment.folders[name])), _rate(summary["all"]), seeds_cell(spread),
+                 *(_rate(by_task.get(t)) for t, _ in tasks)]
+        lines.append("| " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def _shift_table(shifts: list[str], by_shift: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
+    lines = ["Success per camera shift at evaluation, pooled over seeds and tasks:", "", "| variant | " + " | ".join(shifts) + " |",
+             "|---|" + "---|" * len(shifts)]
+    for name, rows in by_shift.items():
+        lines.append(f"| `{name}` | " + " | ".join(_rate(rows.get(s)) for s in shifts) + " |")
+    return [*lines, ""]
+
+
+def _compare(experiment: RecordedExperiment, c: Comparison) -> dict[str, Any]:
+    """evaluation.compare over the trials that withheld nothing, folder s of a against folder s of b."""
+    return compare(experiment.seed_folders(c.a, c.seeds), experiment.seed_folders(c.b, c.seeds), twins_only=c.twins_only, withheld_a=(),
+                   withheld_b=())
+
+
+def _comparison_table(c: Comparison, summary: dict[str, Any]) -> list[str]:
+    lines = [f"### `{c.a}` against `{c.b}`", "", f"{c.about}; training seed(s) {_listed(c.seeds)}.", "",
+             f"| | `{c.a}` | `{c.b}` | paired (k:m of n) | unpaired |", "|---|---|---|---|---|"]
+    sections = [("camera shift", summary["camera_shifts"]), ("", summary["tasks"]), ("", summary["seeds"]["rows"] if summary["seeds"] else []),
+                ("", [summary["all"]])]
+    for prefix, rows in sections:
+        for r in rows:
+            name = f"{prefix} {r['name']}" if prefix else r["name"]
+            lines.append(f"| {name} | {_rate(r['a'])} | {_rate(r['b'])} | {paired_cell(r['paired'])} | {difference_cell(r['unpaired'])} |")
+    unmatched = summary["all"]["unmatched"]
+    if any(unmatched):
+        lines += ["", f"{unmatched[0]} trial(s) of `{c.a}` and {unmatched[1]} of `{c.b}` have no twin; they count only in the unpaired interval."]
+    return [*lines, ""]
+
+
+def _withheld_table(experiment: RecordedExperiment) -> list[str]:
+    """Each withholding against the same policies on the same trials seen whole (paired)."""
+    rows = []
+    for name, seeds in experiment.folders.items():
+        folders = list(seeds.values())
+        conditions = [w for w in in_order(withheld(r) for r in read_seeds(folders).records) if w]
+        for w in conditions:
+            summary = compare(folders, folders, withheld_a=w, withheld_b=())
+            rows.append(f"| `{name}` | {label(w)} | {_rate(summary['all']['a'])} | {paired_cell(summary['all']['paired'])} |")
+    if not rows:
+        return []
+    return ["Success with cameras withheld (sent as a mid-grey image with the true K and pose), against the same policies on the same "
+            "trials with nothing withheld:", "", "| variant | withheld | success [95% Wilson] | - nothing withheld, paired (k:m of n) |",
+            "|---|---|---|---|", *rows, ""]
+
+
+def _figures(experiment: RecordedExperiment, summaries: dict[str, dict[str, Any]], by_shift: dict[str, dict[str, dict[str, Any]]],
+             shifts: list[str], compared: list[tuple[Comparison, dict[str, Any]]], figures: Path, doc_folder: Path) -> list[str]:
+    """The success bars and, at several camera shifts, success and the difference to the baseline against shift."""
+    against = {c.a: s for c, s in compared if not c.twins_only}
+    base = {c.a: c.b for c, _ in compared if not c.twins_only}
+    variants = [{"name": name, "pooled": s["all"], "per_seed": s["seeds"]["per_seed"] if s["seeds"] else [s["all"]],
+                 "by_shift": by_shift[name], "baseline": base.get(name),
+                 "vs_baseline_by_shift": {r["name"]: r["unpaired"] for r in against[name]["camera_shifts"]} if name in against else {},
+                 "vs_baseline_paired_by_shift": {r["name"]: r["paired"] for r in against[name]["camera_shifts"]} if name in against else {}}
+                for name, s in summaries.items()]
+    named = list(base.values())
+    summary = {"experiment": experiment.name, "variants": variants, "camera_shifts": shifts,
+               "baseline": "baseline" if "baseline" in named else (named[0] if named else None)}
+    drawn = [("success per variant", ablation_figure(summary, figures / f"{experiment.name}_success.png"))]
+    if (shift := camera_shift_figure(summary, figures / f"{experiment.name}_camera_shift.png")) is not None:
+        drawn.append(("success against camera shift", shift))
+    return [line for title, path in drawn for line in (f"![{experiment.name}: {title}]({path.relative_to(doc_folder).as_posix()})", "")]
+
+
+def _scripted_section(name: str, lines: list[dict[str, Any]], records: Path) -> list[str]:
+    from libero_sim.scripted_success import rates
+
+    request = lines[0]["request"]
+    placements = request["placements"]
+    per_task = rates(lines[1:])
+    wins, n = sum(w for w, _ in per_task.values()), sum(k for _, k in per_task.values())
+    out = [f"## {name}", "",
+           f"The scripted pick-and-place policy (the recorder's), at the first attempt of each episode, from `{records.as_posix()}/{name}/{RESULTS}` "
+           f"(`python -m libero_sim.scripted_success`): {request['episodes_per_task']} episodes per task at recording seed {request['seed']}, "
+           f"at most {request['max_steps']} steps, placements `{placements['name']}`{_rings(placements.get('bands'))}.", "",
+           "| task | successes [95% Wilson] |", "|---|---|"]
+    out += [f"| {task} | {_rate(rate(w, k))} |" for task, (w, k) in per_task.items()]
+    return [*out, f"| all | {_rate(rate(wins, n))} |", ""]
+
+
+def _rings(bands: dict[str, Any] | None) -> str:
+    """Placement rings in words: the default's, then each group of objects with the same ring."""
+    if not bands:
+        return ""
+    def ring(b: dict[str, float]) -> str:
+        return f"[{b['min_m']}, {b['max_m']}] m from the region's centre, yaw up to {b['yaw_deg']} degrees"
+
+    groups: dict[str, list[str]] = {}
+    for obj, b in bands.get("objects", {}).items():
+        groups.setdefault(ring(b), []).append(obj)
+    return f" (every object {ring(bands['default'])}" + "".join(f"; {', '.join(objs)}: {r}" for r, objs in groups.items()) + ")"

@@ -1,0 +1,54 @@
+"""docs/results.md is what the committed trial records give: regenerated from experiments/results/
+it is the committed file, its numbers are the records' own counts, a variant whose baseline has no
+records says so, and a folder without records is one error line."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import pytest
+from click.testing import CliRunner
+
+from experiment.cli import main
+from experiment.results_document import write_document
+
+REPO = Path(__file__).resolve().parent.parent
+RECORDS = Path("experiments/results")  # as the document names it: relative to the repository
+
+
+def test_the_committed_document_is_what_the_records_give(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(REPO)
+    text = write_document(RECORDS, tmp_path / "results.md")
+    committed = (REPO / "docs/results.md").read_text()
+    assert text == committed, "docs/results.md is stale: rerun `g3vla-experiment results experiments/results --out docs/results.md`"
+    for figure in sorted((tmp_path / "results").iterdir()):
+        assert f"](results/{figure.name})" in committed and (REPO / "docs/results" / figure.name).is_file()
+
+
+def test_a_pooled_rate_is_the_count_in_the_records(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.chdir(REPO)
+    lines = [json.loads(t) for t in (RECORDS / "libero_viewpoint_small/full-seed0/results.jsonl").read_text().splitlines() if t.strip()]
+    wins = sum(r["success"] for r in lines)
+    text = write_document(RECORDS, tmp_path / "results.md")
+    row = next(line for line in text.splitlines() if line.startswith("| `full` | 0 |"))
+    assert f"| {wins}/{len(lines)} ({wins / len(lines):.1%})" in row
+
+
+def test_a_variant_without_its_baseline_records_says_so(tmp_path: Path) -> None:
+    records = tmp_path / "experiments/results"
+    shutil.copytree(REPO / RECORDS / "libero_viewpoint_small/full-seed0", records / "libero_viewpoint_small/full-seed0")
+    shutil.copy(REPO / "experiments/libero_viewpoint_small.json", tmp_path / "experiments")
+    text = write_document(records, tmp_path / "docs/results.md")
+    assert "no trial records of `baseline`, `full_fixed`, `baseline_fixed`" in text
+    assert "no difference of `full` to their baseline `baseline`, whose records are not committed" in text
+    assert "### `full` against" not in text
+    assert (tmp_path / "docs/results/libero_viewpoint_small_camera_shift.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_a_folder_without_records_is_one_error_line(tmp_path: Path) -> None:
+    (tmp_path / "empty").mkdir()
+    result = CliRunner().invoke(main, ["results", str(tmp_path / "empty"), "--out", str(tmp_path / "results.md")])
+    assert result.exit_code == 1
+    assert result.output.strip().count("\n") == 0 and "holds no trial records" in result.output
