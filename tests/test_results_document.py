@@ -1,6 +1,7 @@
 """docs/results.md is what the committed trial records give: regenerated from experiments/results/
 it is the committed file, its numbers are the records' own counts, a variant whose baseline has no
-records says so, and a folder without records is one error line."""
+records says so, a folder without records is one error line, and the README's results table is
+the document's."""
 
 from __future__ import annotations
 
@@ -52,3 +53,11 @@ def test_a_folder_without_records_is_one_error_line(tmp_path: Path) -> None:
     result = CliRunner().invoke(main, ["results", str(tmp_path / "empty"), "--out", str(tmp_path / "results.md")])
     assert result.exit_code == 1
     assert result.output.strip().count("\n") == 0 and "holds no trial records" in result.output
+
+
+def test_the_readme_table_is_the_documents() -> None:
+    readme = (REPO / "README.md").read_text().split("## Results", 1)[1].split("\n## ", 1)[0]
+    rows = [line for line in readme.splitlines() if line.startswith("|")]
+    document = (REPO / "docs/results.md").read_text().splitlines()
+    assert len(rows) > 3 and all(row in document for row in rows), "README's results table is not docs/results.md's: copy it from there"
+    assert "](docs/results/libero_viewpoint_small_camera_shift.png)" in readme
