@@ -2,10 +2,12 @@
 checkpoint (`resume=True`), in this process or as a Ray task with its GPUs. With
 evaluation.checkpoints the run is trained up to each of those steps in turn (the trainer's
 `stop_after`), and the checkpoint there is written out as a policy file before training goes on:
-the trainer keeps only the latest periodic checkpoint."""
+the trainer keeps only the latest periodic checkpoint. The policy files, there and at the end, are
+the trainer's one export (trainer.train.save_policy)."""
 
 from __future__ import annotations
 
+import dataclasses
 import sys
 from pathlib import Path
 from typing import Any
@@ -33,13 +35,11 @@ def train_step(step: Step, ctx: Context) -> None:
 
 def train_run(out: Path, cache: Path, dataset: Path, recipe_dict: dict[str, Any], checkpoints: list[int], progress: bool) -> None:
     """Train the run in `out` to its end, writing the policy at each of `checkpoints` on the way."""
-    from cache_schemas.errors import G3VLAError
-    from experiment.checkpoint_policy import write_checkpoint_policy
-    from trainer.checkpoint import checkpoint_dir, latest_checkpoint, read_state
+    from trainer.checkpoint import latest_checkpoint, read_state
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig, train
+    from trainer.train import RunConfig, checkpoint_policy, train
 
-    recipe = recipe_from_dict(recipe_dict)
+    run = RunConfig(cache=cache, out=out, recipe=recipe_from_dict(recipe_dict), dataset=dataset, resume=True, progress=progress)
     latest = latest_checkpoint(out)
     if latest is not None:
         print(f"resuming {out.name} from its checkpoint at step {read_state(latest)['global_step']}", file=sys.stderr)
@@ -49,8 +49,6 @@ def train_run(out: Path, cache: Path, dataset: Path, recipe_dict: dict[str, Any]
             continue
         latest = latest_checkpoint(out)
         if latest is None or read_state(latest)["global_step"] < k:
-            train(RunConfig(cache=cache, out=out, recipe=recipe, dataset=dataset, resume=True, progress=progress, stop_after=k))
-        if not checkpoint_dir(out, k).is_dir():
-            raise G3VLAError(f"{out} has no checkpoint at step {k} to evaluate (the trainer pruned it, or never saved it)")
-        write_checkpoint_policy(checkpoint_dir(out, k), cache, dataset, recipe, policy)
-    train(RunConfig(cache=cache, out=out, recipe=recipe, dataset=dataset, resume=True, progress=progress))
+            train(dataclasses.replace(run, stop_after=k))
+        checkpoint_policy(run, k, policy)
+    train(run)

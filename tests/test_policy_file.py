@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -38,6 +39,20 @@ def test_the_file_holds_everything_to_act(run_dir):
     policy = load_policy(run_dir, "cpu")
     assert policy.metadata["cameras"] == ["front", "side"] and policy.metadata["action_horizon"] == 4
     assert not any(k.startswith("point_head.") for k in read_policy_file(run_dir).tensors)
+
+
+def test_a_checkpoints_policy_is_the_runs_own_export(run_dir, tmp_path):
+    """One export (trainer.train.save_policy): the policy file of the run's last checkpoint, as the
+    experiment writes one to evaluate a run part-way, is the file the run's end wrote, byte for byte."""
+    from trainer.recipe import recipe_from_dict
+    from trainer.train import RunConfig, checkpoint_policy
+
+    meta = read_policy_file(run_dir).metadata  # the run's recipe and cache; train_tiny trains 2 steps
+    run = RunConfig(cache=Path(meta["trained_on"]["cache"]), out=run_dir, recipe=recipe_from_dict(meta["recipe"]))
+    out = checkpoint_policy(run, 2, tmp_path / "policies" / "last.safetensors")
+    assert out.read_bytes() == (run_dir / "policy.safetensors").read_bytes()
+    with pytest.raises(G3VLAError, match="has no checkpoint at step 1000"):
+        checkpoint_policy(run, 1000, tmp_path / "never.safetensors")
 
 
 def _rewritten(run_dir, tmp_path, edit) -> str:

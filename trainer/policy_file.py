@@ -13,6 +13,7 @@ once, trainer/checkpoint.py). The safetensors metadata key `g3vla` holds one JSO
     tokenizer                name ("bytes", or the Hugging Face tokenizer's name or path) and max_length
     trained_on               the cache path, the dataset's repo_id and fingerprint (for the record)
 
+One function writes it, `trainer.train.save_policy`, for a run's end and for its checkpoints alike.
 `read_policy_file` turns every way a file can be unusable (missing, truncated, not safetensors,
 no metadata, another format version) into one G3VLAError line.
 """

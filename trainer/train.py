@@ -113,8 +113,7 @@ def train_rank(run: RunConfig, ranks: Ranks, device: torch.device) -> RunResult:
     recipe = run.recipe
 
     # 1. Data: the cache joined with its LeRobot dataset (every consistency check happens here).
-    data = CacheTrainingDataset(run.cache, chunk_size=recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete,
-                                blind=recipe.blind)
+    data = open_data(run)
 
     # 2. The policy, seeded, and its tokenizer for the data side.
     torch.manual_seed(recipe.seed)
@@ -140,7 +139,7 @@ def train_rank(run: RunConfig, ranks: Ranks, device: torch.device) -> RunResult:
             return RunResult(run.out, step, False, metrics.records if metrics else [], time.perf_counter() - t_start)
 
     # 5. Inference weights (no point head) and the loss plot, from rank 0.
-    save_policy(run, policy, data, ranks)
+    save_policy(run.out / POLICY_FILE, run.recipe, data, policy, ranks)
     if not ranks.is_main:
         return RunResult(run.out, step, True, [], time.perf_counter() - t_start)
     if metrics.records:
@@ -276,12 +275,35 @@ def check_finite(loss_act: torch.Tensor, loss_distill: torch.Tensor, grad_norm: 
         raise NonFiniteStep(f"non-finite loss or gradient (action loss {act}, distillation loss {distill}, gradient norm {norm})")
 
 
-def save_policy(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset, ranks: Ranks) -> None:
-    """policy.safetensors: everything inference needs (trainer/policy_file.py; no point head), one
-    whole file from rank 0 (every rank takes part in gathering a sharded policy)."""
+def open_data(run: RunConfig) -> CacheTrainingDataset:
+    """The run's cache joined with its dataset, as training and every export of the run read it."""
+    return CacheTrainingDataset(run.cache, chunk_size=run.recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete,
+                                blind=run.recipe.blind)
+
+
+def save_policy(path: Path, recipe: Recipe, data: CacheTrainingDataset, policy: G3Policy, ranks: Ranks = Ranks()) -> None:
+    """The one policy export: `path` (trainer/policy_file.py) holds everything inference needs (no
+    point head), written whole by rank 0 (every rank takes part in gathering a sharded policy). A
+    run's end and its checkpoints (checkpoint_policy) are exported by it alike."""
     tensors = inference_weights(full_state_dict(policy))
     if ranks.is_main:
-        write_policy_file(run.out / POLICY_FILE, tensors, policy_metadata(run.recipe, data, policy))
+        write_policy_file(path, tensors, policy_metadata(recipe, data, policy))
+
+
+def checkpoint_policy(run: RunConfig, step: int, out: Path) -> Path:
+    """`out`: the policy file of the run's checkpoint at `step` (the policy its recipe builds, with
+    that checkpoint's weights), so a run can be evaluated part-way; the trainer prunes periodic
+    checkpoints, so this is written before training goes on past it."""
+    checkpoint = checkpoint_dir(run.out, step)
+    if not checkpoint.is_dir():
+        raise G3VLAError(f"{run.out} has no checkpoint at step {step} to evaluate (the trainer pruned it, or never saved it)")
+    data = open_data(run)
+    policy = build_policy(run.recipe, data.spec)
+    data.tokenizer = policy.tokenizer
+    load_weights(policy, checkpoint)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    save_policy(out, run.recipe, data, policy)
+    return out
 
 
 def stage_offset(recipe: Recipe, stage_index: int) -> int:
