@@ -7,7 +7,6 @@ from pathlib import Path
 from typing import Any
 
 from experiment.plan import Plan
-from experiment.steps import Step
 
 
 @dataclass(frozen=True)
@@ -21,9 +20,6 @@ class Context:
 
     def folder(self, key: str) -> Path:
         return self.plan.folder(self.out, key)
-
-    def dep_folder(self, step: Step, index: int = 0) -> Path:
-        return self.folder(step.deps[index])
 
     def ray(self) -> Any:
         """The Ray module of the session experiment/cli.py opened (executor ray only)."""

@@ -8,6 +8,7 @@ import shutil
 import sys
 
 from experiment.context import Context
+from experiment.step_inputs import AlignInputs, CacheInputs, CacheOptions, RecordInputs, RecordOptions
 from experiment.steps import Step
 
 DATASET, CACHE = "dataset", "cache"
@@ -19,15 +20,15 @@ def record(step: Step, ctx: Context) -> None:
     from libero_sim.placements import NamedPlacement
     from libero_sim.recorder import record_libero
 
+    i: RecordInputs = step.inputs
+    options: RecordOptions = step.options
     root = ctx.folder(step.key) / DATASET
     if is_lerobot_dataset(root):  # recorded, killed before the done marker
         return
-    i = step.inputs
-    camera = NamedShift("none") if "camera" not in i else NamedShift.from_dict(i["camera"])
-    placements = NamedPlacement.from_dict(i["placements"]) if isinstance(i["placements"], dict) else i["placements"]  # fresh, benchmark: a name
-    record_libero(root, tasks=[tuple(t) for t in i["tasks"]], episodes_per_task=i["episodes_per_task"], placements=placements,
-                  keep=i["keep"], max_steps=i["max_steps"], size=i["size"], seed=i["seed"], workers=step.options["workers"], progress=ctx.progress,
-                  camera=camera)
+    camera = NamedShift("none") if i.camera is None else NamedShift.from_dict(i.camera)
+    placements = NamedPlacement.from_dict(i.placements) if isinstance(i.placements, dict) else i.placements  # fresh, benchmark: a name
+    record_libero(root, tasks=list(i.tasks), episodes_per_task=i.episodes_per_task, placements=placements, keep=i.keep,
+                  max_steps=i.max_steps, size=i.size, seed=i.seed, workers=options.workers, progress=ctx.progress, camera=camera)
 
 
 def cache(step: Step, ctx: Context) -> None:
@@ -37,16 +38,17 @@ def cache(step: Step, ctx: Context) -> None:
     from teacher.base import BuildTarget
     from teacher.registry import TeacherSpec
 
-    i, o = step.inputs, step.options
-    root, profile = resolve_dataset(o["dataset_root"], o["profile"])
-    options = {name: value["path"] if isinstance(value, dict) else value for name, value in i["options"].items()}  # file options by path
-    teacher = TeacherSpec(i["teacher"], options, BuildTarget(device=i["device"]))
-    config = BuildConfig(dataset_root=root, profile=profile, out=ctx.folder(step.key) / CACHE, teacher=teacher, output_transform=i["output_transform"],
-                         shard_size=i["shard_size"], with_rgb=i["with_rgb"])
-    executor, extra = o["executor"], {}
+    i: CacheInputs = step.inputs
+    o: CacheOptions = step.options
+    root, profile = resolve_dataset(o.dataset_root, o.profile)
+    options = {name: value["path"] if isinstance(value, dict) else value for name, value in i.options.items()}  # file options by path
+    teacher = TeacherSpec(i.teacher, options, BuildTarget(device=i.device))
+    config = BuildConfig(dataset_root=root, profile=profile, out=ctx.folder(step.key) / CACHE, teacher=teacher, output_transform=i.output_transform,
+                         shard_size=i.shard_size, with_rgb=i.with_rgb)
+    executor, extra = o.executor, {}
     if ctx.executor == "ray":
-        executor, extra = "ray", {"address": ctx.address, "num_gpus_per_worker": 1.0 if i["device"].startswith("cuda") else 0.0}
-    report = make_executor(executor, config, workers=o["workers"], batch_size=o["batch_size"], progress=ctx.progress, **extra).build()
+        executor, extra = "ray", {"address": ctx.address, "num_gpus_per_worker": 1.0 if i.device.startswith("cuda") else 0.0}
+    report = make_executor(executor, config, workers=o.workers, batch_size=o.batch_size, progress=ctx.progress, **extra).build()
     if report.frames:
         print(report.summary(), file=sys.stderr)
 
@@ -55,10 +57,11 @@ def align(step: Step, ctx: Context) -> None:
     from cache_schemas.format import open_cache
     from diagnostics.align import align_cache
 
+    i: AlignInputs = step.inputs
     out = ctx.folder(step.key) / CACHE
     partial = out.with_name(CACHE + ".partial")  # align_cache writes a new folder; an interrupted one is redone
     shutil.rmtree(partial, ignore_errors=True)
     if not out.exists():
-        teacher, gt = (open_cache(ctx.dep_folder(step, k) / CACHE) for k in (0, 1))
+        teacher, gt = (open_cache(ctx.folder(key) / CACHE) for key in (i.teacher_cache, i.gt_cache))
         align_cache(teacher, gt, partial, progress=ctx.progress)
         partial.rename(out)

@@ -6,9 +6,11 @@ resumes its trials; the server is stopped however the step ends."""
 from __future__ import annotations
 
 import secrets
+from collections.abc import Sequence
 
 from experiment.context import Context
 from experiment.server import policy_server
+from experiment.step_inputs import EvalInputs, EvalOptions, Task
 from experiment.steps import Step
 from experiment.training import checkpoint_policy_path
 from libero_sim.placements import BENCHMARK
@@ -22,23 +24,23 @@ def eval_step(step: Step, ctx: Context) -> None:
     from libero_sim.placements import NamedPlacement
     from trainer.policy_file import POLICY_FILE
 
-    i = step.inputs
-    run = ctx.dep_folder(step)
-    policy = run / POLICY_FILE if i["checkpoint"] is None else checkpoint_policy_path(run, i["checkpoint"])
+    i: EvalInputs = step.inputs
+    options: EvalOptions = step.options
+    run = ctx.folder(i.train)
+    policy = run / POLICY_FILE if i.checkpoint is None else checkpoint_policy_path(run, i.checkpoint)
     out = ctx.folder(step.key)
-    shifts = [NamedShift.from_dict(s) for s in i.get("camera_shifts", [])]
-    placement = NamedPlacement.from_dict(i["placements"]) if "placements" in i else NamedPlacement(BENCHMARK)
+    shifts = [NamedShift.from_dict(s) for s in i.camera_shifts or ()]
+    placement = NamedPlacement(BENCHMARK) if i.placements is None else NamedPlacement.from_dict(i.placements)
     host, api_key = server_address(ctx)
-    with policy_server(policy, out / SERVER_LOG, host=host, device=i["device"], api_key=api_key) as url:
-        specs = trial_specs(i["tasks"], i["trials_per_task"], [s.name for s in shifts] or ["none"], [(), *map(tuple, i.get("withhold", []))],
-                            placement.name)
-        run_trials(specs, out, server=url, seed=i["seed"],
-                   clients=step.options["clients"], executor=ctx.executor, address=ctx.address, videos_per_task=i["videos_per_task"],
-                   max_steps=i["max_steps"], api_key=api_key, progress=ctx.progress, camera_shifts=shifts, placement=placement)
+    with policy_server(policy, out / SERVER_LOG, host=host, device=i.device, api_key=api_key) as url:
+        specs = trial_specs(i.tasks, i.trials_per_task, [s.name for s in shifts] or ["none"], [(), *(i.withhold or ())], placement.name)
+        run_trials(specs, out, server=url, seed=i.seed,
+                   clients=options.clients, executor=ctx.executor, address=ctx.address, videos_per_task=i.videos_per_task,
+                   max_steps=i.max_steps, api_key=api_key, progress=ctx.progress, camera_shifts=shifts, placement=placement)
 
 
-def trial_specs(tasks: list[list], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]], placements: str = BENCHMARK) -> list:
-    """The trials of `tasks` ([suite, id] pairs, any suites) at each camera shift under each
+def trial_specs(tasks: Sequence[Task], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]], placements: str = BENCHMARK) -> list:
+    """The trials of `tasks` ((suite, id) pairs, any suites) at each camera shift under each
     withholding (() withholds nothing), from `placements`, in the protocol's order per task."""
     from evaluation.protocol import trial_specs as protocol_specs
 

@@ -9,6 +9,7 @@ where every step comes after the steps it reads:
 
 Everything that can be checked is checked here, before any step runs: the tasks against LIBERO, each
 variant's recipe by `trainer.recipe.recipe_from_dict`, the checkpoint steps, the teacher options.
+Each step's inputs and options are the dataclasses of its kind (experiment/step_inputs.py).
 """
 
 from __future__ import annotations
@@ -22,19 +23,23 @@ from typing import TYPE_CHECKING, Any
 
 from cache_schemas.errors import G3VLAError, read_json_file
 from experiment.spec import DatasetData, ExperimentSpec, RecordData, Task, Variant, record_from_dict, resolve_path
+from experiment.step_inputs import (
+    AlignInputs,
+    CacheInputs,
+    CacheOptions,
+    EvalInputs,
+    EvalOptions,
+    RecordInputs,
+    RecordOptions,
+    TrainInputs,
+    TrainOptions,
+    keyed_recipe,
+)
 from experiment.steps import Step, canonical_json
 from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant_recipe
 
 if TYPE_CHECKING:
     from libero_sim.placements import NamedPlacement
-
-# Recipe keys that change how a run goes, not what it computes (trainer.train.resume_point ignores
-# them too): a spec that changes them keeps its runs.
-RUN_ONLY_RECIPE_KEYS = ("workers", "log_every", "checkpoint_every")
-# Recipe keys added after experiments were run, left out of a training key at their default (which
-# trains as before), so those runs keep their keys.
-KEYED_UNLESS_DEFAULT = {"blind": False}
-
 
 @dataclass(frozen=True)
 class Run:
@@ -223,51 +228,48 @@ def _record_step(data: RecordData, folder: Path) -> Step:
         raise G3VLAError(f"data.record.keep {data.keep!r}: expected one of {', '.join(KEEP)}")
     if data.max_steps < MIN_EPISODE_FRAMES:
         raise G3VLAError(f"data.record.max_steps {data.max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames")
-    # The recorded size is the evaluation's render size, so the policy trains on the images it is tested on.
-    # A widened placement by its name and rings; fresh and benchmark by name, as keys had them before.
-    inputs = {"tasks": [list(t) for t in tasks], "episodes_per_task": data.episodes_per_task,
-              "placements": placement.name if placement.bands is None else placement.as_dict(),
-              "keep": data.keep, "max_steps": data.max_steps, "seed": data.seed, "size": IMAGE_SIZE}
     camera = resolve_shift(_shift_path(data.camera_randomization, folder), "data.record.camera_randomization")
     name = "libero"
-    if camera.shift.moves:  # only then: the key of a fixed-camera recording stays what it was
+    if camera.shift.moves:
         check_on_scenes(camera, tasks, "data.record.camera_randomization")
-        inputs["camera"] = camera.as_dict()
         name += f"-camera-{camera.name}"
     if placement.bands is not None:
         name += f"-placements-{placement.name}"
-    return Step("record", name, inputs, options={"workers": data.workers})
+    # A widened placement by its name and rings; fresh and benchmark by name, as keys had them before.
+    inputs = RecordInputs(tasks=tuple(tasks), episodes_per_task=data.episodes_per_task,
+                          placements=placement.name if placement.bands is None else placement.as_dict(), keep=data.keep,
+                          max_steps=data.max_steps, seed=data.seed, size=IMAGE_SIZE,
+                          camera=camera.as_dict() if camera.shift.moves else None)
+    return Step(name, inputs, RecordOptions(workers=data.workers))
 
 
 def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Path) -> dict[str, Step]:
     """The caches the variants train on, by variant_cache's names."""
-    deps = tuple(data_ref.values()) if "record" in data_ref else ()
-    main = plan.add(_cache_step(spec, spec.cache.teacher, spec.cache.options, data_ref, deps, root))
+    main = plan.add(_cache_step(spec, spec.cache.teacher, spec.cache.options, data_ref, root))
     caches = {MAIN: main}
     wanted = {variant_cache(v) for v in spec.variants}
     if wanted & {PI3X, PI3X_ALIGNED}:
-        caches[PI3X] = plan.add(_cache_step(spec, "pi3x", {"checkpoint": str(spec.pi3x_checkpoint)}, data_ref, deps, root))
+        caches[PI3X] = plan.add(_cache_step(spec, "pi3x", {"checkpoint": str(spec.pi3x_checkpoint)}, data_ref, root))
     if PI3X_ALIGNED in wanted:
         # Aligned to simulator depth: the spec's own cache when it is one, else one made for this.
-        gt = main if spec.cache.teacher == "sim_depth" else plan.add(_cache_step(spec, "sim_depth", {}, data_ref, deps, root))
+        gt = main if spec.cache.teacher == "sim_depth" else plan.add(_cache_step(spec, "sim_depth", {}, data_ref, root))
         from diagnostics.align import METHOD
 
-        inputs = {"teacher_cache": caches[PI3X].key, "gt_cache": gt.key, "method": METHOD}
-        caches[PI3X_ALIGNED] = plan.add(Step("align", "pi3x", inputs, deps=(caches[PI3X].key, gt.key)))
+        caches[PI3X_ALIGNED] = plan.add(Step("pi3x", AlignInputs(teacher_cache=caches[PI3X].key, gt_cache=gt.key, method=METHOD)))
     return caches
 
 
-def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], data_ref: dict[str, Any], deps: tuple[str, ...], root: Path) -> Step:
+def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], data_ref: dict[str, Any], root: Path) -> Step:
     from teacher.registry import TeacherSpec
 
     own = TeacherSpec(teacher, options).own_options()  # an unknown option, or another teacher's, is an error here
     resolved = {name: _file_identity(value, spec.folder) if _is_path_option(teacher, name) and value is not None else value for name, value in own.items()}
-    inputs = {"data": data_ref, "teacher": teacher, "options": resolved, "shard_size": spec.cache.shard_size, "device": spec.cache.device,
-              "with_rgb": True, "output_transform": "none"}
+    inputs = CacheInputs(data=data_ref, teacher=teacher, options=resolved, shard_size=spec.cache.shard_size, device=spec.cache.device,
+                         with_rgb=True, output_transform="none")
     profile = _profile_arg(spec.data, spec.folder) if isinstance(spec.data, DatasetData) else None
-    run = {"profile": profile, "executor": spec.cache.executor, "workers": spec.cache.workers, "batch_size": spec.cache.batch_size,
-           "dataset_root": str(root)}
-    return Step("cache", teacher, inputs, deps=deps, options=run)
+    run = CacheOptions(profile=profile, executor=spec.cache.executor, workers=spec.cache.workers, batch_size=spec.cache.batch_size,
+                       dataset_root=str(root))
+    return Step(teacher, inputs, run)
 
 
 def _is_path_option(teacher: str, name: str) -> bool:
@@ -313,9 +315,8 @@ def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Ste
     recipe = recipe_from_dict(recipe_dict, f"variant {variant!r}'s recipe")
     check_checkpoints(recipe, checkpoints, name)
     full = recipe.as_dict()
-    keyed = {k: v for k, v in full.items() if k not in RUN_ONLY_RECIPE_KEYS and not (k in KEYED_UNLESS_DEFAULT and v == KEYED_UNLESS_DEFAULT[k])}
-    return Step("train", name, {"cache": cache.key, "recipe": keyed, "checkpoints": list(checkpoints)}, deps=(cache.key,),
-                options={"recipe": full, "dataset_root": str(root)}, lane="train")
+    inputs = TrainInputs(cache=cache.key, recipe=keyed_recipe(full), checkpoints=checkpoints)
+    return Step(name, inputs, TrainOptions(recipe=full, dataset_root=str(root)))
 
 
 def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
@@ -335,13 +336,9 @@ def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks:
                withhold: list[list[str]], placement: dict[str, Any] | None) -> Step:
     ev = spec.evaluation
     trials = ev.trials_per_task if checkpoint is None or ev.checkpoint_trials_per_task is None else ev.checkpoint_trials_per_task
-    inputs = {"train": train.key, "checkpoint": checkpoint, "tasks": [list(t) for t in tasks], "trials_per_task": trials,
-              "seed": ev.seed, "max_steps": ev.max_steps, "videos_per_task": ev.videos_per_task, "device": ev.device}
-    if [s["name"] for s in shifts] != ["none"]:  # only then: the key of a fixed-camera evaluation stays what it was
-        inputs["camera_shifts"] = shifts
-    if withhold:  # likewise: the key of an evaluation that withholds nothing stays what it was
-        inputs["withhold"] = withhold
-    if placement is not None:  # and of one from the init states
-        inputs["placements"] = placement
+    inputs = EvalInputs(train=train.key, checkpoint=checkpoint, tasks=tasks, trials_per_task=trials, seed=ev.seed, max_steps=ev.max_steps,
+                        videos_per_task=ev.videos_per_task, device=ev.device,
+                        camera_shifts=None if [s["name"] for s in shifts] == ["none"] else tuple(shifts),
+                        withhold=tuple(map(tuple, withhold)) or None, placements=placement)
     name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"
-    return Step("eval", name, inputs, deps=(train.key,), options={"clients": ev.clients}, lane="eval")
+    return Step(name, inputs, EvalOptions(clients=ev.clients))

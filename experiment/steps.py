@@ -6,6 +6,10 @@ anywhere upstream is a new key, and a new folder, never a silent reuse. A step's
 `<kind>-<name>-<key[:12]>/` holds `step.json` (its inputs, written when it first starts) and
 `done.json`, written last and atomically: a folder without it is unfinished, and the step's own
 resume (recording parts, cache shards, training checkpoints, evaluation trials) picks it up.
+
+A step's inputs and options are typed per kind (experiment/step_inputs.py, which also says what a
+key holds and how it may change): FORMAT below is part of every key, and raising it is how a
+change of an input's meaning is made, never another field left out of the key while unset.
 """
 
 from __future__ import annotations
@@ -14,14 +18,15 @@ import hashlib
 import json
 import os
 import time
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
 from cache_schemas.errors import G3VLAError
+from experiment.step_inputs import StepInputs, keyed
 
 STEP_FILE, DONE_FILE = "step.json", "done.json"
-# Part of every key: raise it when a step's outputs change meaning, so old folders are not reused.
+# Part of every key: raise it when an input or a step's output changes meaning, so old folders are not reused.
 FORMAT = 1
 
 
@@ -31,16 +36,27 @@ def canonical_json(value: Any) -> str:
 
 @dataclass(frozen=True)
 class Step:
-    kind: str  # record | cache | align | train | eval
     name: str  # human part of the folder name, e.g. "full-seed0"
-    inputs: dict[str, Any]  # what determines the output: hashed
-    deps: tuple[str, ...] = ()  # keys of the steps whose outputs it reads
-    options: dict[str, Any] = field(default_factory=dict)  # how it runs (workers, clients): not hashed
-    lane: str = "data"  # steps of one lane run one at a time (experiment/scheduler.py)
+    inputs: StepInputs  # what determines the output: hashed
+    options: Any = None  # how it runs (workers, clients), a dataclass of step_inputs or None: not hashed
+
+    @property
+    def kind(self) -> str:  # record | cache | align | train | eval
+        return self.inputs.KIND
+
+    @property
+    def deps(self) -> tuple[str, ...]:
+        """The keys of the steps whose outputs it reads."""
+        return self.inputs.deps
+
+    @property
+    def lane(self) -> str:
+        """Steps of one lane run one at a time (experiment/scheduler.py)."""
+        return self.inputs.LANE
 
     @property
     def key(self) -> str:
-        return hashlib.sha256(canonical_json({"format": FORMAT, "kind": self.kind, "inputs": self.inputs}).encode()).hexdigest()
+        return hashlib.sha256(canonical_json({"format": FORMAT, "kind": self.kind, "inputs": keyed(self.inputs)}).encode()).hexdigest()
 
     @property
     def folder_name(self) -> str:
@@ -68,8 +84,8 @@ def claim(folder: Path, step: Step) -> bool:
         if json.loads(path.read_text()).get("key") != step.key:
             raise G3VLAError(f"{folder} holds another step (its {STEP_FILE} has another key); move it away")
         return True
-    write_json_atomic(path, {"kind": step.kind, "name": step.name, "key": step.key, "inputs": step.inputs, "deps": list(step.deps),
-                             "options": step.options, "format": FORMAT})
+    write_json_atomic(path, {"kind": step.kind, "name": step.name, "key": step.key, "inputs": keyed(step.inputs), "deps": list(step.deps),
+                             "options": {} if step.options is None else asdict(step.options), "format": FORMAT})
     return False
 
 

@@ -14,6 +14,7 @@ from typing import Any
 
 from experiment.context import Context
 from experiment.data_steps import CACHE
+from experiment.step_inputs import TrainInputs, TrainOptions
 from experiment.steps import Step
 
 POLICIES = "policies"
@@ -24,7 +25,9 @@ def checkpoint_policy_path(run: Path, step: int) -> Path:
 
 
 def train_step(step: Step, ctx: Context) -> None:
-    args = (ctx.folder(step.key), ctx.dep_folder(step) / CACHE, Path(step.options["dataset_root"]), step.options["recipe"], step.inputs["checkpoints"], ctx.progress)
+    i: TrainInputs = step.inputs
+    o: TrainOptions = step.options
+    args = (ctx.folder(step.key), ctx.folder(i.cache) / CACHE, Path(o.dataset_root), o.recipe, list(i.checkpoints), ctx.progress)
     if ctx.executor == "ray":
         ray = ctx.ray()
         task = ray.remote(num_gpus=ctx.num_gpus, num_cpus=1, max_retries=0)(train_run)

@@ -64,14 +64,15 @@ def test_a_served_blind_policy_acts_the_same_whatever_its_images(blind_run) -> N
 def test_the_blind_variant_is_the_baseline_with_blind_images() -> None:
     from experiment.plan import _train_step
     from experiment.spec import Variant
+    from experiment.step_inputs import AlignInputs
     from experiment.steps import Step
     from experiment.variants import baseline, variant_recipe
     from trainer.recipe import recipe_from_dict
 
     blind = variant_recipe(TINY_RECIPE, Variant("blind"))
     assert blind == {**baseline(TINY_RECIPE), "blind": True} and recipe_from_dict(blind).blind
-    cache = Step("cache", "sim_depth", {"data": "x"})
-    keyed = {name: _train_step(name, 0, recipe, cache, (), Path("dataset")).inputs["recipe"] for name, recipe in
+    cache = Step("pi3x", AlignInputs(teacher_cache="t", gt_cache="g", method="median"))
+    keyed = {name: _train_step(name, 0, recipe, cache, (), Path("dataset")).inputs.recipe for name, recipe in
              (("blind", blind), ("baseline", baseline(TINY_RECIPE)))}
     # Blind is keyed; a run that is not keeps the key it had before the switch existed.
     assert keyed["blind"]["blind"] is True and "blind" not in keyed["baseline"]

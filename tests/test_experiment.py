@@ -276,6 +276,7 @@ def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatc
     from experiment import scheduler
     from experiment.context import Context
     from experiment.plan import Plan
+    from experiment.step_inputs import EvalInputs, RecordInputs, TrainInputs
     from experiment.steps import Step, is_done
 
     spans: dict[str, tuple[float, float]] = {}
@@ -287,11 +288,14 @@ def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatc
 
     monkeypatch.setattr(scheduler, "ACTIONS", {"record": act, "train": act, "eval": act})
     plan = Plan(spec=None)
-    data = plan.add(Step("record", "data", {}))
+    data = plan.add(Step("data", RecordInputs(tasks=(("libero_object", 0),), episodes_per_task=1, placements="fresh", keep="all", max_steps=5,
+                                              seed=0, size=128)))
     steps = [data]
     for variant in ("a", "b"):
-        train = plan.add(Step("train", variant, {"v": variant}, deps=(data.key,), lane="train"))
-        steps += [train, plan.add(Step("eval", variant, {"v": variant}, deps=(train.key,), lane="eval"))]
+        train = plan.add(Step(variant, TrainInputs(cache=data.key, recipe={"v": variant}, checkpoints=())))
+        evaluation = EvalInputs(train=train.key, checkpoint=None, tasks=(("libero_object", 0),), trials_per_task=1, seed=7, max_steps=5,
+                                videos_per_task=0, device="cpu")
+        steps += [train, plan.add(Step(variant, evaluation))]
     scheduler.run_plan(Context(tmp_path, plan, progress=False), parallel=True)
     _, train_a, eval_a, train_b, _ = (spans[s.folder_name] for s in steps)
     for step in steps:
@@ -432,6 +436,46 @@ def test_a_changed_evaluation_input_makes_new_evaluation_steps_only(tmp_path, li
     assert_new_from("eval", *_planned_before_and_after(tmp_path, EVALUATION_CHANGES[change]))
 
 
+# The micro experiment's data steps keyed as they were when step inputs were dicts (they read no
+# recipe, so only a change of their own inputs, or of steps.FORMAT, moves them).
+DATA_KEYS = {
+    "fixed camera": (None, {("record", "libero"): "c07946ccdcca24699428a68557b8f9534538d69f5ab0ecbdd70097c348459f77",
+                            ("cache", "sim_depth"): "cf9804e6fa7ee7056e1fa84683daefcdd651c5aa0115282f25c4b6d73be91b3a"}),
+    "moving camera": (record_change(camera_randomization="small"),
+                      {("record", "libero-camera-small"): "262c5b5e47e95c7f158963c9a5dcef252241a598ac1668949ca66456a027773d",
+                       ("cache", "sim_depth"): "0683d41163efecb4e7d42cd55835dcbbaff99e49be24eae38e1cd6847be54f50"}),
+}
+
+
+@pytest.mark.parametrize("case", list(DATA_KEYS))
+def test_data_steps_keep_the_keys_they_had(tmp_path, libero_loaded, case) -> None:
+    edit, keys = DATA_KEYS[case]
+    steps = planned_steps(tmp_path, *([edit] if edit else []))
+    assert {step: key for step, key in steps.items() if step[0] in ("record", "cache")} == keys
+
+
+def test_inputs_added_before_the_format_rule_are_keyed_only_when_set(tmp_path, libero_loaded) -> None:
+    """experiment/step_inputs.py: a fixed camera, the nominal camera alone, nothing withheld and the
+    benchmark's init states leave their fields out of the key; set, they are in it (a recipe's
+    blind is tests/test_blind.py's)."""
+    from experiment.plan import plan_experiment
+    from experiment.spec import load_spec
+    from experiment.step_inputs import keyed
+
+    def fields(*edits) -> dict[str, set[str]]:
+        planned_steps(tmp_path, *edits)
+        plan = plan_experiment(load_spec(tmp_path / "micro.json"), tmp_path / "out")
+        return {s.kind: set(keyed(s.inputs)) for s in plan.steps.values()}
+
+    plain = fields()
+    assert plain["record"] == {"tasks", "episodes_per_task", "placements", "keep", "max_steps", "seed", "size"}
+    assert plain["eval"] == {"train", "checkpoint", "tasks", "trials_per_task", "seed", "max_steps", "videos_per_task", "device"}
+    every = fields(record_change(camera_randomization="small"),
+                   evaluation_change(camera_shifts=["none", "small"], withhold=["wrist"], placements="wide"))
+    assert every["record"] == plain["record"] | {"camera"}
+    assert every["eval"] == plain["eval"] | {"camera_shifts", "withhold", "placements"}
+
+
 def test_a_rewritten_teacher_checkpoint_makes_new_cache_training_and_evaluation_steps(tmp_path, libero_loaded) -> None:
     """A checkpoint option is keyed by its file's path, size and modification time: new weights at
     the same path are a new cache."""
@@ -513,9 +557,10 @@ def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
     """A folder's step.json names its step's whole key; a step whose folder name is the same (a
     12-digit prefix) but whose key is not must not take the folder over."""
     from cache_schemas.errors import G3VLAError
+    from experiment.step_inputs import TrainInputs
     from experiment.steps import STEP_FILE, Step, claim
 
-    mine, other = Step("train", "full-seed0", {"recipe": 1}), Step("train", "full-seed0", {"recipe": 2})
+    mine, other = (Step("full-seed0", TrainInputs(cache="c", recipe={"peak_lr": lr}, checkpoints=())) for lr in (1e-3, 2e-3))
     folder = tmp_path / mine.folder_name
     assert claim(folder, mine) is False and claim(folder, mine) is True  # started, then resumed
     written = (folder / STEP_FILE).read_text()

@@ -144,14 +144,16 @@ def _plan(folder: Path, withhold: list[str] | None):
 
 
 def test_an_experiment_evaluates_its_final_policies_with_cameras_withheld(tmp_path: Path, libero_loaded) -> None:
+    from experiment.step_inputs import keyed
+
     plain, withheld = _plan(tmp_path, None), _plan(tmp_path, ["wrist", "images"])
     keys = {name: {kind: {s.key for s in plan.steps.values() if s.kind == kind} for kind in ("record", "cache", "train", "eval")}
             for name, plan in (("plain", plain), ("withheld", withheld))}
     assert all(keys["plain"][kind] == keys["withheld"][kind] for kind in ("record", "cache", "train"))
     assert keys["plain"]["eval"].isdisjoint(keys["withheld"]["eval"])  # new evaluations, the old ones' keys as before withholding
     evals = [s for s in withheld.steps.values() if s.kind == "eval"]
-    assert [s.inputs["withhold"] for s in evals] == [[["wrist"], ["agentview", "wrist"]]] * 2
-    assert all("withhold" not in s.inputs for s in plain.steps.values() if s.kind == "eval")
+    assert [s.inputs.withhold for s in evals] == [(("wrist",), ("agentview", "wrist"))] * 2
+    assert all("withhold" not in keyed(s.inputs) for s in plain.steps.values() if s.kind == "eval")
     for bad, needle in ((["none"], "'none' is the evaluation itself"), (["elbow"], "'elbow' is not a set of cameras")):
         with pytest.raises(G3VLAError, match=needle):
             _plan(tmp_path, bad)
