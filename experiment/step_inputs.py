@@ -176,3 +176,6 @@ class EvalInputs(StepInputs):
 @dataclass(frozen=True)
 class EvalOptions:
     clients: int
+
+
+StepOptions = RecordOptions | CacheOptions | TrainOptions | EvalOptions  # an align step has none

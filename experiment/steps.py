@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from cache_schemas.errors import G3VLAError
-from experiment.step_inputs import StepInputs, keyed
+from experiment.step_inputs import StepInputs, StepOptions, keyed
 
 STEP_FILE, DONE_FILE = "step.json", "done.json"
 # Part of every key: raise it when an input or a step's output changes meaning, so old folders are not reused.
@@ -38,7 +38,7 @@ def canonical_json(value: Any) -> str:
 class Step:
     name: str  # human part of the folder name, e.g. "full-seed0"
     inputs: StepInputs  # what determines the output: hashed
-    options: Any = None  # how it runs (workers, clients), a dataclass of step_inputs or None: not hashed
+    options: StepOptions | None = None  # how it runs (workers, clients): not hashed
 
     @property
     def kind(self) -> str:  # record | cache | align | train | eval
