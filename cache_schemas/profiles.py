@@ -35,11 +35,14 @@ from cache_schemas.hand_eye import HandEye
 from cache_schemas.task_calibration import PerTask, TaskCamera
 from cache_schemas.validation import NonNegative, parse, schema
 
-# Feature-key layout written by the LIBERO recorder (libero_sim/recorder.py).
+# Feature-key layout written by the LIBERO recorder and replay (libero_sim/dataset_layout.py).
 RECORDER_RGB_KEY = "observation.images.{camera}"
 RECORDER_DEPTH_KEY = "observation.depth.{camera}"
 RECORDER_INTRINSICS_KEY = "observation.calib.{camera}.intrinsics"
 RECORDER_EXTRINSICS_KEY = "observation.calib.{camera}.extrinsics"
+# LeRobot's names of the robot state and the action, which the recorder writes and training reads.
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
 # The per-frame column that names a row's task (its instruction is in meta/tasks.parquet).
 TASK_INDEX_KEY = "task_index"
 BUILTIN_FOLDER = "builtin_profiles"
@@ -157,8 +160,8 @@ class DatasetProfile:
     origin: str | None = None  # "builtin", a profile file's path, or the layout it was derived from
     sha256: str | None = None  # of the profile file
     # The features training reads beside the cameras (LeRobot's names unless the dataset's differ).
-    state_key: str = "observation.state"
-    action_key: str = "action"
+    state_key: str = STATE_KEY
+    action_key: str = ACTION_KEY
 
     def select(self, names: list[str] | None) -> DatasetProfile:
         if not names:
