@@ -5,7 +5,7 @@ The choices (one name each, defined here and nowhere else):
 
 - `benchmark`: the task's packaged init states (what the benchmark evaluates on);
 - `fresh`: the environment's own seeded reset (LIBERO's region samplers over the BDDL regions; in
-  libero_object they put the picked object at its region's centre, FACTS.md);
+  libero_object they put the picked object at its region's centre);
 - `wide`: every movable object anywhere in a square of half-width R (`--placement-radius`, default
   DEFAULT_RADIUS_M) around its region's centre, with a random yaw;
 - a JSON file of rings (`PlacementBands`): per object class or name, the band of distances from the
@@ -59,6 +59,7 @@ if TYPE_CHECKING:
 BENCHMARK, FRESH, WIDE = "benchmark", "fresh", "wide"
 RECORDING_CHOICES = (FRESH, BENCHMARK, WIDE)  # besides a JSON file; the recorder's default first
 EVALUATION_CHOICES = (BENCHMARK, FRESH, WIDE)  # the protocol's default first
+RECORDING_DEFAULT, EVALUATION_DEFAULT = RECORDING_CHOICES[0], EVALUATION_CHOICES[0]
 # The default half-width of `wide`: larger than the picked object itself (4-8 cm across in
 # libero_object) and than what a grasp tolerates (the gripper opens 8 cm), so a policy that replays
 # the benchmark's trajectories misses, and smaller than half the spacing of libero_object's regions
@@ -177,7 +178,7 @@ def check_on_tasks(named: NamedPlacement, tasks: Sequence[tuple[str, int]], wher
 
 def trial_seed(seed: int, suite: str, task_id: int, trial: int) -> int:
     """The env seed of evaluation trial `trial`'s placement: its own stream ("eval" first), so it is
-    the same on every run and machine, and never a recording's (recorder.placement_seed)."""
+    the same on every run and machine, and never a recording's (recording_plan.placement_seed)."""
     entropy = [zlib.crc32(b"eval"), seed, zlib.crc32(suite.encode()), task_id, trial]
     return int(np.random.SeedSequence(entropy).generate_state(1)[0])
 
