@@ -45,7 +45,7 @@ SUITE, TASK = "libero_object", 0
 def step_costs(steps: int) -> dict:
     """ms per env.step: both cameras RGB and depth (what LIBERO's env renders when asked for depth),
     both cameras RGB only, and no camera (physics and controller)."""
-    from libero_sim.recorder import EpisodeSpec, start_episode
+    from libero_sim.episode_start import EpisodeSpec, start_episode
 
     result = {}
     for name, depth in (("rgb_depth_ms", True), ("rgb_ms", False)):
@@ -70,7 +70,7 @@ def _mean_step(env, steps: int, render: bool) -> float:
 
 def reset_costs(repeats: int = 3) -> dict:
     """Seconds per trial start (reset, init state, the protocol's wait steps), hard as before, soft now."""
-    from libero_sim.recorder import EpisodeSpec, start_episode
+    from libero_sim.episode_start import EpisodeSpec, start_episode
 
     result = {}
     for name, hard, emulate in (("hard_s", True, True), ("soft_s", False, False)):

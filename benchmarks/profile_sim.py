@@ -38,8 +38,8 @@ EVAL_PARTS = [
     (0, "request (encode, send, wait, decode)", "serving.client:PolicyClient.infer"),
 ]
 RECORD_PARTS = [
-    (0, "episode start (soft reset, seeded placement, camera move)", "libero_sim.recorder:place_fresh"),
-    (0, "10 settle steps (the last one renders)", "libero_sim.recorder:settle"),
+    (0, "episode start (soft reset, seeded placement, camera move)", "libero_sim.episode_start:place_fresh"),
+    (0, "10 settle steps (the last one renders)", "libero_sim.episode_start:settle"),
     (0, "env.step", "robosuite.environments.base:MujocoEnv.step"),
     (1, "physics (MjSim.step: MuJoCo substeps)", "robosuite.utils.binding_utils:MjSim.step"),
     (1, "controller (OSC, per substep)", "robosuite.robots.single_arm:SingleArm.control"),
@@ -47,8 +47,8 @@ RECORD_PARTS = [
     (2, "camera render, RGB and depth (MjSim.render)", "robosuite.utils.binding_utils:MjSim.render"),
     (0, "scripted policy", "libero_sim.scripted_policy:ScriptedPickPlace.__call__"),
     (0, "camera frames (flips, depth to metres, K, pose)", "libero_sim.simulator:camera_frames"),
-    (0, "fresh-placement check against the init states", "libero_sim.recorder:matching_init_state"),
-    (0, "writing the episode (LeRobot)", "libero_sim.recorder:write_part"),
+    (0, "fresh-placement check against the init states", "libero_sim.episode_start:matching_init_state"),
+    (0, "writing the episode (LeRobot)", "libero_sim.recording_parts:write_part"),
     (1, "add_frame (frames to PNG files)", "lerobot.datasets.lerobot_dataset:LeRobotDataset.add_frame"),
     # LeRobot encodes the videos (RGB AV1, depth HEVC) in worker processes, which cProfile does not see.
     (1, "save_episode (waiting for the encoders, parquet)", "lerobot.datasets.lerobot_dataset:LeRobotDataset.save_episode"),
@@ -96,12 +96,14 @@ def profile_eval(steps: int, trials: int) -> str:
 
 
 def profile_record(episodes: int) -> str:
-    from libero_sim import recorder
+    from libero_sim.placements import FRESH
+    from libero_sim.recording_plan import Recording, task_episodes
+    from libero_sim.scripted_rollout import EpisodeRecorder
 
     parts = Path(tempfile.mkdtemp())
     try:
-        plan = recorder.task_episodes([("libero_object", 0)], episodes + 1, "fresh")
-        episode_recorder = recorder.EpisodeRecorder(recorder.Recording(episodes=tuple(plan)), parts)
+        plan = task_episodes([("libero_object", 0)], episodes + 1, FRESH)
+        episode_recorder = EpisodeRecorder(Recording(episodes=tuple(plan)), parts)
         episode_recorder(plan[0])
         profiler, t0 = cProfile.Profile(), time.perf_counter()
         results = [profiler.runcall(episode_recorder, episode) for episode in plan[1:]]

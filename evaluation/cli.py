@@ -23,7 +23,7 @@ import click
 
 from cache_schemas.errors import FiniteFloatRange, OneLineGroup, exit_on_user_error
 from evaluation import protocol
-from libero_sim.placements import DEFAULT_RADIUS_M
+from libero_sim.placements import DEFAULT_RADIUS_M, EVALUATION_CHOICES, EVALUATION_DEFAULT
 
 
 @click.group(cls=OneLineGroup)
@@ -60,7 +60,7 @@ def _interrupt(signum: int, frame: object) -> None:
               help="Move the agentview camera at each trial's reset: levels none, small, medium, large, or JSON files of bands; each is run.")
 @click.option("--withhold", default="none", show_default=True, metavar="none|images|CAMERA[+CAMERA],...",
               help="Send these cameras as mid-grey images (true K and pose): none, images (every camera), wrist, agentview; each is run.")
-@click.option("--placements", default="benchmark", show_default=True, metavar="benchmark|fresh|wide|RINGS.json",
+@click.option("--placements", default=EVALUATION_DEFAULT, show_default=True, metavar="|".join((*EVALUATION_CHOICES, "RINGS.json")),
               help="Where the objects start: trial k's packaged init state k, or trial k's own seeded placement by the env's reset (fresh), "
                    "within --placement-radius of each region's centre with any yaw (wide), or in a JSON file's rings.")
 @click.option("--placement-radius", type=float, default=None, metavar="METRES", help=f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].")
@@ -83,7 +83,7 @@ def libero(server, suites, tasks, trials_per_task, seed, clients, executor, addr
     signal.signal(signal.SIGTERM, _interrupt)
     shifts = resolve_shifts(camera_shifts, "--camera-shift")
     conditions = parse_conditions(withhold.split(","), "--withhold")
-    placement = placement_choices.resolve(placements, placement_radius, "--placements", placement_choices.EVALUATION_CHOICES)
+    placement = placement_choices.resolve(placements, placement_radius, "--placements", EVALUATION_CHOICES)
     specs = protocol.trial_specs([s.strip() for s in suites.split(",") if s.strip()], _ints(tasks), trials_per_task, [s.name for s in shifts], conditions,
                                  placement.name)
     scenes = sorted({(s.suite, s.task_id) for s in specs})

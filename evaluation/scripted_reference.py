@@ -22,7 +22,7 @@ from evaluation import protocol
 from evaluation.results import ResultsLog, pending, read_results, trial_key
 from evaluation.trial import EnvPool, Outcome, RunConfig, trial_record
 from libero_sim import simulator
-from libero_sim.recorder import EpisodeSpec, start_episode
+from libero_sim.episode_start import EpisodeSpec, start_episode
 from libero_sim.scripted_policy import LiveGeometry, ScriptedPickPlace, pick_place_goal
 
 

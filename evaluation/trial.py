@@ -29,7 +29,7 @@ from evaluation.video import TrialVideo
 from libero_sim import simulator
 from libero_sim.camera_shift import LEVELS, CameraMove, CameraShift, camera_record, draw
 from libero_sim.placements import BENCHMARK, NamedPlacement, objects_start, trial_seed, widened
-from libero_sim.recorder import place_fresh, place_from_init_state, settle
+from libero_sim.episode_start import place_fresh, place_from_init_state, settle
 from libero_sim.served_scripted_policy import privileged_observation
 from serving.client import PolicyClient, PolicyConnectionLost, PolicyRequestError, PolicyServerError
 
@@ -179,11 +179,12 @@ def rollout(
 
 
 def start_trial(env: OffScreenRenderEnv, spec: TrialSpec, config: RunConfig, camera: CameraMove) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
-    """The recorder's start of an episode: env.seed, reset, the camera moved, set_init_state(k)
-    (benchmark placements) or the trial's own seeded placement (placements.trial_seed, never a
-    recording's), then WAIT_STEPS no-op steps (gripper open). Returns the first observation and where
-    the objects were placed. The camera's draw depends on (seed, task, trial) alone, not on the
-    shift, so one trial at two shifts moves the camera the same way, further at the larger."""
+    """The episode start a recording uses too (libero_sim.episode_start): env.seed, reset, the
+    camera moved, set_init_state(k) (benchmark placements) or the trial's own seeded placement
+    (placements.trial_seed, never a recording's), then WAIT_STEPS no-op steps (gripper open).
+    Returns the first observation and where the objects were placed. The camera's draw depends on
+    (seed, task, trial) alone, not on the shift, so one trial at two shifts moves the camera the
+    same way, further at the larger."""
     if spec.placements != config.placement.name:
         raise ValueError(f"trial of {spec.placements} placements in a run of {config.placement.name} placements")
     if spec.placements == BENCHMARK:

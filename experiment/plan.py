@@ -213,16 +213,14 @@ def _record_step(data: RecordData, folder: Path) -> Step:
     from evaluation.protocol import IMAGE_SIZE
     from libero_sim.camera_shift import check_on_scenes, resolve_shift
     from libero_sim.placements import RECORDING_CHOICES
-    from libero_sim.recorder import KEEP, MIN_EPISODE_FRAMES, check_task
+    from libero_sim.recording_plan import check_keep, check_max_steps, check_task
 
     tasks = [check_task(suite, task_id) for suite, task_id in data.tasks]
     if len(set(tasks)) != len(tasks):
         raise G3VLAError("data.record.tasks names a task twice")
     placement = _placements(data.placements, data.placement_radius, folder, "data.record", RECORDING_CHOICES, tasks)
-    if data.keep not in KEEP:
-        raise G3VLAError(f"data.record.keep {data.keep!r}: expected one of {', '.join(KEEP)}")
-    if data.max_steps < MIN_EPISODE_FRAMES:
-        raise G3VLAError(f"data.record.max_steps {data.max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames")
+    check_keep(data.keep, "data.record.keep")
+    check_max_steps(data.max_steps, "data.record.max_steps")
     # The recorded size is the evaluation's render size, so the policy trains on the images it is tested on.
     # A widened placement by its name and rings; fresh and benchmark by name, as keys had them before.
     inputs = {"tasks": [list(t) for t in tasks], "episodes_per_task": data.episodes_per_task,

@@ -16,7 +16,8 @@ from pathlib import Path
 from typing import Any
 
 from cache_schemas.errors import G3VLAError, read_json_file
-from libero_sim.placements import BENCHMARK, FRESH
+from libero_sim import recording_plan
+from libero_sim.placements import BENCHMARK, RECORDING_DEFAULT
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -29,12 +30,12 @@ class RecordData:
 
     tasks: tuple[Task, ...]
     episodes_per_task: int = 50
-    placements: str = FRESH  # a choice of libero_sim/placements.py or a JSON file of rings
+    placements: str = RECORDING_DEFAULT  # a choice of libero_sim/placements.py or a JSON file of rings
     placement_radius: float | None = None  # wide placements' half-width (None: the default)
-    keep: str = "successful"
-    max_steps: int = 280
-    seed: int = 0
-    workers: int = 2
+    keep: str = recording_plan.DEFAULT_KEEP
+    max_steps: int = recording_plan.MAX_STEPS
+    seed: int = recording_plan.SEED
+    workers: int = recording_plan.WORKERS
     camera_randomization: str = "none"  # a camera shift level or a JSON file of bands (libero_sim.camera_shift)
 
 

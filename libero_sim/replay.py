@@ -1,5 +1,5 @@
 """Re-render LIBERO demonstrations (robomimic/LIBERO hdf5) into a LeRobot v3 dataset with depth and
-calibration, in the same layout as `libero_recorder`.
+calibration, in the recorder's layout (libero_sim/dataset_layout.py).
 
 The demonstration files hold flattened MuJoCo states and actions per step (`data/demo_k/states`,
 `data/demo_k/actions`) and the task in the attributes of `data`: `bddl_file_name` and
@@ -26,7 +26,8 @@ from tqdm.auto import tqdm
 
 from cache_schemas.errors import DatasetError
 from libero_sim import simulator
-from libero_sim.recorder import MIN_EPISODE_FRAMES, dataset_frame, partial_dataset
+from libero_sim.dataset_layout import MIN_EPISODE_FRAMES, dataset_frame, partial_dataset
+from libero_sim.recording_plan import SIZE
 
 if TYPE_CHECKING:
     import h5py
@@ -129,7 +130,7 @@ def _check_demo(path: Path, data: h5py.Group, key: str) -> None:
 def replay_libero_demos(
     hdf5_path: Path | Sequence[Path],
     root: Path,
-    size: int = 256,
+    size: int = SIZE,
     repo_id: str = "g3vla/libero_replay",
     demos: Sequence[str] | None = None,
     progress: bool = True,

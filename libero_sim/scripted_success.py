@@ -24,8 +24,10 @@ from pathlib import Path
 from cache_schemas.errors import G3VLAError
 from libero_sim import simulator
 from libero_sim.placements import BENCHMARK, DEFAULT_RADIUS_M, RECORDING_CHOICES, check_on_tasks, objects_start, resolve, widened
-from libero_sim.recorder import Episode, matching_init_state, parse_tasks, place_fresh, placement_seed, scripted_episode, settle
+from libero_sim.episode_start import matching_init_state, place_fresh, settle
+from libero_sim.recording_plan import MAX_STEPS, SEED, Episode, parse_tasks, placement_seed
 from libero_sim.scripted_policy import pick_place_goal
+from libero_sim.scripted_rollout import scripted_episode
 
 
 def run_episode(env, episode: Episode, seed: int, bands, max_steps: int) -> dict:
@@ -60,8 +62,8 @@ def main() -> None:
     parser.add_argument("--episodes-per-task", type=int, default=30)
     parser.add_argument("--placements", default="wide", help=f"{', '.join(c for c in RECORDING_CHOICES if c != BENCHMARK)} or a JSON file of rings")
     parser.add_argument("--placement-radius", type=float, default=None, help=f"wide's half-width in metres [default: {DEFAULT_RADIUS_M}]")
-    parser.add_argument("--seed", type=int, default=0, help="the recording seed")
-    parser.add_argument("--max-steps", type=int, default=280)
+    parser.add_argument("--seed", type=int, default=SEED, help="the recording seed")
+    parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
     try:

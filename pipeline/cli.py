@@ -12,7 +12,8 @@ from pathlib import Path
 import click
 
 from cache_schemas.errors import FiniteFloatRange, OneLineGroup, exit_on_user_error
-from libero_sim.placements import DEFAULT_RADIUS_M
+from libero_sim import recording_plan
+from libero_sim.placements import DEFAULT_RADIUS_M, RECORDING_CHOICES, RECORDING_DEFAULT
 
 
 @click.group(cls=OneLineGroup)
@@ -24,20 +25,21 @@ def main() -> None:
 @click.option("--out", "out", type=click.Path(path_type=Path), default=None, help="Dataset folder (default: the embedded location, data/libero).")
 @click.option("--tasks", default=None, metavar="SUITE:ID,...", help="Tasks to record, with --episodes-per-task each (else --episodes over --suites).")
 @click.option("--episodes-per-task", type=click.IntRange(min=1), default=None, help="Episodes of each of --tasks.")
-@click.option("--episodes", type=click.IntRange(min=1), default=2, show_default=True, help="Episodes to record, cycling over the pick-and-place tasks of --suites.")
-@click.option("--suites", default="libero_object,libero_spatial", show_default=True)
-@click.option("--placements", default="fresh", show_default=True, metavar="fresh|benchmark|wide|RINGS.json",
+@click.option("--episodes", type=click.IntRange(min=1), default=recording_plan.EPISODES, show_default=True,
+              help="Episodes to record, cycling over the pick-and-place tasks of --suites.")
+@click.option("--suites", default=",".join(recording_plan.SUITES), show_default=True)
+@click.option("--placements", default=RECORDING_DEFAULT, show_default=True, metavar="|".join((*RECORDING_CHOICES, "RINGS.json")),
               help="fresh: objects placed by the env's own seeded reset, never a packaged init state (which evaluation uses); benchmark: the "
                    "packaged init states; wide: every movable object within --placement-radius of its region's centre, any yaw; or a JSON file of rings.")
 @click.option("--placement-radius", type=float, default=None, metavar="METRES",
               help=f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].")
-@click.option("--keep", type=click.Choice(["successful", "all"]), default="successful", show_default=True,
+@click.option("--keep", type=click.Choice(recording_plan.KEEP_CHOICES), default=recording_plan.DEFAULT_KEEP, show_default=True,
               help="successful: a failed episode is tried again from a new placement; all: every episode is kept.")
-@click.option("--workers", type=click.IntRange(min=1), default=1, show_default=True, help="Recording processes.")
+@click.option("--workers", type=click.IntRange(min=1), default=recording_plan.WORKERS, show_default=True, help="Recording processes.")
 @click.option("--camera-randomization", "camera", default="none", show_default=True, metavar="LEVEL|SPEC.json",
               help="Move the agentview camera once per episode: none, small, medium, large, or a JSON file of bands.")
-@click.option("--max-steps", type=click.IntRange(min=1), default=220, show_default=True)
-@click.option("--seed", type=click.IntRange(min=0), default=0, show_default=True)
+@click.option("--max-steps", type=click.IntRange(min=1), default=recording_plan.MAX_STEPS, show_default=True)
+@click.option("--seed", type=click.IntRange(min=0), default=recording_plan.SEED, show_default=True)
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
 def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: int | None, episodes: int, suites: str, placements: str,
@@ -47,7 +49,7 @@ def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: in
     from cache_schemas.lerobot_dataset import is_lerobot_dataset
     from libero_sim import placements as placement_choices
     from libero_sim.camera_shift import resolve_shift
-    from libero_sim.recorder import parse_tasks, record_libero
+    from libero_sim.recorder import record_libero
     from pipeline.datasets import embedded_root
 
     shift = resolve_shift(camera, "--camera-randomization")
@@ -59,7 +61,7 @@ def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: in
         if episodes_per_task is not None and tasks is None:
             raise click.UsageError("--episodes-per-task needs --tasks")
         record_libero(root, episodes=episodes, suites=tuple(suites.split(",")), max_steps=max_steps, seed=seed, progress=not quiet,
-                      tasks=parse_tasks(tasks) if tasks is not None else None, episodes_per_task=1 if episodes_per_task is None else episodes_per_task,
+                      tasks=recording_plan.parse_tasks(tasks) if tasks is not None else None, episodes_per_task=1 if episodes_per_task is None else episodes_per_task,
                       placements=where, keep=keep, workers=workers, camera=shift)
     click.echo(str(root))
 
@@ -67,7 +69,7 @@ def record_libero_cmd(out: Path | None, tasks: str | None, episodes_per_task: in
 @main.command("replay-libero")
 @click.argument("demos", nargs=-1, required=True, type=click.Path(path_type=Path), metavar="HDF5_OR_FOLDER...")
 @click.option("--out", "out", type=click.Path(path_type=Path), required=True, help="Dataset folder to create (must not exist).")
-@click.option("--size", type=click.IntRange(min=16), default=256, show_default=True, help="Rendered image size in pixels (square).")
+@click.option("--size", type=click.IntRange(min=16), default=recording_plan.SIZE, show_default=True, help="Rendered image size in pixels (square).")
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
 def replay_libero_cmd(demos: tuple[Path, ...], out: Path, size: int, quiet: bool) -> None:

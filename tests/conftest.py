@@ -175,10 +175,10 @@ def record_with_frames(root: Path, **kwargs) -> tuple[Path, list[dict]]:
     """`record_libero(root, **kwargs)` and the exact frames it handed to LeRobot (spied on the way in)."""
     import numpy as np
 
-    from libero_sim import recorder
+    from libero_sim import recorder, scripted_rollout
 
     frames: list[dict] = []
-    original = recorder.dataset_frame
+    original = scripted_rollout.dataset_frame
 
     def spy(*args, **kw):
         frame = original(*args, **kw)
@@ -186,7 +186,7 @@ def record_with_frames(root: Path, **kwargs) -> tuple[Path, list[dict]]:
         return frame
 
     with pytest.MonkeyPatch.context() as patch:
-        patch.setattr(recorder, "dataset_frame", spy)
+        patch.setattr(scripted_rollout, "dataset_frame", spy)
         out = recorder.record_libero(root, progress=False, **kwargs)
     return out, frames
 
@@ -225,7 +225,7 @@ def libero_loaded() -> None:
     """LIBERO's task lists loaded before a CliRunner captures stderr: robosuite warns there on its
     first import, which would break a test's one-error-line check."""
     pytest.importorskip("libero")
-    from libero_sim.recorder import check_task
+    from libero_sim.recording_plan import check_task
 
     check_task("libero_object", 0)
 

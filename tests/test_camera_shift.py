@@ -111,7 +111,7 @@ def env():
 
 def start(env, level: str | None, trial: int = 3):
     from libero_sim import simulator
-    from libero_sim.recorder import EpisodeSpec, start_episode
+    from libero_sim.episode_start import EpisodeSpec, start_episode
 
     camera = None if level is None else CameraMove(LEVELS[level], draw(7, SUITE, TASK, trial))
     obs = start_episode(env, EpisodeSpec(SUITE, TASK, 0), 7, camera)
@@ -177,7 +177,8 @@ def test_a_randomized_recording_passes_the_cross_view_audit(tmp_path) -> None:
     from cache_schemas.gate import gate_mask
     from diagnostics.audit import audit_cache
     from diagnostics.consistency import cross_view_agreement
-    from libero_sim.recorder import record_libero, recording_record
+    from libero_sim.recorder import record_libero
+    from libero_sim.recording_parts import recording_record
 
     root = record_libero(tmp_path / "data", tasks=[(SUITE, TASK)], episodes_per_task=2, max_steps=12, size=128, keep="all", progress=False,
                          camera=resolve_shift("large", "--camera-randomization"))

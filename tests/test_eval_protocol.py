@@ -17,7 +17,7 @@ from fake_policy_server import FakeServer, KnownActions  # noqa: E402
 from evaluation import protocol  # noqa: E402
 from evaluation.protocol import TrialSpec  # noqa: E402
 from evaluation.trial import EnvPool, RunConfig, rollout, run_trial  # noqa: E402
-from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
+from libero_sim import episode_start, simulator  # noqa: E402
 from serving.client import PolicyClient  # noqa: E402
 
 # Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
@@ -59,7 +59,7 @@ def test_protocol_constants() -> None:
     assert protocol.MAX_STEPS == {"libero_spatial": 220, "libero_object": 280, "libero_goal": 300, "libero_10": 520, "libero_90": 400}
     assert (protocol.IMAGE_SIZE, protocol.SEED, protocol.WAIT_STEPS, protocol.REPLAN_STEPS, protocol.TRIALS_PER_TASK) == (256, 7, 10, 5, 50)
     np.testing.assert_array_equal(protocol.WAIT_ACTION, [0, 0, 0, 0, 0, 0, -1])
-    assert libero_recorder.SETTLE_STEPS == protocol.WAIT_STEPS  # the recorder's episode start is the protocol's
+    assert episode_start.SETTLE_STEPS == protocol.WAIT_STEPS  # the recorder's episode start is the protocol's
     assert protocol.max_steps("libero_10") == 520 and protocol.max_steps("libero_10", 3) == 3
     specs = protocol.trial_specs(["libero_object"], [0, 3], 2)
     assert [s.key[:3] for s in specs] == [("libero_object", 0, 0), ("libero_object", 0, 1), ("libero_object", 3, 0), ("libero_object", 3, 1)]
@@ -133,7 +133,7 @@ def test_observation_equals_the_recorders_frame(envs, libero_recording, tmp_path
     """The first request of a trial on init state k is the recorder's first frame of an episode on
     init state k: image exactly, K and pose to 1e-6, the same state."""
     _, frames = libero_recording
-    spec = libero_recorder.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)[0]
+    spec = episode_start.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)[0]
     recorded = frames[0]  # the first frame of the first episode
     with FakeServer(KnownActions(horizon=1)) as server, PolicyClient(server.url) as client:
         rollout(envs.get(spec.suite, spec.task_id), client, TrialSpec(spec.suite, spec.task_id, spec.init_index), RunConfig(server="", out=str(tmp_path), max_steps_override=1))

@@ -217,7 +217,7 @@ def test_a_viewpoint_experiment_compares_each_variant_with_its_own_datas_baselin
     baseline_fixed; every policy evaluated at shifts none and small. A variant is compared with the
     baseline trained on its own data (full has none), at each shift; the figure of success against
     shift is made."""
-    from libero_sim.recorder import recording_record
+    from libero_sim.recording_parts import recording_record
 
     fixed = {"camera_randomization": "none"}
     variants = ["full", {"name": "full_fixed", "like": "full", "record": fixed}, {"name": "baseline_fixed", "like": "baseline", "record": fixed}]

@@ -101,6 +101,6 @@ def test_importing_the_simulator_package_writes_no_file(tmp_path):
     import sys
 
     env = {**os.environ, "HOME": str(tmp_path), "XDG_CACHE_HOME": str(tmp_path / "cache")}
-    code = "import libero_sim.simulator, libero_sim.recorder, libero_sim.scripted_policy, libero_sim.replay"
+    code = "import " + ", ".join(f"libero_sim.{p.stem}" for p in sorted((ROOT / "libero_sim").glob("*.py")) if p.stem != "__init__")
     subprocess.run([sys.executable, "-c", code], cwd=ROOT, env=env, check=True)
     assert [p for p in tmp_path.rglob("*")] == []

@@ -18,7 +18,7 @@ pytest.importorskip("libero")
 pytest.importorskip("lerobot")
 
 from cache_schemas.errors import DatasetError
-from libero_sim import recorder, simulator
+from libero_sim import episode_start, recorder, recording_parts, recording_plan, simulator
 from pipeline.cli import main
 
 pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("libero_demos")]
@@ -78,7 +78,7 @@ def test_frames_do_not_depend_on_workers_or_an_interruption(two_workers: Path, o
     # episodes in the request's order: task by task
     tasks = [a[i]["task"] for i in range(0, len(a), STEPS)]
     assert tasks == [simulator.task_language("libero_object", t) for t in (0, 0, 1, 1)]
-    record_a, record_b = recorder.recording_record(two_workers), recorder.recording_record(one_worker_resumed[0])
+    record_a, record_b = recording_parts.recording_record(two_workers), recording_parts.recording_record(one_worker_resumed[0])
     assert [e["placement_seed"] for e in record_a["episodes"]] == [e["placement_seed"] for e in record_b["episodes"]]
     assert len({e["placement_seed"] for e in record_a["episodes"]}) == 4
 
@@ -98,14 +98,14 @@ def _distance_to_packaged(suite: str, task_id: int, objects: dict[str, list[floa
 def test_fresh_placements_never_start_from_a_packaged_init_state(two_workers: Path, libero_recording) -> None:
     """Object positions at reset against all 50 of the task's packaged init states. The session's
     benchmark-placement recording shows the comparison can fail: its episodes sit at distance 0."""
-    for episode in recorder.recording_record(two_workers)["episodes"]:
+    for episode in recording_parts.recording_record(two_workers)["episodes"]:
         e = episode["episode"]
         assert e["init_index"] is None and episode["placement_seed"] is not None
         # libero_object's regions are small (the picked object is fixed, others move by millimetres
         # to 1.5 cm), so a fresh placement can be a few millimetres from a packaged one; the
         # recorder refuses one whose every object is within SAME_PLACEMENT_M of a packaged state's.
-        assert _distance_to_packaged(e["suite"], e["task_id"], episode["objects_start"]) > recorder.SAME_PLACEMENT_M
-    benchmark = recorder.recording_record(libero_recording[0])["episodes"]
+        assert _distance_to_packaged(e["suite"], e["task_id"], episode["objects_start"]) > episode_start.SAME_PLACEMENT_M
+    benchmark = recording_parts.recording_record(libero_recording[0])["episodes"]
     assert {ep["episode"]["suite"] for ep in benchmark} == {"libero_object", "libero_spatial"}
     for episode in benchmark:
         e = episode["episode"]
@@ -119,9 +119,9 @@ def test_the_progress_summary_names_rate_and_success(one_worker_resumed: tuple[P
 
 def test_a_different_request_does_not_reuse_the_parts(tmp_path: Path) -> None:
     out = tmp_path / "ds"
-    request = recorder.Recording((recorder.Episode("libero_object", 0, 0, None),), max_steps=STEPS, keep="all")
-    recorder.claim_parts(out.with_name("ds.parts"), request)
-    other = recorder.Recording((recorder.Episode("libero_object", 0, 0, None),), max_steps=STEPS + 1, keep="all")
+    request = recording_plan.Recording((recording_plan.Episode("libero_object", 0, 0, None),), max_steps=STEPS, keep="all")
+    recording_parts.claim_parts(out.with_name("ds.parts"), request)
+    other = recording_plan.Recording((recording_plan.Episode("libero_object", 0, 0, None),), max_steps=STEPS + 1, keep="all")
     with pytest.raises(DatasetError, match="other options"):
         recorder.record(out, other, progress=False)
 

@@ -15,10 +15,10 @@ pytest.importorskip("libero")
 pytest.importorskip("lerobot")
 
 from cache_schemas.errors import DatasetError  # noqa: E402
-from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
+from libero_sim import dataset_layout, episode_start, recording_plan, scripted_policy, scripted_rollout, simulator  # noqa: E402
 
 SIZE = LIBERO_SIZE
-REPO_ID = "g3vla/libero_sim"  # the recorder's default
+REPO_ID = recording_plan.REPO_ID
 # Vertical fields of view of LIBERO's cameras (the arena and robot XML files).
 FOVY_DEG = {"agentview": 45.0, "wrist": 75.0}
 
@@ -46,7 +46,7 @@ def test_layout_and_features(recording: tuple[Path, list[dict]]) -> None:
     root, frames = recording
     assert root.is_dir() and not root.with_name(root.name + ".partial").exists()
     info = json.loads((root / "meta" / "info.json").read_text())
-    assert info["fps"] == libero_recorder.FPS == 20
+    assert info["fps"] == dataset_layout.FPS == 20
     assert info["total_episodes"] == len(LIBERO_SUITES) and info["total_frames"] == len(frames) == len(LIBERO_SUITES) * LIBERO_STEPS
     features = info["features"]
     for camera in ("agentview", "wrist"):
@@ -62,7 +62,7 @@ def test_layout_and_features(recording: tuple[Path, list[dict]]) -> None:
 
 def test_frames_round_trip(recording: tuple[Path, list[dict]], dataset) -> None:
     _, frames = recording
-    specs = libero_recorder.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)
+    specs = episode_start.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)
     assert len(dataset) == len(frames)
     assert dataset.meta.depth_keys == ["observation.depth.agentview", "observation.depth.wrist"]
     for i in (0, len(frames) // 2, len(frames) - 1):
@@ -122,14 +122,14 @@ def test_calibration(recording: tuple[Path, list[dict]]) -> None:
 def test_existing_root_is_refused(tmp_path: Path) -> None:
     (tmp_path / "ds").mkdir()
     with pytest.raises(DatasetError, match="exists"):
-        with libero_recorder.partial_dataset(tmp_path / "ds", REPO_ID, SIZE):
+        with dataset_layout.partial_dataset(tmp_path / "ds", REPO_ID, SIZE):
             pass
 
 
 def test_interrupted_recording_leaves_no_finished_folder(tmp_path: Path) -> None:
     root = tmp_path / "ds"
     with pytest.raises(KeyboardInterrupt):
-        with libero_recorder.partial_dataset(root, REPO_ID, SIZE):
+        with dataset_layout.partial_dataset(root, REPO_ID, SIZE):
             raise KeyboardInterrupt
     assert not root.exists() and (tmp_path / "ds.partial").is_dir()
 
@@ -141,16 +141,16 @@ def test_too_short_episodes_are_refused_before_anything_is_written(tmp_path: Pat
 
     from pipeline.cli import main
 
-    result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "ds"), "--max-steps", str(libero_recorder.MIN_EPISODE_FRAMES - 1)])
+    result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "ds"), "--max-steps", str(dataset_layout.MIN_EPISODE_FRAMES - 1)])
     assert_one_line_error(result.exit_code, result.stderr, "--max-steps 2", "at least 3 frames")
     assert not any(tmp_path.iterdir())
 
 
 def test_schedule_is_deterministic_and_cycles() -> None:
     suites = ("libero_object", "libero_spatial")
-    a = libero_recorder.episode_schedule(suites, 25, seed=3)
-    assert a == libero_recorder.episode_schedule(suites, 25, seed=3)
-    assert a != libero_recorder.episode_schedule(suites, 25, seed=4)
+    a = episode_start.episode_schedule(suites, 25, seed=3)
+    assert a == episode_start.episode_schedule(suites, 25, seed=3)
+    assert a != episode_start.episode_schedule(suites, 25, seed=4)
     assert [s.suite for s in a[:4]] == ["libero_object", "libero_spatial"] * 2  # suites take turns
     assert len({(s.suite, s.task_id) for s in a[:20]}) == 20  # every task once before any repeats
     assert (a[20].suite, a[20].task_id) == (a[0].suite, a[0].task_id)
@@ -158,11 +158,11 @@ def test_schedule_is_deterministic_and_cycles() -> None:
 
 
 def test_pick_place_goals() -> None:
-    goal = libero_recorder.pick_place_goal("libero_object", 0)
-    assert goal == libero_recorder.PickPlaceGoal("in", "alphabet_soup_1", "basket_1", "basket_1_contain_region")
-    goal = libero_recorder.pick_place_goal("libero_spatial", 0)
-    assert goal == libero_recorder.PickPlaceGoal("on", "akita_black_bowl_1", "plate_1", None)
-    assert libero_recorder.pick_place_goal("libero_goal", 0) is None  # "open the drawer"
+    goal = scripted_policy.pick_place_goal("libero_object", 0)
+    assert goal == scripted_policy.PickPlaceGoal("in", "alphabet_soup_1", "basket_1", "basket_1_contain_region")
+    goal = scripted_policy.pick_place_goal("libero_spatial", 0)
+    assert goal == scripted_policy.PickPlaceGoal("on", "akita_black_bowl_1", "plate_1", None)
+    assert scripted_policy.pick_place_goal("libero_goal", 0) is None  # "open the drawer"
 
 
 def test_wrist_pose_is_sampled_with_the_robot_state(recording: tuple[Path, list[dict]]) -> None:
@@ -200,9 +200,9 @@ def test_a_fresh_placement_equal_to_a_packaged_init_state_is_refused(placing_env
     LIBERO's own, which never does) stops the recording, naming the init state, before a frame is
     recorded."""
     packaged = simulator.init_states(*PLACED_TASK)
-    monkeypatch.setattr(libero_recorder, "place_fresh", lambda env, env_seed, camera=None: env.set_init_state(packaged[3]))
-    episode = libero_recorder.Episode(*PLACED_TASK, slot=0, init_index=None)
-    recorder = libero_recorder.EpisodeRecorder(libero_recorder.Recording(episodes=(episode,), max_steps=5, keep="all"), tmp_path / "parts")
+    monkeypatch.setattr(scripted_rollout, "place_fresh", lambda env, env_seed, camera=None: env.set_init_state(packaged[3]))
+    episode = recording_plan.Episode(*PLACED_TASK, slot=0, init_index=None)
+    recorder = scripted_rollout.EpisodeRecorder(recording_plan.Recording(episodes=(episode,), max_steps=5, keep="all"), tmp_path / "parts")
     recorder.env, recorder.task = placing_env, PLACED_TASK  # the env it keeps for the task
     with pytest.raises(RuntimeError, match="is packaged init state 3"):
         recorder(episode)
@@ -213,11 +213,11 @@ def test_fresh_placements_are_none_of_the_packaged_init_states(placing_env) -> N
     """LIBERO's own sampler, seeded as the recorder seeds it, places the objects away from every
     packaged init state (by more than SAME_PLACEMENT_M for some object), so the refusal lets the
     recording through."""
-    episode = libero_recorder.Episode(*PLACED_TASK, slot=0, init_index=None)
-    libero_recorder.place_fresh(placing_env, libero_recorder.placement_seed(0, episode, attempt=0))
-    assert libero_recorder.matching_init_state(placing_env, placing_env.get_sim_state(), *PLACED_TASK) is None
+    episode = recording_plan.Episode(*PLACED_TASK, slot=0, init_index=None)
+    episode_start.place_fresh(placing_env, recording_plan.placement_seed(0, episode, attempt=0))
+    assert episode_start.matching_init_state(placing_env, placing_env.get_sim_state(), *PLACED_TASK) is None
 
 
 def test_a_task_named_twice_is_refused() -> None:
     with pytest.raises(DatasetError, match="names a task twice"):
-        libero_recorder.parse_tasks("libero_object:0,libero_object:1,libero_object:0")
+        recording_plan.parse_tasks("libero_object:0,libero_object:1,libero_object:0")

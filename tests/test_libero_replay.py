@@ -18,7 +18,7 @@ pytest.importorskip("lerobot")
 h5py = pytest.importorskip("h5py")
 
 from cache_schemas.errors import DatasetError  # noqa: E402
-from libero_sim import recorder as libero_recorder, replay as libero_replay, simulator  # noqa: E402
+from libero_sim import dataset_layout, episode_start, replay as libero_replay, scripted_policy, scripted_rollout, simulator  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 from pipeline.datasets import resolve_dataset  # noqa: E402
 
@@ -65,11 +65,11 @@ def episode(tmp_path_factory: pytest.TempPathFactory) -> dict:
     """A short scripted episode: its simulator states, actions, and what its cameras saw."""
     env = simulator.make_env(SUITE, TASK_ID, SIZE)
     try:
-        spec = libero_recorder.EpisodeSpec(SUITE, TASK_ID, init_index=0)
-        obs = libero_recorder.start_episode(env, spec, seed=0)
-        goal = libero_recorder.pick_place_goal(SUITE, TASK_ID)
+        spec = episode_start.EpisodeSpec(SUITE, TASK_ID, init_index=0)
+        obs = episode_start.start_episode(env, spec, seed=0)
+        goal = scripted_policy.pick_place_goal(SUITE, TASK_ID)
         rows = []
-        for step in libero_recorder.scripted_episode(env, goal, obs, max_steps=STEPS):
+        for step in scripted_rollout.scripted_episode(env, goal, obs, max_steps=STEPS):
             frames = simulator.camera_frames(env, step.obs)
             rows.append((step.sim_state, step.action, simulator.robot_state(step.obs), frames))
     finally:
@@ -91,7 +91,7 @@ def test_replay_matches_the_recorded_episode(episode: dict) -> None:
 
     ds = LeRobotDataset("local/replayed", root=episode["root"], video_backend="pyav", depth_output_unit="m")
     assert ds.meta.total_episodes == 1 and len(ds) == STEPS
-    assert set(ds.meta.features) >= set(libero_recorder.dataset_features(SIZE))
+    assert set(ds.meta.features) >= set(dataset_layout.dataset_features(SIZE))
     for i in range(0, STEPS, 6):
         item = ds[i]
         # A packaged task gets LIBERO's file-name instruction, as the LIBERO datasets write it.

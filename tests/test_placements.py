@@ -77,7 +77,7 @@ def test_evaluation_placements_never_use_a_recordings_seed() -> None:
     """Trial k's env seed is a function of (evaluation seed, suite, task, trial) in its own stream:
     fixed across runs and machines (SeedSequence is platform-independent), and none of a grid of
     recordings' placement seeds (recording seed, task, slot, attempt)."""
-    from libero_sim.recorder import Episode, placement_seed
+    from libero_sim.recording_plan import Episode, placement_seed
 
     assert trial_seed(7, "libero_object", 0, 0) == trial_seed(7, "libero_object", 0, 0) == 3468383720
     evaluation = {trial_seed(s, "libero_object", t, k) for s in range(8) for t in range(3) for k in range(20)}
@@ -171,7 +171,7 @@ def place(env, seed: int, bands: PlacementBands | None) -> dict[str, list[float]
     """The objects where the recorder's seeded reset puts them, under `bands` (None: LIBERO's own regions)."""
     from libero_sim import simulator
     from libero_sim.placements import objects_start, widened
-    from libero_sim.recorder import place_fresh
+    from libero_sim.episode_start import place_fresh
 
     with simulator.rendering(env, on=False), widened(env, bands):
         place_fresh(env, seed)
@@ -295,7 +295,7 @@ def test_wide_placements_come_to_rest_on_the_surface(env) -> None:
     millimetres of it), where it was placed, as it was turned: nothing fell, tipped or was pushed."""
     from libero_sim import simulator
     from libero_sim.placements import objects_start, wide, widened
-    from libero_sim.recorder import place_fresh, settle
+    from libero_sim.episode_start import place_fresh, settle
 
     with simulator.rendering(env, on=False):
         with widened(env, wide()):
@@ -340,7 +340,7 @@ def test_a_trial_record_carries_its_placement_never_a_recordings(env, tmp_path: 
     from evaluation.results import ResultsLog, read_results, trial_key
     from evaluation.trial import EnvPool, RunConfig, run_trial
     from libero_sim.placements import wide
-    from libero_sim.recorder import Episode, placement_seed
+    from libero_sim.recording_plan import Episode, placement_seed
 
     named = NamedPlacement("wide", wide())
     spec = trial_specs([SUITE], [TASK], 2, placements="wide")[1]

@@ -12,7 +12,7 @@ pytest.importorskip("libero")
 
 from libero_sim import simulator  # noqa: E402
 from libero_sim.camera_shift import LEVELS, CameraMove, camera_record, draw  # noqa: E402
-from libero_sim.recorder import EpisodeSpec, start_episode  # noqa: E402
+from libero_sim.episode_start import EpisodeSpec, start_episode  # noqa: E402
 
 pytestmark = pytest.mark.slow  # builds LIBERO envs: `make test-fast` leaves it out
 
