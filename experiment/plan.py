@@ -35,7 +35,7 @@ from experiment.step_inputs import (
     TrainOptions,
     keyed_recipe,
 )
-from experiment.steps import Step, canonical_json
+from experiment.steps import ExperimentStep, canonical_json
 from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant_recipe
 
 if TYPE_CHECKING:
@@ -55,10 +55,10 @@ class Run:
 @dataclass
 class Plan:
     spec: ExperimentSpec
-    steps: dict[str, Step] = field(default_factory=dict)  # by key, in run order
+    steps: dict[str, ExperimentStep] = field(default_factory=dict)  # by key, in run order
     runs: list[Run] = field(default_factory=list)
 
-    def add(self, step: Step) -> Step:
+    def add(self, step: ExperimentStep) -> ExperimentStep:
         """The step, or the equal one already planned (two variants with one recipe share a run)."""
         return self.steps.setdefault(step.key, step)
 
@@ -214,7 +214,7 @@ def _record_dict(data: RecordData) -> dict[str, Any]:
     return d
 
 
-def _record_step(data: RecordData, folder: Path) -> Step:
+def _record_step(data: RecordData, folder: Path) -> ExperimentStep:
     from evaluation.protocol import IMAGE_SIZE
     from libero_sim.camera_shift import check_on_scenes, resolve_shift
     from libero_sim.placements import RECORDING_CHOICES
@@ -239,10 +239,10 @@ def _record_step(data: RecordData, folder: Path) -> Step:
                           placements=placement.name if placement.bands is None else placement.as_dict(), keep=data.keep,
                           max_steps=data.max_steps, seed=data.seed, size=IMAGE_SIZE,
                           camera=camera.as_dict() if camera.shift.moves else None)
-    return Step(name, inputs, RecordOptions(workers=data.workers))
+    return ExperimentStep(name, inputs, RecordOptions(workers=data.workers))
 
 
-def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Path) -> dict[str, Step]:
+def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Path) -> dict[str, ExperimentStep]:
     """The caches the variants train on, by variant_cache's names."""
     main = plan.add(_cache_step(spec, spec.cache.teacher, spec.cache.options, data_ref, root))
     caches = {MAIN: main}
@@ -254,11 +254,11 @@ def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Pa
         gt = main if spec.cache.teacher == "sim_depth" else plan.add(_cache_step(spec, "sim_depth", {}, data_ref, root))
         from diagnostics.align import METHOD
 
-        caches[PI3X_ALIGNED] = plan.add(Step("pi3x", AlignInputs(teacher_cache=caches[PI3X].key, gt_cache=gt.key, method=METHOD)))
+        caches[PI3X_ALIGNED] = plan.add(ExperimentStep("pi3x", AlignInputs(teacher_cache=caches[PI3X].key, gt_cache=gt.key, method=METHOD)))
     return caches
 
 
-def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], data_ref: dict[str, Any], root: Path) -> Step:
+def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], data_ref: dict[str, Any], root: Path) -> ExperimentStep:
     from teacher.registry import TeacherSpec
 
     own = TeacherSpec(teacher, options).own_options()  # an unknown option, or another teacher's, is an error here
@@ -268,7 +268,7 @@ def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], dat
     profile = _profile_arg(spec.data, spec.folder) if isinstance(spec.data, DatasetData) else None
     run = CacheOptions(profile=profile, executor=spec.cache.executor, workers=spec.cache.workers, batch_size=spec.cache.batch_size,
                        dataset_root=str(root))
-    return Step(teacher, inputs, run)
+    return ExperimentStep(teacher, inputs, run)
 
 
 def _is_path_option(teacher: str, name: str) -> bool:
@@ -306,7 +306,7 @@ def _base_recipe(spec: ExperimentSpec) -> dict[str, Any]:
     return deep_merge(recipe, spec.recipe_overrides)
 
 
-def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Step, checkpoints: tuple[int, ...], root: Path) -> Step:
+def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: ExperimentStep, checkpoints: tuple[int, ...], root: Path) -> ExperimentStep:
     """The recipe's seed is the run's seed."""
     from trainer.recipe import recipe_from_dict
 
@@ -315,7 +315,7 @@ def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Ste
     check_checkpoints(recipe, checkpoints, name)
     full = recipe.as_dict()
     inputs = TrainInputs(cache=cache.key, recipe=keyed_recipe(full), checkpoints=checkpoints)
-    return Step(name, inputs, TrainOptions(recipe=full, dataset_root=str(root)))
+    return ExperimentStep(name, inputs, TrainOptions(recipe=full, dataset_root=str(root)))
 
 
 def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
@@ -331,8 +331,8 @@ def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
                              f"steps and at its stage ends {ends}, and trains {total} steps)")
 
 
-def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]],
-               withhold: list[list[str]], placement: dict[str, Any] | None) -> Step:
+def _eval_step(spec: ExperimentSpec, train: ExperimentStep, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]],
+               withhold: list[list[str]], placement: dict[str, Any] | None) -> ExperimentStep:
     ev = spec.evaluation
     trials = ev.trials_per_task if checkpoint is None or ev.checkpoint_trials_per_task is None else ev.checkpoint_trials_per_task
     inputs = EvalInputs(train=train.key, checkpoint=checkpoint, tasks=tasks, trials_per_task=trials, seed=ev.seed, max_steps=ev.max_steps,
@@ -340,4 +340,4 @@ def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks:
                         camera_shifts=None if [s["name"] for s in shifts] == ["none"] else tuple(shifts),
                         withhold=tuple(map(tuple, withhold)) or None, placements=placement)
     name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"
-    return Step(name, inputs, EvalOptions(clients=ev.clients))
+    return ExperimentStep(name, inputs, EvalOptions(clients=ev.clients))

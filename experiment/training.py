@@ -15,7 +15,7 @@ from typing import Any
 from experiment.context import Context
 from experiment.data_steps import CACHE
 from experiment.step_inputs import TrainInputs, TrainOptions
-from experiment.steps import Step
+from experiment.steps import ExperimentStep
 
 POLICIES = "policies"
 
@@ -24,7 +24,7 @@ def checkpoint_policy_path(run: Path, step: int) -> Path:
     return Path(run) / POLICIES / f"step_{step:07d}.safetensors"
 
 
-def train_step(step: Step, ctx: Context) -> None:
+def train_step(step: ExperimentStep, ctx: Context) -> None:
     i: TrainInputs = step.inputs
     o: TrainOptions = step.options
     args = (ctx.folder(step.key), ctx.folder(i.cache) / CACHE, Path(o.dataset_root), o.recipe, list(i.checkpoints), ctx.progress)
@@ -40,9 +40,9 @@ def train_run(out: Path, cache: Path, dataset: Path, recipe_dict: dict[str, Any]
     """Train the run in `out` to its end, writing the policy at each of `checkpoints` on the way."""
     from trainer.checkpoint import latest_checkpoint, read_state
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig, checkpoint_policy, train
+    from trainer.train import TrainRunConfig, checkpoint_policy, train
 
-    run = RunConfig(cache=cache, out=out, recipe=recipe_from_dict(recipe_dict), dataset=dataset, resume=True, progress=progress)
+    run = TrainRunConfig(cache=cache, out=out, recipe=recipe_from_dict(recipe_dict), dataset=dataset, resume=True, progress=progress)
     latest = latest_checkpoint(out)
     if latest is not None:
         print(f"resuming {out.name} from its checkpoint at step {read_state(latest)['global_step']}", file=sys.stderr)

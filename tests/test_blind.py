@@ -65,13 +65,13 @@ def test_the_blind_variant_is_the_baseline_with_blind_images() -> None:
     from experiment.plan import _train_step
     from experiment.spec import Variant
     from experiment.step_inputs import AlignInputs
-    from experiment.steps import Step
+    from experiment.steps import ExperimentStep
     from experiment.variants import baseline, variant_recipe
     from trainer.recipe import recipe_from_dict
 
     blind = variant_recipe(TINY_RECIPE, Variant("blind"))
     assert blind == {**baseline(TINY_RECIPE), "blind": True} and recipe_from_dict(blind).blind
-    cache = Step("pi3x", AlignInputs(teacher_cache="t", gt_cache="g", method="median"))
+    cache = ExperimentStep("pi3x", AlignInputs(teacher_cache="t", gt_cache="g", method="median"))
     keyed = {name: _train_step(name, 0, recipe, cache, (), Path("dataset")).inputs.recipe for name, recipe in
              (("blind", blind), ("baseline", baseline(TINY_RECIPE)))}
     # Blind is keyed; a run that is not keeps the key it had before the switch existed.
@@ -86,7 +86,7 @@ def test_a_checkpoint_saved_before_the_switch_resumes_as_a_seeing_run(blind_run,
 
     from cache_schemas.errors import G3VLAError
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig, resume_point
+    from trainer.train import TrainRunConfig, resume_point
 
     cache, run_dir = blind_run
     out = shutil.copytree(run_dir, tmp_path / "run")
@@ -98,6 +98,6 @@ def test_a_checkpoint_saved_before_the_switch_resumes_as_a_seeing_run(blind_run,
         path.write_text(json.dumps(state))
     data = CacheTrainingDataset(cache, chunk_size=4)
     seeing = recipe_from_dict(tiny_recipe(stage1_steps=1, stage2_steps=1))
-    assert resume_point(RunConfig(cache=cache, out=out, recipe=seeing, resume=True), data).checkpoint is not None
+    assert resume_point(TrainRunConfig(cache=cache, out=out, recipe=seeing, resume=True), data).checkpoint is not None
     with pytest.raises(G3VLAError, match="differs in blind"):
-        resume_point(RunConfig(cache=cache, out=out, recipe=dataclasses.replace(seeing, blind=True), resume=True), data)
+        resume_point(TrainRunConfig(cache=cache, out=out, recipe=dataclasses.replace(seeing, blind=True), resume=True), data)

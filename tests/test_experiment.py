@@ -277,25 +277,25 @@ def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatc
     from experiment.context import Context
     from experiment.plan import Plan
     from experiment.step_inputs import EvalInputs, RecordInputs, TrainInputs
-    from experiment.steps import Step, is_done
+    from experiment.steps import ExperimentStep, is_done
 
     spans: dict[str, tuple[float, float]] = {}
 
-    def act(step: Step, ctx) -> None:
+    def act(step: ExperimentStep, ctx) -> None:
         t0 = time.monotonic()
         time.sleep(0.3)
         spans[step.folder_name] = (t0, time.monotonic())
 
     monkeypatch.setattr(scheduler, "ACTIONS", {"record": act, "train": act, "eval": act})
     plan = Plan(spec=None)
-    data = plan.add(Step("data", RecordInputs(tasks=(("libero_object", 0),), episodes_per_task=1, placements="fresh", keep="all", max_steps=5,
+    data = plan.add(ExperimentStep("data", RecordInputs(tasks=(("libero_object", 0),), episodes_per_task=1, placements="fresh", keep="all", max_steps=5,
                                               seed=0, size=128)))
     steps = [data]
     for variant in ("a", "b"):
-        train = plan.add(Step(variant, TrainInputs(cache=data.key, recipe={"v": variant}, checkpoints=())))
+        train = plan.add(ExperimentStep(variant, TrainInputs(cache=data.key, recipe={"v": variant}, checkpoints=())))
         evaluation = EvalInputs(train=train.key, checkpoint=None, tasks=(("libero_object", 0),), trials_per_task=1, seed=7, max_steps=5,
                                 videos_per_task=0, device="cpu")
-        steps += [train, plan.add(Step(variant, evaluation))]
+        steps += [train, plan.add(ExperimentStep(variant, evaluation))]
     scheduler.run_plan(Context(tmp_path, plan, progress=False), parallel=True)
     _, train_a, eval_a, train_b, _ = (spans[s.folder_name] for s in steps)
     for step in steps:
@@ -558,9 +558,9 @@ def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
     12-digit prefix) but whose key is not must not take the folder over."""
     from cache_schemas.errors import G3VLAError
     from experiment.step_inputs import TrainInputs
-    from experiment.steps import STEP_FILE, Step, claim
+    from experiment.steps import STEP_FILE, ExperimentStep, claim
 
-    mine, other = (Step("full-seed0", TrainInputs(cache="c", recipe={"peak_lr": lr}, checkpoints=())) for lr in (1e-3, 2e-3))
+    mine, other = (ExperimentStep("full-seed0", TrainInputs(cache="c", recipe={"peak_lr": lr}, checkpoints=())) for lr in (1e-3, 2e-3))
     folder = tmp_path / mine.folder_name
     assert claim(folder, mine) is False and claim(folder, mine) is True  # started, then resumed
     written = (folder / STEP_FILE).read_text()

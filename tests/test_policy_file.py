@@ -45,10 +45,10 @@ def test_a_checkpoints_policy_is_the_runs_own_export(run_dir, tmp_path):
     """One export (trainer.train.save_policy): the policy file of the run's last checkpoint, as the
     experiment writes one to evaluate a run part-way, is the file the run's end wrote, byte for byte."""
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig, checkpoint_policy
+    from trainer.train import TrainRunConfig, checkpoint_policy
 
     meta = read_policy_file(run_dir).metadata  # the run's recipe and cache; train_tiny trains 2 steps
-    run = RunConfig(cache=Path(meta["trained_on"]["cache"]), out=run_dir, recipe=recipe_from_dict(meta["recipe"]))
+    run = TrainRunConfig(cache=Path(meta["trained_on"]["cache"]), out=run_dir, recipe=recipe_from_dict(meta["recipe"]))
     out = checkpoint_policy(run, 2, tmp_path / "policies" / "last.safetensors")
     assert out.read_bytes() == (run_dir / "policy.safetensors").read_bytes()
     with pytest.raises(G3VLAError, match="has no checkpoint at step 1000"):

@@ -64,7 +64,7 @@ from trainer.schedule import learning_rate
 
 
 @dataclass(frozen=True)
-class RunConfig:
+class TrainRunConfig:
     cache: Path
     out: Path
     recipe: Recipe
@@ -94,7 +94,7 @@ class RunResult:
     seconds: float
 
 
-def train(run: RunConfig) -> RunResult:
+def train(run: TrainRunConfig) -> RunResult:
     """One rank's part of the run: the whole of it without torchrun or --nproc."""
     ranks = ranks_from_env()
     ranks.share(run.recipe.batch_size, run.recipe.grad_accum)  # a batch that does not divide: refused before anything starts
@@ -108,7 +108,7 @@ def train(run: RunConfig) -> RunResult:
             end_group()
 
 
-def train_rank(run: RunConfig, ranks: Ranks, device: torch.device) -> RunResult:
+def train_rank(run: TrainRunConfig, ranks: Ranks, device: torch.device) -> RunResult:
     t_start = time.perf_counter()
     recipe = run.recipe
 
@@ -147,7 +147,7 @@ def train_rank(run: RunConfig, ranks: Ranks, device: torch.device) -> RunResult:
     return RunResult(run.out, step, True, metrics.records, time.perf_counter() - t_start)
 
 
-def run_stage(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset, device: torch.device, ranks: Ranks, si: int, step: int,
+def run_stage(run: TrainRunConfig, policy: G3Policy, data: CacheTrainingDataset, device: torch.device, ranks: Ranks, si: int, step: int,
               resumed: Path | None, metrics: MetricsLog | None) -> int:
     """Global steps [step, end of stage si); `resumed` is the checkpoint whose optimiser state
     continues a stage begun earlier. Returns the global step reached (early with --stop-after)."""
@@ -275,7 +275,7 @@ def check_finite(loss_act: torch.Tensor, loss_distill: torch.Tensor, grad_norm: 
         raise NonFiniteStep(f"non-finite loss or gradient (action loss {act}, distillation loss {distill}, gradient norm {norm})")
 
 
-def open_data(run: RunConfig) -> CacheTrainingDataset:
+def open_data(run: TrainRunConfig) -> CacheTrainingDataset:
     """The run's cache joined with its dataset, as training and every export of the run read it."""
     return CacheTrainingDataset(run.cache, chunk_size=run.recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete,
                                 blind=run.recipe.blind)
@@ -290,7 +290,7 @@ def save_policy(path: Path, recipe: Recipe, data: CacheTrainingDataset, policy: 
         write_policy_file(path, tensors, policy_metadata(recipe, data, policy))
 
 
-def checkpoint_policy(run: RunConfig, step: int, out: Path) -> Path:
+def checkpoint_policy(run: TrainRunConfig, step: int, out: Path) -> Path:
     """`out`: the policy file of the run's checkpoint at `step` (the policy its recipe builds, with
     that checkpoint's weights), so a run can be evaluated part-way; the trainer prunes periodic
     checkpoints, so this is written before training goes on past it."""
@@ -318,7 +318,7 @@ def set_cpu_threads(device: torch.device, threads: int | None, workers: int, loc
         torch.set_num_threads(threads or max(1, len(os.sched_getaffinity(0)) // local_ranks - workers))
 
 
-def fresh_start(run: RunConfig, ranks: Ranks) -> StartPoint:
+def fresh_start(run: TrainRunConfig, ranks: Ranks) -> StartPoint:
     if latest_checkpoint(run.out) is not None:
         raise G3VLAError(f"{run.out} already holds a run; pass --resume to continue it, or choose another --out")
     if ranks.is_main:
@@ -326,7 +326,7 @@ def fresh_start(run: RunConfig, ranks: Ranks) -> StartPoint:
     return StartPoint()
 
 
-def resume_point(run: RunConfig, data: CacheTrainingDataset) -> StartPoint:
+def resume_point(run: TrainRunConfig, data: CacheTrainingDataset) -> StartPoint:
     path = latest_checkpoint(run.out)
     if path is None:
         run.out.mkdir(parents=True, exist_ok=True)
