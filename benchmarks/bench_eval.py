@@ -32,7 +32,7 @@ import numpy as np
 
 from benchmarks.report import write_json
 from evaluation import executors, protocol
-from evaluation.trial import RunConfig
+from evaluation.trial import EvalRunConfig
 from libero_sim import simulator
 from runtime.pool import TaskPool
 
@@ -109,7 +109,7 @@ def previous_loop() -> Iterator[None]:
 class _PreviousLoopHandler(executors._TrialHandler):
     """A client process of the previous loop (the emulation lasts the process's life)."""
 
-    def __init__(self, config: RunConfig) -> None:
+    def __init__(self, config: EvalRunConfig) -> None:
         self._previous = previous_loop()  # held: a dropped context manager would undo the emulation
         self._previous.__enter__()
         super().__init__(config)
@@ -117,7 +117,7 @@ class _PreviousLoopHandler(executors._TrialHandler):
 
 def timed_run(clients: int, trials: int, steps: int, url: str, out: Path, baseline: bool) -> dict:
     specs = protocol.trial_specs([SUITE], [TASK], trials)
-    config = RunConfig(server=url, out=str(out), max_steps_override=steps)
+    config = EvalRunConfig(server=url, out=str(out), max_steps_override=steps)
     records: list[dict] = []
     t0 = time.perf_counter()
     if clients == 1:

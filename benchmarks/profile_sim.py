@@ -80,11 +80,11 @@ def profile_eval(steps: int, trials: int) -> str:
     from fake_policy_server import FakeServer, KnownActions
 
     from evaluation.protocol import TrialSpec
-    from evaluation.trial import EnvPool, RunConfig, run_trial
+    from evaluation.trial import EnvPool, EvalRunConfig, run_trial
 
     envs = EnvPool()
     with FakeServer(KnownActions(horizon=8)) as server, tempfile.TemporaryDirectory() as tmp:
-        config = RunConfig(server=server.url, out=tmp, max_steps_override=steps)
+        config = EvalRunConfig(server=server.url, out=tmp, max_steps_override=steps)
         run_trial(TrialSpec("libero_object", 0, 0), config, envs)
         profiler, t0 = cProfile.Profile(), time.perf_counter()
         records = [profiler.runcall(run_trial, TrialSpec("libero_object", 0, k), config, envs) for k in range(1, trials + 1)]

@@ -10,7 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 from evaluation.protocol import EvaluationError, TrialSpec
-from evaluation.trial import EnvPool, Outcome, RunConfig, run_trial, trial_record
+from evaluation.trial import EnvPool, Outcome, EvalRunConfig, run_trial, trial_record
 from runtime.pool import StopRun, TaskPool
 from runtime.ray_session import ray_session
 from serving.client import PolicyServerError
@@ -19,12 +19,12 @@ OnResult = Callable[[dict[str, Any]], None]
 MAX_ATTEMPTS = 3  # runs of a trial whose client process died, before it is recorded as failed
 
 
-def _died(spec: TrialSpec, config: RunConfig, why: str) -> dict[str, Any]:
+def _died(spec: TrialSpec, config: EvalRunConfig, why: str) -> dict[str, Any]:
     """The record of a trial whose runner died MAX_ATTEMPTS times: a failure, with the reason."""
     return trial_record(spec, config, Outcome(), why, 0.0, None, None)
 
 
-def run_in_process(specs: list[TrialSpec], config: RunConfig, on_result: OnResult) -> None:
+def run_in_process(specs: list[TrialSpec], config: EvalRunConfig, on_result: OnResult) -> None:
     envs = EnvPool()
     try:
         for spec in specs:
@@ -39,7 +39,7 @@ def run_in_process(specs: list[TrialSpec], config: RunConfig, on_result: OnResul
 class _TrialHandler:
     """A client process's trials: its env kept between trials of one task."""
 
-    def __init__(self, config: RunConfig) -> None:
+    def __init__(self, config: EvalRunConfig) -> None:
         self.config, self.envs = config, EnvPool()
 
     def __call__(self, spec: TrialSpec) -> dict[str, Any]:
@@ -52,7 +52,7 @@ class _TrialHandler:
         self.envs.close()
 
 
-def run_client_processes(specs: list[TrialSpec], config: RunConfig, clients: int, on_result: OnResult) -> None:
+def run_client_processes(specs: list[TrialSpec], config: EvalRunConfig, clients: int, on_result: OnResult) -> None:
     """N client processes (spawned: MuJoCo's GL context does not survive a fork)."""
     pool = TaskPool(functools.partial(_TrialHandler, config), clients, name="client", max_attempts=MAX_ATTEMPTS, affinity=lambda spec: (spec.suite, spec.task_id))
     try:
@@ -61,7 +61,7 @@ def run_client_processes(specs: list[TrialSpec], config: RunConfig, clients: int
         raise EvaluationError(str(exc)) from None
 
 
-def run_ray(specs: list[TrialSpec], config: RunConfig, on_result: OnResult, address: str | None = None) -> None:
+def run_ray(specs: list[TrialSpec], config: EvalRunConfig, on_result: OnResult, address: str | None = None) -> None:
     """One Ray task per trial (one CPU each); Ray runs a task again when its worker dies."""
     with ray_session(address) as ray:
         task = ray.remote(num_cpus=1, max_retries=MAX_ATTEMPTS - 1, retry_exceptions=False)(_ray_trial)
@@ -85,7 +85,7 @@ def run_ray(specs: list[TrialSpec], config: RunConfig, on_result: OnResult, addr
 _RAY_ENVS: EnvPool | None = None  # per Ray worker process: the env of the task it last ran
 
 
-def _ray_trial(spec: TrialSpec, config: RunConfig) -> tuple[str, Any]:
+def _ray_trial(spec: TrialSpec, config: EvalRunConfig) -> tuple[str, Any]:
     global _RAY_ENVS
     if _RAY_ENVS is None:
         _RAY_ENVS = EnvPool()

@@ -45,7 +45,7 @@ def run_trials(specs: list[TrialSpec], out: Path, *, server: str, seed: int = pr
 
     from evaluation import executors, report
     from evaluation.results import ResultsLog, check_camera_shifts, check_run, pending
-    from evaluation.trial import RunConfig
+    from evaluation.trial import EvalRunConfig
     from evaluation.withhold import check_against_server
 
     metadata = server_metadata(server, api_key, connect_timeout_s)
@@ -56,7 +56,7 @@ def run_trials(specs: list[TrialSpec], out: Path, *, server: str, seed: int = pr
     check_camera_shifts(out, {s.name: s.as_dict() for s in camera_shifts})
     todo = pending(specs, out)
     print(f"{len(specs) - len(todo)} of {len(specs)} trials already in {out}; running {len(todo)}", file=sys.stderr)
-    config = RunConfig(server=server, out=str(out), seed=seed, max_steps_override=max_steps, videos_per_task=videos_per_task, api_key=api_key,
+    config = EvalRunConfig(server=server, out=str(out), seed=seed, max_steps_override=max_steps, videos_per_task=videos_per_task, api_key=api_key,
                        camera_shifts={s.name: s.shift for s in camera_shifts}, connect_timeout_s=connect_timeout_s, placement=placement)
     bar = tqdm(total=len(todo), desc="trials", unit="trial", disable=not progress)
     wins = [0, 0]

@@ -20,13 +20,13 @@ from tqdm.auto import tqdm
 
 from evaluation import protocol
 from evaluation.results import ResultsLog, pending, read_results, trial_key
-from evaluation.trial import EnvPool, Outcome, RunConfig, trial_record
+from evaluation.trial import EnvPool, Outcome, EvalRunConfig, trial_record
 from libero_sim import simulator
 from libero_sim.episode_start import EpisodeSpec, start_episode
 from libero_sim.scripted_policy import LiveGeometry, ScriptedPickPlace, pick_place_goal
 
 
-def reference_trial(spec: protocol.TrialSpec, config: RunConfig, envs: EnvPool) -> dict:
+def reference_trial(spec: protocol.TrialSpec, config: EvalRunConfig, envs: EnvPool) -> dict:
     started, t0 = time.time(), time.perf_counter()
     env = envs.get(spec.suite, spec.task_id)
     np.random.seed(config.seed)
@@ -71,7 +71,7 @@ def main() -> None:
         print(f"{len(both)} trials in both; {len(differ)} differ")
         print("\n".join(differ))
         return
-    config = RunConfig(server="in-process", out=str(args.out), max_steps_override=args.max_steps)
+    config = EvalRunConfig(server="in-process", out=str(args.out), max_steps_override=args.max_steps)
     specs = [s for s in protocol.trial_specs(args.suites.split(","), [int(t) for t in args.tasks.split(",")], args.first_trial + args.trials_per_task)
              if s.trial >= args.first_trial]
     envs = EnvPool()

@@ -41,7 +41,7 @@ RECONNECTS = 5  # connections that may drop in one trial, each followed by a rer
 
 
 @dataclass(frozen=True)
-class RunConfig:
+class EvalRunConfig:
     """What every trial of a run shares (picklable: it travels to client processes and Ray tasks)."""
 
     server: str
@@ -122,7 +122,7 @@ def _chunk(reply: dict[str, Any], action_dim: int) -> np.ndarray:
 
 
 def rollout(
-    env: OffScreenRenderEnv, client: PolicyClient, spec: TrialSpec, config: RunConfig, video: TrialVideo | None = None
+    env: OffScreenRenderEnv, client: PolicyClient, spec: TrialSpec, config: EvalRunConfig, video: TrialVideo | None = None
 ) -> Outcome:
     """The protocol's episode loop on an env of the spec's task."""
     outcome = Outcome()
@@ -178,7 +178,7 @@ def rollout(
     return outcome
 
 
-def start_trial(env: OffScreenRenderEnv, spec: TrialSpec, config: RunConfig, camera: CameraMove) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
+def start_trial(env: OffScreenRenderEnv, spec: TrialSpec, config: EvalRunConfig, camera: CameraMove) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
     """The episode start a recording uses too (libero_sim.episode_start): env.seed, reset, the
     camera moved, set_init_state(k) (benchmark placements) or the trial's own seeded placement
     (placements.trial_seed, never a recording's), then WAIT_STEPS no-op steps (gripper open).
@@ -196,7 +196,7 @@ def start_trial(env: OffScreenRenderEnv, spec: TrialSpec, config: RunConfig, cam
     return settle(env, placed), objects
 
 
-def run_trial(spec: TrialSpec, config: RunConfig, envs: EnvPool) -> dict[str, Any]:
+def run_trial(spec: TrialSpec, config: EvalRunConfig, envs: EnvPool) -> dict[str, Any]:
     """Run one trial and return its record; raises PolicyServerError when the server is gone.
 
     A connection that drops mid-trial (a server restarting, a network blink) is opened again and
@@ -227,7 +227,7 @@ def run_trial(spec: TrialSpec, config: RunConfig, envs: EnvPool) -> dict[str, An
     return trial_record(spec, config, outcome, error, time.perf_counter() - t0, started, video_file)
 
 
-def _run_once(spec: TrialSpec, config: RunConfig, envs: EnvPool, video: TrialVideo | None) -> tuple[Outcome, str | None]:
+def _run_once(spec: TrialSpec, config: EvalRunConfig, envs: EnvPool, video: TrialVideo | None) -> tuple[Outcome, str | None]:
     """One try at a trial on a fresh connection: its outcome, and the error that ended it, if any."""
     try:
         env = envs.get(spec.suite, spec.task_id)
@@ -247,7 +247,7 @@ def _run_once(spec: TrialSpec, config: RunConfig, envs: EnvPool, video: TrialVid
 
 
 def trial_record(
-    spec: TrialSpec, config: RunConfig, outcome: Outcome, error: str | None, wall_s: float, started: float | None, video: str | None
+    spec: TrialSpec, config: EvalRunConfig, outcome: Outcome, error: str | None, wall_s: float, started: float | None, video: str | None
 ) -> dict[str, Any]:
     """The JSON line of a finished trial."""
     return {

@@ -37,7 +37,7 @@ def train_run(out: Path, cache: Path, dataset: Path, recipe_dict: dict[str, Any]
     from experiment.checkpoint_policy import write_checkpoint_policy
     from trainer.checkpoint import checkpoint_dir, latest_checkpoint, read_state
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig, train
+    from trainer.train import TrainRunConfig, train
 
     recipe = recipe_from_dict(recipe_dict)
     latest = latest_checkpoint(out)
@@ -49,8 +49,8 @@ def train_run(out: Path, cache: Path, dataset: Path, recipe_dict: dict[str, Any]
             continue
         latest = latest_checkpoint(out)
         if latest is None or read_state(latest)["global_step"] < k:
-            train(RunConfig(cache=cache, out=out, recipe=recipe, dataset=dataset, resume=True, progress=progress, stop_after=k))
+            train(TrainRunConfig(cache=cache, out=out, recipe=recipe, dataset=dataset, resume=True, progress=progress, stop_after=k))
         if not checkpoint_dir(out, k).is_dir():
             raise G3VLAError(f"{out} has no checkpoint at step {k} to evaluate (the trainer pruned it, or never saved it)")
         write_checkpoint_policy(checkpoint_dir(out, k), cache, dataset, recipe, policy)
-    train(RunConfig(cache=cache, out=out, recipe=recipe, dataset=dataset, resume=True, progress=progress))
+    train(TrainRunConfig(cache=cache, out=out, recipe=recipe, dataset=dataset, resume=True, progress=progress))

@@ -85,7 +85,7 @@ def test_a_checkpoint_saved_before_the_switch_resumes_as_a_seeing_run(blind_run,
 
     from cache_schemas.errors import G3VLAError
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig, resume_point
+    from trainer.train import TrainRunConfig, resume_point
 
     cache, run_dir = blind_run
     out = shutil.copytree(run_dir, tmp_path / "run")
@@ -97,6 +97,6 @@ def test_a_checkpoint_saved_before_the_switch_resumes_as_a_seeing_run(blind_run,
         path.write_text(json.dumps(state))
     data = CacheTrainingDataset(cache, chunk_size=4)
     seeing = recipe_from_dict(tiny_recipe(stage1_steps=1, stage2_steps=1))
-    assert resume_point(RunConfig(cache=cache, out=out, recipe=seeing, resume=True), data).checkpoint is not None
+    assert resume_point(TrainRunConfig(cache=cache, out=out, recipe=seeing, resume=True), data).checkpoint is not None
     with pytest.raises(G3VLAError, match="differs in blind"):
-        resume_point(RunConfig(cache=cache, out=out, recipe=dataclasses.replace(seeing, blind=True), resume=True), data)
+        resume_point(TrainRunConfig(cache=cache, out=out, recipe=dataclasses.replace(seeing, blind=True), resume=True), data)

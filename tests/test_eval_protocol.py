@@ -16,7 +16,7 @@ from fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation import protocol  # noqa: E402
 from evaluation.protocol import TrialSpec  # noqa: E402
-from evaluation.trial import EnvPool, RunConfig, rollout, run_trial  # noqa: E402
+from evaluation.trial import EnvPool, EvalRunConfig, rollout, run_trial  # noqa: E402
 from libero_sim import episode_start, simulator  # noqa: E402
 from serving.client import PolicyClient  # noqa: E402
 
@@ -79,7 +79,7 @@ def test_protocol_constants() -> None:
 def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> None:
     policy = KnownActions(horizon=8)
     env = StepSpy(envs.get(SUITE, TASK))
-    config = RunConfig(server="", out=str(tmp_path), max_steps_override=12)
+    config = EvalRunConfig(server="", out=str(tmp_path), max_steps_override=12)
     with FakeServer(policy) as server, PolicyClient(server.url) as client:
         outcome = rollout(env, client, TrialSpec(SUITE, TASK, 1), config)
     assert outcome.success is False and outcome.steps == 12
@@ -97,7 +97,7 @@ def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> No
 
 def test_success_is_read_from_done(envs, tmp_path: Path) -> None:
     env = StepSpy(envs.get(SUITE, TASK), done_at=7)
-    config = RunConfig(server="", out=str(tmp_path), max_steps_override=50)
+    config = EvalRunConfig(server="", out=str(tmp_path), max_steps_override=50)
     with FakeServer(KnownActions(horizon=8)) as server, PolicyClient(server.url) as client:
         outcome = rollout(env, client, TrialSpec(SUITE, TASK, 0), config)
     assert outcome.success is True and outcome.steps == 7
@@ -108,7 +108,7 @@ def test_trial_record_video_and_recorded_failure(envs, tmp_path: Path) -> None:
     import av
 
     with FakeServer(KnownActions(horizon=3)) as server:
-        config = RunConfig(server=server.url, out=str(tmp_path), max_steps_override=4, videos_per_task=1)
+        config = EvalRunConfig(server=server.url, out=str(tmp_path), max_steps_override=4, videos_per_task=1)
         record = run_trial(TrialSpec(SUITE, TASK, 0), config, envs)
         assert record["error"] is None and record["steps"] == 4 and record["success"] is False
         assert record["max_steps"] == 4 and record["seed"] == 7 and record["init_state"] == 0
@@ -124,7 +124,7 @@ def test_trial_record_video_and_recorded_failure(envs, tmp_path: Path) -> None:
     bad.metadata["action_dim"] = 6
     bad.infer = lambda obs: {"actions": np.zeros((2, 6), np.float32)}
     with FakeServer(bad) as server:
-        record = run_trial(TrialSpec(SUITE, TASK, 2), RunConfig(server=server.url, out=str(tmp_path), max_steps_override=4), envs)
+        record = run_trial(TrialSpec(SUITE, TASK, 2), EvalRunConfig(server=server.url, out=str(tmp_path), max_steps_override=4), envs)
     assert record["success"] is False and record["steps"] == 0
     assert record["error"].startswith("ValueError: the policy returned actions of shape (2, 6)")
 
@@ -136,7 +136,7 @@ def test_observation_equals_the_recorders_frame(envs, libero_recording, tmp_path
     spec = episode_start.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)[0]
     recorded = frames[0]  # the first frame of the first episode
     with FakeServer(KnownActions(horizon=1)) as server, PolicyClient(server.url) as client:
-        rollout(envs.get(spec.suite, spec.task_id), client, TrialSpec(spec.suite, spec.task_id, spec.init_index), RunConfig(server="", out=str(tmp_path), max_steps_override=1))
+        rollout(envs.get(spec.suite, spec.task_id), client, TrialSpec(spec.suite, spec.task_id, spec.init_index), EvalRunConfig(server="", out=str(tmp_path), max_steps_override=1))
     sent = server.requests[0]
     for camera in simulator.CAMERAS:
         np.testing.assert_array_equal(sent[f"observation/images/{camera}"], recorded[f"observation.images.{camera}"])
@@ -154,7 +154,7 @@ def test_a_shifted_trial_tells_the_policy_where_its_moved_camera_is(envs, tmp_pa
     sent, records = {}, {}
     for shift in ("none", "large"):
         with FakeServer(KnownActions(horizon=1)) as server:
-            config = RunConfig(server=server.url, out=str(tmp_path), max_steps_override=1, videos_per_task=1)
+            config = EvalRunConfig(server=server.url, out=str(tmp_path), max_steps_override=1, videos_per_task=1)
             records[shift] = run_trial(TrialSpec(SUITE, TASK, 0, shift), config, envs)
         sent[shift] = server.requests[0]
     assert records["large"]["camera_shift"] == "large" and records["large"]["error"] is None

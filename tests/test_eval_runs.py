@@ -189,7 +189,7 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     one client is stopped mid-trial for longer than a default websocket keepalive would allow."""
     from evaluation.protocol import TrialSpec
     from evaluation.scripted_reference import reference_trial
-    from evaluation.trial import EnvPool, RunConfig
+    from evaluation.trial import EnvPool, EvalRunConfig
 
     server = subprocess.Popen([sys.executable, "-m", "serving.cli", "--policy", "scripted", "--port", "0"],
                               cwd=REPO, env=_env(), stderr=subprocess.PIPE, text=True)
@@ -214,7 +214,7 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     assert (out / records[0]["video"]).name == "task00_trial000_success.mp4"
     envs = EnvPool()
     try:
-        reference = reference_trial(TrialSpec("libero_object", 0, 0), RunConfig(server="", out=str(tmp_path)), envs)
+        reference = reference_trial(TrialSpec("libero_object", 0, 0), EvalRunConfig(server="", out=str(tmp_path)), envs)
     finally:
         envs.close()
     assert reference["success"] and reference["steps"] == records[0]["steps"]

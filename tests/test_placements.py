@@ -338,7 +338,7 @@ def test_a_trial_record_carries_its_placement_never_a_recordings(env, tmp_path: 
 
     from evaluation.protocol import trial_specs
     from evaluation.results import ResultsLog, read_results, trial_key
-    from evaluation.trial import EnvPool, RunConfig, run_trial
+    from evaluation.trial import EnvPool, EvalRunConfig, run_trial
     from libero_sim.placements import wide
     from libero_sim.recording_plan import Episode, placement_seed
 
@@ -348,7 +348,7 @@ def test_a_trial_record_carries_its_placement_never_a_recordings(env, tmp_path: 
     envs = EnvPool()
     envs._env, envs._key = env, (SUITE, TASK)  # the module's env, as a client keeps its task's
     with FakeServer(KnownActions()) as server:
-        config = RunConfig(server=server.url, out=str(tmp_path), seed=7, max_steps_override=2, placement=named)
+        config = EvalRunConfig(server=server.url, out=str(tmp_path), seed=7, max_steps_override=2, placement=named)
         records = [run_trial(spec, config, envs) for _ in range(2)]
     assert records[0]["error"] is None and records[0]["placements"] == "wide"
     start = records[0]["objects_start"]

@@ -93,9 +93,9 @@ def test_two_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path, fsd
     # 2 ranks (started by --nproc), stopped after step 5: the last checkpoint is step 4, in stage 2.
     from trainer.launch import run_local_ranks
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig
+    from trainer.train import TrainRunConfig
 
-    run = RunConfig(cache=cache, out=out, recipe=recipe_from_dict(RECIPE), progress=False, threads=1, stop_after=5, fsdp=fsdp)
+    run = TrainRunConfig(cache=cache, out=out, recipe=recipe_from_dict(RECIPE), progress=False, threads=1, stop_after=5, fsdp=fsdp)
     part = run_local_ranks(run, nproc=2)
     assert not part.finished and part.steps == 5
     assert max(p.name for p in (out / "checkpoints").iterdir()) == "step_0000004"
@@ -155,9 +155,9 @@ def test_a_ray_worker_that_does_not_see_the_cache_names_its_node(tmp_path):
     from cache_schemas.errors import G3VLAError
     from trainer.ray_train import check_shared_paths
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig
+    from trainer.train import TrainRunConfig
 
-    run = RunConfig(cache=tmp_path / "elsewhere" / "cache", out=tmp_path / "run", recipe=recipe_from_dict(RECIPE))
+    run = TrainRunConfig(cache=tmp_path / "elsewhere" / "cache", out=tmp_path / "run", recipe=recipe_from_dict(RECIPE))
     with pytest.raises(G3VLAError, match=f"node {socket.gethostname()} does not see the cache at {tmp_path}/elsewhere/cache"):
         check_shared_paths(run)
 

@@ -85,9 +85,9 @@ def set_cache_attrs(cache: Path, **dataset_changes) -> None:
 def run(cache: Path, out: Path, recipe: dict, **kw):
     """trainer.train.train on `cache` with a recipe dict; returns its RunResult."""
     from trainer.recipe import recipe_from_dict
-    from trainer.train import RunConfig, train
+    from trainer.train import TrainRunConfig, train
 
-    return train(RunConfig(cache=cache, out=out, recipe=recipe_from_dict(recipe), progress=False, threads=kw.pop("threads", 1), **kw))
+    return train(TrainRunConfig(cache=cache, out=out, recipe=recipe_from_dict(recipe), progress=False, threads=kw.pop("threads", 1), **kw))
 
 
 def write_recipe(path: Path, recipe: dict) -> Path:

@@ -30,7 +30,7 @@ def test_a_withheld_camera_reaches_the_server_grey_with_its_true_calibration(tmp
     `camera_frames`, whose results are kept as they pass)."""
     pytest.importorskip("libero")
     from evaluation.report import load_summary
-    from evaluation.trial import EnvPool, RunConfig, run_trial
+    from evaluation.trial import EnvPool, EvalRunConfig, run_trial
     from libero_sim import simulator
 
     rendered = []
@@ -47,7 +47,7 @@ def test_a_withheld_camera_reaches_the_server_grey_with_its_true_calibration(tmp
         for withhold in withholds:
             rendered.clear()
             with FakeServer(KnownActions(horizon=1)) as server:
-                config = RunConfig(server=server.url, out=str(tmp_path), max_steps_override=1)
+                config = EvalRunConfig(server=server.url, out=str(tmp_path), max_steps_override=1)
                 records[withhold] = run_trial(TrialSpec(SUITE, TASK, 0, withhold=withhold), config, envs)
             request, frames = server.requests[0], rendered[0]
             assert records[withhold]["withhold"] == list(withhold) and records[withhold]["error"] is None

@@ -67,7 +67,7 @@ def _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no
     from trainer.distributed import Ranks, ranks_from_env
     from trainer.launch import run_local_ranks
     from trainer.recipe import DEFAULT_RECIPE, load_recipe, with_overrides
-    from trainer.train import RunConfig, train
+    from trainer.train import TrainRunConfig, train
 
     recipe = load_recipe(recipe_file if recipe_file is not None else DEFAULT_RECIPE[policy or "small"])
     if pretrained is not None and (policy or recipe.policy) != "pi0":
@@ -77,7 +77,7 @@ def _run(cache, policy, recipe_file, stage1_steps, stage2_steps, out, resume, no
         one_stage=one_stage, batch_size=batch_size, grad_accum=grad_accum, workers=workers, seed=seed, pretrained=pretrained,
     )
     out = out if out is not None else Path("runs") / Path(cache).name
-    run = RunConfig(cache=Path(cache), out=Path(out), recipe=recipe, dataset=dataset, resume=resume, device=device,
+    run = TrainRunConfig(cache=Path(cache), out=Path(out), recipe=recipe, dataset=dataset, resume=resume, device=device,
                     allow_incomplete=allow_incomplete, progress=not quiet, threads=threads, fsdp=fsdp)
     ranks = ranks_from_env()
     if executor == "ray" or nproc > 1:

@@ -12,10 +12,10 @@ import socket
 import uuid
 
 from cache_schemas.errors import G3VLAError
-from trainer.train import RunConfig, RunResult, train
+from trainer.train import TrainRunConfig, RunResult, train
 
 
-def run_local_ranks(run: RunConfig, nproc: int) -> RunResult:
+def run_local_ranks(run: TrainRunConfig, nproc: int) -> RunResult:
     from torch.distributed.launcher.api import LaunchConfig, elastic_launch
 
     config = LaunchConfig(
@@ -29,7 +29,7 @@ def run_local_ranks(run: RunConfig, nproc: int) -> RunResult:
     return results[0]
 
 
-def rank_main(run: RunConfig) -> RunResult | str:
+def rank_main(run: TrainRunConfig) -> RunResult | str:
     """One rank: its result, or its user error's message."""
     try:
         return train(run)

@@ -19,10 +19,10 @@ from pathlib import Path
 from cache_schemas.errors import G3VLAError
 from runtime.ray_session import ray_session
 from trainer.metrics import read_metrics
-from trainer.train import RunConfig, RunResult, train
+from trainer.train import TrainRunConfig, RunResult, train
 
 
-def run_ray_ranks(run: RunConfig, nproc: int, gpus_per_worker: float = 0, address: str | None = None) -> RunResult:
+def run_ray_ranks(run: TrainRunConfig, nproc: int, gpus_per_worker: float = 0, address: str | None = None) -> RunResult:
     from ray.train import RunConfig as RayRunConfig
     from ray.train import ScalingConfig
     from ray.train.torch import TorchTrainer
@@ -48,7 +48,7 @@ def ray_rank(config: dict) -> None:
     """One worker: a rank of `train`, reporting its outcome (rank 0's is the run's)."""
     import ray.train
 
-    run: RunConfig = config["run"]
+    run: TrainRunConfig = config["run"]
     try:
         check_shared_paths(run)
         result = train(run)
@@ -61,7 +61,7 @@ def ray_rank(config: dict) -> None:
         ray.train.report(report, checkpoint=ray.train.Checkpoint.from_directory(empty) if main else None)
 
 
-def check_shared_paths(run: RunConfig) -> None:
+def check_shared_paths(run: TrainRunConfig) -> None:
     """Every path a rank reads where this node can see it, or one line naming the node."""
     paths = [("the cache", run.cache), ("--out's folder", run.out.parent)] + ([("--dataset", run.dataset)] if run.dataset is not None else [])
     for what, path in paths:

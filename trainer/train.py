@@ -64,7 +64,7 @@ from trainer.schedule import learning_rate
 
 
 @dataclass(frozen=True)
-class RunConfig:
+class TrainRunConfig:
     cache: Path
     out: Path
     recipe: Recipe
@@ -94,7 +94,7 @@ class RunResult:
     seconds: float
 
 
-def train(run: RunConfig) -> RunResult:
+def train(run: TrainRunConfig) -> RunResult:
     """One rank's part of the run: the whole of it without torchrun or --nproc."""
     ranks = ranks_from_env()
     ranks.share(run.recipe.batch_size, run.recipe.grad_accum)  # a batch that does not divide: refused before anything starts
@@ -108,7 +108,7 @@ def train(run: RunConfig) -> RunResult:
             end_group()
 
 
-def train_rank(run: RunConfig, ranks: Ranks, device: torch.device) -> RunResult:
+def train_rank(run: TrainRunConfig, ranks: Ranks, device: torch.device) -> RunResult:
     t_start = time.perf_counter()
     recipe = run.recipe
 
@@ -148,7 +148,7 @@ def train_rank(run: RunConfig, ranks: Ranks, device: torch.device) -> RunResult:
     return RunResult(run.out, step, True, metrics.records, time.perf_counter() - t_start)
 
 
-def run_stage(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset, device: torch.device, ranks: Ranks, si: int, step: int,
+def run_stage(run: TrainRunConfig, policy: G3Policy, data: CacheTrainingDataset, device: torch.device, ranks: Ranks, si: int, step: int,
               resumed: Path | None, metrics: MetricsLog | None) -> int:
     """Global steps [step, end of stage si); `resumed` is the checkpoint whose optimiser state
     continues a stage begun earlier. Returns the global step reached (early with --stop-after)."""
@@ -276,7 +276,7 @@ def check_finite(loss_act: torch.Tensor, loss_distill: torch.Tensor, grad_norm: 
         raise NonFiniteStep(f"non-finite loss or gradient (action loss {act}, distillation loss {distill}, gradient norm {norm})")
 
 
-def save_policy(run: RunConfig, policy: G3Policy, data: CacheTrainingDataset, ranks: Ranks) -> None:
+def save_policy(run: TrainRunConfig, policy: G3Policy, data: CacheTrainingDataset, ranks: Ranks) -> None:
     """policy.safetensors: everything inference needs (trainer/policy_file.py; no point head), one
     whole file from rank 0 (every rank takes part in gathering a sharded policy)."""
     tensors = inference_weights(full_state_dict(policy))
@@ -296,7 +296,7 @@ def set_cpu_threads(device: torch.device, threads: int | None, workers: int, loc
         torch.set_num_threads(threads or max(1, len(os.sched_getaffinity(0)) // local_ranks - workers))
 
 
-def fresh_start(run: RunConfig, ranks: Ranks) -> StartPoint:
+def fresh_start(run: TrainRunConfig, ranks: Ranks) -> StartPoint:
     if latest_checkpoint(run.out) is not None:
         raise G3VLAError(f"{run.out} already holds a run; pass --resume to continue it, or choose another --out")
     if ranks.is_main:
@@ -304,7 +304,7 @@ def fresh_start(run: RunConfig, ranks: Ranks) -> StartPoint:
     return StartPoint()
 
 
-def resume_point(run: RunConfig, data: CacheTrainingDataset) -> StartPoint:
+def resume_point(run: TrainRunConfig, data: CacheTrainingDataset) -> StartPoint:
     path = latest_checkpoint(run.out)
     if path is None:
         run.out.mkdir(parents=True, exist_ok=True)
