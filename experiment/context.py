@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from experiment.plan import Plan
-from experiment.steps import Step
+from experiment.steps import ExperimentStep
 
 
 @dataclass(frozen=True)
@@ -22,7 +22,7 @@ class Context:
     def folder(self, key: str) -> Path:
         return self.plan.folder(self.out, key)
 
-    def dep_folder(self, step: Step, index: int = 0) -> Path:
+    def dep_folder(self, step: ExperimentStep, index: int = 0) -> Path:
         return self.folder(step.deps[index])
 
     def ray(self) -> Any:

@@ -8,12 +8,12 @@ import shutil
 import sys
 
 from experiment.context import Context
-from experiment.steps import Step
+from experiment.steps import ExperimentStep
 
 DATASET, CACHE = "dataset", "cache"
 
 
-def record(step: Step, ctx: Context) -> None:
+def record(step: ExperimentStep, ctx: Context) -> None:
     from cache_schemas.lerobot_dataset import is_lerobot_dataset
     from libero_sim.camera_shift import NamedShift
     from libero_sim.placements import NamedPlacement
@@ -30,7 +30,7 @@ def record(step: Step, ctx: Context) -> None:
                   camera=camera)
 
 
-def cache(step: Step, ctx: Context) -> None:
+def cache(step: ExperimentStep, ctx: Context) -> None:
     from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
     from pipeline.executors.base import make_executor
@@ -51,7 +51,7 @@ def cache(step: Step, ctx: Context) -> None:
         print(report.summary(), file=sys.stderr)
 
 
-def align(step: Step, ctx: Context) -> None:
+def align(step: ExperimentStep, ctx: Context) -> None:
     from cache_schemas.format import open_cache
     from diagnostics.align import align_cache
 

@@ -9,14 +9,14 @@ import secrets
 
 from experiment.context import Context
 from experiment.server import policy_server
-from experiment.steps import Step
+from experiment.steps import ExperimentStep
 from experiment.training import checkpoint_policy_path
 from libero_sim.placements import BENCHMARK
 
 SERVER_LOG = "server.log"
 
 
-def eval_step(step: Step, ctx: Context) -> None:
+def eval_step(step: ExperimentStep, ctx: Context) -> None:
     from evaluation.run import run_trials
     from libero_sim.camera_shift import NamedShift
     from libero_sim.placements import NamedPlacement

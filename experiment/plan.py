@@ -22,7 +22,7 @@ from typing import TYPE_CHECKING, Any
 
 from cache_schemas.errors import G3VLAError, read_json_file
 from experiment.spec import DatasetData, ExperimentSpec, RecordData, Task, Variant, record_from_dict, resolve_path
-from experiment.steps import Step, canonical_json
+from experiment.steps import ExperimentStep, canonical_json
 from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant_recipe
 
 if TYPE_CHECKING:
@@ -50,10 +50,10 @@ class Run:
 @dataclass
 class Plan:
     spec: ExperimentSpec
-    steps: dict[str, Step] = field(default_factory=dict)  # by key, in run order
+    steps: dict[str, ExperimentStep] = field(default_factory=dict)  # by key, in run order
     runs: list[Run] = field(default_factory=list)
 
-    def add(self, step: Step) -> Step:
+    def add(self, step: ExperimentStep) -> ExperimentStep:
         """The step, or the equal one already planned (two variants with one recipe share a run)."""
         return self.steps.setdefault(step.key, step)
 
@@ -209,7 +209,7 @@ def _record_dict(data: RecordData) -> dict[str, Any]:
     return d
 
 
-def _record_step(data: RecordData, folder: Path) -> Step:
+def _record_step(data: RecordData, folder: Path) -> ExperimentStep:
     from evaluation.protocol import IMAGE_SIZE
     from libero_sim.camera_shift import check_on_scenes, resolve_shift
     from libero_sim.placements import RECORDING_CHOICES
@@ -234,10 +234,10 @@ def _record_step(data: RecordData, folder: Path) -> Step:
         name += f"-camera-{camera.name}"
     if placement.bands is not None:
         name += f"-placements-{placement.name}"
-    return Step("record", name, inputs, options={"workers": data.workers})
+    return ExperimentStep("record", name, inputs, options={"workers": data.workers})
 
 
-def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Path) -> dict[str, Step]:
+def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Path) -> dict[str, ExperimentStep]:
     """The caches the variants train on, by variant_cache's names."""
     deps = tuple(data_ref.values()) if "record" in data_ref else ()
     main = plan.add(_cache_step(spec, spec.cache.teacher, spec.cache.options, data_ref, deps, root))
@@ -251,11 +251,11 @@ def _caches(spec: ExperimentSpec, plan: Plan, data_ref: dict[str, Any], root: Pa
         from diagnostics.align import METHOD
 
         inputs = {"teacher_cache": caches[PI3X].key, "gt_cache": gt.key, "method": METHOD}
-        caches[PI3X_ALIGNED] = plan.add(Step("align", "pi3x", inputs, deps=(caches[PI3X].key, gt.key)))
+        caches[PI3X_ALIGNED] = plan.add(ExperimentStep("align", "pi3x", inputs, deps=(caches[PI3X].key, gt.key)))
     return caches
 
 
-def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], data_ref: dict[str, Any], deps: tuple[str, ...], root: Path) -> Step:
+def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], data_ref: dict[str, Any], deps: tuple[str, ...], root: Path) -> ExperimentStep:
     from teacher.registry import TeacherSpec
 
     own = TeacherSpec(teacher, options).own_options()  # an unknown option, or another teacher's, is an error here
@@ -265,7 +265,7 @@ def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], dat
     profile = _profile_arg(spec.data, spec.folder) if isinstance(spec.data, DatasetData) else None
     run = {"profile": profile, "executor": spec.cache.executor, "workers": spec.cache.workers, "batch_size": spec.cache.batch_size,
            "dataset_root": str(root)}
-    return Step("cache", teacher, inputs, deps=deps, options=run)
+    return ExperimentStep("cache", teacher, inputs, deps=deps, options=run)
 
 
 def _is_path_option(teacher: str, name: str) -> bool:
@@ -303,7 +303,7 @@ def _base_recipe(spec: ExperimentSpec) -> dict[str, Any]:
     return deep_merge(recipe, spec.recipe_overrides)
 
 
-def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Step, checkpoints: tuple[int, ...], root: Path) -> Step:
+def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: ExperimentStep, checkpoints: tuple[int, ...], root: Path) -> ExperimentStep:
     """The recipe's seed is the run's seed."""
     from trainer.recipe import recipe_from_dict
 
@@ -312,7 +312,7 @@ def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Ste
     check_checkpoints(recipe, checkpoints, name)
     full = recipe.as_dict()
     keyed = {k: v for k, v in full.items() if k not in RUN_ONLY_RECIPE_KEYS and not (k in KEYED_UNLESS_DEFAULT and v == KEYED_UNLESS_DEFAULT[k])}
-    return Step("train", name, {"cache": cache.key, "recipe": keyed, "checkpoints": list(checkpoints)}, deps=(cache.key,),
+    return ExperimentStep("train", name, {"cache": cache.key, "recipe": keyed, "checkpoints": list(checkpoints)}, deps=(cache.key,),
                 options={"recipe": full, "dataset_root": str(root)}, lane="train")
 
 
@@ -329,8 +329,8 @@ def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
                              f"steps and at its stage ends {ends}, and trains {total} steps)")
 
 
-def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]],
-               withhold: list[list[str]], placement: dict[str, Any] | None) -> Step:
+def _eval_step(spec: ExperimentSpec, train: ExperimentStep, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]],
+               withhold: list[list[str]], placement: dict[str, Any] | None) -> ExperimentStep:
     ev = spec.evaluation
     trials = ev.trials_per_task if checkpoint is None or ev.checkpoint_trials_per_task is None else ev.checkpoint_trials_per_task
     inputs = {"train": train.key, "checkpoint": checkpoint, "tasks": [list(t) for t in tasks], "trials_per_task": trials,
@@ -342,4 +342,4 @@ def _eval_step(spec: ExperimentSpec, train: Step, checkpoint: int | None, tasks:
     if placement is not None:  # and of one from the init states
         inputs["placements"] = placement
     name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"
-    return Step("eval", name, inputs, deps=(train.key,), options={"clients": ev.clients}, lane="eval")
+    return ExperimentStep("eval", name, inputs, deps=(train.key,), options={"clients": ev.clients}, lane="eval")

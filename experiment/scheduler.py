@@ -21,9 +21,9 @@ from collections.abc import Callable
 
 from experiment import data_steps, evaluating, training
 from experiment.context import Context
-from experiment.steps import Step, claim, is_done, mark_done
+from experiment.steps import ExperimentStep, claim, is_done, mark_done
 
-ACTIONS: dict[str, Callable[[Step, Context], None]] = {
+ACTIONS: dict[str, Callable[[ExperimentStep, Context], None]] = {
     "record": data_steps.record,
     "cache": data_steps.cache,
     "align": data_steps.align,
@@ -48,7 +48,7 @@ def run_plan(ctx: Context, parallel: bool) -> None:
     _run_side_by_side(steps, ctx, capacity)
 
 
-def run_step(step: Step, ctx: Context) -> None:
+def run_step(step: ExperimentStep, ctx: Context) -> None:
     folder = ctx.folder(step.key)
     if is_done(folder):
         say(f"skip  {step.title} (done in {folder.name})")
@@ -66,11 +66,11 @@ def run_step(step: Step, ctx: Context) -> None:
     say(f"done  {step.title} in {seconds(wall)}")
 
 
-def _run_side_by_side(steps: list[Step], ctx: Context, capacity: dict[str, int]) -> None:
-    ended: queue.Queue[tuple[Step, BaseException | None]] = queue.Queue()
+def _run_side_by_side(steps: list[ExperimentStep], ctx: Context, capacity: dict[str, int]) -> None:
+    ended: queue.Queue[tuple[ExperimentStep, BaseException | None]] = queue.Queue()
     pending, finished, busy = list(steps), set(), Counter()
 
-    def work(step: Step) -> None:
+    def work(step: ExperimentStep) -> None:
         try:
             run_step(step, ctx)
             ended.put((step, None))

@@ -30,7 +30,7 @@ def canonical_json(value: Any) -> str:
 
 
 @dataclass(frozen=True)
-class Step:
+class ExperimentStep:
     kind: str  # record | cache | align | train | eval
     name: str  # human part of the folder name, e.g. "full-seed0"
     inputs: dict[str, Any]  # what determines the output: hashed
@@ -60,7 +60,7 @@ def read_done(folder: Path) -> dict[str, Any] | None:
     return json.loads(path.read_text()) if path.is_file() else None
 
 
-def claim(folder: Path, step: Step) -> bool:
+def claim(folder: Path, step: ExperimentStep) -> bool:
     """Make the step's folder with its step.json, or check the one there is this step's (a 12-digit
     prefix is not the whole key). Returns whether an earlier attempt had started it."""
     path = Path(folder) / STEP_FILE
@@ -73,7 +73,7 @@ def claim(folder: Path, step: Step) -> bool:
     return False
 
 
-def mark_done(folder: Path, step: Step, wall_s: float, resumed: bool) -> None:
+def mark_done(folder: Path, step: ExperimentStep, wall_s: float, resumed: bool) -> None:
     """`wall_s`: the finishing attempt's seconds (an interrupted attempt's time is not counted)."""
     write_json_atomic(Path(folder) / DONE_FILE, {"key": step.key, "finished_at": time.time(), "wall_s": round(wall_s, 3), "resumed": resumed})
 

@@ -12,7 +12,7 @@ from typing import Any
 
 from experiment.context import Context
 from experiment.data_steps import CACHE
-from experiment.steps import Step
+from experiment.steps import ExperimentStep
 
 POLICIES = "policies"
 
@@ -21,7 +21,7 @@ def checkpoint_policy_path(run: Path, step: int) -> Path:
     return Path(run) / POLICIES / f"step_{step:07d}.safetensors"
 
 
-def train_step(step: Step, ctx: Context) -> None:
+def train_step(step: ExperimentStep, ctx: Context) -> None:
     args = (ctx.folder(step.key), ctx.dep_folder(step) / CACHE, Path(step.options["dataset_root"]), step.options["recipe"], step.inputs["checkpoints"], ctx.progress)
     if ctx.executor == "ray":
         ray = ctx.ray()

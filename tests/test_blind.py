@@ -64,13 +64,13 @@ def test_a_served_blind_policy_acts_the_same_whatever_its_images(blind_run) -> N
 def test_the_blind_variant_is_the_baseline_with_blind_images() -> None:
     from experiment.plan import _train_step
     from experiment.spec import Variant
-    from experiment.steps import Step
+    from experiment.steps import ExperimentStep
     from experiment.variants import baseline, variant_recipe
     from trainer.recipe import recipe_from_dict
 
     blind = variant_recipe(TINY_RECIPE, Variant("blind"))
     assert blind == {**baseline(TINY_RECIPE), "blind": True} and recipe_from_dict(blind).blind
-    cache = Step("cache", "sim_depth", {"data": "x"})
+    cache = ExperimentStep("cache", "sim_depth", {"data": "x"})
     keyed = {name: _train_step(name, 0, recipe, cache, (), Path("dataset")).inputs["recipe"] for name, recipe in
              (("blind", blind), ("baseline", baseline(TINY_RECIPE)))}
     # Blind is keyed; a run that is not keeps the key it had before the switch existed.

@@ -276,22 +276,22 @@ def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatc
     from experiment import scheduler
     from experiment.context import Context
     from experiment.plan import Plan
-    from experiment.steps import Step, is_done
+    from experiment.steps import ExperimentStep, is_done
 
     spans: dict[str, tuple[float, float]] = {}
 
-    def act(step: Step, ctx) -> None:
+    def act(step: ExperimentStep, ctx) -> None:
         t0 = time.monotonic()
         time.sleep(0.3)
         spans[step.folder_name] = (t0, time.monotonic())
 
     monkeypatch.setattr(scheduler, "ACTIONS", {"record": act, "train": act, "eval": act})
     plan = Plan(spec=None)
-    data = plan.add(Step("record", "data", {}))
+    data = plan.add(ExperimentStep("record", "data", {}))
     steps = [data]
     for variant in ("a", "b"):
-        train = plan.add(Step("train", variant, {"v": variant}, deps=(data.key,), lane="train"))
-        steps += [train, plan.add(Step("eval", variant, {"v": variant}, deps=(train.key,), lane="eval"))]
+        train = plan.add(ExperimentStep("train", variant, {"v": variant}, deps=(data.key,), lane="train"))
+        steps += [train, plan.add(ExperimentStep("eval", variant, {"v": variant}, deps=(train.key,), lane="eval"))]
     scheduler.run_plan(Context(tmp_path, plan, progress=False), parallel=True)
     _, train_a, eval_a, train_b, _ = (spans[s.folder_name] for s in steps)
     for step in steps:
@@ -513,9 +513,9 @@ def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
     """A folder's step.json names its step's whole key; a step whose folder name is the same (a
     12-digit prefix) but whose key is not must not take the folder over."""
     from cache_schemas.errors import G3VLAError
-    from experiment.steps import STEP_FILE, Step, claim
+    from experiment.steps import STEP_FILE, ExperimentStep, claim
 
-    mine, other = Step("train", "full-seed0", {"recipe": 1}), Step("train", "full-seed0", {"recipe": 2})
+    mine, other = ExperimentStep("train", "full-seed0", {"recipe": 1}), ExperimentStep("train", "full-seed0", {"recipe": 2})
     folder = tmp_path / mine.folder_name
     assert claim(folder, mine) is False and claim(folder, mine) is True  # started, then resumed
     written = (folder / STEP_FILE).read_text()
