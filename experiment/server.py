@@ -1,19 +1,18 @@
 """The policy server of an evaluation step: `g3vla-serve` for a policy file on a free port, in a
-child process that dies with this one; ready once it prints the address it listens on; stopped
-when the step ends, however it ends."""
+command child that dies with this one (runtime/commands.py); ready once it prints the address it
+listens on; stopped when the step ends, however it ends."""
 
 from __future__ import annotations
 
 import contextlib
-import os
 import re
 import subprocess
-import sys
 import time
 from collections.abc import Iterator
 from pathlib import Path
 
 from cache_schemas.errors import G3VLAError
+from runtime.commands import command_child
 
 READY = re.compile(r"serving .* on (ws://\S+) \(GET /healthz\)")
 START_TIMEOUT_S = 600  # loading a pi0 checkpoint on a busy machine takes minutes
@@ -22,17 +21,12 @@ START_TIMEOUT_S = 600  # loading a pi0 checkpoint on a busy machine takes minute
 @contextlib.contextmanager
 def policy_server(policy: Path, log: Path, *, host: str = "127.0.0.1", device: str = "cpu", api_key: str | None = None) -> Iterator[str]:
     """Serve `policy` while the block runs; yields the server's ws:// address. Its output goes to `log`."""
-    command = [sys.executable, "-m", "experiment.dying_child", str(os.getpid()), "serving.cli",
-               "--policy", str(policy), "--host", host, "--port", "0", "--device", device]
+    args = ["--policy", str(policy), "--host", host, "--port", "0", "--device", device]
     if api_key is not None:
-        command += ["--api-key", api_key]
+        args += ["--api-key", api_key]
     start = log.stat().st_size if log.is_file() else 0  # the log keeps earlier attempts' output
-    with open(log, "ab") as sink:
-        process = subprocess.Popen(command, stdout=sink, stderr=sink, stdin=subprocess.DEVNULL)
-    try:
+    with open(log, "ab") as sink, command_child("server", "serving.cli", args, output=sink) as process:
         yield wait_until_serving(process, log, start)
-    finally:
-        stop(process)
 
 
 def wait_until_serving(process: subprocess.Popen, log: Path, start: int = 0, timeout_s: float = START_TIMEOUT_S) -> str:
@@ -49,12 +43,3 @@ def wait_until_serving(process: subprocess.Popen, log: Path, start: int = 0, tim
         time.sleep(0.2)
     raise G3VLAError(f"the policy server did not start serving within {timeout_s:.0f} s (log: {log})")
 
-
-def stop(process: subprocess.Popen, timeout_s: float = 10) -> None:
-    if process.poll() is None:
-        process.terminate()
-        try:
-            process.wait(timeout_s)
-        except subprocess.TimeoutExpired:
-            process.kill()
-            process.wait()

@@ -1,6 +1,7 @@
 """The process runtime: a task pool hands a dead worker's task out again and records every result
 once; a task whose worker always dies is given up after its attempts; a handler's StopRun stops the
-run; a child process is named and dies with its parent."""
+run; a child process is named and dies with its parent, a command child too, whichever thread
+started it; a process group raises a child's own error or names a child that died without one."""
 
 from __future__ import annotations
 
@@ -90,3 +91,78 @@ def test_a_child_dies_with_its_parent(tmp_path):
     parent.wait()
     gone, _ = psutil.wait_procs([child], timeout=20)
     assert gone, "the child outlived its killed parent"
+
+
+COMMAND_PARENT = """
+import sys, threading, time
+from runtime.commands import command_child
+running = []  # the open block, kept: collected, it would stop the child
+def start():  # a thread that starts the command child and ends while the child runs on
+    running.append(command_child("sleeper", "sleeper", [], output=sys.stderr.buffer))
+    print(running[0].__enter__().pid, flush=True)
+thread = threading.Thread(target=start)
+thread.start()
+thread.join()
+print("thread ended", flush=True)
+time.sleep(600)
+"""
+
+
+def test_a_command_child_outlives_the_thread_that_started_it_and_dies_with_its_parent(tmp_path):
+    (tmp_path / "sleeper.py").write_text("import time\ntime.sleep(600)\n")
+    script = tmp_path / "parent.py"
+    script.write_text(COMMAND_PARENT)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(Path(__file__).parent.parent), str(tmp_path)])}
+    parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
+    child = psutil.Process(int(parent.stdout.readline()))
+    assert parent.stdout.readline().strip() == "thread ended"
+    deadline = time.monotonic() + 30
+    while child.name() != "g3vla-sleeper" and time.monotonic() < deadline:  # named once it runs, after its watch started
+        time.sleep(0.05)
+    assert child.name() == "g3vla-sleeper" and child.is_running()  # PR_SET_PDEATHSIG would have killed it with the thread
+    parent.kill()
+    parent.wait()
+    gone, _ = psutil.wait_procs([child], timeout=20)
+    assert gone, "the command child outlived its killed parent"
+
+
+GROUP_PARENT = """
+import time
+from runtime.process_group import ProcessGroup
+def fails():
+    from tqdm import tqdm
+    tqdm(total=1, disable=True)  # a progress bar's lock, as the datasets library makes while a dataset opens
+    raise ValueError("bad input in the child")
+def waits():
+    from tqdm import tqdm
+    tqdm(total=1, disable=True)
+    time.sleep(600)
+if __name__ == "__main__":
+    with ProcessGroup("test process", start_method="forkserver", user_errors=(ValueError,)) as group:
+        group.start("waits", waits)
+        group.start("fails", fails)
+        try:
+            while True:
+                group.next_event(0.2)
+        except ValueError as exc:
+            print(f"error: {exc}", flush=True)
+"""
+
+
+def test_a_group_childs_error_is_raised_in_the_parent_and_the_killed_ones_leak_nothing(tmp_path):
+    script = tmp_path / "parent.py"
+    script.write_text(GROUP_PARENT)
+    done = subprocess.run([sys.executable, str(script)], capture_output=True, text=True, cwd=Path(__file__).parent.parent, timeout=120)
+    assert done.returncode == 0 and done.stdout == "error: bad input in the child\n", done
+    assert "leaked" not in done.stderr, done.stderr  # the killed child's bar made no semaphore for the resource tracker
+
+
+def test_a_group_child_that_dies_without_a_word_is_named(tmp_path):
+    from runtime.children import ChildDied
+    from runtime.process_group import ProcessGroup
+
+    with ProcessGroup("test process") as group:
+        group.start("exits", os._exit, 4)
+        with pytest.raises(ChildDied, match=r"test process exits \(pid \d+\) exited with status 4"):
+            while True:
+                group.next_event(0.2)
