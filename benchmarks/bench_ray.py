@@ -18,7 +18,7 @@ import numpy as np
 from benchmarks.report import write_json
 from pipeline.build import BuildConfig
 from pipeline.datasets import resolve_dataset
-from pipeline.executors.base import make_executor
+from pipeline.executors import make_executor
 
 EXECUTORS = {"ray": "ray", "local": "local"}
 

@@ -33,7 +33,7 @@ def record(step: Step, ctx: Context) -> None:
 def cache(step: Step, ctx: Context) -> None:
     from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
-    from pipeline.executors.base import make_executor
+    from pipeline.executors import make_executor
     from teacher.base import BuildTarget
     from teacher.registry import TeacherSpec
 

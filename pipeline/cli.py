@@ -147,7 +147,7 @@ def build(dataset: str, teacher: str, out: Path, profile_file: str | None, camer
     from diagnostics.audit import audit_cache, format_report
     from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
-    from pipeline.executors.base import make_executor
+    from pipeline.executors import make_executor
     from teacher.base import BuildTarget
     from teacher.registry import TeacherSpec
 

@@ -89,7 +89,7 @@ def build_cache(dataset: str | Path, out: Path, profile: str | Path | None = Non
     for tests where the command line is not what is tested; returns the BuildReport."""
     from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
-    from pipeline.executors.base import make_executor
+    from pipeline.executors import make_executor
     from teacher.registry import TeacherSpec
 
     root, resolved = resolve_dataset(str(dataset), None if profile is None else str(profile), None)

@@ -149,8 +149,7 @@ def test_a_stalled_teacher_holds_the_readers_back(long_dataset, tmp_path):
     root, profile = long_dataset
     config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4, teacher=standin_spec(32.0, needs_depth=True))
     # 32 view-frames (four shards) per second: the readers could read all 15 shards long before it is done.
-    executor = LocalExecutor(config, workers=2, batch_size=8, progress=False)
-    report = executor.build()
+    report = LocalExecutor(config, workers=2, batch_size=8, progress=False).build()
     assert report.num_shards == 15 and report.frames == 60
     assert MAX_IN_FLIGHT == 2
-    assert 2 <= executor.peak_in_flight <= 4, executor.peak_in_flight  # 2 workers, 2 shards each
+    assert 2 <= report.peak_in_flight <= 4, report.peak_in_flight  # 2 workers, 2 shards each

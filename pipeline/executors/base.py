@@ -25,19 +25,27 @@ from pipeline.steps import Step, build_steps
 
 
 class Tally:
-    """The shards done so far: their summed stage times, a progress bar, and how long the first
-    one took to be done (the stage processes' or actors' start-up is in it)."""
+    """The shards done so far: their summed stage times, a progress bar, how long the first one
+    took to be done (the stage processes' or actors' start-up is in it) and, where an executor
+    reports its reads, the most shards read and not yet done at one time."""
 
     def __init__(self, todo: list[ShardRecord], desc: str, progress: bool):
         from tqdm import tqdm
 
         self.times, self.t0 = StageTimes(), time.perf_counter()
         self.first_shard_s, self.first_shard_frames = 0.0, 0
+        self.in_flight = self.peak_in_flight = 0
         self.bar = tqdm(total=sum(r.num_rows for r in todo), unit="frame", desc=desc, disable=not progress)
+
+    def read(self) -> None:
+        """A shard was read (an executor that streams shards says so; the others never do)."""
+        self.in_flight += 1
+        self.peak_in_flight = max(self.peak_in_flight, self.in_flight)
 
     def done(self, record: ShardRecord) -> None:
         if not self.times.frames:
             self.first_shard_s, self.first_shard_frames = time.perf_counter() - self.t0, record.times.frames
+        self.in_flight = max(0, self.in_flight - 1)
         self.times.add(record.times)
         self.bar.update(record.num_rows)
 
@@ -50,14 +58,19 @@ class Tally:
 
 @dataclass
 class BuildReport:
+    """What a build run did, for its caller: the command prints `summary()`; the start-up and
+    read-ahead fields are there for who measures an executor (benchmarks/bench_build.py takes the
+    first shard out of a throughput, tests check the local executor's bound on shards in flight)."""
+
     frames: int
     elapsed_s: float  # the shards' phase
     setup_s: float  # dataset, calibration check, cache preparation
     times: StageTimes
     resumed_shards: int
     num_shards: int
-    first_shard_s: float = 0.0  # from the start of the shards' phase to the first shard done
-    first_shard_frames: int = 0
+    first_shard_s: float = 0.0  # from the start of the shards' phase to the first shard done: the stages' start-up is in it
+    first_shard_frames: int = 0  # that shard's frames
+    peak_in_flight: int = 0  # the most shards read and not yet written at one time (local executor; 0 where not counted)
 
     def summary(self) -> str:
         t = self.times
@@ -107,7 +120,8 @@ class PipelineExecutor(ABC):
         if tally is None:
             return BuildReport(0, elapsed, t1 - t0, StageTimes(), resumed, self.cache.num_shards)
         self.record_times(tally.times)
-        return BuildReport(tally.times.frames, elapsed, t1 - t0, tally.times, resumed, self.cache.num_shards, tally.first_shard_s, tally.first_shard_frames)
+        return BuildReport(tally.times.frames, elapsed, t1 - t0, tally.times, resumed, self.cache.num_shards, tally.first_shard_s, tally.first_shard_frames,
+                           tally.peak_in_flight)
 
     def record_times(self, times: StageTimes) -> None:
         """The teacher's speed on this run, for `g3vla-cache compare` (cache_schemas/build_times.py)."""
@@ -148,25 +162,3 @@ def check_device(device: str) -> None:
     if parsed.type == "cuda" and parsed.index is not None and parsed.index >= torch.cuda.device_count():
         raise TeacherError(f"--device {device} asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)")
 
-
-EXECUTORS = ("serial", "local", "ray")
-
-
-def make_executor(name: str, config: BuildConfig, *, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False,
-                  address: str | None = None, num_gpus_per_worker: float = 0.0) -> PipelineExecutor:
-    """The executor the command line names: "serial" (this process), "local" (stage processes) or
-    "ray" (a Ray cluster)."""
-    common = {"batch_size": batch_size, "progress": progress, "repair": repair}
-    if name == "serial":
-        from pipeline.executors.serial import SerialExecutor
-
-        return SerialExecutor(config, **common)
-    if name == "local":
-        from pipeline.executors.local import LocalExecutor
-
-        return LocalExecutor(config, workers=workers, **common)
-    if name == "ray":
-        from pipeline.executors.ray_data import RayDataExecutor
-
-        return RayDataExecutor(config, workers=workers, address=address, num_gpus_per_worker=num_gpus_per_worker, **common)
-    raise ValueError(f"unknown executor {name!r}; expected one of {', '.join(EXECUTORS)}")

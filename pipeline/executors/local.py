@@ -10,9 +10,10 @@
 Records cross processes through shared-memory slots (pipeline/executors/slots.py, the record's
 codec): only small arrays go through the queues. The teacher's input queue holds at most one shard
 per worker, so memory is a few shards per worker whatever the dataset's size, and a teacher that
-stalls stalls the readers. The parent watches every process: one that dies (killed, out of memory)
-ends the build with one clear error, never a hang; the shards it had not marked done are redone by
-the rerun. Children kill themselves when the parent dies, so a killed build leaves no writer behind.
+stalls stalls the readers. The stage processes are a runtime.process_group.ProcessGroup under
+forkserver: one that dies (killed, out of memory) ends the build with one clear error, never a
+hang; the shards it had not marked done are redone by the rerun. Children kill themselves when the
+parent dies, so a killed build leaves no writer behind.
 """
 
 from __future__ import annotations
@@ -22,8 +23,6 @@ import os
 import queue
 import shutil
 import time
-import traceback
-from collections.abc import Callable
 from dataclasses import dataclass
 
 from cache_schemas.errors import CacheError, G3VLAError
@@ -33,11 +32,14 @@ from pipeline.executors.base import PipelineExecutor, Tally
 from pipeline.executors.slots import SHARED_MEMORY, SlotLayout, Slots, named_semaphores, slot_prefix
 from pipeline.record import ShardRecord
 from pipeline.steps import ReadStep, Step, TeacherStep, WriteStep
-from runtime.children import ChildDied, raise_if_dead, start_child, stop_children
+from runtime.children import ChildDied
+from runtime.process_group import ProcessGroup
 from runtime.threads import one_core_per_process
 
 MAX_IN_FLIGHT = 2  # shards per worker between its read and its write: one at the teacher, one read ahead
 POLL_S = 0.2  # how often the parent looks at its children while it waits
+# The fork server imports these once; every stage process is forked from it, already warm.
+PRELOAD = ["pipeline.executors.local", "lerobot.datasets", "torch"]
 
 
 class StageProcessError(G3VLAError):
@@ -51,7 +53,7 @@ class _Channels:
     tasks: mp.Queue  # todo records' (shard, start, stop), then one None per worker
     to_teacher: mp.Queue  # ("record", worker, slot, message) | ("finished", worker)
     results: list[mp.Queue]  # per worker: (slot, teacher seconds); the targets are in its slot
-    events: mp.Queue  # to the parent
+    events: mp.Queue  # to the parent (the group's)
     layout: SlotLayout
     slot_names: list[str]  # MAX_IN_FLIGHT per worker: worker w owns slots w * MAX_IN_FLIGHT + k
 
@@ -65,7 +67,6 @@ class LocalExecutor(PipelineExecutor):
     def __init__(self, config: BuildConfig, workers: int | None = None, **options):
         super().__init__(config, **options)
         self.workers = workers or max(1, (os.cpu_count() or 2))
-        self.peak_in_flight = 0  # the most shards read and not yet written at one time
 
     def check_resources(self, num_frames: int) -> None:
         """The shards in flight live in /dev/shm: refuse a shard size whose slots would not fit, before
@@ -80,104 +81,51 @@ class LocalExecutor(PipelineExecutor):
 
     def run(self, todo: list[ShardRecord]) -> Tally:
         read, teacher, write = self.steps
-        ctx = mp.get_context("forkserver")
-        # The server imports these once; every stage process is forked from it, already warm.
-        ctx.set_forkserver_preload(["pipeline.executors.local", "lerobot.datasets", "torch"])
         workers = min(self.workers, len(todo))
         prefix = slot_prefix(self.config.out)
         slots = Slots.create(SlotLayout(self.config.shard_size, self.config.num_views), workers * MAX_IN_FLIGHT, prefix)
         with named_semaphores(prefix):
-            ch = _Channels(ctx.Queue(), ctx.Queue(maxsize=workers), [ctx.Queue() for _ in range(workers)], ctx.Queue(), slots.layout, slots.names)
-        procs = {"teacher": start_child(ctx, "teacher", _run_stage, _teacher, ch, teacher, workers)}
-        for w in range(workers):
-            procs[f"worker-{w}"] = start_child(ctx, f"worker-{w}", _run_stage, _worker, ch, read, write, w)
-        for record in todo:
-            ch.tasks.put((record.shard, record.start, record.stop))
-        for _ in range(workers):
-            ch.tasks.put(None)
+            group = ProcessGroup("build stage process", start_method="forkserver", preload=PRELOAD, user_errors=(G3VLAError,))
+            ch = _Channels(group.queue(), group.queue(maxsize=workers), [group.queue() for _ in range(workers)], group.events, slots.layout, slots.names)
         try:
-            with Tally(todo, f"build (local, {workers} workers)", self.progress) as tally:
-                self._supervise({r.shard for r in todo}, procs, ch, tally)
-            for p in procs.values():
-                p.join(timeout=60)  # each has sent its last event and is exiting by itself
+            with group:
+                group.start("teacher", _teacher, ch, teacher, workers)
+                for w in range(workers):
+                    group.start(f"worker-{w}", _worker, ch, read, write, w)
+                for record in todo:
+                    ch.tasks.put((record.shard, record.start, record.stop))
+                for _ in range(workers):
+                    ch.tasks.put(None)
+                with Tally(todo, f"build (local, {workers} workers)", self.progress) as tally:
+                    self._supervise({r.shard for r in todo}, group, tally)
+                group.join(timeout_s=60)  # each has sent its last event and is exiting by itself
             return tally
         finally:
-            for q in (ch.tasks, ch.to_teacher, ch.events, *ch.results):
-                q.cancel_join_thread()  # never block the parent's exit on a queue no one reads any more
-            stop_children(list(procs.values()))
             slots.close()
 
-    def _supervise(self, left: set[int], procs: dict[str, mp.Process], ch: _Channels, tally: Tally) -> None:
-        in_flight, teacher_done = 0, False
+    def _supervise(self, left: set[int], group: ProcessGroup, tally: Tally) -> None:
+        teacher_done = False
         while left or not teacher_done:
-            # Checked on every event, not only when none comes: the other stage processes keep the
-            # events flowing, and a build that notices a dead worker only at its end has run on for nothing.
-            _check_alive(procs, ch.events)
             try:
-                event = ch.events.get(timeout=POLL_S)
-            except queue.Empty:
+                event = group.next_event(POLL_S)
+            except ChildDied as exc:
+                raise StageProcessError(f"{exc}; shards it had not marked done are left undone, rerun the build to resume") from None
+            if event is None:
                 continue
             kind = event[0]
             if kind == "teacher_ready" and event[1]:
                 self.log(event[1])
             elif kind == "read":
-                in_flight += 1
-                self.peak_in_flight = max(self.peak_in_flight, in_flight)
+                tally.read()
             elif kind == "done":
                 done = ShardRecord.from_arrays(event[1])
-                in_flight -= 1
                 left.discard(done.shard)
                 tally.done(done)
             elif kind == "teacher_done":
                 teacher_done = True
-            elif kind == "error":
-                raise event[1]
-
-
-def _check_alive(procs: dict[str, mp.Process], events: mp.Queue) -> None:
-    try:
-        raise_if_dead(procs, "build stage process")
-    except ChildDied as exc:
-        _raise_reported_error(events)
-        raise StageProcessError(f"{exc}; shards it had not marked done are left undone, rerun the build to resume") from None
-
-
-def _raise_reported_error(events: mp.Queue) -> None:
-    """A stage process that failed by itself sent its error before exiting: raise that one, not
-    the bare exit status."""
-    while True:
-        try:
-            event = events.get(timeout=POLL_S)
-        except queue.Empty:
-            return
-        if event[0] == "error":
-            raise event[1]
 
 
 # ---- stage processes -------------------------------------------------------------------------
-
-
-def _run_stage(main: Callable[..., None], ch: _Channels, *args) -> None:
-    """Every stage process: reports a failure to the parent as one event."""
-    # Locks that libraries create in here (tqdm's) would be registered with the parent's resource
-    # tracker under forkserver, and reported leaked when this process is killed: create them as a
-    # forked process does, unlinked at once (this process starts no processes of its own).
-    mp.set_start_method("fork", force=True)
-    try:
-        main(ch, *args)
-    except BaseException as exc:  # noqa: BLE001 -- every failure goes to the parent, as one error
-        ch.events.put(("error", _portable(exc)))
-        ch.events.close()
-        ch.events.join_thread()
-        os._exit(1)
-
-
-def _portable(exc: BaseException) -> BaseException:
-    """The exception as the parent should raise it: a user error as it is, anything else with its
-    traceback (it is a bug)."""
-    if isinstance(exc, G3VLAError):
-        return type(exc)(*exc.args)
-    return RuntimeError(f"build stage process {mp.current_process().name} failed:\n{''.join(traceback.format_exception(exc))}")
 
 
 def _worker(ch: _Channels, read: ReadStep, write: WriteStep, worker: int) -> None:
