@@ -70,6 +70,92 @@ def test_packages_import_only_what_the_design_allows():
     assert violations() == []
 
 
+def module_name(path: Path, root: Path) -> str:
+    parts = path.relative_to(root).with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _type_only(tree: ast.Module) -> set[ast.AST]:
+    """The import statements under `if TYPE_CHECKING:`: read by type checkers, never run."""
+    found: set[ast.AST] = set()
+    for node in ast.walk(tree):
+        if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+            found.update(n for stmt in node.body for n in ast.walk(stmt) if isinstance(n, ast.Import | ast.ImportFrom))
+    return found
+
+
+def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
+    """Module -> the product's modules it imports when it runs (at module level or inside a
+    function; not the type checker's `if TYPE_CHECKING:` imports). `from package import name`
+    counts as importing the submodule `package.name` where there is one, else the package."""
+    modules = {module_name(path, root): path for package in PACKAGES if (root / package).is_dir() for path in (root / package).rglob("*.py")}
+    graph: dict[str, set[str]] = {}
+    for name, path in modules.items():
+        tree = ast.parse(path.read_text(), filename=str(path))
+        package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+        edges: set[str] = set()
+        type_only = _type_only(tree)
+        for node in ast.walk(tree):
+            if node in type_only:
+                continue
+            if isinstance(node, ast.Import):
+                targets = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom):
+                base = package.split(".")[: len(package.split(".")) - node.level + 1] if node.level else []
+                source = ".".join([*base, node.module] if node.module else base)
+                targets = [f"{source}.{alias.name}" if f"{source}.{alias.name}" in modules else source for alias in node.names]
+            else:
+                continue
+            edges.update(t for t in targets if t in modules and t != name)
+        graph[name] = edges
+    return graph
+
+
+def import_cycles(root: Path = ROOT) -> list[list[str]]:
+    """Every strongly connected group of more than one module (Tarjan's algorithm), each sorted."""
+    graph, index, low, stack, on_stack, cycles = import_graph(root), {}, {}, [], set(), []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph[v]):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            group = []
+            while not group or group[-1] != v:
+                group.append(stack.pop())
+                on_stack.discard(group[-1])
+            if len(group) > 1:
+                cycles.append(sorted(group))
+
+    for v in sorted(graph):
+        if v not in index:
+            visit(v)
+    return sorted(cycles)
+
+
+def test_no_module_imports_itself_through_others():
+    """No import cycle between the product's modules: a module is built on the ones below it."""
+    assert import_cycles() == []
+
+
+def test_checker_sees_an_import_cycle(tmp_path):
+    """The cycle checker itself: the executors' base importing one of its own subclasses (inside a
+    function, as a registry would) is a cycle; so is one through a package's `__init__`."""
+    shutil.copytree(ROOT / "pipeline", tmp_path / "pipeline", ignore=shutil.ignore_patterns("__pycache__"))
+    assert import_cycles(tmp_path) == []
+    base = tmp_path / "pipeline" / "executors" / "base.py"
+    base.write_text(base.read_text() + "\n\ndef planted():\n    from pipeline.executors.local import LocalExecutor\n")
+    assert import_cycles(tmp_path) == [["pipeline.executors.base", "pipeline.executors.local"]]
+    base.write_text(base.read_text() + "\n\nfrom pipeline.executors import make_executor\n")
+    assert ["pipeline.executors", "pipeline.executors.base"] in [sorted(set(c) & {"pipeline.executors", "pipeline.executors.base"}) for c in import_cycles(tmp_path)]
+
+
 @pytest.mark.parametrize("package", [p for p in PACKAGES if (ROOT / p).is_dir() and set(PACKAGES) - ALLOWED[p] - {p}])
 def test_checker_sees_a_forbidden_import(tmp_path, package):
     """The checker itself: a forbidden import planted in a copy of each package is reported, both
