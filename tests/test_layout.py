@@ -153,7 +153,7 @@ def test_checker_sees_an_import_cycle(tmp_path):
     base.write_text(base.read_text() + "\n\ndef planted():\n    from pipeline.executors.local import LocalExecutor\n")
     assert import_cycles(tmp_path) == [["pipeline.executors.base", "pipeline.executors.local"]]
     base.write_text(base.read_text() + "\n\nfrom pipeline.executors import make_executor\n")
-    assert ["pipeline.executors", "pipeline.executors.base"] in [sorted(set(c) & {"pipeline.executors", "pipeline.executors.base"}) for c in import_cycles(tmp_path)]
+    assert any({"pipeline.executors", "pipeline.executors.base"} <= set(cycle) for cycle in import_cycles(tmp_path))
 
 
 @pytest.mark.parametrize("package", [p for p in PACKAGES if (ROOT / p).is_dir() and set(PACKAGES) - ALLOWED[p] - {p}])
