@@ -34,7 +34,7 @@ def record(step: ExperimentStep, ctx: Context) -> None:
 def cache(step: ExperimentStep, ctx: Context) -> None:
     from pipeline.build import BuildConfig
     from pipeline.datasets import resolve_dataset
-    from pipeline.executors.base import make_executor
+    from pipeline.executors import make_executor
     from teacher.base import BuildTarget
     from teacher.registry import TeacherSpec
 
