@@ -64,7 +64,7 @@ $(OPENPI_VENV)/.installed:
 openpi-client: $(OPENPI_VENV)/.installed
 
 # The official Depth Anything 3 and MoGe-2 code, for the teachers' parity tests
-# (tests/teacher_reference.py): their network code runs on our venv's packages, while their declared
+# (tests/support/teacher_reference.py): their network code runs on our venv's packages, while their declared
 # dependencies (numpy < 2, xformers, open3d, gradio, ...) could not share it, so the packages alone
 # go into a folder of their own that only the reference subprocesses put on their path.
 $(TEACHER_REFERENCE)/.installed:

@@ -37,7 +37,7 @@ from libero_sim import simulator
 from runtime.pool import TaskPool
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
-from fake_policy_server import FakeServer, KnownActions  # noqa: E402
+from support.fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 SUITE, TASK = "libero_object", 0
 

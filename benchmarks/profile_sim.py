@@ -77,7 +77,7 @@ def table(stats: pstats.Stats, parts: list, wall: float, unit: str, count: int) 
 
 
 def profile_eval(steps: int, trials: int) -> str:
-    from fake_policy_server import FakeServer, KnownActions
+    from support.fake_policy_server import FakeServer, KnownActions
 
     from evaluation.protocol import TrialSpec
     from evaluation.trial import EnvPool, RunConfig, run_trial

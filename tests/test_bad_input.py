@@ -9,7 +9,7 @@ import shutil
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import assert_one_line_error
+from support.cli import assert_one_line_error, invoke_build
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import open_cache
@@ -23,11 +23,6 @@ def dataset(synthetic_dataset):
     return synthetic_dataset(ImageTransform.ROT180)
 
 
-def _build(*args) -> tuple[int, str]:
-    result = CliRunner().invoke(main, ["build", *map(str, args), "--quiet", "--executor", "serial"])
-    return result.exit_code, result.stderr
-
-
 def _profile(tmp_path, dataset, **camera_changes) -> str:
     data = json.loads(dataset[1].read_text())
     data["cameras"][0].update(camera_changes)
@@ -37,19 +32,19 @@ def _profile(tmp_path, dataset, **camera_changes) -> str:
 
 
 def test_unknown_dataset_name(tmp_path):
-    assert_one_line_error(*_build("--dataset", "no_such_dataset", "--out", tmp_path / "c"), "unknown dataset 'no_such_dataset'")
+    assert_one_line_error(*invoke_build("--dataset", "no_such_dataset", "--out", tmp_path / "c"), "unknown dataset 'no_such_dataset'")
     assert not (tmp_path / "c").exists()
 
 
 def test_missing_camera_key(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, rgb_key="observation.images.nope")
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "observation.images.nope", "not in the dataset")
+    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "observation.images.nope", "not in the dataset")
     assert not (tmp_path / "c").exists()
 
 
 @pytest.mark.slow
 def test_unknown_camera_name(tmp_path, dataset):
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top")
+    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top")
 
 
 def _reflection() -> list:
@@ -85,7 +80,7 @@ BAD_PROFILES = {
 def test_bad_profile_is_one_line_before_anything_is_made(tmp_path, dataset, case):
     change, needles = BAD_PROFILES[case]
     out = tmp_path / "c"
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **change), "--out", out), *needles)
+    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **change), "--out", out), *needles)
     assert not out.exists()
 
 
@@ -93,7 +88,7 @@ def test_a_camera_named_twice(tmp_path, dataset):
     data = json.loads(dataset[1].read_text())
     data["cameras"][1]["name"] = data["cameras"][0]["name"]
     (tmp_path / "profile.json").write_text(json.dumps(data))
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", tmp_path / "profile.json", "--out", tmp_path / "c"), "camera name(s) front given more than once")
+    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", tmp_path / "profile.json", "--out", tmp_path / "c"), "camera name(s) front given more than once")
     assert not (tmp_path / "c").exists()
 
 
@@ -102,9 +97,9 @@ def test_a_good_build_after_bad_profiles(tmp_path, dataset):
     """Failed attempts leave nothing in --out that stops the corrected build."""
     out = tmp_path / "c"
     for case in ("focal of 1e-30", "pose a reflection", "depth_key names an RGB video"):
-        code, _ = _build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **BAD_PROFILES[case][0]), "--out", out)
+        code, _ = invoke_build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **BAD_PROFILES[case][0]), "--out", out)
         assert code == 1 and not out.exists()
-    code, stderr = _build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)
+    code, stderr = invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)
     assert code == 0, stderr
     assert open_cache(out).is_complete()
 
@@ -112,7 +107,7 @@ def test_a_good_build_after_bad_profiles(tmp_path, dataset):
 def test_output_path_that_is_a_file(tmp_path, dataset):
     out = tmp_path / "c"
     out.write_text("not a cache")
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--out", out), "is a file")
+    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--out", out), "is a file")
     assert out.read_text() == "not a cache"
 
 
@@ -120,10 +115,10 @@ def test_output_path_that_is_a_file(tmp_path, dataset):
 def test_cache_built_from_another_dataset(tmp_path, dataset, synthetic_dataset):
     other_root, other_profile = synthetic_dataset(ImageTransform.NONE)
     out = tmp_path / "c"
-    code, stderr = _build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)
+    code, stderr = invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)
     assert code == 0, stderr
     before = (out / "zarr.json").read_bytes()
-    assert_one_line_error(*_build("--dataset", other_root, "--profile", other_profile, "--out", out), "built from another dataset")
+    assert_one_line_error(*invoke_build("--dataset", other_root, "--profile", other_profile, "--out", out), "built from another dataset")
     assert (out / "zarr.json").read_bytes() == before
     assert open_cache(out).is_complete()
 
@@ -135,7 +130,7 @@ def test_corrupt_video_file(tmp_path, dataset):
     data = video.read_bytes()
     video.write_bytes(data[:100] + bytes(len(data) - 100))  # header kept, every frame zeroed
     out = tmp_path / "c"
-    assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", out), "cannot decode", "observation.images.side")
+    assert_one_line_error(*invoke_build("--dataset", root, "--profile", dataset[1], "--out", out), "cannot decode", "observation.images.side")
     cache = open_cache(out, require_complete=False)
     assert not cache.done_mask().any(), "a shard whose video could not be decoded was marked done"
 
@@ -146,7 +141,7 @@ def test_truncated_video_file(tmp_path, dataset):
     video = next((root / "videos" / "observation.depth.front").rglob("*.mp4"))
     video.write_bytes(video.read_bytes()[: video.stat().st_size // 3])
     out = tmp_path / "c"
-    assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", out), "observation.depth.front")
+    assert_one_line_error(*invoke_build("--dataset", root, "--profile", dataset[1], "--out", out), "observation.depth.front")
     assert not open_cache(out, require_complete=False).done_mask().any()
 
 
@@ -155,13 +150,13 @@ def test_truncated_parquet(tmp_path, dataset):
     shutil.copytree(dataset[0], root)
     parquet = next((root / "data").rglob("*.parquet"))
     parquet.write_bytes(parquet.read_bytes()[:200])
-    assert_one_line_error(*_build("--dataset", root, "--profile", dataset[1], "--out", tmp_path / "c"), "cannot open LeRobot dataset")
+    assert_one_line_error(*invoke_build("--dataset", root, "--profile", dataset[1], "--out", tmp_path / "c"), "cannot open LeRobot dataset")
     assert not (tmp_path / "c").exists()
 
 
 def test_cache_of_another_schema_version(tmp_path, dataset):
     out = tmp_path / "c"
-    assert _build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)[0] == 0
+    assert invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--out", out)[0] == 0
     meta = json.loads((out / "zarr.json").read_text())
     meta["attributes"]["g3vla_cache"]["version"] = 3
     (out / "zarr.json").write_text(json.dumps(meta))
@@ -197,7 +192,7 @@ def test_non_finite_and_zero_depth_are_gated_off_not_a_crash():
     ("os:path", "teacher 'os:path' is a module, not a TeacherPlugin"),
 ])
 def test_a_teacher_by_import_path_that_is_no_plugin(tmp_path, dataset, teacher, needle):
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", teacher, "--out", tmp_path / "c"), needle)
+    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", teacher, "--out", tmp_path / "c"), needle)
     assert not (tmp_path / "c").exists()
 
 
@@ -226,7 +221,7 @@ def test_a_device_this_machine_lacks(tmp_path, dataset, device, needle):
         if torch.cuda.is_available():
             pytest.skip("this machine has a CUDA device")
     for teacher in (["--teacher", "sim_depth"], ["--teacher", "pi3x", "--random-init"]):
-        assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], *teacher, "--device", device, "--out", tmp_path / "c"), needle)
+        assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], *teacher, "--device", device, "--out", tmp_path / "c"), needle)
         assert not (tmp_path / "c").exists()
 
 
@@ -235,7 +230,7 @@ def test_a_teacher_that_produces_non_finite_targets(tmp_path, dataset, plugin, n
     """Row 5 is in shard 1 (shards of 4): the build stops there with one line naming the row; the
     cache stays incomplete, so nothing downstream takes it, and what was written verifies."""
     out = tmp_path / "c"
-    assert_one_line_error(*_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", f"nan_teacher:{plugin}", "--shard-size", "4",
+    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", f"support.nan_teacher:{plugin}", "--shard-size", "4",
                                   "--out", out), "dataset row 5, camera 'front'", "ray_x target is not finite in float16", needle, "shard 1 not written")
     cache = open_cache(out, require_complete=False)
     assert not cache.is_complete() and not cache.done_mask()[1]

@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from conftest import run_cli
-from synthetic_scene import SPHERE_CENTRE
+from support.cli import run_cli
+from support.synthetic_scene import SPHERE_CENTRE
 
 from cache_schemas.camera import ImageTransform, project
 from cache_schemas.format import open_cache

@@ -9,7 +9,8 @@ import subprocess
 import pytest
 import zarr
 from click.testing import CliRunner
-from conftest import CLI, REPO, assert_one_line_error, build_cache
+from support.cli import CLI, REPO, assert_one_line_error
+from support.builds import build_cache
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import open_cache

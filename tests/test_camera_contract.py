@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from synthetic_scene import SPHERE_CENTRE, default_cameras, render
 
 import cache_schemas.frames as frames_module
 from cache_schemas import camera
@@ -16,6 +15,8 @@ from cache_schemas.camera import ImageTransform, project, ray_map, transform_ima
 from cache_schemas.frames import convert_view
 from diagnostics.consistency import cross_view_agreement
 from teacher.base import TeacherBatch
+from support.camera_mutations import MUTATIONS
+from support.synthetic_scene import SPHERE_CENTRE, default_cameras, render
 from teacher.sim_depth import SimDepthTeacher
 
 T = ImageTransform
@@ -108,35 +109,6 @@ def test_cross_view_depth_agrees(stored):
     for agreement in _agreement(stored):
         assert agreement.points > 20000
         assert agreement.consistent, agreement
-
-
-def _flip_without_pose_update(K, c2w, transform, width, height):
-    K2, _ = camera.transform_camera(K, c2w, transform, width, height)
-    return K2, np.array(c2w, dtype=np.float64)
-
-
-def _flip_without_cx_update(K, c2w, transform, width, height):
-    _, c2w2 = camera.transform_camera(K, c2w, transform, width, height)
-    return np.array(K, dtype=np.float64), c2w2
-
-
-def _flip_x_only(K, c2w, transform, width, height):  # forgets the vertical half of rot180
-    fx, _ = transform.flips
-    return camera.transform_camera(K, c2w, T.from_flips(fx, False), width, height)
-
-
-def _no_resize_update(K, sx, sy):
-    return np.array(K, dtype=np.float64)
-
-
-MUTATIONS = {
-    "flip without pose update (mirrored)": ("transform_camera", _flip_without_pose_update, T.FLIP_X),
-    "flip without cx update (mirrored)": ("transform_camera", _flip_without_cx_update, T.FLIP_X),
-    "flip without cy update (rot180)": ("transform_camera", _flip_without_cx_update, T.ROT180),
-    "rot180 treated as a mirror": ("transform_camera", _flip_x_only, T.ROT180),
-    "vertical flip without pose update": ("transform_camera", _flip_without_pose_update, T.FLIP_Y),
-    "resize without K update": ("scale_intrinsics", _no_resize_update, T.NONE),
-}
 
 
 @pytest.mark.parametrize("name", list(MUTATIONS))

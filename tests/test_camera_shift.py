@@ -11,7 +11,8 @@ import math
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import assert_one_line_error, build_cache
+from support.cli import assert_one_line_error
+from support.builds import build_cache
 
 from cache_schemas.errors import G3VLAError
 from libero_sim.camera_shift import LEVELS, CameraChange, CameraMove, CameraPose, draw, look_at, moved, nominal_pose, resolve_shift, surface_point
@@ -122,17 +123,16 @@ def start(env, level: str | None, trial: int = 3):
 def test_the_moved_camera_renders_where_its_recorded_calibration_says(env) -> None:
     """Object meshes projected with the moved camera's recorded K and c2w fall on the objects'
     rendered silhouettes within 2 px; with the nominal camera's, every one misses by over 3 times that."""
-    from test_projection_sim import isolated_silhouette, mesh_objects, pixel_box
-
     from cache_schemas.camera import project
     from libero_sim import simulator
+    from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box
 
     nominal = start(env, "none")
     frame = start(env, "large")
     assert not np.allclose(frame.c2w, nominal.c2w, atol=1e-3) and frame.K[0, 0] != nominal.K[0, 0]
     errors, nominal_errors = {}, {}
     for name in mesh_objects(env):
-        silhouette = isolated_silhouette(env, "agentview", name)
+        silhouette = isolated_silhouette(env, "agentview", name, RENDER)
         vertices = simulator.object_vertices(env, name)
         uv, z = project(frame.K, frame.c2w, vertices)
         box = np.array([uv[:, 0].min(), uv[:, 1].min(), uv[:, 0].max(), uv[:, 1].max()])

@@ -11,7 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
-from conftest import build_cache, run_cli
+from support.builds import build_cache
+from support.cli import run_cli
 from matplotlib.image import imread
 
 from cache_schemas.camera import ImageTransform

@@ -9,7 +9,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from synthetic_scene import default_cameras, profile_json, render, write_lerobot_dataset
+from support.synthetic_scene import default_cameras, profile_json, render, write_lerobot_dataset
 
 from cache_schemas.camera import ImageTransform, nearest_indices
 from cache_schemas.format import RESOLUTION, open_cache

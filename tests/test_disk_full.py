@@ -10,14 +10,13 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from click.testing import CliRunner
-from conftest import assert_one_line_error, cache_digest
+from support.cli import assert_one_line_error, invoke_build
+from support.builds import cache_digest
 
 from cache_schemas.errors import CacheError
 from cache_schemas.profiles import load_profile
 from diagnostics.verify import verify_cache
 from pipeline.build import BuildConfig
-from pipeline.cli import main
 from pipeline.executors.serial import SerialExecutor
 from pipeline.record import ShardRecord
 from pipeline.steps import Step
@@ -42,14 +41,6 @@ def small_fs(tmp_path):
     yield mount
     for where in mounted:
         subprocess.run(["umount", "-l", str(where)], check=False)
-
-
-def _build(dataset, out: Path) -> tuple[int, str]:
-    """`g3vla-cache build` in this process (the serial executor: the disk fills between two shards)."""
-    root, profile = dataset
-    args = ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "4", "--quiet", "--executor", "serial"]
-    result = CliRunner().invoke(main, args)
-    return result.exit_code, result.stderr
 
 
 def _done_shards_are_complete(out: Path) -> None:
@@ -78,7 +69,7 @@ class FillTheDiskAfter(Step):
 
 def test_a_build_that_cannot_fit_stops_after_its_first_shard(long_dataset, long_reference, small_fs):
     out = small_fs("3M") / "cache"  # the cache takes ~16 MB; one shard ~1 MB
-    assert_one_line_error(*_build(long_dataset, out), "not enough disk space", str(out), "estimated from shard 0", "MB free")
+    assert_one_line_error(*invoke_build("--dataset", long_dataset[0], "--profile", long_dataset[1], "--out", out, "--shard-size", "4"), "not enough disk space", str(out), "estimated from shard 0", "MB free")
     _done_shards_are_complete(out)
     assert verify_cache(out, progress=False)["shards_done"] == 1
 
@@ -97,6 +88,6 @@ def test_a_disk_that_fills_up_mid_build(long_dataset, long_reference, small_fs):
     _done_shards_are_complete(out)
     assert verify_cache(out, progress=False)["shards_done"] == 2
     (fs / "filler").unlink()
-    code, stderr = _build(long_dataset, out)
+    code, stderr = invoke_build("--dataset", long_dataset[0], "--profile", long_dataset[1], "--out", out, "--shard-size", "4")
     assert code == 0 and "resuming: 2 of 15" in stderr, stderr
     assert cache_digest(out) == long_reference[1]

@@ -11,8 +11,8 @@ import pytest
 
 pytest.importorskip("libero")
 
-from conftest import LIBERO_SUITES  # noqa: E402
-from fake_policy_server import FakeServer, KnownActions  # noqa: E402
+from support.libero import LIBERO_SUITES  # noqa: E402
+from support.fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation import protocol  # noqa: E402
 from evaluation.protocol import TrialSpec  # noqa: E402

@@ -14,8 +14,8 @@ import pytest
 from evaluation import report
 from evaluation.protocol import EvaluationError
 from evaluation.results import ResultsLog, check_camera_shifts, check_run, read_results
+from support.cli import REPO
 
-REPO = Path(__file__).resolve().parent.parent
 
 
 def _record(suite: str, task_id: int, trial: int, success: bool, max_steps: int | None = None) -> dict:

@@ -21,14 +21,14 @@ import pytest
 
 pytest.importorskip("libero")
 
-from conftest import frozen  # noqa: E402
-from fake_policy_server import FakeServer, KnownActions  # noqa: E402
+from support.builds import frozen  # noqa: E402
+from support.cli import REPO  # noqa: E402
+from support.fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation.results import read_results  # noqa: E402
 
 pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
-REPO = Path(__file__).resolve().parent.parent
 EVAL = [sys.executable, "-m", "evaluation.cli"]
 SMOKE = ["--suites", "libero_object", "--tasks", "0", "--videos-per-task", "0", "--quiet"]
 
@@ -97,8 +97,8 @@ def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
 def test_server_going_away_mid_run(tmp_path: Path) -> None:
     port = _free_port()
     # One request per trial (max-steps 4 <= 5 of a chunk of 8); the server dies at the second.
-    server = subprocess.Popen([sys.executable, str(REPO / "tests" / "fake_policy_server.py"), "--port", str(port), "--exit-after", "1"],
-                              cwd=REPO, env=_env(), stdout=subprocess.PIPE, text=True)
+    server = subprocess.Popen([sys.executable, "-m", "support.fake_policy_server", "--port", str(port), "--exit-after", "1"],
+                              cwd=REPO, env={**_env(), "PYTHONPATH": f"{REPO / 'tests'}{os.pathsep}{_env()['PYTHONPATH']}"}, stdout=subprocess.PIPE, text=True)
     try:
         assert "serving on" in server.stdout.readline()
         out = tmp_path / "eval"

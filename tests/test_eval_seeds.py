@@ -9,14 +9,14 @@ import json
 import statistics
 from pathlib import Path
 
-from test_eval_stats import _compare, _folder, _result
+from support.eval_results import results_folder, run_compare, trial_record
 
 from evaluation.stats import paired_difference, wilson
 
 
 def _seed_folders(tmp_path: Path, name: str, wins: list[int], trials: int = 5) -> str:
     """One folder per seed; seed s's policy wins trials 0 .. wins[s] - 1 of task 0."""
-    folders = [_folder(tmp_path / f"{name}-seed{s}", [_result(0, k, k < w) for k in range(trials)]) for s, w in enumerate(wins)]
+    folders = [results_folder(tmp_path / f"{name}-seed{s}", [trial_record(0, k, k < w) for k in range(trials)]) for s, w in enumerate(wins)]
     return ",".join(map(str, folders))
 
 
@@ -24,7 +24,7 @@ def test_compare_pairs_seed_by_seed_and_reports_each_seed(tmp_path: Path) -> Non
     """Seed 0: A wins 5 of 5, B 2 (A alone 3); seed 1: A wins 1, B 5 (B alone 4). Over both seeds'
     matched trials that is 3:4 of 10 pairs; pairing trial k across seeds would have made other counts."""
     a, b = _seed_folders(tmp_path, "a", [5, 1]), _seed_folders(tmp_path, "b", [2, 5])
-    proc = _compare(a, b, "--json", "--figure", str(tmp_path / "c.png"))
+    proc = run_compare(a, b, "--json", "--figure", str(tmp_path / "c.png"))
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     assert summary["all"]["paired"] == paired_difference(3, 4, 10)
@@ -35,13 +35,13 @@ def test_compare_pairs_seed_by_seed_and_reports_each_seed(tmp_path: Path) -> Non
     spread = summary["seeds"]["b"]["spread"]
     assert spread["seeds"] == 2 and spread["mean"] == statistics.fmean([0.4, 1.0]) and spread["sd"] == statistics.stdev([0.4, 1.0])
     assert "training seed" in summary["pair_fields"] and "standard deviation" in summary["seeds"]["method"]
-    table = _compare(a, b, "--figure", str(tmp_path / "c.png")).stdout
+    table = run_compare(a, b, "--figure", str(tmp_path / "c.png")).stdout
     assert "by training seed" in table and "(3:4 of 10)" in table and "60.0% ± 56.6% of 2" in table
     assert (tmp_path / "c.png").stat().st_size > 0
 
 
 def test_compare_refuses_sides_with_different_numbers_of_seeds(tmp_path: Path) -> None:
-    proc = _compare(_seed_folders(tmp_path, "a", [5, 1]), _seed_folders(tmp_path, "b", [2]))
+    proc = run_compare(_seed_folders(tmp_path, "a", [5, 1]), _seed_folders(tmp_path, "b", [2]))
     assert proc.returncode == 1 and len(proc.stderr.strip().splitlines()) == 1
     assert proc.stderr.startswith("error: A has 2 seed folder(s) and B 1"), proc.stderr
 

@@ -8,15 +8,14 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
 
-from evaluation.results import ResultsLog
 from evaluation.stats import Z95, newcombe_difference, paired_difference, wilson
 from experiment.results import _paired
+from support.eval_results import results_folder, run_compare, trial_record
 
 
 def test_wilson_interval() -> None:
@@ -106,35 +105,13 @@ def test_trials_pair_on_what_starts_them_alike() -> None:
     assert _paired([], []) is None
 
 
-def _result(task: int, trial: int, success: bool, shift: str = "none", seed: int = 7) -> dict:
-    """A results.jsonl line of g3vla-eval (the fields a trial record carries that compare reads)."""
-    return {"suite": "libero_object", "task_id": task, "trial": trial, "init_state": trial, "task": f"task {task}", "success": success,
-            "max_steps": 280, "steps": 1, "error": None, "camera_shift": shift, "seed": seed}
-
-
-def _folder(path: Path, records: list[dict]) -> Path:
-    with ResultsLog(path) as log:
-        for r in records:
-            log.append(r)
-    return path
-
-
-def _compare(*args: str) -> SimpleNamespace:
-    from click.testing import CliRunner
-
-    from evaluation.cli import main
-
-    result = CliRunner().invoke(main, ["compare", *args])
-    return SimpleNamespace(returncode=result.exit_code, stdout=result.stdout, stderr=result.stderr)
-
-
 def test_compare_pairs_two_folders_trial_by_trial(tmp_path: Path) -> None:
     """At `none` A wins trials 0-7 and B trials 0-4 and 8 (A alone 3, B alone 1 of 10); at `small`
     both win trials 0-5, and B lacks trial 9 (unmatched, counted only unpaired)."""
-    a = [_result(0, k, k < 8) for k in range(10)] + [_result(0, k, k < 6, "small") for k in range(10)]
-    b = [_result(0, k, k < 5 or k == 8) for k in range(10)] + [_result(0, k, k < 6, "small") for k in range(9)]
-    folder_a, folder_b = _folder(tmp_path / "full", a), _folder(tmp_path / "baseline", b)
-    proc = _compare(str(folder_a), str(folder_b), "--json")
+    a = [trial_record(0, k, k < 8) for k in range(10)] + [trial_record(0, k, k < 6, "small") for k in range(10)]
+    b = [trial_record(0, k, k < 5 or k == 8) for k in range(10)] + [trial_record(0, k, k < 6, "small") for k in range(9)]
+    folder_a, folder_b = results_folder(tmp_path / "full", a), results_folder(tmp_path / "baseline", b)
+    proc = run_compare(str(folder_a), str(folder_b), "--json")
     assert proc.returncode == 0, proc.stderr
     summary = json.loads(proc.stdout)
     none, small = summary["camera_shifts"]
@@ -145,22 +122,22 @@ def test_compare_pairs_two_folders_trial_by_trial(tmp_path: Path) -> None:
     assert small["unpaired"] == newcombe_difference(6, 10, 6, 9)
     assert summary["all"]["paired"] == paired_difference(3, 1, 19) and summary["all"]["a"]["trials"] == 20 and summary["all"]["b"]["trials"] == 19
     assert (folder_a / "compare-baseline.png").is_file()
-    table = _compare(str(folder_a), str(folder_b)).stdout
+    table = run_compare(str(folder_a), str(folder_b)).stdout
     assert "(3:1 of 10)" in table and "1 trial(s) of A and 0 of B have no twin" in table
 
 
 def test_compare_pairs_only_trials_that_start_alike(tmp_path: Path) -> None:
     """Another evaluation seed draws other cameras and noise: nothing pairs, the unpaired interval stays."""
-    folder_a = _folder(tmp_path / "a", [_result(0, k, True) for k in range(5)])
-    folder_b = _folder(tmp_path / "b", [_result(0, k, k < 2, seed=8) for k in range(5)])
-    summary = json.loads(_compare(str(folder_a), str(folder_b), "--json", "--figure", str(tmp_path / "figures" / "c.png")).stdout)
+    folder_a = results_folder(tmp_path / "a", [trial_record(0, k, True) for k in range(5)])
+    folder_b = results_folder(tmp_path / "b", [trial_record(0, k, k < 2, seed=8) for k in range(5)])
+    summary = json.loads(run_compare(str(folder_a), str(folder_b), "--json", "--figure", str(tmp_path / "figures" / "c.png")).stdout)
     assert summary["all"]["paired"] is None and summary["all"]["unmatched"] == [5, 5]
     assert summary["all"]["unpaired"] == newcombe_difference(5, 5, 2, 5) and (tmp_path / "figures" / "c.png").is_file()
 
 
 def test_compare_of_a_folder_without_trials_is_one_error_line(tmp_path: Path) -> None:
-    folder_a = _folder(tmp_path / "a", [_result(0, 0, True)])
-    proc = _compare(str(folder_a), str(tmp_path / "missing"))
+    folder_a = results_folder(tmp_path / "a", [trial_record(0, 0, True)])
+    proc = run_compare(str(folder_a), str(tmp_path / "missing"))
     assert proc.returncode == 1 and proc.stderr.startswith("error: ") and len(proc.stderr.strip().splitlines()) == 1
     assert "missing holds no finished trials" in proc.stderr and not list(folder_a.glob("*.png"))
 
@@ -168,13 +145,13 @@ def test_compare_of_a_folder_without_trials_is_one_error_line(tmp_path: Path) ->
 def test_compare_twins_only_rates_both_sides_over_the_same_trials(tmp_path: Path) -> None:
     """A ran init states 0-9 (wins 0-7), B only 0-4 (wins 0-1): --twins-only rates A over 0-4 (5/5),
     not 8/10, and an evaluation with no twin at all is one error line."""
-    folder_a = _folder(tmp_path / "a", [_result(0, k, k < 8) for k in range(10)])
-    folder_b = _folder(tmp_path / "b", [_result(0, k, k < 2) for k in range(5)])
-    everything = json.loads(_compare(str(folder_a), str(folder_b), "--json").stdout)["all"]
+    folder_a = results_folder(tmp_path / "a", [trial_record(0, k, k < 8) for k in range(10)])
+    folder_b = results_folder(tmp_path / "b", [trial_record(0, k, k < 2) for k in range(5)])
+    everything = json.loads(run_compare(str(folder_a), str(folder_b), "--json").stdout)["all"]
     assert everything["a"]["trials"] == 10 and everything["unmatched"] == [5, 0]
-    twins = json.loads(_compare(str(folder_a), str(folder_b), "--json", "--twins-only").stdout)["all"]
+    twins = json.loads(run_compare(str(folder_a), str(folder_b), "--json", "--twins-only").stdout)["all"]
     assert (twins["a"]["successes"], twins["a"]["trials"], twins["b"]["trials"], twins["unmatched"]) == (5, 5, 5, [0, 0])
     assert twins["unpaired"] == newcombe_difference(5, 5, 2, 5) and twins["paired"] == paired_difference(3, 0, 5)
-    other_seed = _folder(tmp_path / "c", [_result(0, k, True, seed=8) for k in range(5)])
-    proc = _compare(str(folder_a), str(other_seed), "--twins-only")
+    other_seed = results_folder(tmp_path / "c", [trial_record(0, k, True, seed=8) for k in range(5)])
+    proc = run_compare(str(folder_a), str(other_seed), "--twins-only")
     assert proc.returncode == 1 and proc.stderr.startswith("error: no trial of ") and len(proc.stderr.strip().splitlines()) == 1

@@ -14,7 +14,8 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from conftest import build_cache, cache_digest, frozen_stage_processes, torch_threads
+from support.builds import build_cache, cache_digest, frozen_stage_processes
+from support.threads import torch_threads
 
 from cache_schemas.format import open_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError

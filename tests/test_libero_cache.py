@@ -8,7 +8,7 @@ import json
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from test_camera_contract import MUTATIONS
+from support.camera_mutations import MUTATIONS
 
 import cache_schemas.frames as frames_module
 from cache_schemas.camera import ImageTransform, transform_image

@@ -10,7 +10,7 @@ from __future__ import annotations
 import json
 
 import numpy as np
-from conftest import run_cli
+from support.cli import run_cli
 
 from cache_schemas.profiles import builtin_table_path, load_profile
 from cache_schemas.task_calibration import PerTask, TaskCamera, normalise_instruction

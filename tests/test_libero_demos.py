@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import CLI, REPO, assert_one_line_error
+from support.cli import CLI, REPO, assert_one_line_error
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")

@@ -1,5 +1,5 @@
 """The built-in LIBERO profiles against the simulator's truth: replicas of the public datasets'
-layouts (tests/libero_replica.py), made from whole recorded episodes of libero_object and
+layouts (tests/support/libero_replica.py), made from whole recorded episodes of libero_object and
 libero_spatial, must give the caches that the recorder's own calibrated layout gives; the wrist
 pose from the state must be the simulator's wrist camera; and bad input is one line.
 """
@@ -12,15 +12,15 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from click.testing import CliRunner
-from conftest import LIBERO_STEPS, assert_one_line_error, build_cache
-from libero_replica import DEPTH_KEYS, LAYOUTS, profile_with_depth, write_replica
+from support.libero import LIBERO_STEPS
+from support.cli import assert_one_line_error, invoke_build
+from support.builds import build_cache
+from support.libero_replica import DEPTH_KEYS, LAYOUTS, profile_with_depth, write_replica
 
 from cache_schemas.fingerprint import profile_feature_keys
 from cache_schemas.format import open_cache
 from cache_schemas.profiles import DatasetProfile, builtin_folder, builtin_table_path, load_profile, recorder_profile
 from diagnostics.audit import audit_cache, format_report
-from pipeline.cli import main
 
 # The tests of the simulator (conftest marks them), processes or builds are slow (`make test-fast`
 # leaves them out); one pytest-xdist worker runs the whole module, so its module fixtures are made once.
@@ -149,7 +149,7 @@ def test_replica_cache_matches_the_recorder_cache_frame_by_frame(layout, replica
 def test_a_replica_cache_trains_on_the_layouts_own_state_and_action(layout, replicas, tmp_path):
     """The trainer reads the state and action features the profile names (openpi's `state` and
     `actions`, LeRobot's `observation.state` and `action`), not fixed key names."""
-    from test_trainer_support import run, tiny_recipe
+    from support.trainer import run, tiny_recipe
 
     from trainer.data import CacheTrainingDataset
 
@@ -260,11 +260,6 @@ def tiny_replica(libero_episodes, tmp_path_factory):
     return make
 
 
-def _build(*args) -> tuple[int, str]:
-    result = CliRunner().invoke(main, ["build", *map(str, args), "--quiet", "--executor", "serial"])
-    return result.exit_code, result.stderr
-
-
 def _hub_profile(tmp_path: Path, edit) -> Path:
     """The built-in libero_hub profile, edited by `edit(cameras by name)`, as a file."""
     data = json.loads((builtin_folder() / "libero_hub.json").read_text())
@@ -276,7 +271,7 @@ def _hub_profile(tmp_path: Path, edit) -> Path:
 
 def test_task_not_in_the_table(tiny_replica, tmp_path):
     root = tiny_replica("stack the three red blocks")
-    assert_one_line_error(*_build("--dataset", root, "--profile", "libero_hub", "--out", tmp_path / "c"), "'stack the three red blocks' is not in calibration table 'libero_calibration'")
+    assert_one_line_error(*invoke_build("--dataset", root, "--profile", "libero_hub", "--out", tmp_path / "c"), "'stack the three red blocks' is not in calibration table 'libero_calibration'")
     assert not (tmp_path / "c").exists()
 
 
@@ -286,18 +281,18 @@ def test_task_ambiguous_across_suites(tiny_replica, tmp_path):
     entry = {"instructions": [instruction], "K": [[309.0, 0, 128], [0, 309.0, 128], [0, 0, 1]]}
     tasks = [{**entry, "suite": "suite_a", "task_id": 0, "c2w": np.eye(4).tolist()}, {**entry, "suite": "suite_b", "task_id": 3, "c2w": np.diag([1.0, -1, -1, 1]).tolist()}]
     profile = _hub_profile(tmp_path, lambda cams: cams["agentview"].update(per_task={"tasks": tasks, "image_size": [256, 256]}))
-    assert_one_line_error(*_build("--dataset", root, "--profile", profile, "--out", tmp_path / "c"), "is ambiguous", "suite_a task 0, suite_b task 3")
+    assert_one_line_error(*invoke_build("--dataset", root, "--profile", profile, "--out", tmp_path / "c"), "is ambiguous", "suite_a task 0, suite_b task 3")
     assert not (tmp_path / "c").exists()
 
 
 def test_state_too_short_for_the_hand_eye_slices(tiny_replica, tmp_path):
     profile = _hub_profile(tmp_path, lambda cams: cams["wrist"]["hand_eye"].update(axis_angle=[6, 9]))
-    assert_one_line_error(*_build("--dataset", tiny_replica(None), "--profile", profile, "--out", tmp_path / "c"), "'observation.state' has 8 entries", "needs 9")
+    assert_one_line_error(*invoke_build("--dataset", tiny_replica(None), "--profile", profile, "--out", tmp_path / "c"), "'observation.state' has 8 entries", "needs 9")
     assert not (tmp_path / "c").exists()
 
 
 def test_unknown_profile_name(tiny_replica, tmp_path):
-    assert_one_line_error(*_build("--dataset", tiny_replica(None), "--profile", "libero_hubb", "--out", tmp_path / "c"), "unknown profile 'libero_hubb'", "libero_hub, libero_openpi")
+    assert_one_line_error(*invoke_build("--dataset", tiny_replica(None), "--profile", "libero_hubb", "--out", tmp_path / "c"), "unknown profile 'libero_hubb'", "libero_hub, libero_openpi")
     assert not (tmp_path / "c").exists()
 
 
@@ -314,7 +309,7 @@ def test_v2_dataset_names_lerobots_converter(tmp_path):
     }
     (root / "meta" / "info.json").write_text(json.dumps(info))
     (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "pick up the ketchup and place it in the basket"}) + "\n")
-    code, stderr = _build("--dataset", root, "--profile", "libero_openpi", "--out", tmp_path / "c")
+    code, stderr = invoke_build("--dataset", root, "--profile", "libero_openpi", "--out", tmp_path / "c")
     assert_one_line_error(code, stderr, "LeRobot v2.0 dataset", "lerobot.scripts.convert_dataset_v21_to_v30", str(root))
     assert not (tmp_path / "c").exists()
 
@@ -334,12 +329,12 @@ def test_resuming_with_another_profile_is_refused(synthetic_dataset, tmp_path):
 
     root, profile = synthetic_dataset(ImageTransform.ROT180)
     out = tmp_path / "c"
-    assert _build("--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4")[0] == 0
+    assert invoke_build("--dataset", root, "--profile", profile, "--out", out, "--shard-size", "4")[0] == 0
     moved = tmp_path / "same.json"
     moved.write_text(profile.read_text())
-    assert _build("--dataset", root, "--profile", moved, "--out", out, "--shard-size", "4")[0] == 0  # its place does not matter
+    assert invoke_build("--dataset", root, "--profile", moved, "--out", out, "--shard-size", "4")[0] == 0  # its place does not matter
     data = json.loads(profile.read_text())
     data["version"] = 2
     changed = tmp_path / "changed.json"
     changed.write_text(json.dumps(data))
-    assert_one_line_error(*_build("--dataset", root, "--profile", changed, "--out", out, "--shard-size", "4"), "different build", "dataset profile")
+    assert_one_line_error(*invoke_build("--dataset", root, "--profile", changed, "--out", out, "--shard-size", "4"), "different build", "dataset profile")

@@ -9,7 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import LIBERO_SIZE, LIBERO_STEPS, LIBERO_SUITES, assert_one_line_error
+from support.libero import LIBERO_SIZE, LIBERO_STEPS, LIBERO_SUITES
+from support.cli import assert_one_line_error
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")

@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import assert_one_line_error
+from support.cli import assert_one_line_error
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")

@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from conftest import REPO, assert_one_line_error
-from test_experiment import assert_new_from, evaluation_change, planned_keys, record_change
+from support.cli import REPO, assert_one_line_error
+from support.experiment import assert_new_from, evaluation_change, planned_keys, record_change
 
 from cache_schemas.errors import G3VLAError
 from libero_sim.placements import (
@@ -334,7 +334,7 @@ def test_a_trial_record_carries_its_placement_never_a_recordings(env, tmp_path: 
     """A wide trial against a server: its record names the placements and holds every object's start
     (body -> [x, y, z, yaw]), the same on a second run; the recording's episode of the same number
     and seed starts elsewhere; the record reads back as a trial of its own."""
-    from fake_policy_server import FakeServer, KnownActions
+    from support.fake_policy_server import FakeServer, KnownActions
 
     from evaluation.protocol import trial_specs
     from evaluation.results import ResultsLog, read_results, trial_key

@@ -24,6 +24,7 @@ pytest.importorskip("libero")
 from cache_schemas.camera import ImageTransform, backproject, project, resize_nearest, scale_intrinsics, transform_image  # noqa: E402
 from cache_schemas.frames import convert_view  # noqa: E402
 from libero_sim import simulator  # noqa: E402
+from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box  # noqa: E402
 
 pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
@@ -45,45 +46,13 @@ def scene(request: pytest.FixtureRequest) -> Iterator[dict]:
         obs = env.set_init_state(simulator.init_states(suite, task_id)[0])
         frames = simulator.camera_frames(env, obs)
         silhouettes = {
-            camera: {name: isolated_silhouette(env, camera, name) for name in mesh_objects(env)}
+            camera: {name: isolated_silhouette(env, camera, name, RENDER) for name in mesh_objects(env)}
             for camera in simulator.CAMERAS
         }
         vertices = {name: simulator.object_vertices(env, name) for name in mesh_objects(env)}
         yield {"frames": frames, "silhouettes": silhouettes, "vertices": vertices, "min_objects": MIN_OBJECTS[request.param]}
     finally:
         env.close()
-
-
-def mesh_objects(env) -> list[str]:
-    """Objects drawn by meshes only, so their vertices are their exact rendered shape."""
-    import mujoco
-
-    model = env.sim.model._model
-    return [
-        name
-        for name in env.env.objects_dict
-        if np.all(model.geom_type[simulator.object_geom_ids(env, name)] == mujoco.mjtGeom.mjGEOM_MESH)
-    ]
-
-
-def isolated_silhouette(env, camera: str, name: str) -> np.ndarray:
-    """(RENDER, RENDER) bool pinhole-upright mask of an object rendered with all else hidden."""
-    model = env.sim.model._model
-    keep = simulator.object_geom_ids(env, name)
-    saved = model.geom_rgba.copy()
-    try:
-        hidden = np.ones(model.ngeom, dtype=bool)
-        hidden[keep] = False
-        model.geom_rgba[hidden, 3] = 0.0  # MuJoCo skips fully transparent geoms
-        return np.isin(simulator.segmentation(env, camera, RENDER), keep)
-    finally:
-        model.geom_rgba[:] = saved
-
-
-def pixel_box(mask: np.ndarray) -> np.ndarray:
-    """(x0, y0, x1, y1) of a mask in continuous coordinates: pixel j covers [j, j + 1)."""
-    rows, cols = np.nonzero(mask)
-    return np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], dtype=np.float64)
 
 
 def projected_box(K: np.ndarray, c2w: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, bool]:

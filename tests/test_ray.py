@@ -9,7 +9,7 @@ import time
 
 import psutil
 import pytest
-from conftest import cache_digest, start_build, wait_for_done_shards
+from support.builds import cache_digest, start_build, wait_for_done_shards
 
 from cache_schemas.format import open_cache
 

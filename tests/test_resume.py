@@ -9,7 +9,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
+from support.builds import build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
@@ -74,7 +74,7 @@ def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(datas
     import os
     import subprocess
 
-    from conftest import CLI, REPO
+    from support.cli import CLI, REPO
 
     from pipeline.executors.slots import SHARED_MEMORY, slot_prefix
 

@@ -16,7 +16,8 @@ import numpy as np
 import pytest
 import zarr
 from click.testing import CliRunner
-from conftest import assert_one_line_error, cache_digest
+from support.cli import assert_one_line_error
+from support.builds import cache_digest
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import open_cache

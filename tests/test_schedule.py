@@ -8,7 +8,7 @@ import json
 
 import pytest
 from click.testing import CliRunner
-from test_trainer_support import build_cache, tiny_recipe, write_recipe
+from support.trainer import tiny_recipe, trainer_cache, write_recipe
 
 from trainer.cli import main
 from trainer.schedule import learning_rate
@@ -41,7 +41,7 @@ def test_no_warmup_starts_at_the_peak_and_decay_stays_at_the_end_value():
 
 @pytest.fixture(scope="module")
 def trainer_cache(tmp_path_factory, synthetic_dataset):
-    return build_cache(tmp_path_factory, synthetic_dataset)
+    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 def test_training_uses_the_schedule_of_each_stage_from_its_first_step(trainer_cache, tmp_path):

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import torch_threads
+from support.threads import torch_threads
 from safetensors.torch import save_file, save_model
-from teacher_reference import needs_reference, run_reference
+from support.teacher_reference import needs_reference, run_reference
 
 from cache_schemas.camera import ray_map
 from cache_schemas.errors import TeacherError

@@ -18,8 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from conftest import torch_threads
-from teacher_reference import needs_reference, run_reference
+from support.threads import torch_threads
+from support.cli import REPO
+from support.teacher_reference import needs_reference, run_reference
 
 from cache_schemas.camera import ray_map
 from cache_schemas.errors import TeacherError
@@ -31,7 +32,6 @@ from teacher.moge2.modules import ConvStack
 from teacher.moge2.teacher import IMPLEMENTATION_VERSION
 from teacher.weights import CheckpointError, spread_init_
 
-REPO = Path(__file__).resolve().parents[1]
 TINY = MoGe2Config.tiny()
 PARITY_TOKENS = 64
 # (height, width, fx or None: upstream without fov_x, the focal solved too)

@@ -7,7 +7,8 @@ from __future__ import annotations
 import pytest
 import torch
 from click.testing import CliRunner
-from conftest import assert_one_line_error, build_cache
+from support.cli import assert_one_line_error
+from support.builds import build_cache
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import ATTRS_KEY, open_cache

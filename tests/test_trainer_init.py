@@ -7,7 +7,7 @@ from __future__ import annotations
 import pytest
 import torch
 from safetensors.torch import load_file
-from test_trainer_support import build_cache, run, tiny_recipe
+from support.trainer import run, tiny_recipe, trainer_cache
 
 from trainer.data_spec import DataSpec
 from trainer.point_head import PointHead, PointHeadConfig
@@ -19,7 +19,7 @@ from trainer.recipe import recipe_from_dict
 @pytest.fixture(scope="module")
 def trainer_cache(tmp_path_factory, synthetic_dataset):
     """The synthetic dataset's cache (built once per session)."""
-    return build_cache(tmp_path_factory, synthetic_dataset)
+    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 SPEC = DataSpec(cameras=("front", "side"), state_dim=8, action_dim=7, chunk_size=4, image_size=224, fps=10)

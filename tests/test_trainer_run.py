@@ -12,7 +12,7 @@ import torch
 from click.testing import CliRunner
 from safetensors import safe_open
 from safetensors.torch import load_file
-from test_trainer_support import build_cache, run, tiny_recipe, write_recipe
+from support.trainer import run, tiny_recipe, trainer_cache, write_recipe
 
 from trainer.cli import main
 from trainer.data_spec import DataSpec
@@ -25,7 +25,7 @@ pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-
 @pytest.fixture(scope="module")
 def trainer_cache(tmp_path_factory, synthetic_dataset):
     """The synthetic dataset's cache (built once per session)."""
-    return build_cache(tmp_path_factory, synthetic_dataset)
+    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 def _cache(request, which: str):

@@ -11,10 +11,11 @@ import shutil
 from pathlib import Path
 
 import pytest
-from cache_damage import DAMAGES, damage, shard_path
+from support.cache_damage import DAMAGES, damage, shard_path
 from click.testing import CliRunner
-from conftest import assert_one_line_error, build_cache, cache_digest, run_cli
-from test_trainer_support import tiny_recipe, write_recipe
+from support.cli import assert_one_line_error, run_cli
+from support.builds import build_cache, cache_digest
+from support.trainer import tiny_recipe, write_recipe
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.checksums import CHECKSUMS

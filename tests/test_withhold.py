@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import REPO, assert_one_line_error
-from fake_policy_server import FakeServer, KnownActions
-from test_eval_stats import _compare, _folder, _result
+from support.cli import REPO, assert_one_line_error
+from support.fake_policy_server import FakeServer, KnownActions
+from support.eval_results import results_folder, run_compare, trial_record
 
 from cache_schemas.errors import G3VLAError
 from evaluation.protocol import EvaluationError, TrialSpec
@@ -73,7 +73,7 @@ def test_a_withheld_camera_reaches_the_server_grey_with_its_true_calibration(tmp
     assert pending([TrialSpec(SUITE, TASK, 0)], out) == [TrialSpec(SUITE, TASK, 0)]
     assert list(load_summary(out)["withheld"]) == ["wrist", "agentview+wrist"]
     figure = str(tmp_path / "c.png")
-    across = json.loads(_compare(str(out), str(out), "--json", "--a-withheld", "images", "--b-withheld", "wrist", "--figure", figure).stdout)
+    across = json.loads(run_compare(str(out), str(out), "--json", "--a-withheld", "images", "--b-withheld", "wrist", "--figure", figure).stdout)
     assert across["all"]["paired"]["pairs"] == 1 and across["a_name"] == "eval (withheld: agentview+wrist)"
 
 
@@ -97,16 +97,16 @@ def test_a_bad_withhold_is_one_error_line(value: str, needle: str) -> None:
 def test_compare_splits_by_withholding_and_pairs_across_it(tmp_path: Path) -> None:
     """One policy's folder: trials 0-9 seen whole (wins 0-7, lines without `withhold`, as written
     before withholding existed) and with the wrist withheld (wins 0-2)."""
-    seen = [_result(0, k, k < 8) for k in range(10)]
-    blind_wrist = [{**_result(0, k, k < 3), "withhold": ["wrist"]} for k in range(10)]
-    folder = _folder(tmp_path / "full", seen + blind_wrist)
-    both = json.loads(_compare(str(folder), str(folder), "--json").stdout)
+    seen = [trial_record(0, k, k < 8) for k in range(10)]
+    blind_wrist = [{**trial_record(0, k, k < 3), "withhold": ["wrist"]} for k in range(10)]
+    folder = results_folder(tmp_path / "full", seen + blind_wrist)
+    both = json.loads(run_compare(str(folder), str(folder), "--json").stdout)
     assert [r["name"] for r in both["withheld"]] == ["none", "wrist"]  # against itself: every trial its own twin
     assert all(r["paired"]["only_a"] == r["paired"]["only_b"] == 0 and r["paired"]["pairs"] == 10 for r in both["withheld"])
-    across = json.loads(_compare(str(folder), str(folder), "--json", "--b-withheld", "wrist").stdout)
+    across = json.loads(run_compare(str(folder), str(folder), "--json", "--b-withheld", "wrist").stdout)
     assert across["withheld"] == [] and across["all"]["paired"] == {**across["all"]["paired"], "only_a": 5, "only_b": 0, "pairs": 10}
     assert (across["all"]["a"]["successes"], across["all"]["b"]["successes"]) == (8, 3) and "withhold" not in across["pair_fields"]
-    missing = _compare(str(folder), str(folder), "--a-withheld", "agentview")
+    missing = run_compare(str(folder), str(folder), "--a-withheld", "agentview")
     assert_one_line_error(missing.returncode, missing.stderr, "holds no trials with agentview withheld")
 
 
@@ -125,8 +125,8 @@ def test_the_experiment_reports_withheld_trials_apart_paired_seed_by_seed() -> N
     from evaluation.stats import paired_difference
     from experiment.results import _withheld
 
-    seen = tag([_result(0, k, True) for k in range(5)], 0) + tag([_result(0, k, False) for k in range(5)], 1)
-    wrist = [r for seed, wins in ((0, 2), (1, 1)) for r in tag([{**_result(0, k, k < wins), "withhold": ["wrist"]} for k in range(5)], seed)]
+    seen = tag([trial_record(0, k, True) for k in range(5)], 0) + tag([trial_record(0, k, False) for k in range(5)], 1)
+    wrist = [r for seed, wins in ((0, 2), (1, 1)) for r in tag([{**trial_record(0, k, k < wins), "withhold": ["wrist"]} for k in range(5)], seed)]
     (row,) = _withheld(wrist, seen)
     assert (row["name"], row["successes"], row["trials"]) == ("wrist", 3, 10)
     assert row["vs_nothing_withheld_paired"] == paired_difference(1, 3, 10)

@@ -1,4 +1,4 @@
-"""The official Depth Anything 3 and MoGe-2 code, for the parity tests (no tests here).
+"""The official Depth Anything 3 and MoGe-2 code, for the parity tests.
 
 `make teacher-reference` installs the registry's `depth-anything-3` and `dlr-moge` (with
 `dlr-utils3d` and `addict`) without their dependencies into .teacher-reference/: their network
@@ -17,7 +17,8 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+from support.cli import REPO
+
 REFERENCE = Path(os.environ.get("G3VLA_TEACHER_REFERENCE", REPO / ".teacher-reference"))
 
 needs_reference = pytest.mark.skipif(

@@ -2,26 +2,22 @@
 connect, one msgpack reply per request, a text frame and close 1011 on error), serving a policy
 object (`.metadata`, `.infer`). It records every request and reply, and can go away after a number
 of requests, as a crashed server would. Runs in a thread (`FakeServer`) or as its own process
-(`python tests/fake_policy_server.py --policy known|scripted --port P [--exit-after N]`)."""
+(`python -m support.fake_policy_server --policy known|scripted --port P [--exit-after N]`)."""
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import threading
 import time
 import traceback
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from serving import codec  # noqa: E402
+from serving import codec
 
 ACTION_DIM = 7
 

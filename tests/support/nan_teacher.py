@@ -1,6 +1,6 @@
 """A teacher that fails as a broken checkpoint does (tests only): the real sim_depth teacher, with
 the targets of one dataset row made NaN (or too large for float16), plugged in by import path as
-any teacher of one's own is (`--teacher nan_teacher:NAN_AT_ROW_5` or `nan_teacher:HUGE_AT_ROW_5`)."""
+any teacher of one's own is (`--teacher support.nan_teacher:NAN_AT_ROW_5` or `support.nan_teacher:HUGE_AT_ROW_5`)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Shared helpers of the trainer tests (no tests here): caches built once per session from the
+"""Helpers of the trainer tests: caches built once per session from the
 synthetic LeRobot dataset, a tiny recipe, and a one-call training run."""
 
 from __future__ import annotations
@@ -8,9 +8,8 @@ import json
 import shutil
 from pathlib import Path
 
-from click.testing import CliRunner
-
 from cache_schemas.camera import ImageTransform
+from support.builds import build_cache
 
 _BUILT: dict[tuple, Path] = {}
 
@@ -52,17 +51,13 @@ def tiny_recipe(**changes) -> dict:
     return recipe
 
 
-def build_cache(tmp_path_factory, synthetic_dataset, *, rgb: bool = True, episodes: int = 2, frames: int = 6) -> Path:
+def trainer_cache(tmp_path_factory, synthetic_dataset, *, rgb: bool = True, episodes: int = 2, frames: int = 6) -> Path:
     """A sim_depth cache of the synthetic dataset (stored rot180), built once per session."""
-    from pipeline.cli import main as cache_cli
-
     key = (rgb, episodes, frames)
     if key not in _BUILT:
         root, profile = synthetic_dataset(ImageTransform.ROT180, episodes=episodes, frames=frames)
         out = tmp_path_factory.mktemp("trainer_cache") / ("cache" if rgb else "cache_norgb")
-        args = ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "4", "--quiet", "--executor", "serial"]
-        result = CliRunner().invoke(cache_cli, args + ([] if rgb else ["--no-rgb"]))
-        assert result.exit_code == 0, result.output
+        build_cache(root, out, profile, with_rgb=rgb)
         _BUILT[key] = out
     return _BUILT[key]
 

@@ -1,4 +1,4 @@
-"""Shared helpers of the serving tests (no tests here): a tiny trained policy, a real `g3vla-serve`
+"""Helpers of the serving tests: a tiny trained policy, a real `g3vla-serve`
 process on 127.0.0.1, and observations built from a LeRobot dataset's own frames."""
 
 from __future__ import annotations
@@ -11,12 +11,12 @@ import time
 from pathlib import Path
 
 import numpy as np
-from test_trainer_support import run, tiny_recipe
 
 from cache_schemas.camera import ImageTransform, transform_image
 from cache_schemas.observation import Observation
+from support.cli import REPO
+from support.trainer import run, tiny_recipe
 
-REPO = Path(__file__).resolve().parents[1]
 OPENPI_PYTHON = Path(os.environ.get("G3VLA_OPENPI_PYTHON", REPO / ".venv-openpi" / "bin" / "python"))
 
 
