@@ -58,6 +58,14 @@ def synthetic_dataset(tmp_path_factory):
 
 
 @pytest.fixture(scope="session")
+def trainer_cache(tmp_path_factory, synthetic_dataset) -> Path:
+    """The synthetic dataset's sim_depth cache (stored rot180, with rgb), which the trainer tests share."""
+    from support.trainer import synthetic_cache
+
+    return synthetic_cache(tmp_path_factory, synthetic_dataset)
+
+
+@pytest.fixture(scope="session")
 def long_dataset(synthetic_dataset):
     """60 frames, mirrored storage: long enough (15 shards of 4) to interrupt a build part-way."""
     return synthetic_dataset(ImageTransform.FLIP_X, episodes=2, frames=30)

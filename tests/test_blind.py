@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import torch
 from support.serving import lerobot_dataset, observation_from_frame
-from support.trainer import TINY_RECIPE, run, tiny_recipe, trainer_cache
+from support.trainer import TINY_RECIPE, run, synthetic_cache, tiny_recipe
 
 from trainer.data import CacheTrainingDataset
 from trainer.inference import load_policy
@@ -22,7 +22,7 @@ pytestmark = pytest.mark.slow  # a cache build and a training run
 
 @pytest.fixture(scope="module")
 def blind_run(tmp_path_factory, synthetic_dataset):
-    cache = trainer_cache(tmp_path_factory, synthetic_dataset)
+    cache = synthetic_cache(tmp_path_factory, synthetic_dataset)
     out = tmp_path_factory.mktemp("blind") / "run"
     assert run(cache, out, tiny_recipe(stage1_steps=1, stage2_steps=1, blind=True)).finished
     return cache, out

@@ -12,7 +12,7 @@ from support.cli import assert_one_line_error
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
 from support.serving import train_tiny
-from support.trainer import trainer_cache
+from support.trainer import synthetic_cache
 
 from cache_schemas.errors import G3VLAError
 from serving.cli import main as serve_cli
@@ -22,7 +22,7 @@ from trainer.policy_file import read_policy_file
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, synthetic_dataset):
-    return train_tiny(trainer_cache(tmp_path_factory, synthetic_dataset), tmp_path_factory.mktemp("policy_file") / "run")
+    return train_tiny(synthetic_cache(tmp_path_factory, synthetic_dataset), tmp_path_factory.mktemp("policy_file") / "run")
 
 
 @pytest.mark.slow

@@ -8,7 +8,7 @@ import json
 
 import pytest
 from click.testing import CliRunner
-from support.trainer import tiny_recipe, trainer_cache, write_recipe
+from support.trainer import tiny_recipe, write_recipe
 
 from trainer.cli import main
 from trainer.schedule import learning_rate
@@ -37,11 +37,6 @@ def test_no_warmup_starts_at_the_peak_and_decay_stays_at_the_end_value():
     assert learning_rate(0, warmup=0, total=5, peak=2e-3, end=1e-4) == pytest.approx(2e-3, rel=1e-12)
     assert learning_rate(4, warmup=0, total=5, peak=2e-3, end=1e-4) == pytest.approx(1e-4 + 0.95e-3 * (1 - 0.8090169943749475), rel=1e-12)  # cos(4 pi / 5)
     assert learning_rate(12, warmup=0, total=5, peak=2e-3, end=1e-4) == pytest.approx(1e-4, rel=1e-12)  # past the stage: the end value
-
-
-@pytest.fixture(scope="module")
-def trainer_cache(tmp_path_factory, synthetic_dataset):
-    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 def test_training_uses_the_schedule_of_each_stage_from_its_first_step(trainer_cache, tmp_path):

@@ -14,7 +14,7 @@ import urllib.request
 import numpy as np
 import pytest
 from support.serving import OPENPI_PYTHON, ServerProcess, train_tiny
-from support.trainer import trainer_cache
+from support.trainer import synthetic_cache
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -30,7 +30,7 @@ HEADERS = {"Authorization": f"Api-Key {API_KEY}"}
 
 @pytest.fixture(scope="module")
 def run_dir(tmp_path_factory, synthetic_dataset):
-    return train_tiny(trainer_cache(tmp_path_factory, synthetic_dataset), tmp_path_factory.mktemp("serve_run") / "run")
+    return train_tiny(synthetic_cache(tmp_path_factory, synthetic_dataset), tmp_path_factory.mktemp("serve_run") / "run")
 
 
 @pytest.fixture(scope="module")

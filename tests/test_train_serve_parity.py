@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 import torch
 from support.serving import lerobot_dataset, observation_from_frame, train_tiny
-from support.trainer import trainer_cache
+from support.trainer import synthetic_cache
 
 from serving import codec, protocol
 from serving.server import PolicyServer, ServerConfig
@@ -33,7 +33,7 @@ def trained(request, tmp_path_factory, synthetic_dataset):
     if request.param == "libero":
         cache = request.getfixturevalue("libero_cache")
     else:
-        cache = trainer_cache(tmp_path_factory, synthetic_dataset)
+        cache = synthetic_cache(tmp_path_factory, synthetic_dataset)
     run_dir = train_tiny(cache, tmp_path_factory.mktemp(f"run_{request.param}") / "run")
     policy = load_policy(run_dir, "cpu")
     data = CacheTrainingDataset(cache, chunk_size=policy.metadata["action_horizon"])

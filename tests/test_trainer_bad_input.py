@@ -8,15 +8,9 @@ import shutil
 import pytest
 from click.testing import CliRunner
 from support.cli import assert_one_line_error
-from support.trainer import copy_cache, set_cache_attrs, tiny_recipe, trainer_cache, write_recipe
+from support.trainer import copy_cache, set_cache_attrs, tiny_recipe, write_recipe
 
 from trainer.cli import main
-
-
-@pytest.fixture(scope="module")
-def trainer_cache(tmp_path_factory, synthetic_dataset):
-    """The synthetic dataset's cache (built once per session)."""
-    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 def _train(tmp_path, cache, *extra, recipe: dict | None = None) -> tuple[int, str]:

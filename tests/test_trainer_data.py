@@ -7,18 +7,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from support.trainer import trainer_cache
+from support.trainer import synthetic_cache
 
 from cache_schemas.format import open_cache
 from cache_schemas.rows import CacheRows
 from trainer.data import CacheTrainingDataset, batch_rows, make_loader
 from trainer.text import ByteTokenizer
-
-
-@pytest.fixture(scope="module")
-def trainer_cache(tmp_path_factory, synthetic_dataset):
-    """The synthetic dataset's cache (built once per session)."""
-    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 CHUNK = 4
@@ -66,7 +60,7 @@ def test_rows_join_lerobots_own_reading_of_the_same_index(data, lerobot, index):
 
 
 def test_frames_decoded_from_video_equal_the_stored_ones(data, lerobot, tmp_path_factory, synthetic_dataset):
-    no_rgb = CacheTrainingDataset(trainer_cache(tmp_path_factory, synthetic_dataset, rgb=False), chunk_size=CHUNK)
+    no_rgb = CacheTrainingDataset(synthetic_cache(tmp_path_factory, synthetic_dataset, rgb=False), chunk_size=CHUNK)
     assert not no_rgb.has_rgb
     rows = [7, 0, 11, 4]  # unsorted, across both episodes
     decoded = no_rgb.__getitems__(rows)["rgb"]

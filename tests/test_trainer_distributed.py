@@ -14,7 +14,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 from safetensors.torch import load_file
-from support.trainer import run, tiny_recipe, trainer_cache, write_recipe
+from support.trainer import run, synthetic_cache, tiny_recipe, write_recipe
 
 from trainer.cli import main
 from trainer.distributed import Ranks
@@ -34,7 +34,7 @@ LOSSES = ("loss", "loss_act", "loss_distill")
 
 @pytest.fixture(scope="module")
 def cache(tmp_path_factory, synthetic_dataset) -> Path:
-    return trainer_cache(tmp_path_factory, synthetic_dataset)
+    return synthetic_cache(tmp_path_factory, synthetic_dataset)
 
 
 @pytest.fixture(scope="module")

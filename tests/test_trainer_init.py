@@ -4,22 +4,15 @@ moves them)."""
 
 from __future__ import annotations
 
-import pytest
 import torch
 from safetensors.torch import load_file
-from support.trainer import run, tiny_recipe, trainer_cache
+from support.trainer import run, tiny_recipe
 
 from trainer.data_spec import DataSpec
 from trainer.point_head import PointHead, PointHeadConfig
 from trainer.policies import build_policy
 from trainer.ray_embedding import RayEmbedding
 from trainer.recipe import recipe_from_dict
-
-
-@pytest.fixture(scope="module")
-def trainer_cache(tmp_path_factory, synthetic_dataset):
-    """The synthetic dataset's cache (built once per session)."""
-    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 SPEC = DataSpec(cameras=("front", "side"), state_dim=8, action_dim=7, chunk_size=4, image_size=224, fps=10)
@@ -37,7 +30,6 @@ def test_ray_embedding_leaves_tokens_unchanged_at_step_0():
     # ... and is not a constant no-op: with weights it adds a K-dependent term.
     torch.nn.init.normal_(emb.proj.weight)
     assert not torch.equal(emb(tokens, _K(2, 2)), tokens)
-
 
 
 def test_point_head_outputs_zeros_at_step_0():

@@ -8,17 +8,11 @@ from __future__ import annotations
 import pytest
 import torch
 from safetensors.torch import load_file, save_file
-from support.trainer import run, tiny_recipe, trainer_cache
+from support.trainer import run, tiny_recipe
 
 from trainer.data import CacheTrainingDataset
 from trainer.policies import build_policy
 from trainer.recipe import recipe_from_dict
-
-
-@pytest.fixture(scope="module")
-def trainer_cache(tmp_path_factory, synthetic_dataset):
-    """The synthetic dataset's cache (built once per session)."""
-    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 REDUCED = {"width": 32, "depth": 1, "mlp_dim": 64, "expert_width": 32, "expert_mlp_dim": 64, "head_dim": 8,

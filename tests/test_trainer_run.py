@@ -12,7 +12,7 @@ import torch
 from click.testing import CliRunner
 from safetensors import safe_open
 from safetensors.torch import load_file
-from support.trainer import run, tiny_recipe, trainer_cache, write_recipe
+from support.trainer import run, tiny_recipe, write_recipe
 
 from trainer.cli import main
 from trainer.data_spec import DataSpec
@@ -20,12 +20,6 @@ from trainer.policies import build_policy
 from trainer.recipe import recipe_from_dict, with_overrides
 
 pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
-
-
-@pytest.fixture(scope="module")
-def trainer_cache(tmp_path_factory, synthetic_dataset):
-    """The synthetic dataset's cache (built once per session)."""
-    return trainer_cache(tmp_path_factory, synthetic_dataset)
 
 
 def _cache(request, which: str):

@@ -51,7 +51,7 @@ def tiny_recipe(**changes) -> dict:
     return recipe
 
 
-def trainer_cache(tmp_path_factory, synthetic_dataset, *, rgb: bool = True, episodes: int = 2, frames: int = 6) -> Path:
+def synthetic_cache(tmp_path_factory, synthetic_dataset, *, rgb: bool = True, episodes: int = 2, frames: int = 6) -> Path:
     """A sim_depth cache of the synthetic dataset (stored rot180), built once per session."""
     key = (rgb, episodes, frames)
     if key not in _BUILT:
