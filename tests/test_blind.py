@@ -17,8 +17,6 @@ from trainer.data import CacheTrainingDataset
 from trainer.inference import load_policy
 from trainer.policy_file import read_policy_file
 
-pytestmark = pytest.mark.slow  # a cache build and a training run
-
 
 @pytest.fixture(scope="module")
 def blind_run(tmp_path_factory, synthetic_dataset):
@@ -28,6 +26,7 @@ def blind_run(tmp_path_factory, synthetic_dataset):
     return cache, out
 
 
+@pytest.mark.slow
 def test_the_training_batch_of_a_blind_run_is_grey_with_true_cameras(blind_run) -> None:
     cache, _ = blind_run
     rows = [0, 1, 5]
@@ -39,6 +38,7 @@ def test_the_training_batch_of_a_blind_run_is_grey_with_true_cameras(blind_run) 
         assert torch.equal(blind[key], seen[key]), key
 
 
+@pytest.mark.slow
 def test_a_served_blind_policy_acts_the_same_whatever_its_images(blind_run) -> None:
     cache, run_dir = blind_run
     assert read_policy_file(run_dir).metadata["recipe"]["blind"] is True  # the switch travels in the policy file
@@ -77,6 +77,7 @@ def test_the_blind_variant_is_the_baseline_with_blind_images() -> None:
     assert keyed["blind"]["blind"] is True and "blind" not in keyed["baseline"]
 
 
+@pytest.mark.slow
 def test_a_checkpoint_saved_before_the_switch_resumes_as_a_seeing_run(blind_run, tmp_path) -> None:
     """A checkpoint whose recipe has no `blind` (saved before the switch existed) reads as not
     blind: resuming it with a seeing recipe goes on, with a blind one is refused."""

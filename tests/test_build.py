@@ -13,9 +13,9 @@ from cache_schemas.format import open_cache
 from cache_schemas.gate import gate_mask
 from diagnostics.consistency import cross_view_agreement
 
-# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
+# The tests that build, record or run the simulator are slow; one pytest-xdist worker
 # runs the whole module, so its module fixtures are made once.
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_build")]
+pytestmark = pytest.mark.xdist_group("test_build")
 
 T = ImageTransform
 
@@ -28,12 +28,14 @@ def built(synthetic_dataset, tmp_path_factory):
     return root, out, proc
 
 
+@pytest.mark.slow
 def test_build_prints_cache_path_last_and_audits(built):
     _, out, proc = built
     assert proc.stdout.strip().splitlines()[-1] == str(out)
     assert "complete   yes" in proc.stderr
 
 
+@pytest.mark.slow
 def test_rows_align_with_the_dataset_global_index(built):
     from lerobot.datasets import LeRobotDataset
 
@@ -46,6 +48,7 @@ def test_rows_align_with_the_dataset_global_index(built):
     assert cache.attrs["conventions"]["cameras"]["front"]["cache_from_pinhole"] == "rot180"
 
 
+@pytest.mark.slow
 def test_cached_views_agree_across_cameras(built):
     _, out, _ = built
     cache = open_cache(out)
@@ -59,6 +62,7 @@ def test_cached_views_agree_across_cameras(built):
             assert agreement.consistent, (row, a, b, agreement)
 
 
+@pytest.mark.slow
 def test_sphere_projects_onto_itself_in_cached_rgb(built):
     _, out, _ = built
     cache = open_cache(out)
@@ -70,6 +74,7 @@ def test_sphere_projects_onto_itself_in_cached_rgb(built):
     assert np.linalg.det(cache.array("c2w")[0, 0, :3, :3]) > 0  # rot180 keeps handedness
 
 
+@pytest.mark.slow
 def test_cache_size_is_within_a_quarter_of_float32_targets(built):
     _, out, _ = built
     cache = open_cache(out)
@@ -78,6 +83,7 @@ def test_cache_size_is_within_a_quarter_of_float32_targets(built):
     assert stored / raw < 0.25, stored / raw
 
 
+@pytest.mark.slow
 def test_reader_returns_a_frame_by_global_index(built):
     from cache_schemas.reader import CacheReader
 

@@ -21,8 +21,6 @@ from pipeline.executors.serial import SerialExecutor
 from pipeline.record import ShardRecord
 from pipeline.steps import Step
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
-
 
 @pytest.fixture()
 def small_fs(tmp_path):
@@ -67,6 +65,7 @@ class FillTheDiskAfter(Step):
         return records
 
 
+@pytest.mark.slow
 def test_a_build_that_cannot_fit_stops_after_its_first_shard(long_dataset, long_reference, small_fs):
     out = small_fs("3M") / "cache"  # the cache takes ~16 MB; one shard ~1 MB
     assert_one_line_error(*invoke_build("--dataset", long_dataset[0], "--profile", long_dataset[1], "--out", out, "--shard-size", "4"), "not enough disk space", str(out), "estimated from shard 0", "MB free")
@@ -74,6 +73,7 @@ def test_a_build_that_cannot_fit_stops_after_its_first_shard(long_dataset, long_
     assert verify_cache(out, progress=False)["shards_done"] == 1
 
 
+@pytest.mark.slow
 def test_a_disk_that_fills_up_mid_build(long_dataset, long_reference, small_fs):
     fs = small_fs("24M")  # room for the whole cache: the first shard's space check passes
     out = fs / "cache"

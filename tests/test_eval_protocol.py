@@ -20,9 +20,9 @@ from evaluation.trial import EnvPool, RunConfig, rollout, run_trial  # noqa: E40
 from libero_sim import recorder as libero_recorder, simulator  # noqa: E402
 from serving.client import PolicyClient  # noqa: E402
 
-# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
-# runs the whole module, so its module fixtures are made once.
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_eval_protocol")]
+# The tests that run the simulator are slow; one pytest-xdist worker runs the whole module, so its
+# module fixtures are made once.
+pytestmark = pytest.mark.xdist_group("test_eval_protocol")
 
 SUITE, TASK = "libero_object", 0
 
@@ -76,6 +76,7 @@ def test_protocol_constants() -> None:
         protocol.trial_specs(["libero_object"], [0], 51)  # 50 init states per task
 
 
+@pytest.mark.slow
 def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> None:
     policy = KnownActions(horizon=8)
     env = StepSpy(envs.get(SUITE, TASK))
@@ -95,6 +96,7 @@ def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> No
     assert not np.array_equal(server.requests[0]["observation/state"], server.requests[1]["observation/state"])
 
 
+@pytest.mark.slow
 def test_success_is_read_from_done(envs, tmp_path: Path) -> None:
     env = StepSpy(envs.get(SUITE, TASK), done_at=7)
     config = RunConfig(server="", out=str(tmp_path), max_steps_override=50)
@@ -104,6 +106,7 @@ def test_success_is_read_from_done(envs, tmp_path: Path) -> None:
     assert len(env.actions) == protocol.WAIT_STEPS + 7 and len(server.requests) == 2
 
 
+@pytest.mark.slow
 def test_trial_record_video_and_recorded_failure(envs, tmp_path: Path) -> None:
     import av
 
@@ -129,6 +132,7 @@ def test_trial_record_video_and_recorded_failure(envs, tmp_path: Path) -> None:
     assert record["error"].startswith("ValueError: the policy returned actions of shape (2, 6)")
 
 
+@pytest.mark.slow
 def test_observation_equals_the_recorders_frame(envs, libero_recording, tmp_path: Path) -> None:
     """The first request of a trial on init state k is the recorder's first frame of an episode on
     init state k: image exactly, K and pose to 1e-6, the same state."""
@@ -146,6 +150,7 @@ def test_observation_equals_the_recorders_frame(envs, libero_recording, tmp_path
     assert sent["prompt"] == recorded["task"]
 
 
+@pytest.mark.slow
 def test_a_shifted_trial_tells_the_policy_where_its_moved_camera_is(envs, tmp_path: Path) -> None:
     """Trial 0 at `large`: the policy is sent the moved agentview's image, K and c2w (the ones the
     trial's record names), the wrist camera as at `none`; the video is named by the shift."""

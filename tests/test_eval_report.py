@@ -17,7 +17,6 @@ from evaluation.results import ResultsLog, check_camera_shifts, check_run, read_
 from support.cli import REPO
 
 
-
 def _record(suite: str, task_id: int, trial: int, success: bool, max_steps: int | None = None) -> dict:
     return {"suite": suite, "task_id": task_id, "trial": trial, "task": f"task {task_id}", "success": success,
             "max_steps": max_steps or report.protocol.MAX_STEPS[suite], "error": None, "steps": 1}

@@ -27,7 +27,6 @@ from support.fake_policy_server import FakeServer, KnownActions  # noqa: E402
 
 from evaluation.results import read_results  # noqa: E402
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 EVAL = [sys.executable, "-m", "evaluation.cli"]
 SMOKE = ["--suites", "libero_object", "--tasks", "0", "--videos-per-task", "0", "--quiet"]
@@ -72,6 +71,7 @@ def _keys(out: Path) -> list[tuple]:
     return sorted((r["suite"], r["task_id"], r["trial"]) for r in read_results(out))
 
 
+@pytest.mark.slow
 def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     args = ["--trials-per-task", "3", "--max-steps", "3", "--out", out, *SMOKE]
@@ -94,6 +94,7 @@ def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
     assert "0/3" in rerun.stdout.replace(" ", "")  # the table of all three
 
 
+@pytest.mark.slow
 def test_server_going_away_mid_run(tmp_path: Path) -> None:
     port = _free_port()
     # One request per trial (max-steps 4 <= 5 of a chunk of 8); the server dies at the second.
@@ -121,6 +122,7 @@ def _client_processes(pid: int) -> list[psutil.Process]:
     return [p for p in psutil.Process(pid).children() if "spawn_main" in " ".join(p.cmdline())]
 
 
+@pytest.mark.slow
 def test_killed_client_process_has_its_trial_run_again(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     with FakeServer(KnownActions(horizon=8)) as server:
@@ -144,6 +146,7 @@ def _ray_trial_processes() -> list[psutil.Process]:
     return [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith("ray::_ray_trial")]
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray instance at a time on the machine
 def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     out = tmp_path / "eval"
@@ -183,6 +186,7 @@ def _frozen_when_connected(proc: subprocess.Popen, port: int, timeout: float = 3
     raise AssertionError(f"no client process connected to the server (exit {proc.poll()})")
 
 
+@pytest.mark.slow
 def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     """The validation in small: two scripted trials served by `g3vla-serve --policy scripted` to
     two client processes succeed, in the same number of steps as the in-process reference, though

@@ -21,7 +21,6 @@ from cache_schemas.format import open_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError
 from pipeline.record import ShardRecord
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 PI3X_TINY = {"random_init": True, "teacher_size": "tiny"}
 
@@ -51,10 +50,12 @@ def serial_pi3x(pi3x_dataset, tmp_path_factory, torch_default_threads):
         return serial_build(*pi3x_dataset, out, "pi3x", PI3X_TINY)
 
 
+@pytest.mark.slow
 def test_the_serial_build_equals_the_reference_build(serial_sim, long_reference):
     assert serial_sim == long_reference[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_sim_depth_equals_the_serial_build(workers, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
@@ -62,6 +63,7 @@ def test_sim_depth_equals_the_serial_build(workers, long_dataset, serial_sim, tm
     assert cache_digest(tmp_path / "cache") == serial_sim
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_pi3x_equals_the_serial_build(workers, pi3x_dataset, serial_pi3x, tmp_path):
     # 16 view-frames per teacher call, 8 per shard: every teacher batch spans two shards.
@@ -121,6 +123,7 @@ def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psu
     raise AssertionError(f"no stage process {name} found")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("victim", ["worker-1", "teacher"])
 def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
@@ -140,6 +143,7 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     assert cache_digest(out) == serial_sim
 
 
+@pytest.mark.slow
 def test_a_stalled_teacher_holds_the_readers_back(long_dataset, tmp_path):
     from benchmarks.standin_teacher import standin_spec
 

@@ -21,7 +21,7 @@ from cache_schemas.errors import DatasetError
 from libero_sim import recorder, simulator
 from pipeline.cli import main
 
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("libero_demos")]
+pytestmark = pytest.mark.xdist_group("libero_demos")
 
 TASKS = "libero_object:0,libero_object:1"
 PER_TASK = 2
@@ -66,6 +66,7 @@ def _dataset(root: Path):
     return LeRobotDataset("g3vla/libero_sim", root=root, video_backend="pyav", depth_output_unit="m")
 
 
+@pytest.mark.slow
 def test_frames_do_not_depend_on_workers_or_an_interruption(two_workers: Path, one_worker_resumed: tuple[Path, str]) -> None:
     a, b = _dataset(two_workers), _dataset(one_worker_resumed[0])
     assert a.meta.total_episodes == b.meta.total_episodes == PER_TASK * 2 and len(a) == len(b) == PER_TASK * 2 * STEPS
@@ -95,6 +96,7 @@ def _distance_to_packaged(suite: str, task_id: int, objects: dict[str, list[floa
         env.close()
 
 
+@pytest.mark.slow
 def test_fresh_placements_never_start_from_a_packaged_init_state(two_workers: Path, libero_recording) -> None:
     """Object positions at reset against all 50 of the task's packaged init states. The session's
     benchmark-placement recording shows the comparison can fail: its episodes sit at distance 0."""
@@ -112,6 +114,7 @@ def test_fresh_placements_never_start_from_a_packaged_init_state(two_workers: Pa
         assert _distance_to_packaged(e["suite"], e["task_id"], episode["objects_start"]) < 1e-6
 
 
+@pytest.mark.slow
 def test_the_progress_summary_names_rate_and_success(one_worker_resumed: tuple[Path, str]) -> None:
     summary = one_worker_resumed[1].strip().splitlines()[-1]
     assert "episodes/min" in summary and "scripted success" in summary and "kept 4 of 4" in summary

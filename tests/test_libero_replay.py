@@ -22,9 +22,9 @@ from libero_sim import recorder as libero_recorder, replay as libero_replay, sim
 from pipeline.cli import main  # noqa: E402
 from pipeline.datasets import resolve_dataset  # noqa: E402
 
-# Slow (the simulator, processes or builds: `make test-fast` leaves it out); one pytest-xdist worker
+# The tests that build, record or run the simulator are slow; one pytest-xdist worker
 # runs the whole module, so its module fixtures are made once.
-pytestmark = [pytest.mark.slow, pytest.mark.xdist_group("test_libero_replay")]
+pytestmark = pytest.mark.xdist_group("test_libero_replay")
 
 SIZE = 128
 STEPS = 20
@@ -86,6 +86,7 @@ def episode(tmp_path_factory: pytest.TempPathFactory) -> dict:
             "frames": [r[3] for r in rows]}
 
 
+@pytest.mark.slow
 def test_replay_matches_the_recorded_episode(episode: dict) -> None:
     from lerobot.datasets import LeRobotDataset
 
@@ -113,10 +114,12 @@ def test_replay_matches_the_recorded_episode(episode: dict) -> None:
             np.testing.assert_allclose(item[f"observation.calib.{camera}.intrinsics"].numpy().reshape(3, 3), seen.K)
 
 
+@pytest.mark.slow
 def test_command_prints_the_dataset_path_last(episode: dict) -> None:
     assert episode["stdout"].strip().splitlines()[-1] == str(episode["root"])
 
 
+@pytest.mark.slow
 def test_replayed_dataset_builds_without_a_profile(episode: dict) -> None:
     """It is in the recorder's layout, so `build --dataset DIR` needs no --profile."""
     _, profile = resolve_dataset(str(episode["root"]))
@@ -174,6 +177,7 @@ def test_bad_input_is_one_line_and_writes_nothing(tmp_path: Path, make_input: Ca
     assert not (tmp_path / "out").exists() and not (tmp_path / "out.partial").exists()
 
 
+@pytest.mark.slow  # the demo is checked in the simulator before the existing folder is refused
 def test_existing_out_is_refused(tmp_path: Path) -> None:
     (tmp_path / "out").mkdir()
     result = replay_command(_short_demo(tmp_path / "demo.hdf5", 5, 5), "--out", tmp_path / "out")

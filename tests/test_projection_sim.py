@@ -26,7 +26,6 @@ from cache_schemas.frames import convert_view  # noqa: E402
 from libero_sim import simulator  # noqa: E402
 from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box  # noqa: E402
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 RENDER = 256  # the dataset's image size
 STORED = 224  # the cache's image size
@@ -86,6 +85,7 @@ def box_errors(scene: dict, camera: str, variant: ImageTransform, K: np.ndarray,
     return errors
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
 @pytest.mark.parametrize("camera", list(simulator.CAMERAS))
 def test_projected_vertices_match_segmentation(scene: dict, camera: str, variant: ImageTransform) -> None:
@@ -95,6 +95,7 @@ def test_projected_vertices_match_segmentation(scene: dict, camera: str, variant
     assert max(errors.values(), default=0.0) <= TOLERANCE_PX, errors
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
 @pytest.mark.parametrize("camera", list(simulator.CAMERAS))
 def test_unconverted_camera_misses(scene: dict, camera: str, variant: ImageTransform) -> None:
@@ -111,6 +112,7 @@ def test_unconverted_camera_misses(scene: dict, camera: str, variant: ImageTrans
     assert max(errors.values()) > 4 * TOLERANCE_PX, errors
 
 
+@pytest.mark.slow
 def test_camera_axes_are_opencv(scene: dict) -> None:
     """Rigid right-handed poses whose z (optical axis) looks down at the scene; agentview's image
     y axis points down in the world too (OpenGL's y would point up)."""
@@ -128,6 +130,7 @@ def test_camera_axes_are_opencv(scene: dict) -> None:
     assert np.linalg.norm(centre_world[:2] - object_centres[:, :2].mean(axis=0)) < 0.3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
 def test_depth_agrees_across_cameras(scene: dict, variant: ImageTransform) -> None:
     """Wrist depth back-projected to the world and projected into agentview agrees with agentview's

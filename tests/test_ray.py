@@ -13,8 +13,6 @@ from support.builds import cache_digest, start_build, wait_for_done_shards
 
 from cache_schemas.format import open_cache
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
-
 
 STAGE_ACTORS = ("ray::MapWorker(MapBatches(StepActor)",)  # the actors of every step's pool
 
@@ -31,6 +29,7 @@ def _shard_actor_processes(timeout: float = 60) -> list[psutil.Process]:
     return []
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray instance at a time on the machine
 def test_killed_worker_is_replaced_and_its_shard_retried(long_dataset, long_reference, tmp_path):
     root, profile = long_dataset

@@ -19,8 +19,6 @@ from pipeline.executors.serial import SerialExecutor
 from pipeline.record import ShardRecord
 from pipeline.steps import Step
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
-
 
 @pytest.fixture(scope="module")
 def dataset(long_dataset):
@@ -42,6 +40,7 @@ def _assert_done_shards_are_good(out, ref_digest) -> None:
             assert digest.get(key) == ref_digest.get(key), f"shard {s} marked done but {name} differs"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("done_shards", [1, 8])  # of 15: right after the first, and half-way
 def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, reference, tmp_path):
     root, profile = dataset
@@ -67,6 +66,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     assert cache_digest(out) == ref_digest
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(dataset, reference, tmp_path):
     """SIGKILL on the whole process group (Python's resource tracker too) leaves the build's
     shared-memory slots and its queues' semaphores in /dev/shm; they are named by the cache, so its
@@ -115,6 +115,7 @@ class SecondBuildAfterTheFirstShard(Step):
         return records
 
 
+@pytest.mark.slow
 def test_second_build_on_the_same_cache_is_refused(dataset, reference, tmp_path):
     root, profile = dataset
     first = SerialExecutor(BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4), progress=False)

@@ -13,7 +13,6 @@ from support.trainer import tiny_recipe, write_recipe
 from trainer.cli import main
 from trainer.schedule import learning_rate
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 # warmup 4 of 10 steps, peak 1.0, end 0.1. Warmup: 1/5 + (4/5) * k / 4 = 0.2 (k + 1).
 # Decay over the 6 steps after warmup: 0.1 + 0.9 * (1 + cos(pi * (k - 4) / 6)) / 2.
@@ -39,6 +38,7 @@ def test_no_warmup_starts_at_the_peak_and_decay_stays_at_the_end_value():
     assert learning_rate(12, warmup=0, total=5, peak=2e-3, end=1e-4) == pytest.approx(1e-4, rel=1e-12)  # past the stage: the end value
 
 
+@pytest.mark.slow
 def test_training_uses_the_schedule_of_each_stage_from_its_first_step(trainer_cache, tmp_path):
     """metrics.jsonl's lr per step: warmup 2 of 4 steps in stage 1, then stage 2 starts its own."""
     recipe = tiny_recipe(stage1_steps=4, stage2_steps=2, peak_lr=3e-3, end_lr=3e-4, log_every=1, checkpoint_every=100)

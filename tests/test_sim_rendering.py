@@ -14,7 +14,6 @@ from libero_sim import simulator  # noqa: E402
 from libero_sim.camera_shift import LEVELS, CameraMove, camera_record, draw  # noqa: E402
 from libero_sim.recorder import EpisodeSpec, start_episode  # noqa: E402
 
-pytestmark = pytest.mark.slow  # builds LIBERO envs: `make test-fast` leaves it out
 
 SUITE, TASK, SIZE, SEED = "libero_object", 0, 96, 7
 
@@ -54,6 +53,7 @@ def _same_frames(a: dict[str, simulator.CameraFrame], b: dict[str, simulator.Cam
         np.testing.assert_array_equal(a[camera].c2w, b[camera].c2w)
 
 
+@pytest.mark.slow
 def test_soft_reset_starts_where_a_hard_reset_does(hard_env, soft_env) -> None:
     state_hard, frames_hard, _ = _start(hard_env, 1)
     _start(soft_env, 0)
@@ -63,6 +63,7 @@ def test_soft_reset_starts_where_a_hard_reset_does(hard_env, soft_env) -> None:
     _same_frames(frames_soft, frames_hard)
 
 
+@pytest.mark.slow
 def test_shifted_after_unshifted_and_back_render_their_records(hard_env, soft_env) -> None:
     _, nominal_frames, nominal_record = _start(hard_env, 2)
     _, shifted_frames, shifted_record = _start(hard_env, 3, "large")
@@ -77,6 +78,7 @@ def test_shifted_after_unshifted_and_back_render_their_records(hard_env, soft_en
         _same_frames(got, frames)
 
 
+@pytest.mark.slow
 def test_steps_that_do_not_render_change_nothing_but_the_cost(soft_env) -> None:
     actions = np.random.default_rng(1).uniform(-1, 1, (12, 7))
     results = []

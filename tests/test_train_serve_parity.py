@@ -23,7 +23,6 @@ from serving.server import PolicyServer, ServerConfig
 from trainer.data import CacheTrainingDataset
 from trainer.inference import load_policy, noise_from_seed
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 MODEL_KEYS = ("rgb", "K", "c2w", "valid", "state", "tokens", "token_mask")
 
@@ -51,6 +50,7 @@ def _served_inputs(policy, data, row: int, seed: int):
     return observation, policy.model_inputs([observation])
 
 
+@pytest.mark.slow
 def test_served_observation_gives_the_training_batch(trained):
     policy, data, rows = trained
     for row in rows:
@@ -67,6 +67,7 @@ def test_served_observation_gives_the_training_batch(trained):
         np.testing.assert_allclose(served["state"][0].numpy(), (raw - np.array(stats["mean"])) / (np.array(stats["std"]) + 1e-8), atol=1e-4, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_served_actions_are_the_policy_on_the_training_batch(trained):
     policy, data, rows = trained
     horizon, action_dim = policy.metadata["action_horizon"], policy.metadata["action_dim"]

@@ -19,8 +19,6 @@ from trainer.data_spec import DataSpec
 from trainer.policies import build_policy
 from trainer.recipe import recipe_from_dict, with_overrides
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
-
 
 def _cache(request, which: str):
     if which == "synthetic":
@@ -31,6 +29,7 @@ def _cache(request, which: str):
         pytest.skip("no libero_cache fixture (a cache built from recorded LIBERO data)")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("which", ["synthetic", "libero"])
 def test_short_run_lowers_the_distillation_loss_clearly(request, which, tmp_path):
     cache = _cache(request, which)
@@ -41,6 +40,7 @@ def test_short_run_lowers_the_distillation_loss_clearly(request, which, tmp_path
     assert last < 0.7 * first, f"distillation loss {first:.4f} -> {last:.4f}: {np.round(distill, 3).tolist()}"
 
 
+@pytest.mark.slow
 def test_resume_equals_an_uninterrupted_run(trainer_cache, tmp_path):
     recipe = tiny_recipe(stage1_steps=3, stage2_steps=3, checkpoint_every=2)
     whole = run(trainer_cache, tmp_path / "whole", recipe)
@@ -60,6 +60,7 @@ def test_resume_equals_an_uninterrupted_run(trainer_cache, tmp_path):
     assert [r["loss"] for r in from_boundary.records] == [r["loss"] for r in whole.records]
 
 
+@pytest.mark.slow
 def test_cli_writes_metrics_plot_checkpoints_and_inference_weights(trainer_cache, tmp_path):
     recipe = write_recipe(tmp_path / "recipe.json", tiny_recipe(stage1_steps=2, stage2_steps=2, checkpoint_every=100))
     out = tmp_path / "run"
@@ -92,6 +93,7 @@ def test_cli_writes_metrics_plot_checkpoints_and_inference_weights(trainer_cache
     assert meta["data_spec"]["cameras"] == ["front", "side"] and "observation.state" in meta["normalisation"]
 
 
+@pytest.mark.slow
 def test_a_second_run_into_the_same_folder_needs_resume(trainer_cache, tmp_path):
     recipe = write_recipe(tmp_path / "recipe.json", tiny_recipe(stage1_steps=1, stage2_steps=0))
     args = ["--cache", str(trainer_cache), "--recipe", str(recipe), "--out", str(tmp_path / "run"), "--threads", "1", "--quiet"]
