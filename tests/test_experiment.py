@@ -256,18 +256,33 @@ def test_a_run_evaluated_at_a_checkpoint_trains_as_one_run(experiment, tmp_path)
 
 def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatch) -> None:
     """`--parallel`: an evaluation runs while the next variant trains; two runs never train at once
-    on this machine; every step starts after the steps it reads."""
+    on this machine; every step starts after the steps it reads. Judged by the order of the steps'
+    starts and ends, not by clocks: the evaluation of a and the training of b meet at a barrier,
+    which only two steps running at once can pass (its timeout only ends a hang)."""
+    import threading
+
     from experiment import scheduler
     from experiment.context import Context
     from experiment.plan import Plan
     from experiment.steps import Step, is_done
 
-    spans: dict[str, tuple[float, float]] = {}
+    events: list[tuple[str, str]] = []  # ("start" | "end", step folder), in the order they happened
+    lock = threading.Lock()
+    side_by_side = threading.Barrier(2, timeout=300)
+    training = [0, 0]  # running now, most at once
 
     def act(step: Step, ctx) -> None:
-        t0 = time.monotonic()
-        time.sleep(0.3)
-        spans[step.folder_name] = (t0, time.monotonic())
+        with lock:
+            events.append(("start", step.folder_name))
+            if step.kind == "train":
+                training[0] += 1
+                training[1] = max(training)
+        if (step.kind, step.name) in (("eval", "a"), ("train", "b")):
+            side_by_side.wait()
+        with lock:
+            events.append(("end", step.folder_name))
+            if step.kind == "train":
+                training[0] -= 1
 
     monkeypatch.setattr(scheduler, "ACTIONS", {"record": act, "train": act, "eval": act})
     plan = Plan(spec=None)
@@ -277,12 +292,12 @@ def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatc
         train = plan.add(Step("train", variant, {"v": variant}, deps=(data.key,), lane="train"))
         steps += [train, plan.add(Step("eval", variant, {"v": variant}, deps=(train.key,), lane="eval"))]
     scheduler.run_plan(Context(tmp_path, plan, progress=False), parallel=True)
-    _, train_a, eval_a, train_b, _ = (spans[s.folder_name] for s in steps)
     for step in steps:
         assert is_done(tmp_path / step.folder_name)
-        assert all(spans[step.folder_name][0] >= spans[plan.steps[d].folder_name][1] for d in step.deps)
-    assert train_b[0] >= train_a[1], "two training runs at once"
-    assert eval_a[0] < train_b[1] and train_b[0] < eval_a[1], "the evaluation of a did not run beside the training of b"
+        for dep in step.deps:
+            assert events.index(("start", step.folder_name)) > events.index(("end", plan.steps[dep].folder_name)), f"{step.folder_name} started before {dep}"
+    assert training[1] == 1, "two training runs at once"
+    assert not side_by_side.broken, "the evaluation of a did not run beside the training of b"
 
 
 def test_variants_override_keeps_checkpoint_evaluations_only_for_variants_still_run() -> None:

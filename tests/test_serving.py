@@ -13,7 +13,7 @@ import urllib.request
 
 import numpy as np
 import pytest
-from support.serving import OPENPI_PYTHON, ServerProcess, train_tiny
+from support.serving import OPENPI_PYTHON, ServerProcess, train_tiny, wait_until
 from support.trainer import synthetic_cache
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
@@ -299,17 +299,18 @@ def test_non_finite_actions_are_never_sent(policy):
 
 
 def test_requests_beyond_the_inflight_bound_are_told_the_server_is_busy(policy):
-    """Three clients at once against a bound that holds one request: the ones beyond it get
-    `error: server busy` at once, at least one is answered, and the server goes on."""
-    import time
-
+    """Three clients at once against a bound that holds one request: while the first one's inference
+    is held (until both others have their replies, not for a time), the other two get `error: server
+    busy` at once; then the first is answered and the server goes on."""
     from serving.server import ServerConfig
 
-    class Slow:
+    release = threading.Event()
+
+    class Held:
         metadata = policy.metadata
 
         def infer(self, observation):
-            time.sleep(1.0)
+            release.wait(300)  # set once the others are answered; the bound only ends a hang
             return policy.infer(observation, noise_seed=0)
 
     payload = codec.packb(protocol.encode_observation(make_observation(policy.metadata["cameras"], 3)))
@@ -319,16 +320,18 @@ def test_requests_beyond_the_inflight_bound_are_told_the_server_is_busy(policy):
         with connect(url, compression=None, open_timeout=30) as ws:
             ws.recv(timeout=60)
             ws.send(payload)
-            replies.append(ws.recv(timeout=120))
+            replies.append(ws.recv(timeout=300))
 
-    with in_process_server(Slow(), ServerConfig(port=0, max_inflight_bytes=int(1.5 * len(payload)), batch_window_ms=0)) as url:
+    with in_process_server(Held(), ServerConfig(port=0, max_inflight_bytes=int(1.5 * len(payload)), batch_window_ms=0)) as url:
         threads = [threading.Thread(target=send_one, args=(url,)) for _ in range(3)]
         for t in threads:
             t.start()
+        assert wait_until(lambda: len(replies) >= 2, timeout_s=300), replies
+        release.set()
         for t in threads:
-            t.join(120)
+            t.join(300)
         busy = [r for r in replies if isinstance(r, str)]
-        assert len(replies) == 3 and 1 <= len(busy) <= 2, replies
+        assert len(replies) == 3 and len(busy) == 2 and isinstance(replies[-1], bytes), replies
         assert all(r.startswith("error: server busy") and "--max-inflight-bytes" in r for r in busy), busy
         send_one(url)  # the bound is free again
         assert isinstance(replies[-1], bytes)
