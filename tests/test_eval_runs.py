@@ -23,7 +23,7 @@ pytest.importorskip("libero")
 
 from support.builds import frozen  # noqa: E402
 from support.cli import REPO  # noqa: E402
-from support.fake_policy_server import FakeServer, KnownActions  # noqa: E402
+from support.fake_policy_server import FakeServer, HeldReplies, KnownActions  # noqa: E402
 
 from evaluation.results import read_results  # noqa: E402
 
@@ -125,17 +125,18 @@ def _client_processes(pid: int) -> list[psutil.Process]:
 @pytest.mark.slow
 def test_killed_client_process_has_its_trial_run_again(tmp_path: Path) -> None:
     out = tmp_path / "eval"
-    with FakeServer(KnownActions(horizon=8)) as server:
+    policy = HeldReplies(KnownActions(horizon=8))
+    with FakeServer(policy) as server:
         proc = start_eval("libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
         deadline = time.monotonic() + 300
         while len(clients := _client_processes(proc.pid)) < 2 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert len(clients) >= 2, "no client processes found"
         _wait_for_a_request(server, proc)
-        # Both clients hold a trial from the start; frozen while no trial is finished, each is inside one.
-        with frozen(clients):
-            assert not read_results(out), "a trial finished before a client could be killed inside one"
-            clients[0].send_signal(signal.SIGKILL)
+        # Both clients hold a trial from the start, and none can finish while the replies are held.
+        assert not read_results(out), "a trial finished before a client could be killed inside one"
+        clients[0].send_signal(signal.SIGKILL)
+        policy.release.set()
         stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr.decode()[-2000:]
     assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # the killed client's trial ran again, once
@@ -150,16 +151,17 @@ def _ray_trial_processes() -> list[psutil.Process]:
 @pytest.mark.xdist_group("ray")  # one Ray instance at a time on the machine
 def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     out = tmp_path / "eval"
-    with FakeServer(KnownActions(horizon=8)) as server:
+    policy = HeldReplies(KnownActions(horizon=8))
+    with FakeServer(policy) as server:
         proc = start_eval("libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
         deadline = time.monotonic() + 300
         while not (victims := _ray_trial_processes()) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert victims, "no Ray trial worker found"
         _wait_for_a_request(server, proc)  # a trial is stepping: its env is built
-        with frozen(victims):
-            assert not read_results(out), "a trial finished before a worker could be killed inside one"
-            victims[0].send_signal(signal.SIGKILL)
+        assert not read_results(out), "a trial finished before a worker could be killed inside one"  # none can: the replies are held
+        victims[0].send_signal(signal.SIGKILL)
+        policy.release.set()
         stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr.decode()[-2000:]
     assert _keys(out) == [("libero_object", 0, k) for k in range(3)]

@@ -37,6 +37,19 @@ class KnownActions:
         return {"actions": chunk}
 
 
+class HeldReplies:
+    """`policy`'s replies held back until `release` is set: while they are, no trial can finish, so a
+    test acts inside running trials without racing them."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy, self.metadata, self.release = policy, policy.metadata, threading.Event()
+
+    def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if not self.release.wait(600):  # only a test that hangs waits this long
+            raise TimeoutError("the held replies were never released")
+        return self.policy.infer(observation)
+
+
 class FakeServer:
     """`with FakeServer(policy) as server:` serves on `server.url` from a thread; `server.requests`
     holds every decoded observation in arrival order."""
