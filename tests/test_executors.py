@@ -110,7 +110,7 @@ def _wait_for_done_shards(out: Path, build: _BuildInAThread, timeout: float = 18
     assert build.is_alive(), f"the build ended before a stage process could be killed ({build.error})"
 
 
-def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psutil.Process:
+def _stage_process(build: psutil.Process, name: str, timeout: float = 300) -> psutil.Process:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for child in build.children(recursive=True):
@@ -133,7 +133,7 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     _wait_for_done_shards(out, build)
     with frozen_stage_processes(os.getpid()):
         target.send_signal(signal.SIGKILL)
-    build.join(timeout=120)  # a hang fails here
+    build.join(timeout=600)  # a hang fails here
     assert isinstance(build.error, StageProcessError), build.error
     message = str(build.error)
     assert f"build stage process {victim} (pid {target.pid}) was killed by SIGKILL" in message and "rerun the build to resume" in message

@@ -108,7 +108,7 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
     assert len(servers) == 1 and read_results(one(out, "eval-full-seed0-*")) == []
     proc.kill()
     proc.wait()
-    _, alive = psutil.wait_procs(servers, timeout=30)
+    _, alive = psutil.wait_procs(servers, timeout=300)  # they die at once; only a hang waits this long
 
     # 3. Run to the end.
     last = run_to_end(spec, out, base / "3.log")

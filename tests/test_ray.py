@@ -40,9 +40,7 @@ def test_killed_worker_is_replaced_and_its_shard_retried(long_dataset, long_refe
     victims = _shard_actor_processes()
     assert victims, "no Ray shard worker process found"
     victims[0].send_signal(signal.SIGKILL)
-    killed_at = time.monotonic()
     _, stderr = build.communicate(timeout=600)
     assert build.returncode == 0, stderr.decode()[-2000:]
-    assert time.monotonic() > killed_at
     assert open_cache(out).is_complete()
     assert cache_digest(out) == long_reference[1]

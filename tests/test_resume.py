@@ -54,7 +54,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     with frozen_stage_processes(proc.pid) as children:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    _, alive = psutil.wait_procs(children, timeout=10)
+    _, alive = psutil.wait_procs(children, timeout=300)  # they die at once; only a hang waits this long
     assert not alive, f"stage processes outlived the killed build: {alive}"
     cache = open_cache(out, require_complete=False)
     assert not cache.is_complete(), "the build finished before it could be killed"

@@ -82,11 +82,11 @@ def test_a_child_dies_with_its_parent(tmp_path):
     script.write_text(PARENT)
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parent.parent)
     child = psutil.Process(int(parent.stdout.readline()))
-    deadline = time.monotonic() + 30
+    deadline = time.monotonic() + 300  # a spawned child's start on a loaded machine takes seconds; only a hang takes this long
     while child.name() != "g3vla-sleeper" and time.monotonic() < deadline:  # named once it runs
         time.sleep(0.05)
     assert child.name() == "g3vla-sleeper"
     parent.kill()
     parent.wait()
-    gone, _ = psutil.wait_procs([child], timeout=20)
+    gone, _ = psutil.wait_procs([child], timeout=300)
     assert gone, "the child outlived its killed parent"

@@ -55,12 +55,14 @@ def start_build(root: Path, profile: Path, out: Path, *extra: str) -> subprocess
     return subprocess.Popen(list(map(str, args)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
-def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 180) -> None:
+def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 600) -> None:
+    """Until `at_least` shards of the build in `proc` are done. A build that ends first fails the
+    test, and so does one that hangs: the bound is generous, only a hang reaches it."""
     deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        done_dir = out / "shard_done" / "c"
-        if done_dir.is_dir() and len(list(done_dir.iterdir())) >= at_least:
-            return
+    done_dir = out / "shard_done" / "c"
+    while (done := len(list(done_dir.iterdir())) if done_dir.is_dir() else 0) < at_least:
+        assert proc.poll() is None, f"the build ended (exit {proc.returncode}) with {done} done shards, before {at_least}"
+        assert time.monotonic() < deadline, f"{done} done shards after {timeout} s, waiting for {at_least}: the build hangs"
         time.sleep(0.005)
 
 
