@@ -21,14 +21,13 @@ import pytest
 
 pytest.importorskip("libero")
 
-from conftest import frozen  # noqa: E402
-from fake_policy_server import FakeServer, KnownActions  # noqa: E402
+from support.builds import frozen  # noqa: E402
+from support.cli import REPO  # noqa: E402
+from support.fake_policy_server import FakeServer, HeldReplies, KnownActions  # noqa: E402
 
 from evaluation.results import read_results  # noqa: E402
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
-REPO = Path(__file__).resolve().parent.parent
 EVAL = [sys.executable, "-m", "evaluation.cli"]
 SMOKE = ["--suites", "libero_object", "--tasks", "0", "--videos-per-task", "0", "--quiet"]
 
@@ -72,6 +71,7 @@ def _keys(out: Path) -> list[tuple]:
     return sorted((r["suite"], r["task_id"], r["trial"]) for r in read_results(out))
 
 
+@pytest.mark.slow
 def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     args = ["--trials-per-task", "3", "--max-steps", "3", "--out", out, *SMOKE]
@@ -94,11 +94,12 @@ def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
     assert "0/3" in rerun.stdout.replace(" ", "")  # the table of all three
 
 
+@pytest.mark.slow
 def test_server_going_away_mid_run(tmp_path: Path) -> None:
     port = _free_port()
     # One request per trial (max-steps 4 <= 5 of a chunk of 8); the server dies at the second.
-    server = subprocess.Popen([sys.executable, str(REPO / "tests" / "fake_policy_server.py"), "--port", str(port), "--exit-after", "1"],
-                              cwd=REPO, env=_env(), stdout=subprocess.PIPE, text=True)
+    server = subprocess.Popen([sys.executable, "-m", "support.fake_policy_server", "--port", str(port), "--exit-after", "1"],
+                              cwd=REPO, env={**_env(), "PYTHONPATH": f"{REPO / 'tests'}{os.pathsep}{_env()['PYTHONPATH']}"}, stdout=subprocess.PIPE, text=True)
     try:
         assert "serving on" in server.stdout.readline()
         out = tmp_path / "eval"
@@ -121,19 +122,21 @@ def _client_processes(pid: int) -> list[psutil.Process]:
     return [p for p in psutil.Process(pid).children() if "spawn_main" in " ".join(p.cmdline())]
 
 
+@pytest.mark.slow
 def test_killed_client_process_has_its_trial_run_again(tmp_path: Path) -> None:
     out = tmp_path / "eval"
-    with FakeServer(KnownActions(horizon=8)) as server:
+    policy = HeldReplies(KnownActions(horizon=8))
+    with FakeServer(policy) as server:
         proc = start_eval("libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
         deadline = time.monotonic() + 300
         while len(clients := _client_processes(proc.pid)) < 2 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert len(clients) >= 2, "no client processes found"
         _wait_for_a_request(server, proc)
-        # Both clients hold a trial from the start; frozen while no trial is finished, each is inside one.
-        with frozen(clients):
-            assert not read_results(out), "a trial finished before a client could be killed inside one"
-            clients[0].send_signal(signal.SIGKILL)
+        # Both clients hold a trial from the start, and none can finish while the replies are held.
+        assert not read_results(out), "a trial finished before a client could be killed inside one"
+        clients[0].send_signal(signal.SIGKILL)
+        policy.release.set()
         stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr.decode()[-2000:]
     assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # the killed client's trial ran again, once
@@ -144,19 +147,21 @@ def _ray_trial_processes() -> list[psutil.Process]:
     return [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith("ray::_ray_trial")]
 
 
+@pytest.mark.slow
 @pytest.mark.xdist_group("ray")  # one Ray instance at a time on the machine
 def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     out = tmp_path / "eval"
-    with FakeServer(KnownActions(horizon=8)) as server:
+    policy = HeldReplies(KnownActions(horizon=8))
+    with FakeServer(policy) as server:
         proc = start_eval("libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
         deadline = time.monotonic() + 300
         while not (victims := _ray_trial_processes()) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
         assert victims, "no Ray trial worker found"
         _wait_for_a_request(server, proc)  # a trial is stepping: its env is built
-        with frozen(victims):
-            assert not read_results(out), "a trial finished before a worker could be killed inside one"
-            victims[0].send_signal(signal.SIGKILL)
+        assert not read_results(out), "a trial finished before a worker could be killed inside one"  # none can: the replies are held
+        victims[0].send_signal(signal.SIGKILL)
+        policy.release.set()
         stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr.decode()[-2000:]
     assert _keys(out) == [("libero_object", 0, k) for k in range(3)]
@@ -183,6 +188,7 @@ def _frozen_when_connected(proc: subprocess.Popen, port: int, timeout: float = 3
     raise AssertionError(f"no client process connected to the server (exit {proc.poll()})")
 
 
+@pytest.mark.slow
 def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     """The validation in small: two scripted trials served by `g3vla-serve --policy scripted` to
     two client processes succeed, in the same number of steps as the in-process reference, though

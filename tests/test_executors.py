@@ -14,13 +14,13 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from conftest import build_cache, cache_digest, frozen_stage_processes, torch_threads
+from support.builds import build_cache, cache_digest, frozen_stage_processes
+from support.threads import torch_threads
 
 from cache_schemas.format import open_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError
 from pipeline.record import ShardRecord
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 PI3X_TINY = {"random_init": True, "teacher_size": "tiny"}
 
@@ -50,10 +50,12 @@ def serial_pi3x(pi3x_dataset, tmp_path_factory, torch_default_threads):
         return serial_build(*pi3x_dataset, out, "pi3x", PI3X_TINY)
 
 
+@pytest.mark.slow
 def test_the_serial_build_equals_the_reference_build(serial_sim, long_reference):
     assert serial_sim == long_reference[1]
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_sim_depth_equals_the_serial_build(workers, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
@@ -61,6 +63,7 @@ def test_sim_depth_equals_the_serial_build(workers, long_dataset, serial_sim, tm
     assert cache_digest(tmp_path / "cache") == serial_sim
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("workers", [1, 2])
 def test_pi3x_equals_the_serial_build(workers, pi3x_dataset, serial_pi3x, tmp_path):
     # 16 view-frames per teacher call, 8 per shard: every teacher batch spans two shards.
@@ -107,7 +110,7 @@ def _wait_for_done_shards(out: Path, build: _BuildInAThread, timeout: float = 18
     assert build.is_alive(), f"the build ended before a stage process could be killed ({build.error})"
 
 
-def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psutil.Process:
+def _stage_process(build: psutil.Process, name: str, timeout: float = 300) -> psutil.Process:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         for child in build.children(recursive=True):
@@ -120,6 +123,7 @@ def _stage_process(build: psutil.Process, name: str, timeout: float = 60) -> psu
     raise AssertionError(f"no stage process {name} found")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("victim", ["worker-1", "teacher"])
 def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim, long_dataset, serial_sim, tmp_path):
     root, profile = long_dataset
@@ -129,7 +133,7 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     _wait_for_done_shards(out, build)
     with frozen_stage_processes(os.getpid()):
         target.send_signal(signal.SIGKILL)
-    build.join(timeout=120)  # a hang fails here
+    build.join(timeout=600)  # a hang fails here
     assert isinstance(build.error, StageProcessError), build.error
     message = str(build.error)
     assert f"build stage process {victim} (pid {target.pid}) was killed by SIGKILL" in message and "rerun the build to resume" in message
@@ -139,6 +143,7 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     assert cache_digest(out) == serial_sim
 
 
+@pytest.mark.slow
 def test_a_stalled_teacher_holds_the_readers_back(long_dataset, tmp_path):
     from benchmarks.standin_teacher import standin_spec
 

@@ -24,8 +24,8 @@ pytest.importorskip("libero")
 from cache_schemas.camera import ImageTransform, backproject, project, resize_nearest, scale_intrinsics, transform_image  # noqa: E402
 from cache_schemas.frames import convert_view  # noqa: E402
 from libero_sim import simulator  # noqa: E402
+from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box  # noqa: E402
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 RENDER = 256  # the dataset's image size
 STORED = 224  # the cache's image size
@@ -45,45 +45,13 @@ def scene(request: pytest.FixtureRequest) -> Iterator[dict]:
         obs = env.set_init_state(simulator.init_states(suite, task_id)[0])
         frames = simulator.camera_frames(env, obs)
         silhouettes = {
-            camera: {name: isolated_silhouette(env, camera, name) for name in mesh_objects(env)}
+            camera: {name: isolated_silhouette(env, camera, name, RENDER) for name in mesh_objects(env)}
             for camera in simulator.CAMERAS
         }
         vertices = {name: simulator.object_vertices(env, name) for name in mesh_objects(env)}
         yield {"frames": frames, "silhouettes": silhouettes, "vertices": vertices, "min_objects": MIN_OBJECTS[request.param]}
     finally:
         env.close()
-
-
-def mesh_objects(env) -> list[str]:
-    """Objects drawn by meshes only, so their vertices are their exact rendered shape."""
-    import mujoco
-
-    model = env.sim.model._model
-    return [
-        name
-        for name in env.env.objects_dict
-        if np.all(model.geom_type[simulator.object_geom_ids(env, name)] == mujoco.mjtGeom.mjGEOM_MESH)
-    ]
-
-
-def isolated_silhouette(env, camera: str, name: str) -> np.ndarray:
-    """(RENDER, RENDER) bool pinhole-upright mask of an object rendered with all else hidden."""
-    model = env.sim.model._model
-    keep = simulator.object_geom_ids(env, name)
-    saved = model.geom_rgba.copy()
-    try:
-        hidden = np.ones(model.ngeom, dtype=bool)
-        hidden[keep] = False
-        model.geom_rgba[hidden, 3] = 0.0  # MuJoCo skips fully transparent geoms
-        return np.isin(simulator.segmentation(env, camera, RENDER), keep)
-    finally:
-        model.geom_rgba[:] = saved
-
-
-def pixel_box(mask: np.ndarray) -> np.ndarray:
-    """(x0, y0, x1, y1) of a mask in continuous coordinates: pixel j covers [j, j + 1)."""
-    rows, cols = np.nonzero(mask)
-    return np.array([cols.min(), rows.min(), cols.max() + 1, rows.max() + 1], dtype=np.float64)
 
 
 def projected_box(K: np.ndarray, c2w: np.ndarray, points: np.ndarray) -> tuple[np.ndarray, bool]:
@@ -117,6 +85,7 @@ def box_errors(scene: dict, camera: str, variant: ImageTransform, K: np.ndarray,
     return errors
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
 @pytest.mark.parametrize("camera", list(simulator.CAMERAS))
 def test_projected_vertices_match_segmentation(scene: dict, camera: str, variant: ImageTransform) -> None:
@@ -126,6 +95,7 @@ def test_projected_vertices_match_segmentation(scene: dict, camera: str, variant
     assert max(errors.values(), default=0.0) <= TOLERANCE_PX, errors
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
 @pytest.mark.parametrize("camera", list(simulator.CAMERAS))
 def test_unconverted_camera_misses(scene: dict, camera: str, variant: ImageTransform) -> None:
@@ -142,6 +112,7 @@ def test_unconverted_camera_misses(scene: dict, camera: str, variant: ImageTrans
     assert max(errors.values()) > 4 * TOLERANCE_PX, errors
 
 
+@pytest.mark.slow
 def test_camera_axes_are_opencv(scene: dict) -> None:
     """Rigid right-handed poses whose z (optical axis) looks down at the scene; agentview's image
     y axis points down in the world too (OpenGL's y would point up)."""
@@ -159,6 +130,7 @@ def test_camera_axes_are_opencv(scene: dict) -> None:
     assert np.linalg.norm(centre_world[:2] - object_centres[:, :2].mean(axis=0)) < 0.3
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("variant", VARIANTS, ids=[v.value for v in VARIANTS])
 def test_depth_agrees_across_cameras(scene: dict, variant: ImageTransform) -> None:
     """Wrist depth back-projected to the world and projected into agentview agrees with agentview's

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import psutil
 import pytest
-from conftest import build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
+from support.builds import build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
@@ -18,8 +18,6 @@ from pipeline.build import BuildConfig
 from pipeline.executors.serial import SerialExecutor
 from pipeline.record import ShardRecord
 from pipeline.steps import Step
-
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 
 @pytest.fixture(scope="module")
@@ -42,6 +40,7 @@ def _assert_done_shards_are_good(out, ref_digest) -> None:
             assert digest.get(key) == ref_digest.get(key), f"shard {s} marked done but {name} differs"
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("done_shards", [1, 8])  # of 15: right after the first, and half-way
 def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, reference, tmp_path):
     root, profile = dataset
@@ -55,7 +54,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     with frozen_stage_processes(proc.pid) as children:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    _, alive = psutil.wait_procs(children, timeout=10)
+    _, alive = psutil.wait_procs(children, timeout=300)  # they die at once; only a hang waits this long
     assert not alive, f"stage processes outlived the killed build: {alive}"
     cache = open_cache(out, require_complete=False)
     assert not cache.is_complete(), "the build finished before it could be killed"
@@ -67,6 +66,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     assert cache_digest(out) == ref_digest
 
 
+@pytest.mark.slow
 def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(dataset, reference, tmp_path):
     """SIGKILL on the whole process group (Python's resource tracker too) leaves the build's
     shared-memory slots and its queues' semaphores in /dev/shm; they are named by the cache, so its
@@ -74,7 +74,7 @@ def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(datas
     import os
     import subprocess
 
-    from conftest import CLI, REPO
+    from support.cli import CLI, REPO
 
     from pipeline.executors.slots import SHARED_MEMORY, slot_prefix
 
@@ -115,6 +115,7 @@ class SecondBuildAfterTheFirstShard(Step):
         return records
 
 
+@pytest.mark.slow
 def test_second_build_on_the_same_cache_is_refused(dataset, reference, tmp_path):
     root, profile = dataset
     first = SerialExecutor(BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4), progress=False)

@@ -15,15 +15,14 @@ import json
 import numpy as np
 import pytest
 import torch
-from serving_support import lerobot_dataset, observation_from_frame, train_tiny
-from test_trainer_support import build_cache
+from support.serving import lerobot_dataset, observation_from_frame, train_tiny
+from support.trainer import synthetic_cache
 
 from serving import codec, protocol
 from serving.server import PolicyServer, ServerConfig
 from trainer.data import CacheTrainingDataset
 from trainer.inference import load_policy, noise_from_seed
 
-pytestmark = pytest.mark.slow  # the simulator, processes or builds: `make test-fast` leaves it out
 
 MODEL_KEYS = ("rgb", "K", "c2w", "valid", "state", "tokens", "token_mask")
 
@@ -33,7 +32,7 @@ def trained(request, tmp_path_factory, synthetic_dataset):
     if request.param == "libero":
         cache = request.getfixturevalue("libero_cache")
     else:
-        cache = build_cache(tmp_path_factory, synthetic_dataset)
+        cache = synthetic_cache(tmp_path_factory, synthetic_dataset)
     run_dir = train_tiny(cache, tmp_path_factory.mktemp(f"run_{request.param}") / "run")
     policy = load_policy(run_dir, "cpu")
     data = CacheTrainingDataset(cache, chunk_size=policy.metadata["action_horizon"])
@@ -51,6 +50,7 @@ def _served_inputs(policy, data, row: int, seed: int):
     return observation, policy.model_inputs([observation])
 
 
+@pytest.mark.slow
 def test_served_observation_gives_the_training_batch(trained):
     policy, data, rows = trained
     for row in rows:
@@ -67,6 +67,7 @@ def test_served_observation_gives_the_training_batch(trained):
         np.testing.assert_allclose(served["state"][0].numpy(), (raw - np.array(stats["mean"])) / (np.array(stats["std"]) + 1e-8), atol=1e-4, rtol=1e-5)
 
 
+@pytest.mark.slow
 def test_served_actions_are_the_policy_on_the_training_batch(trained):
     policy, data, rows = trained
     horizon, action_dim = policy.metadata["action_horizon"], policy.metadata["action_dim"]

@@ -2,26 +2,22 @@
 connect, one msgpack reply per request, a text frame and close 1011 on error), serving a policy
 object (`.metadata`, `.infer`). It records every request and reply, and can go away after a number
 of requests, as a crashed server would. Runs in a thread (`FakeServer`) or as its own process
-(`python tests/fake_policy_server.py --policy known|scripted --port P [--exit-after N]`)."""
+(`python -m support.fake_policy_server --policy known|scripted --port P [--exit-after N]`)."""
 
 from __future__ import annotations
 
 import argparse
 import os
-import sys
 import threading
 import time
 import traceback
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 from websockets.exceptions import ConnectionClosed
 from websockets.sync.server import ServerConnection, serve
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-
-from serving import codec  # noqa: E402
+from serving import codec
 
 ACTION_DIM = 7
 
@@ -39,6 +35,19 @@ class KnownActions:
         chunk[:, 6] = -1.0
         self.chunks.append(chunk)
         return {"actions": chunk}
+
+
+class HeldReplies:
+    """`policy`'s replies held back until `release` is set: while they are, no trial can finish, so a
+    test acts inside running trials without racing them."""
+
+    def __init__(self, policy: Any) -> None:
+        self.policy, self.metadata, self.release = policy, policy.metadata, threading.Event()
+
+    def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
+        if not self.release.wait(600):  # only a test that hangs waits this long
+            raise TimeoutError("the held replies were never released")
+        return self.policy.infer(observation)
 
 
 class FakeServer:
