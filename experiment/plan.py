@@ -28,12 +28,13 @@ from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant
 if TYPE_CHECKING:
     from libero_sim.placements import NamedPlacement
 
-# Recipe keys that change how a run goes, not what it computes (trainer.train.resume_point ignores
-# them too): a spec that changes them keeps its runs.
-RUN_ONLY_RECIPE_KEYS = ("workers", "log_every", "checkpoint_every")
+# A training key leaves out the recipe keys that change how a run goes (trainer.recipe.RUN_ONLY_RECIPE_KEYS).
 # Recipe keys added after experiments were run, left out of a training key at their default (which
 # trains as before), so those runs keep their keys.
 KEYED_UNLESS_DEFAULT = {"blind": False}
+# Run-only keys that training keys held before they were known to be run-only, keyed at their
+# default whatever the recipe says: runs that left them at it keep their keys, and a change keeps the run.
+KEYED_AT_DEFAULT = {"grad_accum": 1}
 
 
 @dataclass(frozen=True)
@@ -307,13 +308,14 @@ def _base_recipe(spec: ExperimentSpec) -> dict[str, Any]:
 
 def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: Step, checkpoints: tuple[int, ...], root: Path) -> Step:
     """The recipe's seed is the run's seed."""
-    from trainer.recipe import recipe_from_dict
+    from trainer.recipe import RUN_ONLY_RECIPE_KEYS, recipe_from_dict
 
     name = f"{variant}-seed{seed}"
     recipe = recipe_from_dict(recipe_dict, f"variant {variant!r}'s recipe")
     check_checkpoints(recipe, checkpoints, name)
     full = recipe.as_dict()
     keyed = {k: v for k, v in full.items() if k not in RUN_ONLY_RECIPE_KEYS and not (k in KEYED_UNLESS_DEFAULT and v == KEYED_UNLESS_DEFAULT[k])}
+    keyed.update(KEYED_AT_DEFAULT)
     return Step("train", name, {"cache": cache.key, "recipe": keyed, "checkpoints": list(checkpoints)}, deps=(cache.key,),
                 options={"recipe": full, "dataset_root": str(root)}, lane="train")
 

@@ -463,7 +463,7 @@ def test_what_changes_only_how_a_step_runs_keeps_every_key(tmp_path, libero_load
     trainer's own resume ignores change how a step runs, not what it writes."""
     before = planned_keys(tmp_path)
     after = planned_keys(tmp_path, record_change(workers=2), cache_change(executor="local", workers=2, batch_size=4),
-                         evaluation_change(clients=2), lambda spec, recipe: recipe.update(workers=3, log_every=7, checkpoint_every=500))
+                         evaluation_change(clients=2), lambda spec, recipe: recipe.update(workers=3, log_every=7, checkpoint_every=500, grad_accum=2))
     assert after == before
 
 

@@ -28,6 +28,10 @@ from trainer.policies.small import SmallConfig
 
 RECIPES = Path(__file__).parent / "recipes"
 DEFAULT_RECIPE = {"small": RECIPES / "small_cpu.json", "pi0": RECIPES / "paper.json"}
+# Keys that change how a run goes, not what it computes (loader workers, logging, checkpoint
+# spacing, and accumulation, which computes the same global batch up to float order): a run resumes
+# under other values of them, and an experiment that changes them keeps its runs.
+RUN_ONLY_RECIPE_KEYS = ("workers", "log_every", "checkpoint_every", "grad_accum")
 
 
 @schema

@@ -59,7 +59,7 @@ from trainer.metrics import MetricsLog, plot_losses
 from trainer.policies import G3Policy, build_policy
 from trainer.policies.base import inference_weights
 from trainer.policy_file import POLICY_FILE, policy_metadata, write_policy_file
-from trainer.recipe import Recipe, Stage, recipe_from_dict
+from trainer.recipe import RUN_ONLY_RECIPE_KEYS, Recipe, Stage, recipe_from_dict
 from trainer.schedule import learning_rate
 
 
@@ -312,8 +312,7 @@ def resume_point(run: RunConfig, data: CacheTrainingDataset) -> StartPoint:
     state = read_state(path)
     # The saved recipe with today's defaults filled in, so a field added since it was saved reads as its default.
     saved, now = recipe_from_dict(state["recipe"], f"{path} (recipe)").as_dict(), run.recipe.as_dict()
-    ignore = {"workers", "log_every", "checkpoint_every", "grad_accum"}  # do not change what is computed
-    differs = sorted(k for k in now if k not in ignore and saved.get(k) != now[k])
+    differs = sorted(k for k in now if k not in RUN_ONLY_RECIPE_KEYS and saved.get(k) != now[k])
     if differs:
         raise G3VLAError(f"cannot resume {run.out}: its run used another recipe (differs in {', '.join(differs)})")
     if state["dataset_fingerprint"] != data.attrs["dataset"]["fingerprint"]:
