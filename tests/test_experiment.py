@@ -527,9 +527,9 @@ def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
 @pytest.mark.parametrize(
     ("changes", "args", "needles"),
     [
-        ({"evaluaton": {}}, [], ["unknown key(s) evaluaton"]),
+        ({"evaluaton": {}}, [], ["unknown key 'evaluaton'"]),
         ({}, ["--variants", "full,no_such"], ["unknown variant 'no_such'"]),
-        ({}, ["--trials-per-task", "0"], ["--trials-per-task", "below"]),
+        ({}, ["--trials-per-task", "0"], ["--trials-per-task", "greater than or equal to 1"]),
         ({}, ["--variants", "full,pi3x"], ["pi3x", "pi3x_checkpoint"]),
         ({"recipe": "no_such_recipe.json"}, [], ["no_such_recipe.json does not exist", "looked beside the spec"]),
         ({}, ["--tasks", "libero_goal:0"], ["libero_goal:0", "the scripted recorder cannot do it"]),
