@@ -551,3 +551,24 @@ def test_bad_input_is_one_error_line_before_anything_runs(tmp_path, libero_loade
     result = CliRunner().invoke(main, ["run", str(spec), "--out", str(out), *args])
     assert_one_line_error(result.exit_code, result.stderr, *needles)
     assert not out.exists()
+
+
+def test_a_spec_reads_each_form_a_field_may_take(tmp_path) -> None:
+    """Seeds as a count or a list, variants by name or as objects, tasks as SUITE:ID, data as a
+    recording or a dataset: each held in one form; a seed given twice or a task not SUITE:ID is one line."""
+    from cache_schemas.errors import G3VLAError
+    from experiment.spec import DatasetData, Variant, spec_from_dict
+
+    own = {"name": "mine", "like": "full", "overrides": {"peak_lr": 1e-3}}
+    spec = spec_from_dict(micro_spec(seeds=3, variants=["full", own]), "micro", tmp_path, "micro.json")
+    assert spec.seeds == (0, 1, 2) and spec.folder == tmp_path and spec.data.tasks == (("libero_object", 0),)
+    assert spec.variants == (Variant("full"), Variant("mine", {"peak_lr": 1e-3}, "full"))
+    listed = spec_from_dict(micro_spec(seeds=[4, 1], data={"dataset": "ds", "profile": "p.json"}, evaluation={"tasks": ["libero_object:2"]}),
+                            "micro", tmp_path)
+    assert listed.seeds == (4, 1) and listed.data == DatasetData(Path("ds"), "p.json") and listed.evaluation.tasks == (("libero_object", 2),)
+    with pytest.raises(G3VLAError, match=r"^micro.json: seeds: give distinct seeds, at least one \(got \[1, 1\]\)$"):
+        spec_from_dict(micro_spec(seeds=[1, 1]), "micro", tmp_path, "micro.json")
+    with pytest.raises(G3VLAError, match=r"^micro.json: evaluation.tasks\[0\]: expected SUITE:ID, e.g. libero_object:0 \(got \"object0\"\)$"):
+        spec_from_dict(micro_spec(evaluation={"tasks": ["object0"]}), "micro", tmp_path, "micro.json")
+    with pytest.raises(G3VLAError, match=r"^micro.json: unknown key 'folder' \(known: name, data, recipe,"):
+        spec_from_dict(micro_spec(folder="elsewhere"), "micro", tmp_path, "micro.json")
