@@ -26,7 +26,7 @@ from cache_schemas.errors import TeacherError
 from cache_schemas.format import CHANNELS, CONF_LOGIT, LOG_Z, RAY
 from teacher.base import BuildTarget, TeacherBatch
 from teacher.learned import INVALID_CONF_LOGIT
-from teacher.moge2 import PLUGIN, PRESETS, MoGe2Config, MoGe2Net, MoGe2Teacher, inspect_checkpoint, save_checkpoint
+from teacher.moge2 import PLUGIN, PRESETS, ModelConfigError, MoGe2Config, MoGe2Net, MoGe2Teacher, inspect_checkpoint, save_checkpoint
 from teacher.moge2.modules import ConvStack
 from teacher.moge2.teacher import IMPLEMENTATION_VERSION
 from teacher.weights import CheckpointError, spread_init_
@@ -265,12 +265,52 @@ def test_unexpected_key_and_normal_head_only_with_its_config(tmp_path: Path, tin
 def test_model_config_that_does_not_fit(tmp_path: Path, tiny_state: dict[str, torch.Tensor]) -> None:
     config = TINY.as_dict()
     config["encoder"]["backbone"] = "dinov2_vitg14"
-    with pytest.raises(CheckpointError, match="model_config.encoder.backbone is 'dinov2_vitg14'"):
+    with pytest.raises(CheckpointError, match=r"a.pt: model_config: encoder.backbone: input should be 'dinov2_vits14', .* \(got \"dinov2_vitg14\"\)$"):
         inspect_checkpoint(_save(tmp_path / "a.pt", tiny_state, config))
     config = TINY.as_dict()
     config["neck"]["dim_in"] = [33, 2, 2, 2, 2]
-    with pytest.raises(CheckpointError, match=r"neck.dim_in is \[33, 2, 2, 2, 2\]; expected \[34, 2, 2, 2, 2\]"):
+    with pytest.raises(CheckpointError, match=r"b.pt: model_config: neck.dim_in is \[33, 2, 2, 2, 2\]; expected \[34, 2, 2, 2, 2\]"):
         inspect_checkpoint(_save(tmp_path / "b.pt", tiny_state, config))
+
+
+def _with(path: tuple[str, ...], value: object) -> dict:
+    """TINY's model_config with the field at `path` set to `value`."""
+    config = TINY.as_dict()
+    *parents, last = path
+    part = config
+    for key in parents:
+        part = part[key]
+    part[last] = value
+    return config
+
+
+@pytest.mark.parametrize(
+    ("path", "value", "line"),
+    [
+        (("remap_output",), "log", "model_config: remap_output: input should be 'linear', 'sinh', 'exp' or 'sinh_exp' (got \"log\")"),
+        (("neck", "dim_res_blocks"), [32, 16.0, 16, 8, 8], "model_config: neck.dim_res_blocks[1]: input should be a valid integer (got 16.0)"),
+        (("neck", "resamplers"), ["bilinear", "pixel_shuffle"], "model_config: neck.resamplers[1]: input should be 'conv_transpose', 'bilinear' or 'nearest' (got \"pixel_shuffle\")"),
+        (("neck", "dim_in"), [34, 2, 2], "model_config: neck.dim_in is [34, 2, 2]; expected at least 5 entries (or one value for all)"),
+        (("encoder", "intermediate_layers"), [1, 0], "model_config: encoder.intermediate_layers is [1, 0], not valid for 2 blocks"),
+        (("encoder", "dim_proj"), 512, "model_config: encoder: unknown key 'dim_proj' (known: backbone, intermediate_layers, dim_out)"),
+        (("trained_area_range",), [1, 2], "model_config: unknown key 'trained_area_range' (known: encoder, neck, points_head, mask_head, normal_head, scale_head, remap_output, num_tokens_range)"),
+        (("mask_head",), None, "model_config: no mask_head; the moge2 teacher needs the points, mask and scale heads"),
+        (("scale_head", "dims"), [31, 16, 1], "model_config: scale_head.dims is [31, 16, 1]; expected [32, ..., 1]"),
+    ],
+)
+def test_model_config_errors_are_one_line(path: tuple[str, ...], value: object, line: str) -> None:
+    with pytest.raises(ModelConfigError) as caught:
+        MoGe2Config.from_model_config(_with(path, value))
+    assert str(caught.value) == line
+
+
+def test_model_config_values_upstream_repeats_per_level() -> None:
+    # A scalar stands for every level (v2.json writes the neck's dim_out as null); a longer list's
+    # extra entries are unused, as upstream's zip leaves them.
+    config = MoGe2Config.from_model_config(_with(("points_head", "num_res_blocks"), 0))
+    assert config.points_head.num_res_blocks == (0, 0, 0, 0, 0) and config.neck.dim_out == (None,) * 5
+    config = MoGe2Config.from_model_config(_with(("neck", "resamplers"), ["bilinear"] * 6))
+    assert config.neck.resamplers == ("bilinear",) * 4
 
 
 def test_not_a_moge_file(tmp_path: Path, tiny_state: dict[str, torch.Tensor]) -> None:

@@ -63,9 +63,9 @@ def read_checkpoint(path: str | Path) -> tuple[MoGe2Config, dict[str, torch.Tens
         keys = sorted(map(str, obj)) if isinstance(obj, dict) else type(obj).__name__
         raise CheckpointError(f"{path} is not a MoGe checkpoint: expected a dict with 'model_config' and 'model', found {keys}")
     try:
-        config = MoGe2Config.from_model_config(obj["model_config"])
+        config = MoGe2Config.from_model_config(obj["model_config"], f"{path}: model_config")
     except ModelConfigError as err:
-        raise CheckpointError(f"{path}: {err}") from None
+        raise CheckpointError(str(err)) from None
     state = obj["model"]
     if not isinstance(state, dict) or not all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in state.items()):
         raise CheckpointError(f"{path}: 'model' is not a state dict of named tensors")

@@ -3,9 +3,12 @@
 A MoGe-2 checkpoint carries its own architecture: `model_config` is the keyword arguments of
 upstream's `MoGeModel.__init__` (microsoft/MoGe, moge/model/v2.py): an `encoder` (a DINOv2 backbone
 by hub name), a shared `neck` and the `points_head` / `mask_head` / `normal_head` (ConvStacks, moge/
-model/modules.py), a `scale_head` (MLP), `remap_output` and `num_tokens_range`. `MoGe2Config` is that
-dict, checked and normalised (scalars that upstream broadcasts become per-level tuples), and keeps
-the dict itself for the cache attributes and for writing a checkpoint in the released layout.
+model/modules.py), a `scale_head` (MLP), `remap_output` and `num_tokens_range`. `ModelConfigArgs`
+and its parts are that dict's schema (cache_schemas/validation.py: one-line errors, unknown keys
+refused); what a schema cannot say field by field (the backbone's depth, how the neck and heads
+connect) is checked right after. `MoGe2Config` is the result, normalised (scalars that upstream
+broadcasts become per-level tuples), and keeps the dict itself for the cache attributes and for
+writing a checkpoint in the released layout.
 
 PRESETS are the four released architectures for --random-init. `vitl-normal` and `vitl` follow
 upstream's configs/train/v2.json; the `vitb-normal` / `vits-normal` widths are not published
@@ -20,11 +23,16 @@ from __future__ import annotations
 
 import copy
 import json
-from collections.abc import Mapping, Sequence
+from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Any
+from typing import Annotated, Any, Literal, TypeVar
 
-from cache_schemas.errors import TeacherError
+from pydantic import BeforeValidator, Field
+
+from cache_schemas.errors import G3VLAError, TeacherError
+from cache_schemas.validation import NonNegative, Positive, parse, schema, validated
+
+T = TypeVar("T")
 
 PATCH_SIZE = 14
 
@@ -65,12 +73,7 @@ BACKBONES: dict[str, BackboneSpec] = {
     "g3vla_tiny14": BackboneSpec(32, 2, 2, img_size=112),
 }
 
-RESAMPLERS = ("conv_transpose", "bilinear", "nearest")
-NORMS = ("group_norm", "layer_norm", "instance_norm", "none")
-ACTIVATIONS = ("relu", "leaky_relu", "silu", "elu")
-REMAPS = ("linear", "sinh", "exp", "sinh_exp")
-# Heads the cache reads (built); the normal head is not: the cache holds no normals.
-BUILT_HEADS = ("points_head", "mask_head")
+# A head that is not built: the cache holds no normals.
 SKIPPED_HEADS = ("normal_head",)
 
 
@@ -90,8 +93,95 @@ def check_num_tokens(num_tokens: int) -> int:
     return num_tokens
 
 
-class ModelConfigError(ValueError):
+class ModelConfigError(TeacherError):
     """`model_config` is not a MoGe-2 architecture this code builds."""
+
+
+Width = Positive
+Resampling = Literal["conv_transpose", "bilinear", "nearest"]  # upstream's pixel_shuffle and pooling kinds are not built
+Norm = Literal["group_norm", "layer_norm", "instance_norm", "none"]
+Activation = Literal["relu", "leaky_relu", "silu", "elu"]
+Remap = Literal["linear", "sinh", "exp", "sinh_exp"]
+BackboneName = Literal[tuple(BACKBONES)]
+
+
+def _one_or_list(one: Any, many: Any) -> BeforeValidator:
+    """A field upstream takes as one value or as a list: each form is parsed as its own type, so an
+    error says what is wrong with the form written."""
+    return BeforeValidator(lambda value: validated(many if isinstance(value, list) else one, value))
+
+
+def _per_level(item: Any) -> Any:
+    """One `item` that upstream repeats for every level, or a list that it zips with the levels."""
+    return Annotated[item | tuple[item, ...], _one_or_list(item, tuple[item, ...])]
+
+
+LevelWidths = _per_level(Width | None)  # None: no 1x1 conv at that level
+LevelResamplers = _per_level(Resampling)
+LevelBlockCounts = _per_level(NonNegative)
+# The last N blocks, or block indices.
+IntermediateLayers = Annotated[Positive | tuple[NonNegative, ...], _one_or_list(Positive, tuple[NonNegative, ...])]
+
+
+@schema
+@dataclass(frozen=True)
+class EncoderArgs:
+    """upstream's DINOv2Encoder arguments (moge/model/modules.py)."""
+
+    backbone: BackboneName
+    intermediate_layers: IntermediateLayers
+    dim_out: Width
+
+
+@schema
+@dataclass(frozen=True)
+class ConvStackArgs:
+    """upstream's ConvStack arguments (moge/model/modules.py), as a model_config writes them."""
+
+    dim_in: LevelWidths
+    dim_res_blocks: Annotated[tuple[Width, ...], Field(min_length=1)]  # one per level
+    dim_out: LevelWidths
+    resamplers: LevelResamplers  # between levels: one fewer than levels
+    dim_times_res_block_hidden: Positive = 1
+    num_res_blocks: LevelBlockCounts = 1
+    res_block_in_norm: Norm = "layer_norm"
+    res_block_hidden_norm: Norm = "group_norm"
+    activation: Activation = "relu"
+
+
+@schema
+@dataclass(frozen=True)
+class MLPArgs:
+    """upstream's MLP arguments: the widths from input to output."""
+
+    dims: Annotated[tuple[Width, ...], Field(min_length=2)]
+
+
+@schema
+@dataclass(frozen=True)
+class ModelConfigArgs:
+    """`model_config`: exactly the arguments of upstream's MoGeModel.__init__ (moge/model/v2.py),
+    whose defaults these are. Upstream warns about any other key and ignores it; here it is an
+    error, since an argument this code does not know may change the network."""
+
+    encoder: EncoderArgs
+    neck: ConvStackArgs
+    points_head: ConvStackArgs | None = None
+    mask_head: ConvStackArgs | None = None
+    normal_head: ConvStackArgs | None = None
+    scale_head: MLPArgs | None = None
+    remap_output: Remap = "linear"
+    num_tokens_range: tuple[Width, Width] = (1200, 3600)
+
+
+def _levels(value: T | tuple[T, ...], count: int, what: str) -> tuple[T, ...]:
+    """A per-level field as upstream reads it: a list zipped with the levels (entries past the last
+    are unused), one value repeated."""
+    if not isinstance(value, tuple):
+        return (value,) * count
+    if len(value) < count:
+        raise ModelConfigError(f"{what} is {json.dumps(list(value))}; expected at least {count} entries (or one value for all)")
+    return value[:count]
 
 
 @dataclass(frozen=True)
@@ -109,49 +199,23 @@ class ConvStackConfig:
     activation: str = "relu"
 
     @classmethod
-    def parse(cls, what: str, raw: Any) -> ConvStackConfig:
-        if not isinstance(raw, Mapping):
-            raise ModelConfigError(f"{what} is {type(raw).__name__}, expected a dict of ConvStack arguments")
-        known = {"dim_in", "dim_res_blocks", "dim_out", "resamplers", "dim_times_res_block_hidden", "num_res_blocks",
-                 "res_block_in_norm", "res_block_hidden_norm", "activation"}
-        if unknown := sorted(set(raw) - known):
-            raise ModelConfigError(f"{what} has arguments this code does not build: {unknown}")
-        for key in ("dim_in", "dim_res_blocks", "dim_out", "resamplers"):
-            if key not in raw:
-                raise ModelConfigError(f"{what} has no {key!r}")
-        blocks = raw["dim_res_blocks"]
-        if not _is_list(blocks) or not blocks or not all(_is_int(b) and b > 0 for b in blocks):
-            raise ModelConfigError(f"{what}.dim_res_blocks is {blocks!r}, expected a list of widths")
-        n = len(blocks)
-
-        def per_level(key: str, value: Any, count: int, ok) -> tuple:
-            # Upstream zips a list with the levels (extra entries unused) and repeats a scalar.
-            values = list(value) if _is_list(value) else [value] * count
-            if len(values) < count or not all(ok(v) for v in values[:count]):
-                raise ModelConfigError(f"{what}.{key} is {value!r}, not valid for {count} levels")
-            return tuple(values[:count])
-
+    def from_args(cls, args: ConvStackArgs, what: str) -> ConvStackConfig:
+        """The parsed arguments per level; `what` names the stack in an error."""
+        n = len(args.dim_res_blocks)
         config = cls(
-            dim_in=per_level("dim_in", raw["dim_in"], n, lambda v: v is None or (_is_int(v) and v > 0)),
-            dim_res_blocks=tuple(blocks),
-            dim_out=per_level("dim_out", raw["dim_out"], n, lambda v: v is None or (_is_int(v) and v > 0)),
-            resamplers=per_level("resamplers", raw["resamplers"], n - 1, lambda v: v in RESAMPLERS),
-            num_res_blocks=per_level("num_res_blocks", raw.get("num_res_blocks", 1), n, lambda v: _is_int(v) and v >= 0),
-            dim_times_res_block_hidden=raw.get("dim_times_res_block_hidden", 1),
-            res_block_in_norm=raw.get("res_block_in_norm", "layer_norm"),
-            res_block_hidden_norm=raw.get("res_block_hidden_norm", "group_norm"),
-            activation=raw.get("activation", "relu"),
+            dim_in=_levels(args.dim_in, n, f"{what}.dim_in"),
+            dim_res_blocks=args.dim_res_blocks,
+            dim_out=_levels(args.dim_out, n, f"{what}.dim_out"),
+            resamplers=_levels(args.resamplers, n - 1, f"{what}.resamplers"),
+            num_res_blocks=_levels(args.num_res_blocks, n, f"{what}.num_res_blocks"),
+            dim_times_res_block_hidden=args.dim_times_res_block_hidden,
+            res_block_in_norm=args.res_block_in_norm,
+            res_block_hidden_norm=args.res_block_hidden_norm,
+            activation=args.activation,
         )
-        if not _is_int(config.dim_times_res_block_hidden) or config.dim_times_res_block_hidden < 1:
-            raise ModelConfigError(f"{what}.dim_times_res_block_hidden is {config.dim_times_res_block_hidden!r}")
-        for key in ("res_block_in_norm", "res_block_hidden_norm"):
-            if getattr(config, key) not in NORMS:
-                raise ModelConfigError(f"{what}.{key} is {getattr(config, key)!r}, expected one of {NORMS}")
-        if config.activation not in ACTIVATIONS:
-            raise ModelConfigError(f"{what}.activation is {config.activation!r}, expected one of {ACTIVATIONS}")
+        group_norm = "group_norm" in (config.res_block_in_norm, config.res_block_hidden_norm)
         for i, dim in enumerate(config.dim_res_blocks):
             hidden = dim * config.dim_times_res_block_hidden
-            group_norm = "group_norm" in (config.res_block_in_norm, config.res_block_hidden_norm)
             if config.num_res_blocks[i] and group_norm and (dim % 32 or hidden % 32):
                 raise ModelConfigError(f"{what}: level {i} width {dim} does not divide into GroupNorm groups of 32")
         return config
@@ -184,88 +248,36 @@ class MoGe2Config:
         return BACKBONES[self.backbone]
 
     @classmethod
-    def from_model_config(cls, raw: Any) -> MoGe2Config:
-        """Check a checkpoint's `model_config`; raises ModelConfigError naming the problem."""
-        if not isinstance(raw, Mapping):
-            raise ModelConfigError(f"model_config is {type(raw).__name__}, expected a dict")
-        encoder = raw.get("encoder")
-        if isinstance(encoder, str) or "neck" not in raw:
-            # MoGe-1 (moge/model/v1.py): encoder is a backbone name, with dim_proj/dim_upsample and one
-            # head, no neck, no scale head.
-            raise ModelConfigError(
-                f"model_config is a MoGe-1 architecture (encoder={encoder!r}, keys {sorted(raw)}); "
-                "the moge2 teacher needs a MoGe-2 checkpoint (Ruicheng/moge-2-*)"
-            )
-        known = {"encoder", "neck", "points_head", "mask_head", "normal_head", "scale_head", "remap_output", "num_tokens_range"}
-        if unknown := sorted(set(raw) - known):
-            # Upstream warns and ignores them; an argument we do not know may change the network.
-            raise ModelConfigError(f"model_config has arguments this code does not follow: {unknown}")
-        if not isinstance(encoder, Mapping):
-            raise ModelConfigError(f"model_config.encoder is {type(encoder).__name__}, expected a dict")
-        if unknown := sorted(set(encoder) - {"backbone", "intermediate_layers", "dim_out"}):
-            raise ModelConfigError(f"model_config.encoder has arguments this code does not build: {unknown}")
-        backbone = encoder.get("backbone")
-        if backbone not in BACKBONES:
-            raise ModelConfigError(f"model_config.encoder.backbone is {backbone!r}, expected one of {sorted(BACKBONES)}")
-        spec = BACKBONES[backbone]
-        layers = encoder.get("intermediate_layers")
-        if _is_int(layers) and 0 < layers <= spec.depth:
-            layer_ids = tuple(range(spec.depth - layers, spec.depth))  # upstream: the last n blocks
-        elif _is_list(layers) and layers and all(_is_int(i) and 0 <= i < spec.depth for i in layers) and list(layers) == sorted({*layers}):
-            layer_ids = tuple(layers)  # block indices, ascending (upstream emits them in block order)
-        else:
-            raise ModelConfigError(f"model_config.encoder.intermediate_layers is {layers!r}, not valid for {spec.depth} blocks")
-        dim_out = encoder.get("dim_out")
-        if not _is_int(dim_out) or dim_out < 1:
-            raise ModelConfigError(f"model_config.encoder.dim_out is {dim_out!r}")
+    def from_model_config(cls, raw: Any, where: str = "model_config") -> MoGe2Config:
+        """Check a checkpoint's `model_config`: its form by its schema, then the wiring upstream's
+        forward assumes; raises ModelConfigError, one line naming `where` and the problem."""
+        _refuse_moge1(raw, where)
+        try:
+            args = parse(ModelConfigArgs, raw, where)
+        except G3VLAError as err:
+            raise ModelConfigError(str(err)) from None
+        layer_ids = _layer_ids(args.encoder, where)
         for head in ("points_head", "mask_head", "scale_head"):
-            if raw.get(head) is None:
-                raise ModelConfigError(f"model_config has no {head}; the moge2 teacher needs the points, mask and scale heads")
-        neck = ConvStackConfig.parse("model_config.neck", raw["neck"])
-        points = ConvStackConfig.parse("model_config.points_head", raw["points_head"])
-        mask = ConvStackConfig.parse("model_config.mask_head", raw["mask_head"])
-        if raw.get("normal_head") is not None:
-            ConvStackConfig.parse("model_config.normal_head", raw["normal_head"])
-        scale = raw["scale_head"]
-        dims = scale.get("dims") if isinstance(scale, Mapping) and set(scale) == {"dims"} else None
-        if not _is_list(dims) or len(dims) < 2 or not all(_is_int(d) and d > 0 for d in dims):
-            raise ModelConfigError(f"model_config.scale_head is {scale!r}, expected {{'dims': [widths]}}")
-        remap = raw.get("remap_output", "linear")
-        if remap not in REMAPS:
-            raise ModelConfigError(f"model_config.remap_output is {remap!r}, expected one of {REMAPS}")
-        tokens = raw.get("num_tokens_range", [1200, 3600])
-        if not _is_list(tokens) or len(tokens) != 2 or not all(_is_int(t) and t > 0 for t in tokens):
-            raise ModelConfigError(f"model_config.num_tokens_range is {tokens!r}")
-
-        # The wiring upstream's forward assumes: 5 neck levels fed by the token grid (+2 uv channels)
-        # and then the uv map alone; the heads read every neck level; the scale head reads a cls token.
-        if neck.levels != 5:
-            raise ModelConfigError(f"model_config.neck has {neck.levels} levels; MoGe-2's forward feeds 5")
-        if neck.dim_in[0] != dim_out + 2 or any(d != 2 for d in neck.dim_in[1:]):
-            raise ModelConfigError(
-                f"model_config.neck.dim_in is {list(neck.dim_in)}; expected [{dim_out + 2}, 2, 2, 2, 2] (features + uv, then uv)"
-            )
-        neck_out = [d if o is None else o for d, o in zip(neck.dim_res_blocks, neck.dim_out)]
-        for name, head, channels in (("points_head", points, 3), ("mask_head", mask, 1)):
-            widths = [r if d is None else d for d, r in zip(head.dim_in, head.dim_res_blocks)]  # None: no input conv
-            if head.levels != 5 or widths != neck_out:
-                raise ModelConfigError(f"model_config.{name}.dim_in is {list(head.dim_in)}; the neck gives {neck_out}")
-            if head.out_channels() != channels:
-                raise ModelConfigError(f"model_config.{name} outputs {head.out_channels()} channels, expected {channels}")
-        if dims[0] != spec.dim or dims[-1] != 1:
-            raise ModelConfigError(f"model_config.scale_head.dims is {dims}; expected [{spec.dim}, ..., 1]")
+            if getattr(args, head) is None:
+                raise ModelConfigError(f"{where}: no {head}; the moge2 teacher needs the points, mask and scale heads")
+        neck = ConvStackConfig.from_args(args.neck, f"{where}: neck")
+        points = ConvStackConfig.from_args(args.points_head, f"{where}: points_head")
+        mask = ConvStackConfig.from_args(args.mask_head, f"{where}: mask_head")
+        if args.normal_head is not None:
+            ConvStackConfig.from_args(args.normal_head, f"{where}: normal_head")
+        _check_wiring(args, neck, {"points_head": (points, 3), "mask_head": (mask, 1)}, where)
         return cls(
             model_config=json.loads(json.dumps(raw)),
-            backbone=backbone,
+            backbone=args.encoder.backbone,
             intermediate_layers=layer_ids,
-            encoder_dim_out=dim_out,
+            encoder_dim_out=args.encoder.dim_out,
             neck=neck,
             points_head=points,
             mask_head=mask,
-            scale_head=tuple(dims),
-            remap_output=remap,
-            num_tokens_range=(int(tokens[0]), int(tokens[1])),
-            has_normal_head=raw.get("normal_head") is not None,
+            scale_head=args.scale_head.dims,
+            remap_output=args.remap_output,
+            num_tokens_range=args.num_tokens_range,
+            has_normal_head=args.normal_head is not None,
         )
 
     @classmethod
@@ -298,12 +310,50 @@ class MoGe2Config:
         return copy.deepcopy(dict(self.model_config))
 
 
-def _is_int(v: Any) -> bool:
-    return isinstance(v, int) and not isinstance(v, bool)
+def _refuse_moge1(raw: Any, where: str) -> None:
+    """MoGe-1 (moge/model/v1.py) names its backbone as `encoder`, with dim_proj/dim_upsample and one
+    head, no neck and no scale head: said as such rather than as its first unknown key."""
+    if isinstance(raw, Mapping) and (isinstance(raw.get("encoder"), str) or "neck" not in raw):
+        raise ModelConfigError(
+            f"{where} is a MoGe-1 architecture (encoder={raw.get('encoder')!r}, keys {sorted(raw)}); "
+            "the moge2 teacher needs a MoGe-2 checkpoint (Ruicheng/moge-2-*)"
+        )
 
 
-def _is_list(v: Any) -> bool:
-    return isinstance(v, Sequence) and not isinstance(v, str)
+def _layer_ids(encoder: EncoderArgs, where: str) -> tuple[int, ...]:
+    """The blocks the encoder reads: upstream's count N is the last N blocks; indices must be
+    ascending, the order upstream emits them in."""
+    depth = BACKBONES[encoder.backbone].depth
+    layers = encoder.intermediate_layers
+    if isinstance(layers, int) and layers <= depth:
+        return tuple(range(depth - layers, depth))
+    if isinstance(layers, tuple) and layers and all(i < depth for i in layers) and list(layers) == sorted(set(layers)):
+        return layers
+    shown = json.dumps(layers if isinstance(layers, int) else list(layers))
+    raise ModelConfigError(f"{where}: encoder.intermediate_layers is {shown}, not valid for {depth} blocks")
+
+
+def _check_wiring(args: ModelConfigArgs, neck: ConvStackConfig, heads: dict[str, tuple[ConvStackConfig, int]], where: str) -> None:
+    """What upstream's forward assumes: 5 neck levels fed by the token grid (+2 uv channels) and then
+    the uv map alone; each head (with its output channels) reads every neck level; the scale head
+    reads the backbone's class token."""
+    dim_out = args.encoder.dim_out
+    if neck.levels != 5:
+        raise ModelConfigError(f"{where}: neck has {neck.levels} levels; MoGe-2's forward feeds 5")
+    if neck.dim_in[0] != dim_out + 2 or any(d != 2 for d in neck.dim_in[1:]):
+        raise ModelConfigError(
+            f"{where}: neck.dim_in is {json.dumps(list(neck.dim_in))}; expected [{dim_out + 2}, 2, 2, 2, 2] (features + uv, then uv)"
+        )
+    neck_out = [d if o is None else o for d, o in zip(neck.dim_res_blocks, neck.dim_out)]
+    for name, (head, channels) in heads.items():
+        widths = [r if d is None else d for d, r in zip(head.dim_in, head.dim_res_blocks)]  # None: no input conv
+        if head.levels != 5 or widths != neck_out:
+            raise ModelConfigError(f"{where}: {name}.dim_in is {json.dumps(list(head.dim_in))}; the neck gives {neck_out}")
+        if head.out_channels() != channels:
+            raise ModelConfigError(f"{where}: {name} outputs {head.out_channels()} channels, expected {channels}")
+    dims, width = args.scale_head.dims, BACKBONES[args.encoder.backbone].dim
+    if dims[0] != width or dims[-1] != 1:
+        raise ModelConfigError(f"{where}: scale_head.dims is {json.dumps(list(dims))}; expected [{width}, ..., 1]")
 
 
 def _stack(dim_in: list, dims: list[int], dim_out: list, num_res_blocks: list[int]) -> dict[str, Any]:
