@@ -72,6 +72,9 @@ def read_preset(config_path: Path, expected: str | None = None) -> str:
         config = json.loads(config_path.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
         raise CheckpointError(f"{config_path} is not readable JSON: {err}") from err
+    # One key read, not a schema of the file: huggingface_hub's mixin writes the init's defaults and
+    # any JSON-able keyword arguments it was given, which DepthAnything3 takes and ignores, so a
+    # loadable config.json may hold keys beside model_name.
     name = config.get("model_name") if isinstance(config, dict) else None
     if not isinstance(name, str):
         raise CheckpointError(f"{config_path} names no model_name; not a Depth Anything 3 checkpoint (its config.json reads {{\"model_name\": \"da3-large\"}})")
