@@ -1,10 +1,10 @@
 """One checker for the inputs users write: recipes, profiles, experiment specs, placement and
-camera-shift files, trial records. A schema is a frozen dataclass marked `@schema` whose field types
-say what is allowed (`Literal` choices, `Annotated` ranges such as `Positive`); `parse` turns JSON
-data into it (or into any type, such as one command-line value) with pydantic, strictly (no "3" for
-3, no 2.5 for an int, no NaN), or raises G3VLAError with one line that names the first bad field and
-what it allows. Unknown keys are errors, listed with the known ones, so a typo never falls back to a
-default.
+camera-shift files, trial records, a MoGe-2 checkpoint's model_config. A schema is a frozen
+dataclass marked `@schema` whose field types say what is allowed (`Literal` choices, `Annotated`
+ranges such as `Positive`); `parse` turns JSON data into it (or into any type, such as one
+command-line value) with pydantic, strictly (no "3" for 3, no 2.5 for an int, no NaN), or raises
+G3VLAError with one line that names the first bad field and what it allows. Unknown keys are errors,
+listed with the known ones, so a typo never falls back to a default.
 
 A field the file writes in another form than the schema holds converts on the way in: a string in a
 form (`written_as`, e.g. "libero_object:0" as a task's (suite, id)), a count standing for its
