@@ -27,11 +27,12 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, ClassVar
 
-# Recipe keys that change how a run goes, not what it computes (trainer.train.resume_point ignores
-# them too): a spec that changes them keeps its runs.
-RUN_ONLY_RECIPE_KEYS = ("workers", "log_every", "checkpoint_every")
 # Recipe keys keyed only when not at this value (see the module docstring: add none).
 RECIPE_KEYED_UNLESS_DEFAULT = {"blind": False}
+# Run-only keys (trainer.recipe.RUN_ONLY_RECIPE_KEYS) that training keys held before they were known
+# to be run-only, keyed at their default whatever the recipe says: runs that left them there keep
+# their keys, and a spec that changes one keeps its runs, as the trainer's resume does.
+RECIPE_KEYED_AT_DEFAULT = {"grad_accum": 1}
 
 Task = tuple[str, int]
 
@@ -55,10 +56,13 @@ def keyed(inputs: StepInputs) -> dict[str, Any]:
 
 
 def keyed_recipe(recipe: dict[str, Any]) -> dict[str, Any]:
-    """A training recipe (Recipe.as_dict) as its key holds it: without the run-only keys, and
-    without `blind` while false."""
-    return {k: v for k, v in recipe.items()
-            if k not in RUN_ONLY_RECIPE_KEYS and not (k in RECIPE_KEYED_UNLESS_DEFAULT and v == RECIPE_KEYED_UNLESS_DEFAULT[k])}
+    """A training recipe (Recipe.as_dict) as its key holds it: without the run-only keys (those in
+    RECIPE_KEYED_AT_DEFAULT at their default), and without `blind` while false."""
+    from trainer.recipe import RUN_ONLY_RECIPE_KEYS  # here: reading a spec needs no torch
+
+    keyed = {k: v for k, v in recipe.items()
+             if k not in RUN_ONLY_RECIPE_KEYS and not (k in RECIPE_KEYED_UNLESS_DEFAULT and v == RECIPE_KEYED_UNLESS_DEFAULT[k])}
+    return {**keyed, **RECIPE_KEYED_AT_DEFAULT}
 
 
 @dataclass(frozen=True)
