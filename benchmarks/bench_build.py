@@ -38,14 +38,25 @@ from teacher.registry import TeacherSpec
 RATES = (100, 250, 500, 1000)
 
 
-def _build(root: Path, profile: DatasetProfile, out: Path, workers: int = 2, teacher: TeacherSpec = TeacherSpec("sim_depth"), batch_size: int | None = None) -> BuildReport:
-    return LocalExecutor(BuildConfig(dataset_root=root, profile=profile, out=out, teacher=teacher), workers=workers, batch_size=batch_size, progress=False).build()
+def _build(
+    root: Path,
+    profile: DatasetProfile,
+    out: Path,
+    workers: int = 2,
+    teacher: TeacherSpec = TeacherSpec("sim_depth"),
+    batch_size: int | None = None,
+) -> BuildReport:
+    return LocalExecutor(
+        BuildConfig(dataset_root=root, profile=profile, out=out, teacher=teacher), workers=workers, batch_size=batch_size, progress=False
+    ).build()
 
 
 def _aggregate(root: Path, big: Path, copies: int) -> Path:
     from lerobot.datasets.aggregate import aggregate_datasets
 
-    aggregate_datasets(repo_ids=[f"local/copy{k}" for k in range(copies)], aggr_repo_id="local/aggregated", roots=[root] * copies, aggr_root=big)
+    aggregate_datasets(
+        repo_ids=[f"local/copy{k}" for k in range(copies)], aggr_repo_id="local/aggregated", roots=[root] * copies, aggr_root=big
+    )
     return big
 
 
@@ -78,7 +89,13 @@ def throughput(big: Path, root: Path, profile: DatasetProfile, repeats: int = 1)
             builds.append((large.frames - large.first_shard_frames) / (large.elapsed_s - large.first_shard_s))
             decodes.append(decode_only(root, profile))
     build_fps, decode_fps = float(np.mean(builds)), float(np.mean(decodes))
-    return {"build_rows_per_s": build_fps, "decode_only_rows_per_s": decode_fps, "ratio": build_fps / decode_fps, "repeats": repeats, "workers": 2}
+    return {
+        "build_rows_per_s": build_fps,
+        "decode_only_rows_per_s": decode_fps,
+        "ratio": build_fps / decode_fps,
+        "repeats": repeats,
+        "workers": 2,
+    }
 
 
 def teacher_feed(big: Path, profile: DatasetProfile, batch_size: int = 32) -> dict:
@@ -139,7 +156,11 @@ def _peak_pss_mib(dataset: Path, out: Path) -> float:
     process tree, sampled every 0.1 s."""
     import psutil
 
-    proc = subprocess.Popen([sys.executable, "-m", "pipeline.cli", "build", "--dataset", str(dataset), "--out", str(out), "--quiet", "--workers", "2"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "pipeline.cli", "build", "--dataset", str(dataset), "--out", str(out), "--quiet", "--workers", "2"],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
     root, peak = psutil.Process(proc.pid), 0
     while proc.poll() is None:
         total = 0

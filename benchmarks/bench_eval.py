@@ -179,7 +179,9 @@ def main() -> None:
     with FakeServer(KnownActions(horizon=8)) as server, tempfile.TemporaryDirectory() as tmp:
         for clients in (1, 2):
             result[f"clients_{clients}"] = compare_loops(clients, args.trials, args.steps, server.url, Path(tmp))
-    result["trials_per_min_ratio_2_vs_1_clients"] = result["clients_2"]["now"]["trials_per_min"] / result["clients_1"]["now"]["trials_per_min"]
+    result["trials_per_min_ratio_2_vs_1_clients"] = (
+        result["clients_2"]["now"]["trials_per_min"] / result["clients_1"]["now"]["trials_per_min"]
+    )
     result["loop_step_vs_rgb_step"] = result["clients_1"]["now"]["ms_per_policy_step"]["env_step"] / result["step"]["rgb_ms"]
     result["full_protocol"] = full_protocol_estimate(result["clients_1"]["now"])
     print(result)

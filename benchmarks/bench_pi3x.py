@@ -102,14 +102,15 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "torch": torch.__version__,
         "rows": rows,
     }
-    print(f"pi3X predict_raw, {args.config} config, {device_name}, {result['dtype']}, "
-          f"{SIZE}x{SIZE}, {flops / 1e9:.1f} GFLOP/frame (counted)\n")
+    print(
+        f"pi3X predict_raw, {args.config} config, {device_name}, {result['dtype']}, "
+        f"{SIZE}x{SIZE}, {flops / 1e9:.1f} GFLOP/frame (counted)\n"
+    )
     print("| batch | s/batch | frames/s | TFLOP/s | of peak |")
     print("|---:|---:|---:|---:|---:|")
     for row in rows:
         peak = f"{row['fraction_of_peak']:.1%}" if "fraction_of_peak" in row else "n/a"
-        print(f"| {row['batch_size']} | {row['seconds_per_batch']:.3f} | {row['frames_per_s']:.2f} "
-              f"| {row['tflops']:.3f} | {peak} |")
+        print(f"| {row['batch_size']} | {row['seconds_per_batch']:.3f} | {row['frames_per_s']:.2f} | {row['tflops']:.3f} | {peak} |")
     write_json(args.json, result)
     return result
 

@@ -38,7 +38,14 @@ def compare(root: Path, profile, workers: int = 2, shard_size: int = 16, repeats
     finally:
         ray.shutdown()
     result = {f"frames_per_s_{name}": float(np.mean(r)) for name, r in rates.items()}
-    result.update({"ratio": result["frames_per_s_ray"] / result["frames_per_s_local"], "workers": workers, "shard_size": shard_size, "repeats": repeats})
+    result.update(
+        {
+            "ratio": result["frames_per_s_ray"] / result["frames_per_s_local"],
+            "workers": workers,
+            "shard_size": shard_size,
+            "repeats": repeats,
+        }
+    )
     return result
 
 

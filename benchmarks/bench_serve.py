@@ -49,14 +49,32 @@ def observation(cameras: list[str], state_dim: int, i: int) -> Observation:
     pose[:3, 3] = rng.normal(size=3)
     return Observation(
         images={c: rng.integers(0, 256, (SIZE, SIZE, 3), dtype=np.uint8) for c in cameras},
-        intrinsics={c: K for c in cameras}, extrinsics={c: pose for c in cameras},
-        state=rng.normal(size=state_dim).astype(np.float32), prompt=f"put the bowl on plate {i}",
+        intrinsics={c: K for c in cameras},
+        extrinsics={c: pose for c in cameras},
+        state=rng.normal(size=state_dim).astype(np.float32),
+        prompt=f"put the bowl on plate {i}",
     )
 
 
 def train_small_policy(cache: Path, out: Path) -> Path:
-    cmd = [sys.executable, "-m", "trainer.cli", "--cache", str(cache), "--out", str(out), "--stage1-steps", "1", "--stage2-steps", "0",
-           "--batch-size", "2", "--workers", "0", "--quiet"]
+    cmd = [
+        sys.executable,
+        "-m",
+        "trainer.cli",
+        "--cache",
+        str(cache),
+        "--out",
+        str(out),
+        "--stage1-steps",
+        "1",
+        "--stage2-steps",
+        "0",
+        "--batch-size",
+        "2",
+        "--workers",
+        "0",
+        "--quiet",
+    ]
     subprocess.run(cmd, check=True, cwd=REPO, stdout=subprocess.DEVNULL)
     return out
 
@@ -64,8 +82,14 @@ def train_small_policy(cache: Path, out: Path) -> Path:
 class Server:
     def __init__(self, policy: Path, threads: int, *extra: str):
         env = {**os.environ, "PYTHONPATH": str(REPO), "OMP_NUM_THREADS": str(threads)}
-        self.proc = subprocess.Popen([sys.executable, "-m", "serving.cli", "--policy", str(policy), "--port", "0", *extra],
-                                     cwd=REPO, stderr=subprocess.PIPE, stdout=subprocess.DEVNULL, text=True, env=env)
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "serving.cli", "--policy", str(policy), "--port", "0", *extra],
+            cwd=REPO,
+            stderr=subprocess.PIPE,
+            stdout=subprocess.DEVNULL,
+            text=True,
+            env=env,
+        )
         deadline = time.monotonic() + 600
         while time.monotonic() < deadline:
             line = self.proc.stderr.readline()
@@ -108,8 +132,13 @@ def load(url: str, clients: int, requests: int, observations: list[dict]) -> dic
     for conn in connections:
         conn.close()
     ms = np.array(latencies) * 1000.0
-    return {"requests_per_s": len(latencies) / wall, "p50_ms": float(np.percentile(ms, 50)), "p99_ms": float(np.percentile(ms, 99)),
-            "mean_batch_size": float(np.mean(batch_sizes)), "requests": len(latencies)}
+    return {
+        "requests_per_s": len(latencies) / wall,
+        "p50_ms": float(np.percentile(ms, 50)),
+        "p99_ms": float(np.percentile(ms, 99)),
+        "mean_batch_size": float(np.mean(batch_sizes)),
+        "requests": len(latencies),
+    }
 
 
 def serialisation(policy_dir: Path, iters: int) -> dict:
@@ -140,8 +169,15 @@ def serialisation(policy_dir: Path, iters: int) -> dict:
             policy.infer_batch(eight[:b], [1] * b)
             per_obs[b].append((time.perf_counter() - t0) / b)
     batch1_ms, batch8_ms = 1000 * statistics.median(per_obs[1]), 1000 * statistics.median(per_obs[8])
-    return {"message_bytes": len(data), "pack_unpack_decode_ms": codec_ms, "forward_ms": forward_ms, "ratio": codec_ms / forward_ms,
-            "forward_ms_per_observation_batch1": batch1_ms, "forward_ms_per_observation_batch8": batch8_ms, "batch8_over_batch1_per_observation": batch8_ms / batch1_ms}
+    return {
+        "message_bytes": len(data),
+        "pack_unpack_decode_ms": codec_ms,
+        "forward_ms": forward_ms,
+        "ratio": codec_ms / forward_ms,
+        "forward_ms_per_observation_batch1": batch1_ms,
+        "forward_ms_per_observation_batch8": batch8_ms,
+        "batch8_over_batch1_per_observation": batch8_ms / batch1_ms,
+    }
 
 
 def main() -> None:
@@ -166,16 +202,24 @@ def main() -> None:
 
                 cache = build_cache(args.dataset, Path(tmp) / "cache")
             policy = train_small_policy(cache, Path(tmp) / "run")
-        result: dict = {"machine": f"{os.cpu_count()} CPU cores", "load_average_at_start": os.getloadavg()[0], "torch_threads": args.threads,
-                        "image_px": SIZE, "window_ms": args.window_ms, "requests_per_client": args.requests}
+        result: dict = {
+            "machine": f"{os.cpu_count()} CPU cores",
+            "load_average_at_start": os.getloadavg()[0],
+            "torch_threads": args.threads,
+            "image_px": SIZE,
+            "window_ms": args.window_ms,
+            "requests_per_client": args.requests,
+        }
         import torch
 
         torch.set_num_threads(args.threads)
         result["serialisation"] = serialisation(policy, args.serialisation_iters)
         print(f"serialisation: {result['serialisation']}", file=sys.stderr, flush=True)
 
-        servers = {"unbatched": Server(policy, args.threads, "--max-batch", "1"),
-                   "batched": Server(policy, args.threads, "--batch-window-ms", str(args.window_ms), "--max-batch", "16")}
+        servers = {
+            "unbatched": Server(policy, args.threads, "--max-batch", "1"),
+            "batched": Server(policy, args.threads, "--batch-window-ms", str(args.window_ms), "--max-batch", "16"),
+        }
         try:
             with PolicyClient(servers["batched"].url) as probe:
                 meta = probe.metadata
@@ -199,16 +243,27 @@ def main() -> None:
 
 
 def table(result: dict) -> str:
-    lines = ["| clients | unbatched req/s | p50 ms | p99 ms | batched req/s | p50 ms | p99 ms | mean batch | batched / unbatched |", "|---|---|---|---|---|---|---|---|---|"]
+    lines = [
+        "| clients | unbatched req/s | p50 ms | p99 ms | batched req/s | p50 ms | p99 ms | mean batch | batched / unbatched |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
     for r in result["rows"]:
         u, b = r["unbatched"], r["batched"]
-        lines.append(f"| {r['clients']} | {u['requests_per_s']:.2f} | {u['p50_ms']:.0f} | {u['p99_ms']:.0f} | {b['requests_per_s']:.2f} | {b['p50_ms']:.0f} | {b['p99_ms']:.0f} | {b['mean_batch_size']:.2f} | {r['throughput_ratio']:.2f} |")
+        lines.append(
+            f"| {r['clients']} | {u['requests_per_s']:.2f} | {u['p50_ms']:.0f} | {u['p99_ms']:.0f} | {b['requests_per_s']:.2f} | {b['p50_ms']:.0f} | {b['p99_ms']:.0f} | {b['mean_batch_size']:.2f} | {r['throughput_ratio']:.2f} |"
+        )
     s = result["serialisation"]
-    lines.append(f"\nload average {result['load_average_at_start']:.1f} at the start, {result['load_average_at_end']:.1f} at the end; torch threads {result['torch_threads']}")
-    lines.append(f"serialisation of a two-camera {result['image_px']} px observation ({s['message_bytes']} bytes): pack+unpack+decode {s['pack_unpack_decode_ms']:.2f} ms, "
-                 f"forward {s['forward_ms']:.1f} ms, ratio {s['ratio']:.4f}")
-    lines.append(f"forward per observation in process: batch 1 {s['forward_ms_per_observation_batch1']:.1f} ms, batch 8 {s['forward_ms_per_observation_batch8']:.1f} ms "
-                 f"(ratio {s['batch8_over_batch1_per_observation']:.2f}: what batching can save at most)")
+    lines.append(
+        f"\nload average {result['load_average_at_start']:.1f} at the start, {result['load_average_at_end']:.1f} at the end; torch threads {result['torch_threads']}"
+    )
+    lines.append(
+        f"serialisation of a two-camera {result['image_px']} px observation ({s['message_bytes']} bytes): pack+unpack+decode {s['pack_unpack_decode_ms']:.2f} ms, "
+        f"forward {s['forward_ms']:.1f} ms, ratio {s['ratio']:.4f}"
+    )
+    lines.append(
+        f"forward per observation in process: batch 1 {s['forward_ms_per_observation_batch1']:.1f} ms, batch 8 {s['forward_ms_per_observation_batch8']:.1f} ms "
+        f"(ratio {s['batch8_over_batch1_per_observation']:.2f}: what batching can save at most)"
+    )
     return "\n".join(lines)
 
 

@@ -28,8 +28,8 @@ from pipeline.build import BuildConfig, create_skeleton, open_for_build
 from pipeline.convert import convert_batch
 from pipeline.datasets import resolve_dataset
 from pipeline.executors.slots import SlotLayout, Slots
-from pipeline.sources.lerobot_source import LeRobotSource
 from pipeline.record import ShardRecord
+from pipeline.sources.lerobot_source import LeRobotSource
 from pipeline.steps import build_steps
 from pipeline.writer import to_float16
 
@@ -74,7 +74,10 @@ def stage_costs(root: Path, profile, shard_size: int = 64) -> dict:
                 batch = add("decode rgb + depth, pyav", lambda: read.source.read(start, stop, with_depth=True))
                 cams = list(batch.cameras.values())
                 add("convert: rgb resize", lambda: [resize_rgb(x, RESOLUTION) for c in cams for x in c.rgb])
-                add("convert: depth resize + float32", lambda: [resize_nearest(x, RESOLUTION).astype(np.float32) for c in cams for x in c.depth])
+                add(
+                    "convert: depth resize + float32",
+                    lambda: [resize_nearest(x, RESOLUTION).astype(np.float32) for c in cams for x in c.depth],
+                )
                 add("convert (all)", lambda: convert_batch(batch, profile, read.output_transform, RESOLUTION))
                 [item] = read([ShardRecord.todo(shard, start, stop)])
                 targets = add("teacher sim_depth", lambda: teacher.batching.teacher.predict(item.teacher_batch()))
@@ -83,16 +86,36 @@ def stage_costs(root: Path, profile, shard_size: int = 64) -> dict:
                 add("write: float16 cast", lambda: to_float16(targets))
                 add("write: rgb to channels-first", lambda: np.ascontiguousarray(item.rgb.transpose(0, 1, 4, 2, 3)))
                 add("write: targets compress + store", lambda: cache.array("targets").__setitem__(slice(start, stop), to_float16(targets)))
-                add("write: rgb compress + store", lambda: cache.array("rgb").__setitem__(slice(start, stop), np.ascontiguousarray(item.rgb.transpose(0, 1, 4, 2, 3))))
+                add(
+                    "write: rgb compress + store",
+                    lambda: cache.array("rgb").__setitem__(slice(start, stop), np.ascontiguousarray(item.rgb.transpose(0, 1, 4, 2, 3))),
+                )
                 item.targets = targets
                 add("write (all, with fsync and the done mark)", lambda: write([item]))
         finally:
             slots.close()
     per_row = {name: 1000 * seconds / rows for name, seconds in acc.items()}
-    before = per_row["decode rgb + depth, lerobot"] + per_row["convert (all)"] + per_row["teacher sim_depth"] + per_row["write (all, with fsync and the done mark)"] + per_row["hand-off, pickled through a pipe (frames + targets)"]
-    after = per_row["decode rgb + depth, pyav"] + per_row["convert (all)"] + per_row["teacher sim_depth"] + per_row["write (all, with fsync and the done mark)"] + per_row["hand-off, shared-memory slot (frames + targets)"]
+    before = (
+        per_row["decode rgb + depth, lerobot"]
+        + per_row["convert (all)"]
+        + per_row["teacher sim_depth"]
+        + per_row["write (all, with fsync and the done mark)"]
+        + per_row["hand-off, pickled through a pipe (frames + targets)"]
+    )
+    after = (
+        per_row["decode rgb + depth, pyav"]
+        + per_row["convert (all)"]
+        + per_row["teacher sim_depth"]
+        + per_row["write (all, with fsync and the done mark)"]
+        + per_row["hand-off, shared-memory slot (frames + targets)"]
+    )
     # A GPU teacher (pi3X) takes RGB only: the host's work per row is decode rgb, convert, write, hand-off.
-    host_gpu_build = per_row["decode rgb, pyav"] + per_row["convert: rgb resize"] + per_row["write (all, with fsync and the done mark)"] + per_row["hand-off, shared-memory slot (frames + targets)"]
+    host_gpu_build = (
+        per_row["decode rgb, pyav"]
+        + per_row["convert: rgb resize"]
+        + per_row["write (all, with fsync and the done mark)"]
+        + per_row["hand-off, shared-memory slot (frames + targets)"]
+    )
     return {
         "cpu_ms_per_row": per_row,
         "sim_depth_total_before": before,

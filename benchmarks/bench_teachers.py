@@ -41,8 +41,13 @@ def teacher_options(name: str, size: str | None) -> dict[str, Any]:
 def frames(count: int) -> TeacherBatch:
     rng = np.random.default_rng(0)
     K = np.array([[SIZE, 0.0, SIZE / 2], [0.0, SIZE, SIZE / 2], [0.0, 0.0, 1.0]])
-    return TeacherBatch(rgb=rng.integers(0, 256, (count, 1, SIZE, SIZE, 3), dtype=np.uint8), K=np.broadcast_to(K, (count, 1, 3, 3)).copy(),
-                        depth=None, valid=np.ones((count, 1), bool), c2w=np.broadcast_to(np.eye(4), (count, 1, 4, 4)).copy())
+    return TeacherBatch(
+        rgb=rng.integers(0, 256, (count, 1, SIZE, SIZE, 3), dtype=np.uint8),
+        K=np.broadcast_to(K, (count, 1, 3, 3)).copy(),
+        depth=None,
+        valid=np.ones((count, 1), bool),
+        c2w=np.broadcast_to(np.eye(4), (count, 1, 4, 4)).copy(),
+    )
 
 
 def _sync(device: str) -> None:
@@ -75,18 +80,27 @@ def bench_one(spec: str, device: str, batch_sizes: list[int] | None, iters: int,
         rows.append({"batch_size": b, "seconds_per_batch": seconds, "frames_per_s": b / seconds})
         print(f"{spec:>18}  batch {b:>3}: {b / seconds:8.3f} frames/s", flush=True)
     config = teacher.info.config
-    return {"teacher": spec, "parameters": params, "compute_dtype": config.get("compute_dtype"), "rows": rows,
-            "config": {k: config[k] for k in ("preset", "resolution", "num_tokens") if k in config}}
+    return {
+        "teacher": spec,
+        "parameters": params,
+        "compute_dtype": config.get("compute_dtype"),
+        "rows": rows,
+        "config": {k: config[k] for k in ("preset", "resolution", "num_tokens") if k in config},
+    }
 
 
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--teachers", default="pi3x,da3:small,da3:base,da3:large,da3:giant,moge2:vits-normal,moge2:vitb-normal,moge2:vitl-normal")
+    parser.add_argument(
+        "--teachers", default="pi3x,da3:small,da3:base,da3:large,da3:giant,moge2:vits-normal,moge2:vitb-normal,moge2:vitl-normal"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--batch-sizes", default="1,4", help="comma-separated, or 'probe'")
     parser.add_argument("--iters", type=int, default=2)
     parser.add_argument("--warmup", type=int, default=1)
-    parser.add_argument("--threads", type=int, default=None, help="torch.set_num_threads for CPU runs (1 on a machine that is busy otherwise)")
+    parser.add_argument(
+        "--threads", type=int, default=None, help="torch.set_num_threads for CPU runs (1 on a machine that is busy otherwise)"
+    )
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     if args.threads:
@@ -94,7 +108,11 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     batch_sizes = None if args.batch_sizes == "probe" else [int(b) for b in args.batch_sizes.split(",")]
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"cpu ({torch.get_num_threads()} threads)"
     results = {
-        "device": device_name, "image_size": SIZE, "iters": args.iters, "warmup": args.warmup, "torch": torch.__version__,
+        "device": device_name,
+        "image_size": SIZE,
+        "iters": args.iters,
+        "warmup": args.warmup,
+        "torch": torch.__version__,
         "teachers": [bench_one(spec, args.device, batch_sizes, args.iters, args.warmup) for spec in args.teachers.split(",")],
     }
     if args.json:

@@ -61,8 +61,13 @@ def _identity(batch):
 
 
 def cache_loader(data: CacheTrainingDataset, batches: list[list[int]], workers: int):
-    return torch.utils.data.DataLoader(data, batch_sampler=_Batches(batches), collate_fn=_identity, num_workers=workers,
-                                       worker_init_fn=_blosc_single_thread if workers else None)
+    return torch.utils.data.DataLoader(
+        data,
+        batch_sampler=_Batches(batches),
+        collate_fn=_identity,
+        num_workers=workers,
+        worker_init_fn=_blosc_single_thread if workers else None,
+    )
 
 
 def _blosc_single_thread(_):
@@ -77,8 +82,11 @@ def lerobot_dataset(data: CacheTrainingDataset, chunk_size: int):
 
     fps = data.spec.fps
     ds = LeRobotDataset(
-        data.attrs["dataset"].get("repo_id") or "local/dataset", root=data.dataset_root, download_videos=False,
-        video_backend="pyav", delta_timestamps={"action": [k / fps for k in range(chunk_size)]},
+        data.attrs["dataset"].get("repo_id") or "local/dataset",
+        root=data.dataset_root,
+        download_videos=False,
+        video_backend="pyav",
+        delta_timestamps={"action": [k / fps for k in range(chunk_size)]},
     )
     keep = {c["rgb_key"] for c in data.attrs["dataset"]["profile"]["cameras"]}
     for key in [k for k, ft in ds.meta.info.features.items() if ft["dtype"] in ("video", "image") and k not in keep]:
@@ -144,7 +152,9 @@ def main(argv: list[str] | None = None) -> dict:
         for workers in [int(w) for w in args.workers.split(",")]:
             totals = {"cache": [0, 0.0, 0.0], "lerobot": [0, 0.0, 0.0]}
             for r in range(args.rounds):
-                batches = [batch_rows(data.rows, args.batch_size, args.seed, r * (per_round + 1) + k).tolist() for k in range(per_round + 1)]
+                batches = [
+                    batch_rows(data.rows, args.batch_size, args.seed, r * (per_round + 1) + k).tolist() for k in range(per_round + 1)
+                ]
                 for name, loader in (("cache", cache_loader(data, batches, workers)), ("lerobot", lerobot_loader(ds, batches, workers))):
                     n, wall, cpu = timed(loader, len(batches))
                     for i, x in enumerate((n, wall, cpu)):
@@ -152,10 +162,18 @@ def main(argv: list[str] | None = None) -> dict:
             per_worker = max(1, workers)
             rate = {k: n / s / per_worker for k, (n, s, _) in totals.items()}
             per_cpu = {k: n / c for k, (n, _, c) in totals.items()}
-            rows.append({"workers": workers, "cache_samples_per_s": rate["cache"], "lerobot_samples_per_s": rate["lerobot"],
-                         "ratio": rate["cache"] / rate["lerobot"], "cache_samples_per_cpu_s": per_cpu["cache"],
-                         "lerobot_samples_per_cpu_s": per_cpu["lerobot"], "ratio_cpu": per_cpu["cache"] / per_cpu["lerobot"],
-                         "samples": totals["cache"][0]})
+            rows.append(
+                {
+                    "workers": workers,
+                    "cache_samples_per_s": rate["cache"],
+                    "lerobot_samples_per_s": rate["lerobot"],
+                    "ratio": rate["cache"] / rate["lerobot"],
+                    "cache_samples_per_cpu_s": per_cpu["cache"],
+                    "lerobot_samples_per_cpu_s": per_cpu["lerobot"],
+                    "ratio_cpu": per_cpu["cache"] / per_cpu["lerobot"],
+                    "samples": totals["cache"][0],
+                }
+            )
 
     result = {
         "cache": str(args.cache or f"temporary cache of {args.dataset}"),
@@ -169,13 +187,19 @@ def main(argv: list[str] | None = None) -> dict:
         "ratio": min(r["ratio"] for r in rows),
         "torch": torch.__version__,
     }
-    print(f"training-time loading, {len(data.rows)} frames x {data.spec.num_views} views, batch {args.batch_size}, "
-          f"{'cache rgb' if data.has_rgb else 'cache without rgb (frames decoded)'}; samples/s per worker\n")
-    print("| workers | cache (frames + targets, all views) | LeRobot loader (same frames) | ratio | per CPU-second: cache / LeRobot | ratio |")
+    print(
+        f"training-time loading, {len(data.rows)} frames x {data.spec.num_views} views, batch {args.batch_size}, "
+        f"{'cache rgb' if data.has_rgb else 'cache without rgb (frames decoded)'}; samples/s per worker\n"
+    )
+    print(
+        "| workers | cache (frames + targets, all views) | LeRobot loader (same frames) | ratio | per CPU-second: cache / LeRobot | ratio |"
+    )
     print("|---:|---:|---:|---:|---:|---:|")
     for r in rows:
-        print(f"| {r['workers']} | {r['cache_samples_per_s']:.0f} | {r['lerobot_samples_per_s']:.0f} | {r['ratio']:.1f}x "
-              f"| {r['cache_samples_per_cpu_s']:.0f} / {r['lerobot_samples_per_cpu_s']:.0f} | {r['ratio_cpu']:.1f}x |")
+        print(
+            f"| {r['workers']} | {r['cache_samples_per_s']:.0f} | {r['lerobot_samples_per_s']:.0f} | {r['ratio']:.1f}x "
+            f"| {r['cache_samples_per_cpu_s']:.0f} / {r['lerobot_samples_per_cpu_s']:.0f} | {r['ratio_cpu']:.1f}x |"
+        )
     write_json(args.json, result)
     return result
 

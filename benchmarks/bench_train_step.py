@@ -101,7 +101,9 @@ def main(argv: list[str] | None = None) -> dict:
 
     def step(policy, optimizer, points: bool) -> None:
         out = policy(batch, with_points=points)
-        loss = action_loss(out.action_errors, batch["action_is_pad"]) + (gated_distillation_loss(out.points, batch["targets"], batch["valid"]) if points else 0.0)
+        loss = action_loss(out.action_errors, batch["action_is_pad"]) + (
+            gated_distillation_loss(out.points, batch["targets"], batch["valid"]) if points else 0.0
+        )
         optimizer.zero_grad(set_to_none=True)
         loss.backward()
         optimizer.step()
@@ -133,13 +135,17 @@ def main(argv: list[str] | None = None) -> dict:
         "ratio_full_wall": med["full"]["wall_s"] / med["plain"]["wall_s"],
         "torch": torch.__version__,
     }
-    print(f"small policy training step, recipe {recipe.name}, batch {batch_size} x {spec.num_views} views, "
-          f"{args.threads} thread(s), median of {args.steps} interleaved steps\n")
+    print(
+        f"small policy training step, recipe {recipe.name}, batch {batch_size} x {spec.num_views} views, "
+        f"{args.threads} thread(s), median of {args.steps} interleaved steps\n"
+    )
     print("| plain ms (cpu / wall) | +geometry ms | geometry / plain (cpu / wall) | +geometry +point head ms | full / plain (cpu / wall) |")
     print("|---:|---:|---:|---:|---:|")
     ms = {n: f"{1e3 * med[n]['cpu_s']:.0f} / {1e3 * med[n]['wall_s']:.0f}" for n in med}
-    print(f"| {ms['plain']} | {ms['geometry']} | {result['ratio']:.3f} / {result['ratio_wall']:.3f} | {ms['full']} "
-          f"| {result['ratio_full']:.3f} / {result['ratio_full_wall']:.3f} |")
+    print(
+        f"| {ms['plain']} | {ms['geometry']} | {result['ratio']:.3f} / {result['ratio_wall']:.3f} | {ms['full']} "
+        f"| {result['ratio_full']:.3f} / {result['ratio_full_wall']:.3f} |"
+    )
     write_json(args.json, result)
     return result
 

@@ -29,7 +29,10 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "serve": ("benchmarks.bench_serve", ["--dataset", "{dataset}"]),
     "checksums": ("benchmarks.bench_checksums", ["--dataset", "{dataset}"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
-    "teachers": ("benchmarks.bench_teachers", ["--device", "cpu", "--batch-sizes", "1,4", "--iters", "1", "--warmup", "0", "--threads", "1"]),
+    "teachers": (
+        "benchmarks.bench_teachers",
+        ["--device", "cpu", "--batch-sizes", "1,4", "--iters", "1", "--warmup", "0", "--threads", "1"],
+    ),
 }
 
 
@@ -62,49 +65,138 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
     stages = get("stages", "stages", "cpu_ms_per_row") or {}
     for name, ms in stages.items():
         add(f"CPU ms/row: {name}", ms, "one process, CPU time (decoder threads included), every shard of the dataset")
-    add("CPU ms/row sim_depth build, before -> after", get("stages", "stages", "sim_depth_total_before"), "lerobot decode + pickled hand-offs", "{:.1f}")
+    add(
+        "CPU ms/row sim_depth build, before -> after",
+        get("stages", "stages", "sim_depth_total_before"),
+        "lerobot decode + pickled hand-offs",
+        "{:.1f}",
+    )
     add("  after", get("stages", "stages", "sim_depth_total_after"), "PyAV decode + shared-memory hand-offs", "{:.1f}")
-    add("CPU ms/row with an RGB-only GPU teacher", get("stages", "stages", "rgb_teacher_host_ms_per_row"), "decode rgb + resize + write + hand-off", "{:.1f}")
-    add("cores an H100 pi3X build needs", get("stages", "stages", "h100_cores"), "that CPU cost x 450 rows/s (900 view-frames/s, 2 views), under 5% teacher waiting", "{:.1f}")
-    add("build / decode-only rows/s", get("build", "throughput", "ratio"), "sim_depth build (2 workers, dataset x4, first shard written to the last) vs plain PyAV over the same files, threads on")
+    add(
+        "CPU ms/row with an RGB-only GPU teacher",
+        get("stages", "stages", "rgb_teacher_host_ms_per_row"),
+        "decode rgb + resize + write + hand-off",
+        "{:.1f}",
+    )
+    add(
+        "cores an H100 pi3X build needs",
+        get("stages", "stages", "h100_cores"),
+        "that CPU cost x 450 rows/s (900 view-frames/s, 2 views), under 5% teacher waiting",
+        "{:.1f}",
+    )
+    add(
+        "build / decode-only rows/s",
+        get("build", "throughput", "ratio"),
+        "sim_depth build (2 workers, dataset x4, first shard written to the last) vs plain PyAV over the same files, threads on",
+    )
     add("build rows/s", get("build", "throughput", "build_rows_per_s"), "local executor, 2 workers, 2 cameras", "{:.1f}")
     for rate, frac in (get("build", "teacher", "waiting_fraction") or {}).items():
         add(f"stand-in teacher at {rate} view-frames/s: waiting", frac, "fraction of its time with no input (2 workers, RGB only)")
-    add("highest listed R with < 5% waiting", get("build", "teacher", "highest_listed_rate_under_5pct_waiting"), "of 100, 250, 500, 1000 view-frames/s", "{}")
-    add("feed rate, 2 workers (view-frames/s)", get("build", "teacher", "feed_view_frames_per_s_2_workers"), "stand-in that never waits", "{:.0f}")
+    add(
+        "highest listed R with < 5% waiting",
+        get("build", "teacher", "highest_listed_rate_under_5pct_waiting"),
+        "of 100, 250, 500, 1000 view-frames/s",
+        "{}",
+    )
+    add(
+        "feed rate, 2 workers (view-frames/s)",
+        get("build", "teacher", "feed_view_frames_per_s_2_workers"),
+        "stand-in that never waits",
+        "{:.0f}",
+    )
     add("stage processes, 2 workers / 1 worker", get("build", "teacher", "scaling_2_over_1"), "same, 1 and 2 CPU workers")
-    add("cache bytes / float32 targets", get("build", "size", "ratio"), "stored `targets` bytes per view-frame vs 4 x 4 x 224 x 224", "{:.3f}")
+    add(
+        "cache bytes / float32 targets",
+        get("build", "size", "ratio"),
+        "stored `targets` bytes per view-frame vs 4 x 4 x 224 x 224",
+        "{:.3f}",
+    )
     for ch, v in (get("build", "size", "per_channel_ratio_vs_float32") or {}).items():
         add(f"  channel {ch} / float32", v, "that channel alone, cache codec, sampled frames", "{:.3f}")
-    add("peak memory 4x / 1x frames", get("build", "memory", "ratio"), "summed PSS of the build's processes; dataset aggregated 4x with lerobot")
+    add(
+        "peak memory 4x / 1x frames",
+        get("build", "memory", "ratio"),
+        "summed PSS of the build's processes; dataset aggregated 4x with lerobot",
+    )
     add("Ray / local executor frames/s", get("ray", "ray", "ratio"), "same data, 2 workers, one Ray session, start-up included")
     add("cache loading / LeRobot loader", get("train_loading", "ratio"), "samples/s per worker, same frames")
     add("small policy step: with / without geometry", get("train_step", "ratio"), "same run, CPU")
     for clients in (1, 2):
-        add(f"eval trials/min, {clients} client{'s' if clients > 1 else ''}: now / previous loop",
+        add(
+            f"eval trials/min, {clients} client{'s' if clients > 1 else ''}: now / previous loop",
             get("eval", f"clients_{clients}", "trials_per_min_ratio_now_vs_previous"),
-            "same LIBERO trials cut to 120 steps, chunks of 8 executing 5; previous: every step renders RGB + depth, hard resets")
+            "same LIBERO trials cut to 120 steps, chunks of 8 executing 5; previous: every step renders RGB + depth, hard resets",
+        )
     add("eval trials/min: 2 clients / 1 client", get("eval", "trials_per_min_ratio_2_vs_1_clients"), "today's loop, same trials")
-    add("eval loop step / step rendering both cameras", get("eval", "loop_step_vs_rgb_step"), "env.step averaged over a trial (1 client) vs one rendering both cameras' RGB at 256")
-    add("eval trial start s, soft / hard reset", get("eval", "trial_start", "soft_s"), "reset, init state, 10 wait steps; hard (previous) "
-        + ("n/a" if get("eval", "trial_start", "hard_s") is None else f"{get('eval', 'trial_start', 'hard_s'):.2f} s"))
-    add("eval full protocol hours on 8 cores", get("eval", "full_protocol", "hours_on_8_cores"), "4 suites x 10 tasks x 50 trials, every trial to its limit", "{:.1f}")
+    add(
+        "eval loop step / step rendering both cameras",
+        get("eval", "loop_step_vs_rgb_step"),
+        "env.step averaged over a trial (1 client) vs one rendering both cameras' RGB at 256",
+    )
+    add(
+        "eval trial start s, soft / hard reset",
+        get("eval", "trial_start", "soft_s"),
+        "reset, init state, 10 wait steps; hard (previous) "
+        + ("n/a" if get("eval", "trial_start", "hard_s") is None else f"{get('eval', 'trial_start', 'hard_s'):.2f} s"),
+    )
+    add(
+        "eval full protocol hours on 8 cores",
+        get("eval", "full_protocol", "hours_on_8_cores"),
+        "4 suites x 10 tasks x 50 trials, every trial to its limit",
+        "{:.1f}",
+    )
     for row in get("serve", "rows") or []:
-        add(f"policy server, {row['clients']} clients: batched / unbatched req/s", row["throughput_ratio"],
+        add(
+            f"policy server, {row['clients']} clients: batched / unbatched req/s",
+            row["throughput_ratio"],
             f"small policy, CPU; batched {row['batched']['requests_per_s']:.2f} req/s (mean batch {row['batched']['mean_batch_size']:.2f}), "
-            f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms")
-    add("wire format / forward pass", get("serve", "serialisation", "ratio"), "pack + unpack + decode a two-camera 256 px observation vs one small-policy forward", "{:.4f}")
-    add("forward per observation, batch 8 / batch 1", get("serve", "serialisation", "batch8_over_batch1_per_observation"), "small policy, in process, CPU")
-    add("build with / without checksums", get("checksums", "build", "ratio"), "sim_depth build, format 2 vs the format 1 layout, alternating", "{:.3f}")
-    add("training read with / without checksum checks", get("checksums", "training_read", "ratio"), "CacheTrainingDataset batches, same cache, same rows", "{:.3f}")
-    add("verify frames/s, 1 worker", get("checksums", "verify", "workers_1_frames_per_s"), "every chunk of every shard read, checked, decoded", "{:.0f}")
+            f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms",
+        )
+    add(
+        "wire format / forward pass",
+        get("serve", "serialisation", "ratio"),
+        "pack + unpack + decode a two-camera 256 px observation vs one small-policy forward",
+        "{:.4f}",
+    )
+    add(
+        "forward per observation, batch 8 / batch 1",
+        get("serve", "serialisation", "batch8_over_batch1_per_observation"),
+        "small policy, in process, CPU",
+    )
+    add(
+        "build with / without checksums",
+        get("checksums", "build", "ratio"),
+        "sim_depth build, format 2 vs the format 1 layout, alternating",
+        "{:.3f}",
+    )
+    add(
+        "training read with / without checksum checks",
+        get("checksums", "training_read", "ratio"),
+        "CacheTrainingDataset batches, same cache, same rows",
+        "{:.3f}",
+    )
+    add(
+        "verify frames/s, 1 worker",
+        get("checksums", "verify", "workers_1_frames_per_s"),
+        "every chunk of every shard read, checked, decoded",
+        "{:.0f}",
+    )
     for row in get("pi3x", "rows") or []:
-        add(f"pi3x full frames/s, batch {row['batch_size']}", row["frames_per_s"], f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}", "{:.3f}")
+        add(
+            f"pi3x full frames/s, batch {row['batch_size']}",
+            row["frames_per_s"],
+            f"random weights, 224 x 224, {get('pi3x', 'device')}, {get('pi3x', 'dtype')}",
+            "{:.3f}",
+        )
     for teacher in get("teachers", "teachers") or []:
         native = ", ".join(f"{k} {v}" for k, v in teacher["config"].items() if k != "preset")
         for row in teacher["rows"]:
-            add(f"{teacher['teacher']} frames/s, batch {row['batch_size']}", row["frames_per_s"],
-                f"predict on 224 x 224 frames{f' ({native})' if native else ''}, random weights, {get('teachers', 'device')}, {teacher['compute_dtype']}", "{:.3f}")
+            add(
+                f"{teacher['teacher']} frames/s, batch {row['batch_size']}",
+                row["frames_per_s"],
+                f"predict on 224 x 224 frames{f' ({native})' if native else ''}, random weights, {get('teachers', 'device')}, {teacher['compute_dtype']}",
+                "{:.3f}",
+            )
     return out
 
 

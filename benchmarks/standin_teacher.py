@@ -60,7 +60,10 @@ def _plugin(needs_depth: bool) -> TeacherPlugin:
     return TeacherPlugin(
         name="fixed_rate_standin",
         description="a fixed-rate stand-in for a teacher on an accelerator (benchmarks)",
-        options=(TeacherOption("rate", "view-frames per second", default="1e9"), TeacherOption("stats_file", "where to write its busy and waiting seconds", kind="path")),
+        options=(
+            TeacherOption("rate", "view-frames per second", default="1e9"),
+            TeacherOption("stats_file", "where to write its busy and waiting seconds", kind="path"),
+        ),
         describe=lambda options, target: make(options, target).info,
         build=make,
         needs_depth=needs_depth,

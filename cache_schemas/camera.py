@@ -84,9 +84,7 @@ def transform_image(image: np.ndarray, transform: ImageTransform) -> np.ndarray:
     return np.ascontiguousarray(out)
 
 
-def transform_camera(
-    K: np.ndarray, c2w: np.ndarray, transform: ImageTransform, width: int, height: int
-) -> tuple[np.ndarray, np.ndarray]:
+def transform_camera(K: np.ndarray, c2w: np.ndarray, transform: ImageTransform, width: int, height: int) -> tuple[np.ndarray, np.ndarray]:
     """K and c2w of the image after `transform` (docs/design.md rule 3).
 
     A horizontal flip maps x -> W - x, so cx' = W - cx and the camera's x axis reverses:
@@ -209,9 +207,13 @@ def check_intrinsics(K: np.ndarray, what: str, image_size: tuple[int, int] | Non
     height, width = image_size
     lo, hi = FOCAL_RANGE
     fx, fy, cx, cy = K[..., 0, 0], K[..., 1, 1], K[..., 0, 2], K[..., 1, 2]
-    _refuse((fx < lo * width) | (fx > hi * width) | (fy < lo * height) | (fy > hi * height), first_row, what,
-            f"focal lengths (fx {np.min(fx):.4g}, fy {np.min(fy):.4g}) are outside {lo:g}-{hi:g} times the {width}x{height} image's sides: "
-            "not a camera (wrong units?)")
+    _refuse(
+        (fx < lo * width) | (fx > hi * width) | (fy < lo * height) | (fy > hi * height),
+        first_row,
+        what,
+        f"focal lengths (fx {np.min(fx):.4g}, fy {np.min(fy):.4g}) are outside {lo:g}-{hi:g} times the {width}x{height} image's sides: "
+        "not a camera (wrong units?)",
+    )
     _refuse((cx < 0) | (cx > width) | (cy < 0) | (cy > height), first_row, what, f"principal point is outside the {width}x{height} image")
 
 

@@ -48,13 +48,17 @@ def repair_command(cache_path: Path, attrs: dict[str, Any]) -> str:
 
 
 def damaged(cache_path: Path, attrs: dict[str, Any], array: str, shard: int, reason: str) -> DamagedCacheError:
-    return DamagedCacheError(f"cache {cache_path}: array '{array}' shard {shard} is damaged: {reason}; repair it with: {repair_command(cache_path, attrs)}")
+    return DamagedCacheError(
+        f"cache {cache_path}: array '{array}' shard {shard} is damaged: {reason}; repair it with: {repair_command(cache_path, attrs)}"
+    )
 
 
 def layout_of(cache_path: Path, name: str) -> ShardLayout:
     layout = ShardLayout.parse(Path(cache_path) / name)
     if layout is None:
-        raise CacheError(f"{cache_path}: array '{name}' is not stored in cache format 2's layout (sharded, crc32c on every chunk and shard index)")
+        raise CacheError(
+            f"{cache_path}: array '{name}' is not stored in cache format 2's layout (sharded, crc32c on every chunk and shard index)"
+        )
     return layout
 
 
@@ -121,7 +125,9 @@ def check_one_chunk_arrays(cache: Cache) -> None:
     threads: on a network file system the reads wait on latency, not on the CPU."""
     table_layout = layout_of(cache.path, CHECKSUMS)
     names = columns(cache)
-    small = [(a, layout) for a, layout in ((a, layout_of(cache.path, n)) for a, n in enumerate(names)) if layout.chunk_rows == layout.shard_rows]
+    small = [
+        (a, layout) for a, layout in ((a, layout_of(cache.path, n)) for a, n in enumerate(names)) if layout.chunk_rows == layout.shard_rows
+    ]
 
     def check(shard: int) -> None:
         table = read_table_shard(cache.path, cache.attrs, shard, table_layout)

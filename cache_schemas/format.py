@@ -319,7 +319,11 @@ def _validate_arrays(cache: Cache) -> None:
         if np.dtype(arr.dtype) != np.dtype(spec.dtype):
             raise CacheError(f"{cache.path}: array '{name}' has dtype {arr.dtype}, expected {spec.dtype}")
     names = list(expected)
-    if CHECKSUMS not in present or cache.array(CHECKSUMS).shape != (n, len(names)) or cache.group[CHECKSUMS].attrs.get(COLUMNS_ATTR) != names:
+    if (
+        CHECKSUMS not in present
+        or cache.array(CHECKSUMS).shape != (n, len(names))
+        or cache.group[CHECKSUMS].attrs.get(COLUMNS_ATTR) != names
+    ):
         raise CacheError(f"{cache.path}: the checksum table '{CHECKSUMS}' is missing or does not have one column per array")
     for name in [*names, CHECKSUMS]:
         layout_of(cache.path, name)  # raises unless stored with checksums, as format 2 is

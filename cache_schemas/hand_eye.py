@@ -77,4 +77,3 @@ class HandEye:
             "table": self.table,
             "table_sha256": self.table_sha256,
         }
-

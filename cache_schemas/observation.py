@@ -15,7 +15,6 @@ from typing import Any
 
 import numpy as np
 
-
 # Wire keys of simulator ground truth (a scripted policy's privileged input), kept in `privileged`.
 PRIVILEGED_PREFIX = "observation/privileged/"
 

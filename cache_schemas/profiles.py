@@ -95,10 +95,14 @@ class CameraProfile:
         twice = [pair for pair in (("intrinsics_key", "fixed_K"), ("extrinsics_key", "fixed_c2w")) if set(pair) <= set(own)]
         if len(sources) + bool(own) > 1 or twice:
             given = ", ".join(sources + own)
-            raise DatasetError(f"camera '{self.name}' has more than one calibration source ({given}); give one of: per-frame "
-                               f"features, fixed values, per_task, hand_eye (and for K and the pose, a feature or a fixed value, not both)")
+            raise DatasetError(
+                f"camera '{self.name}' has more than one calibration source ({given}); give one of: per-frame "
+                f"features, fixed values, per_task, hand_eye (and for K and the pose, a feature or a fixed value, not both)"
+            )
         if self.depth_key is not None and not (features[self.depth_key].get("info") or {}).get("is_depth_map"):
-            raise DatasetError(f"camera '{self.name}': depth_key '{self.depth_key}' is not a depth map (LeRobot's info.is_depth_map is not true)")
+            raise DatasetError(
+                f"camera '{self.name}': depth_key '{self.depth_key}' is not a depth map (LeRobot's info.is_depth_map is not true)"
+            )
         if self.hand_eye is not None:
             dim = int(np.prod(features[self.hand_eye.state_key].get("shape") or (0,)))
             if dim < self.hand_eye.state_dim_needed:
@@ -112,8 +116,9 @@ class CameraProfile:
             if self.extrinsics_key is None and self.fixed_c2w is None:
                 raise DatasetError(f"camera '{self.name}' has no camera pose (neither a per-frame feature nor fixed values)")
 
-    def to_pinhole_calibration(self, K_raw: np.ndarray, c2w_raw: np.ndarray, image_size: tuple[int, int],
-                               first_row: int) -> tuple[np.ndarray, np.ndarray]:
+    def to_pinhole_calibration(
+        self, K_raw: np.ndarray, c2w_raw: np.ndarray, image_size: tuple[int, int], first_row: int
+    ) -> tuple[np.ndarray, np.ndarray]:
         """Bring (n, 3, 3) K and (n, 4, 4) c2w of dataset rows first_row.. as stored by the source
         into the contract's pixel-centre and OpenCV-axes conventions, and check them against the
         (height, width) of the image they calibrate."""
@@ -252,8 +257,15 @@ def _parse_profile(path: Path, origin: str) -> DatasetProfile:
     repeated = sorted({n for n in names if names.count(n) > 1})
     if repeated:
         raise DatasetError(f"{where}: camera name(s) {', '.join(repeated)} given more than once")
-    return DatasetProfile(name=file.name or path.stem, cameras=cameras, version=file.version, origin=origin,
-                          sha256=hashlib.sha256(raw).hexdigest(), state_key=file.state_key, action_key=file.action_key)
+    return DatasetProfile(
+        name=file.name or path.stem,
+        cameras=cameras,
+        version=file.version,
+        origin=origin,
+        sha256=hashlib.sha256(raw).hexdigest(),
+        state_key=file.state_key,
+        action_key=file.action_key,
+    )
 
 
 def _parse_camera(data: dict[str, Any], folder: Path, where: str) -> CameraProfile:
@@ -303,11 +315,19 @@ def _parse_hand_eye(spec: dict[str, Any], folder: Path) -> HandEye:
 
 def _per_task(values: dict[str, Any], table: str | None, table_sha256: str | None) -> PerTask:
     entries = tuple(
-        TaskCamera(suite=t["suite"], task_id=int(t["task_id"]), instructions=tuple(t["instructions"]), K=_matrix(t["K"]), c2w=_matrix(t["c2w"]))
+        TaskCamera(
+            suite=t["suite"], task_id=int(t["task_id"]), instructions=tuple(t["instructions"]), K=_matrix(t["K"]), c2w=_matrix(t["c2w"])
+        )
         for t in values["tasks"]
     )
     suites = values.get("suites")
-    return PerTask(entries=entries, image_size=_pair(values["image_size"]), suites=tuple(suites) if suites else None, table=table, table_sha256=table_sha256)
+    return PerTask(
+        entries=entries,
+        image_size=_pair(values["image_size"]),
+        suites=tuple(suites) if suites else None,
+        table=table,
+        table_sha256=table_sha256,
+    )
 
 
 def _hand_eye(values: dict[str, Any], table: str | None, table_sha256: str | None) -> HandEye:
@@ -340,7 +360,7 @@ def recorder_profile(features: dict[str, Any]) -> DatasetProfile | None:
     for key in features:
         if not key.startswith(prefix):
             continue
-        cam = key[len(prefix):]
+        cam = key[len(prefix) :]
         intr, extr = RECORDER_INTRINSICS_KEY.format(camera=cam), RECORDER_EXTRINSICS_KEY.format(camera=cam)
         if intr not in features or extr not in features:
             continue

@@ -161,5 +161,11 @@ class CacheRows:
             try:
                 out[mine] = arr.oindex[unique][inverse]
             except Exception as exc:  # noqa: BLE001 -- zarr's crc32c check raises ValueError, blosc RuntimeError
-                raise damaged(self.cache_path, self._attrs, self.name, int(shard), f"zarr cannot read it ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})") from None
+                raise damaged(
+                    self.cache_path,
+                    self._attrs,
+                    self.name,
+                    int(shard),
+                    f"zarr cannot read it ({type(exc).__name__}: {str(exc).splitlines()[0][:120]})",
+                ) from None
         return out

@@ -48,14 +48,20 @@ class PerTask:
     def lookup(self, instruction: str, height: int, width: int) -> tuple[np.ndarray, np.ndarray]:
         """(K, c2w) of the task with this instruction, K for frames of (height, width)."""
         wanted = normalise_instruction(instruction)
-        found = [e for e in self.entries if (self.suites is None or e.suite in self.suites) and wanted in map(normalise_instruction, e.instructions)]
+        found = [
+            e
+            for e in self.entries
+            if (self.suites is None or e.suite in self.suites) and wanted in map(normalise_instruction, e.instructions)
+        ]
         where = f"calibration table '{self.table}'" + (f" (suites {', '.join(self.suites)})" if self.suites else "")
         if not found:
             raise DatasetError(f"task {instruction!r} is not in {where}; per-task calibration needs one of the table's instructions")
         distinct = _distinct_cameras(found)
         if len(distinct) > 1:
             tasks = ", ".join(f"{e.suite} task {e.task_id}" for e in found)
-            raise DatasetError(f"task {instruction!r} is ambiguous in {where}: it names {tasks}, whose cameras differ; restrict the profile's suites")
+            raise DatasetError(
+                f"task {instruction!r} is ambiguous in {where}: it names {tasks}, whose cameras differ; restrict the profile's suites"
+            )
         K = scale_intrinsics(np.asarray(distinct[0].K, dtype=np.float64), width / self.image_size[1], height / self.image_size[0])
         return K, np.asarray(distinct[0].c2w, dtype=np.float64)
 
@@ -68,7 +74,13 @@ class PerTask:
             "suites": list(self.suites) if self.suites else None,
             "image_size": list(self.image_size),
             "tasks": [
-                {"suite": e.suite, "task_id": e.task_id, "instructions": list(e.instructions), "K": [list(r) for r in e.K], "c2w": [list(r) for r in e.c2w]}
+                {
+                    "suite": e.suite,
+                    "task_id": e.task_id,
+                    "instructions": list(e.instructions),
+                    "K": [list(r) for r in e.K],
+                    "c2w": [list(r) for r in e.c2w],
+                }
                 for e in reachable
             ],
         }
@@ -77,6 +89,9 @@ class PerTask:
 def _distinct_cameras(entries: list[TaskCamera]) -> list[TaskCamera]:
     distinct: list[TaskCamera] = []
     for e in entries:
-        if not any(np.allclose(e.K, d.K, rtol=0, atol=_SAME_CAMERA_ATOL) and np.allclose(e.c2w, d.c2w, rtol=0, atol=_SAME_CAMERA_ATOL) for d in distinct):
+        if not any(
+            np.allclose(e.K, d.K, rtol=0, atol=_SAME_CAMERA_ATOL) and np.allclose(e.c2w, d.c2w, rtol=0, atol=_SAME_CAMERA_ATOL)
+            for d in distinct
+        ):
             distinct.append(e)
     return distinct

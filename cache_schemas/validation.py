@@ -103,8 +103,10 @@ def validated(cls: type[T], data: Any) -> T:
     try:
         return _adapter(cls).validate_json(json.dumps(data))
     except ValidationError as exc:
-        errors = [{"type": PydanticCustomError(e["type"], e["msg"], _context(e, cls)), "loc": e["loc"], "input": e.get("input")}
-                  for e in exc.errors()]
+        errors = [
+            {"type": PydanticCustomError(e["type"], e["msg"], _context(e, cls)), "loc": e["loc"], "input": e.get("input")}
+            for e in exc.errors()
+        ]
         raise ValidationError.from_exception_data(exc.title, errors) from None
 
 

@@ -30,7 +30,9 @@ def episode_video(root: Path, meta, episode: int, key: str) -> tuple[Path, float
     return path, float(meta.episodes[int(episode)][f"videos/{key}/from_timestamp"])
 
 
-def decode_episode_frames(path: Path, start: float, timestamps: np.ndarray, backend: str = "pyav", depth_info: dict | None = None) -> np.ndarray:
+def decode_episode_frames(
+    path: Path, start: float, timestamps: np.ndarray, backend: str = "pyav", depth_info: dict | None = None
+) -> np.ndarray:
     """Frames at `timestamps` (seconds into the episode) of one episode's video.
 
     RGB: (n, H, W, 3) uint8. Depth (`depth_info` = the feature's `info`): (n, H, W) float32 metres,
@@ -92,7 +94,9 @@ def _decode_pyav(path: Path, ts: np.ndarray, is_depth: bool) -> np.ndarray:
 def _decode_lerobot(path: Path, ts: np.ndarray, backend: str, is_depth: bool) -> np.ndarray:
     from lerobot.datasets.video_utils import decode_video_frames
 
-    frames = decode_video_frames(path, ts.tolist(), TOLERANCE_S, backend.removeprefix("lerobot:"), return_uint8=not is_depth, is_depth=is_depth).numpy()
+    frames = decode_video_frames(
+        path, ts.tolist(), TOLERANCE_S, backend.removeprefix("lerobot:"), return_uint8=not is_depth, is_depth=is_depth
+    ).numpy()
     return frames[:, 0] if is_depth else frames.transpose(0, 2, 3, 1)
 
 
@@ -103,7 +107,14 @@ def _dequantize(codes: np.ndarray, depth_info: dict) -> np.ndarray:
     from lerobot.datasets.depth_utils import dequantize_depth
 
     enc = DepthEncoderConfig.from_video_info(depth_info)
-    metres = dequantize_depth(torch.from_numpy(codes)[:, None], depth_min=enc.depth_min, depth_max=enc.depth_max, shift=enc.shift, use_log=enc.use_log, output_unit="m")
+    metres = dequantize_depth(
+        torch.from_numpy(codes)[:, None],
+        depth_min=enc.depth_min,
+        depth_max=enc.depth_max,
+        shift=enc.shift,
+        use_log=enc.use_log,
+        output_unit="m",
+    )
     depth = metres.numpy()[:, 0].astype(np.float32)
     depth[(codes <= 0) | (codes >= DEPTH_QMAX)] = np.nan
     return depth

@@ -18,8 +18,8 @@ from tqdm import tqdm
 from cache_schemas.errors import CacheError
 from cache_schemas.format import LOG_Z, Cache, array_specs, create_cache, open_cache
 from cache_schemas.rows import CacheRows
-from diagnostics.depth_stats import check_comparable, gated_log_depth, map_log_ratios
 from cache_schemas.shard_writes import write_shard_arrays
+from diagnostics.depth_stats import check_comparable, gated_log_depth, map_log_ratios
 
 METHOD = "per-frame-camera median log-ratio"
 # A map with no pixel gated in both caches has no measurable scale: it is left as it is.
@@ -81,4 +81,3 @@ def shifted_targets(teacher: Cache, gt: Cache, start: int, stop: int, targets: n
     # float16 -> float64 - 0 -> float16 is exact, so a map with r = 0 keeps its bytes.
     out[:, :, LOG_Z] = (log_z - shift[..., None, None]).astype(np.float16)
     return out
-

@@ -90,8 +90,13 @@ def _frame_statistics(cache: Cache, rows: np.ndarray, tau: float) -> _Statistics
     v = len(cache.cameras)
     pairs = [(i, j) for i in range(v) for j in range(v) if i != j]
     stats = _Statistics(
-        K=cache.array("K").oindex[rows], c2w=cache.array("c2w").oindex[rows], valid=cache.array("valid").oindex[rows],
-        log_z=[[] for _ in range(v)], passed=np.zeros(v), counted=np.zeros(v), agreements={p: [] for p in pairs},
+        K=cache.array("K").oindex[rows],
+        c2w=cache.array("c2w").oindex[rows],
+        valid=cache.array("valid").oindex[rows],
+        log_z=[[] for _ in range(v)],
+        passed=np.zeros(v),
+        counted=np.zeros(v),
+        agreements={p: [] for p in pairs},
     )
     targets = CacheRows(cache.path / "targets")  # checks every chunk it reads (cache_schemas/rows.py)
     for k, r in enumerate(rows):
@@ -104,7 +109,9 @@ def _frame_statistics(cache: Cache, rows: np.ndarray, tau: float) -> _Statistics
         # Cross-view agreement needs metric depth (rule 5); on a subsample, it is the costly part.
         if cache.depth_is_metric and k % max(1, len(rows) // _AGREEMENT_FRAMES) == 0:
             for i, j in pairs:
-                stats.agreements[(i, j)].append(cross_view_agreement(t[i], gate[i], stats.c2w[k, i], t[j], gate[j], stats.K[k, j], stats.c2w[k, j]))
+                stats.agreements[(i, j)].append(
+                    cross_view_agreement(t[i], gate[i], stats.c2w[k, i], t[j], gate[j], stats.K[k, j], stats.c2w[k, j])
+                )
     return stats
 
 
@@ -197,7 +204,9 @@ def format_report(report: dict[str, Any]) -> str:
             d = e["depth_m_percentiles"]
             lines.append(f"  depth m p1 {d['p1']:.3f}  p50 {d['p50']:.3f}  p99 {d['p99']:.3f}")
         k = e["K"]
-        lines.append(f"  K       fx {k['fx']['min']:.2f}..{k['fx']['max']:.2f}  fy {k['fy']['min']:.2f}..{k['fy']['max']:.2f}  cx {k['cx']['min']:.2f}..{k['cx']['max']:.2f}  cy {k['cy']['min']:.2f}..{k['cy']['max']:.2f}")
+        lines.append(
+            f"  K       fx {k['fx']['min']:.2f}..{k['fx']['max']:.2f}  fy {k['fy']['min']:.2f}..{k['fy']['max']:.2f}  cx {k['cx']['min']:.2f}..{k['cx']['max']:.2f}  cy {k['cy']['min']:.2f}..{k['cy']['max']:.2f}"
+        )
         p = e["pose"]
         lines.append(f"  pose    centre {p['centre_min']} .. {p['centre_max']}  det R {p['det_R']}  handedness {p['handedness']:+d}")
     for pair, e in report.get("cross_view", {}).items():

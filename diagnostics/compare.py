@@ -32,7 +32,6 @@ from tqdm import tqdm
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import RESOLUTION, Cache
-from cache_schemas.gate import gate_mask
 from cache_schemas.rows import CacheRows
 from diagnostics.depth_stats import check_comparable, gated_log_depth, map_log_ratios
 from diagnostics.plots import FramePanel, plot_frame, plot_log_ratio_histograms
@@ -80,7 +79,9 @@ def compare_frame(teacher_log_z: np.ndarray, teacher_gate: np.ndarray, gt_log_z:
     )
 
 
-def frame_panels(cameras: list[str], teacher_log_z: np.ndarray, teacher_gate: np.ndarray, gt_log_z: np.ndarray, gt_gate: np.ndarray) -> list[FramePanel]:
+def frame_panels(
+    cameras: list[str], teacher_log_z: np.ndarray, teacher_gate: np.ndarray, gt_log_z: np.ndarray, gt_gate: np.ndarray
+) -> list[FramePanel]:
     """The drawable maps of one frame; the teacher is shifted by -r, as `align` does, so both maps
     share one colour scale."""
     result = compare_frame(teacher_log_z, teacher_gate, gt_log_z, gt_gate)
@@ -117,7 +118,9 @@ class _FrameReader:
         return gated_log_depth(self.targets.read([row])[0], self.valid[row], self.tau)
 
 
-def compare_caches(teacher: Cache, gt: Cache, frame: int | None = None, out_dir: Path | None = None, max_frames: int | None = None, progress: bool = False) -> dict[str, Any]:
+def compare_caches(
+    teacher: Cache, gt: Cache, frame: int | None = None, out_dir: Path | None = None, max_frames: int | None = None, progress: bool = False
+) -> dict[str, Any]:
     """Compare a teacher cache with a ground-truth cache of the same dataset (module docstring).
 
     `max_frames` compares that many frames spread evenly over the cache (default all). With
@@ -157,7 +160,17 @@ def _rank(scores: np.ndarray) -> np.ndarray:
     return np.argsort(-np.where(np.isnan(scores), -np.inf, scores), kind="stable")
 
 
-def _report(teacher: Cache, gt: Cache, rows: np.ndarray, order: np.ndarray, scores: np.ndarray, log_ratio: np.ndarray, si_error: np.ndarray, pass_rate: np.ndarray, plot_row: int) -> dict[str, Any]:
+def _report(
+    teacher: Cache,
+    gt: Cache,
+    rows: np.ndarray,
+    order: np.ndarray,
+    scores: np.ndarray,
+    log_ratio: np.ndarray,
+    si_error: np.ndarray,
+    pass_rate: np.ndarray,
+    plot_row: int,
+) -> dict[str, Any]:
     cameras = teacher.cameras
     per_camera = {
         cam: {
@@ -201,7 +214,14 @@ def _summary(values: np.ndarray) -> dict[str, float | None]:
     if values.size == 0:
         return {"count": 0, "mean": None, "median": None, "std": None, "p5": None, "p95": None}
     p5, median, p95 = np.percentile(values, [5, 50, 95])
-    return {"count": int(values.size), "mean": float(values.mean()), "median": float(median), "std": float(values.std()), "p5": float(p5), "p95": float(p95)}
+    return {
+        "count": int(values.size),
+        "mean": float(values.mean()),
+        "median": float(median),
+        "std": float(values.std()),
+        "p5": float(p5),
+        "p95": float(p95),
+    }
 
 
 def _number(x: float) -> float | None:
@@ -209,7 +229,9 @@ def _number(x: float) -> float | None:
     return None if math.isnan(x) else float(x)
 
 
-def _write_outputs(report: dict[str, Any], readers: tuple[_FrameReader, _FrameReader], cameras: list[str], log_ratio: np.ndarray, out_dir: Path) -> None:
+def _write_outputs(
+    report: dict[str, Any], readers: tuple[_FrameReader, _FrameReader], cameras: list[str], log_ratio: np.ndarray, out_dir: Path
+) -> None:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     plot_log_ratio_histograms({cam: log_ratio[:, c] for c, cam in enumerate(cameras)}, out_dir / HISTOGRAM_FILE)
@@ -232,7 +254,9 @@ def format_comparison(report: dict[str, Any]) -> str:
         p, r, s = e["gate_pass_rate"], e["log_ratio"], e["si_error"]
         lines.append(f"[{cam}] gate pass teacher {100 * p['teacher']:.1f}%  gt {100 * p['gt']:.1f}%  both {100 * p['both']:.1f}%")
         if r["count"]:
-            lines.append(f"  r         median {r['median']:+.4f} (x{math.exp(r['median']):.4g})  mean {r['mean']:+.4f}  std {r['std']:.4f}  p5 {r['p5']:+.4f}  p95 {r['p95']:+.4f}")
+            lines.append(
+                f"  r         median {r['median']:+.4f} (x{math.exp(r['median']):.4g})  mean {r['mean']:+.4f}  std {r['std']:.4f}  p5 {r['p5']:+.4f}  p95 {r['p95']:+.4f}"
+            )
         if s["count"]:
             lines.append(f"  SI error  median {s['median']:.4f}  mean {s['mean']:.4f}  p95 {s['p95']:.4f}")
         if e["maps_without_joint_pixels"]:

@@ -39,7 +39,9 @@ def log_median_depth(log_z: np.ndarray) -> float:
 
 def map_log_ratios(teacher_log_z: np.ndarray, gt_log_z: np.ndarray, joint: np.ndarray) -> np.ndarray:
     """r per camera of one frame, maps (V, H, W); NaN where the joint gate is empty."""
-    return np.array([
-        log_median_depth(t[m]) - log_median_depth(g[m]) if m.any() else np.nan
-        for t, g, m in zip(teacher_log_z, gt_log_z, joint, strict=True)
-    ])
+    return np.array(
+        [
+            log_median_depth(t[m]) - log_median_depth(g[m]) if m.any() else np.nan
+            for t, g, m in zip(teacher_log_z, gt_log_z, joint, strict=True)
+        ]
+    )

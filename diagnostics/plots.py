@@ -108,7 +108,14 @@ def _number(x: float, spec: str) -> str:
     return "n/a" if np.isnan(x) else format(x, spec)
 
 
-def plot_teachers_frame(cameras: list[str], gt_log_z: np.ndarray, gt_gate: np.ndarray, teachers: list[tuple[str, np.ndarray, np.ndarray]], index: int, path: Path) -> None:
+def plot_teachers_frame(
+    cameras: list[str],
+    gt_log_z: np.ndarray,
+    gt_gate: np.ndarray,
+    teachers: list[tuple[str, np.ndarray, np.ndarray]],
+    index: int,
+    path: Path,
+) -> None:
     """One frame for every teacher: per camera (rows), the ground truth and each teacher's log z
     (columns), each teacher shifted by its map's median log-ratio so that all share the row's
     colour scale. `teachers`: (label, log z (V, H, W), gate (V, H, W))."""
@@ -118,7 +125,9 @@ def plot_teachers_frame(cameras: list[str], gt_log_z: np.ndarray, gt_gate: np.nd
     shifts = [np.nan_to_num(map_log_ratios(log_z, gt_log_z, gate & gt_gate)) for _, log_z, gate in teachers]
     for c, (row, camera) in enumerate(zip(axes, cameras, strict=True)):
         maps = [("GT", np.where(gt_gate[c], gt_log_z[c], np.nan))]
-        maps += [(label, np.where(gate[c], log_z[c] - shift[c], np.nan)) for (label, log_z, gate), shift in zip(teachers, shifts, strict=True)]
+        maps += [
+            (label, np.where(gate[c], log_z[c] - shift[c], np.nan)) for (label, log_z, gate), shift in zip(teachers, shifts, strict=True)
+        ]
         finite = np.concatenate([m[np.isfinite(m)] for _, m in maps])
         vmin, vmax = np.percentile(finite, [1, 99]) if finite.size else (0.0, 1.0)
         for ax, (label, image) in zip(row, maps, strict=True):

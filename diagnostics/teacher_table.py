@@ -93,7 +93,14 @@ class _Reader:
         return (targets, *gated_log_depth(targets, self.valid[row], self.tau))
 
 
-def compare_teachers(teachers: list[Cache], gt: Cache, frame: int | None = None, out_dir: Path | None = None, max_frames: int | None = None, progress: bool = False) -> dict[str, Any]:
+def compare_teachers(
+    teachers: list[Cache],
+    gt: Cache,
+    frame: int | None = None,
+    out_dir: Path | None = None,
+    max_frames: int | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
     """The table (module docstring) of every teacher cache against `gt`; with `out_dir`, writes
     teachers.json, one Markdown table per camera and the depth maps of `frame` (default: the middle
     frame compared) for every teacher side by side."""
@@ -127,8 +134,18 @@ def compare_teachers(teachers: list[Cache], gt: Cache, frame: int | None = None,
     return report
 
 
-def _add_frame(s: _Sums, targets: np.ndarray, log_z: np.ndarray, gate: np.ndarray, gt_log_z: np.ndarray, gt_gate: np.ndarray,
-               valid: np.ndarray, K: np.ndarray, c2w: np.ndarray, agreement: bool) -> None:
+def _add_frame(
+    s: _Sums,
+    targets: np.ndarray,
+    log_z: np.ndarray,
+    gate: np.ndarray,
+    gt_log_z: np.ndarray,
+    gt_gate: np.ndarray,
+    valid: np.ndarray,
+    K: np.ndarray,
+    c2w: np.ndarray,
+    agreement: bool,
+) -> None:
     joint = gate & gt_gate
     for c in range(s.cameras):
         if valid[c]:
@@ -194,9 +211,23 @@ def format_table(report: dict[str, Any], camera: str, markdown: bool = False) ->
     lines = []
     for row in report["teachers"]:
         e = row["per_camera"][camera]
-        weights = "RANDOM-INIT: figures meaningless" if row["random_init"] else (row["licence"] or "unknown licence") + (" (non-commercial)" if row["non_commercial"] else "")
-        lines.append([row["label"], _fmt(e["si_log"], ".4f"), _fmt(e["abs_rel"], ".4f"), _fmt(e["delta1"], ".3f"), _fmt(e["gate_rate"], ".3f"),
-                      _fmt(e["cross_view_agree"], ".3f"), _fmt(row["frames_per_s"], ".1f"), weights])
+        weights = (
+            "RANDOM-INIT: figures meaningless"
+            if row["random_init"]
+            else (row["licence"] or "unknown licence") + (" (non-commercial)" if row["non_commercial"] else "")
+        )
+        lines.append(
+            [
+                row["label"],
+                _fmt(e["si_log"], ".4f"),
+                _fmt(e["abs_rel"], ".4f"),
+                _fmt(e["delta1"], ".3f"),
+                _fmt(e["gate_rate"], ".3f"),
+                _fmt(e["cross_view_agree"], ".3f"),
+                _fmt(row["frames_per_s"], ".1f"),
+                weights,
+            ]
+        )
     if markdown:
         return "\n".join(["| " + " | ".join(head) + " |", "|" + "---|" * len(head)] + ["| " + " | ".join(cells) + " |" for cells in lines])
     widths = [max(len(x) for x in col) for col in zip(head, *lines, strict=True)]
@@ -204,7 +235,9 @@ def format_table(report: dict[str, Any], camera: str, markdown: bool = False) ->
 
 
 def format_teachers(report: dict[str, Any]) -> str:
-    lines = [f"ground truth {report['gt']['path']} ({report['gt']['teacher']}); {report['frames_compared']} of {report['num_frames']} frames compared"]
+    lines = [
+        f"ground truth {report['gt']['path']} ({report['gt']['teacher']}); {report['frames_compared']} of {report['num_frames']} frames compared"
+    ]
     for cam in report["cameras"]:
         lines += [f"[{cam}]", format_table(report, cam)]
     if report["files"]:
@@ -217,13 +250,18 @@ def _write(report: dict[str, Any], gt_reader: _Reader, readers: list[_Reader], o
     out_dir.mkdir(parents=True, exist_ok=True)
     row = report["plot_frame"]
     _, gt_log_z, gt_gate = gt_reader.read(row)
-    maps = [(t["label"] + (" RANDOM-INIT" if t["random_init"] else ""), *reader.read(row)[1:]) for t, reader in zip(report["teachers"], readers, strict=True)]
+    maps = [
+        (t["label"] + (" RANDOM-INIT" if t["random_init"] else ""), *reader.read(row)[1:])
+        for t, reader in zip(report["teachers"], readers, strict=True)
+    ]
     plot_file = f"teachers_frame_{row:06d}.png"
     plot_teachers_frame(report["cameras"], gt_log_z, gt_gate, maps, row, out_dir / plot_file)
     files = [TABLE_FILE, plot_file]
     for cam in report["cameras"]:
         name = f"teachers_{cam}.md"
-        (out_dir / name).write_text(f"# {cam}: {report['frames_compared']} frames against {report['gt']['teacher']}\n\n{format_table(report, cam, markdown=True)}\n")
+        (out_dir / name).write_text(
+            f"# {cam}: {report['frames_compared']} frames against {report['gt']['teacher']}\n\n{format_table(report, cam, markdown=True)}\n"
+        )
         files.append(name)
     report["files"] = files
     (out_dir / TABLE_FILE).write_text(json.dumps(report, indent=2))
@@ -231,4 +269,3 @@ def _write(report: dict[str, Any], gt_reader: _Reader, readers: list[_Reader], o
 
 def _fmt(x: float | None, spec: str) -> str:
     return "n/a" if x is None else format(x, spec)
-

@@ -49,7 +49,9 @@ def verify_cache(path: Path, workers: int | None = None, progress: bool = True) 
             frames += stop - start
             bar.update(stop - start)
             if episodes is not None and episodes.size and episodes.max() >= cache.attrs["dataset"]["num_episodes"]:
-                problems.append(f"episode_index: episode {int(episodes.max())} but the dataset has {cache.attrs['dataset']['num_episodes']} episodes")
+                problems.append(
+                    f"episode_index: episode {int(episodes.max())} but the dataset has {cache.attrs['dataset']['num_episodes']} episodes"
+                )
             if problems:
                 damaged.setdefault(shard, []).extend(problems)
     bar.close()
@@ -63,8 +65,12 @@ def verify_cache(path: Path, workers: int | None = None, progress: bool = True) 
         "damaged": {str(s): damaged[s] for s in sorted(damaged)},
         "attribute_problems": _attribute_problems(cache, layouts),
         # What this cache cannot show (not damage): an older cache has no seals.
-        "unchecked": [] if seals is not None else [f"no {SEALS}: the cache predates shard seals, so a shard of another cache copied in "
-                                                   "together with its checksums cannot be told (a rebuild adds them)"],
+        "unchecked": []
+        if seals is not None
+        else [
+            f"no {SEALS}: the cache predates shard seals, so a shard of another cache copied in "
+            "together with its checksums cannot be told (a rebuild adds them)"
+        ],
         "frames_checked": frames,
         "seconds": seconds,
         "frames_per_s": frames / seconds if seconds > 0 else 0.0,
@@ -80,7 +86,9 @@ def is_sound(report: dict[str, Any]) -> bool:
     return not report["damaged"] and not report["not_done"] and not report["attribute_problems"]
 
 
-def _check_shard(cache: Cache, layouts: dict[str, ShardLayout], shard: int, seals: np.ndarray | None) -> tuple[int, Problems, np.ndarray | None]:
+def _check_shard(
+    cache: Cache, layouts: dict[str, ShardLayout], shard: int, seals: np.ndarray | None
+) -> tuple[int, Problems, np.ndarray | None]:
     """(shard, what is wrong with it, its episode indices when they decode)."""
     problems: Problems = []
     try:

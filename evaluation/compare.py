@@ -18,8 +18,8 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from evaluation.protocol import EvaluationError
 from evaluation.plotting import interval_errors, pyplot, save
+from evaluation.protocol import EvaluationError
 from evaluation.report import shift_order
 from evaluation.results import withheld
 from evaluation.seeds import SEED_FIELD, SPREAD_METHOD, read_seeds, seed_rates
@@ -61,9 +61,14 @@ def _wins(records: list[dict[str, Any]]) -> int:
 def _row(name: str, a: list[dict[str, Any]], b: list[dict[str, Any]], extra: tuple[str, ...]) -> dict[str, Any]:
     wins_a, wins_b = outcomes(a, extra), outcomes(b, extra)
     both = len(wins_a.keys() & wins_b.keys())
-    return {"name": name, "a": rate(_wins(a), len(a)) if a else None, "b": rate(_wins(b), len(b)) if b else None,
-            "paired": paired(wins_a, wins_b), "unmatched": [len(a) - both, len(b) - both],
-            "unpaired": newcombe_difference(_wins(a), len(a), _wins(b), len(b)) if a and b else None}
+    return {
+        "name": name,
+        "a": rate(_wins(a), len(a)) if a else None,
+        "b": rate(_wins(b), len(b)) if b else None,
+        "paired": paired(wins_a, wins_b),
+        "unmatched": [len(a) - both, len(b) - both],
+        "unpaired": newcombe_difference(_wins(a), len(a), _wins(b), len(b)) if a and b else None,
+    }
 
 
 def _shift(record: dict[str, Any]) -> str:
@@ -102,15 +107,21 @@ def _name(folders: Sequence[Path], withhold: Withhold | None) -> str:
     return name if withhold is None else f"{name} (withheld: {label(withhold)})"
 
 
-def compare(folders_a: Sequence[Path], folders_b: Sequence[Path], twins_only: bool = False, withheld_a: Withhold | None = None,
-            withheld_b: Withhold | None = None) -> dict[str, Any]:
+def compare(
+    folders_a: Sequence[Path],
+    folders_b: Sequence[Path],
+    twins_only: bool = False,
+    withheld_a: Withhold | None = None,
+    withheld_b: Withhold | None = None,
+) -> dict[str, Any]:
     """Rows by camera shift and by withholding (when either side ran several), by task, over all
     trials and, with several seed folders a side, by seed. Given `withheld_a` or `withheld_b`, each
     side keeps the trials of its withholding (default: nothing withheld) and pairs across them."""
     folders_a, folders_b = [Path(f) for f in folders_a], [Path(f) for f in folders_b]
     if len(folders_a) != len(folders_b):
-        raise EvaluationError(f"A has {len(folders_a)} seed folder(s) and B {len(folders_b)}: seed s of A pairs with seed s of B, "
-                              "so give as many of each")
+        raise EvaluationError(
+            f"A has {len(folders_a)} seed folder(s) and B {len(folders_b)}: seed s of A pairs with seed s of B, so give as many of each"
+        )
     a, b = read_seeds(folders_a).records, read_seeds(folders_b).records
     across = withheld_a is not None or withheld_b is not None
     if across:
@@ -121,11 +132,15 @@ def compare(folders_a: Sequence[Path], folders_b: Sequence[Path], twins_only: bo
     if twins_only:
         a, b = _twins(a, b, extra), _twins(b, a, extra)
         if not a:
-            raise EvaluationError(f"no trial of {', '.join(map(str, folders_a))} has a twin in {', '.join(map(str, folders_b))} "
-                                  f"(the same {', '.join(pair_fields)})")
+            raise EvaluationError(
+                f"no trial of {', '.join(map(str, folders_a))} has a twin in {', '.join(map(str, folders_b))} "
+                f"(the same {', '.join(pair_fields)})"
+            )
     shifts = shift_order(_shift(r) for r in a + b)
     withholds = in_order(withheld(r) for r in a + b)
-    groups = {name: (_by(a, key), _by(b, key)) for name, key in (("shift", _shift), ("task", _task), ("withheld", withheld), ("seed", _seed))}
+    groups = {
+        name: (_by(a, key), _by(b, key)) for name, key in (("shift", _shift), ("task", _task), ("withheld", withheld), ("seed", _seed))
+    }
 
     def rows(group: str, keys: list, name: Callable[[Any], str]) -> list[dict[str, Any]]:
         mine, theirs = groups[group]
@@ -133,15 +148,26 @@ def compare(folders_a: Sequence[Path], folders_b: Sequence[Path], twins_only: bo
 
     seeds = len(folders_a)
     return {
-        "a": ", ".join(map(str, folders_a)), "b": ", ".join(map(str, folders_b)),
-        "a_name": _name(folders_a, withheld_a), "b_name": _name(folders_b, withheld_b),
-        "paired_method": PAIRED_METHOD, "unpaired_method": UNPAIRED_METHOD, "pair_fields": pair_fields, "twins_only": twins_only,
+        "a": ", ".join(map(str, folders_a)),
+        "b": ", ".join(map(str, folders_b)),
+        "a_name": _name(folders_a, withheld_a),
+        "b_name": _name(folders_b, withheld_b),
+        "paired_method": PAIRED_METHOD,
+        "unpaired_method": UNPAIRED_METHOD,
+        "pair_fields": pair_fields,
+        "twins_only": twins_only,
         "camera_shifts": rows("shift", shifts, str) if len(shifts) > 1 else [],
         "withheld": rows("withheld", withholds, label) if len(withholds) > 1 and not across else [],
         "tasks": rows("task", sorted(groups["task"][0].keys() | groups["task"][1].keys()), lambda t: f"{t[0]} task {t[1]}"),
         "all": _row("all trials", a, b, extra),
-        "seeds": None if seeds < 2 else {"rows": rows("seed", list(range(seeds)), lambda s: f"seed {s}"), "a": seed_rates(a), "b": seed_rates(b),
-                                         "method": SPREAD_METHOD},
+        "seeds": None
+        if seeds < 2
+        else {
+            "rows": rows("seed", list(range(seeds)), lambda s: f"seed {s}"),
+            "a": seed_rates(a),
+            "b": seed_rates(b),
+            "method": SPREAD_METHOD,
+        },
     }
 
 
@@ -159,25 +185,39 @@ def format_table(summary: dict[str, Any]) -> str:
     head = f"{'':28s} {a[:30]:>30s} {b[:30]:>30s} {'A - B paired (k:m of n)':>38s} {'A - B unpaired':>22s}"
     lines = [f"A = {summary['a']}", f"B = {summary['b']}", "", head]
     seeds = summary["seeds"]
-    sections = (("by camera shift", summary["camera_shifts"]), ("by withheld cameras", summary["withheld"]), ("by task", summary["tasks"]),
-                ("by training seed (folder position)", seeds["rows"] if seeds else []), ("", [summary["all"]]))
+    sections = (
+        ("by camera shift", summary["camera_shifts"]),
+        ("by withheld cameras", summary["withheld"]),
+        ("by task", summary["tasks"]),
+        ("by training seed (folder position)", seeds["rows"] if seeds else []),
+        ("", [summary["all"]]),
+    )
     for title, rows in sections:
         if title and rows:
             lines.append(title + ":")
         for r in rows:
             p = r["paired"]
             pair = "-" if p is None else f"{_difference(p)} ({p['only_a']}:{p['only_b']} of {p['pairs']})"
-            lines.append(f"{'  ' * bool(title) + r['name']:28.28s} {_rate(r['a']):>30s} {_rate(r['b']):>30s} {pair:>38s} {_difference(r['unpaired']):>22s}")
+            lines.append(
+                f"{'  ' * bool(title) + r['name']:28.28s} {_rate(r['a']):>30s} {_rate(r['b']):>30s} {pair:>38s} {_difference(r['unpaired']):>22s}"
+            )
     if seeds:
-        a_sd, b_sd = ("-" if d is None else f"{d['spread']['mean']:.1%} ± {d['spread']['sd']:.1%} of {d['spread']['seeds']}"
-                      for d in (seeds["a"], seeds["b"]))
+        a_sd, b_sd = (
+            "-" if d is None else f"{d['spread']['mean']:.1%} ± {d['spread']['sd']:.1%} of {d['spread']['seeds']}"
+            for d in (seeds["a"], seeds["b"])
+        )
         lines.append(f"{'over seeds (mean ± sd)':28s} {a_sd:>30s} {b_sd:>30s}")
     unmatched = summary["all"]["unmatched"]
     if any(unmatched):
-        lines.append(f"note: {unmatched[0]} trial(s) of A and {unmatched[1]} of B have no twin on the other side; they count only in the unpaired interval")
+        lines.append(
+            f"note: {unmatched[0]} trial(s) of A and {unmatched[1]} of B have no twin on the other side; they count only in the unpaired interval"
+        )
     over = "the twin trials only (--twins-only)" if summary["twins_only"] else "all trials of each side"
-    lines += ["", f"paired: {summary['paired_method']}, over trials matched on {', '.join(summary['pair_fields'])}",
-              f"unpaired: {summary['unpaired_method']}, over {over}"]
+    lines += [
+        "",
+        f"paired: {summary['paired_method']}, over trials matched on {', '.join(summary['pair_fields'])}",
+        f"unpaired: {summary['unpaired_method']}, over {over}",
+    ]
     if seeds:
         lines.append(f"over seeds: {seeds['method']}; the rates and intervals above pool all seeds' trials")
     return "\n".join(lines)
@@ -199,9 +239,15 @@ def plot(summary: dict[str, Any], path: Path) -> Path:
     diffs = [r["paired"] or r["unpaired"] for r in rows]
     at = [k for k, d in enumerate(diffs) if d is not None]
     shown = [diffs[k] for k in at]
-    difference.errorbar(at, [d["difference"] for d in shown], capsize=3, marker="o", color="C2",
-                        yerr=interval_errors(shown, "difference"),
-                        label=f"{summary['a_name']} - {summary['b_name']}")
+    difference.errorbar(
+        at,
+        [d["difference"] for d in shown],
+        capsize=3,
+        marker="o",
+        color="C2",
+        yerr=interval_errors(shown, "difference"),
+        label=f"{summary['a_name']} - {summary['b_name']}",
+    )
     difference.axhline(0.0, color="black", linewidth=0.8)
     success.set_ylim(0, 1.05)
     success.set_ylabel("success rate (95% Wilson interval)")
@@ -230,5 +276,13 @@ def _points(ax: Any, rows: list[dict[str, Any]], side: str, i: int, label_: str,
     """One side's rate at each row with its Wilson interval, beside the other side's."""
     at = [k for k, r in enumerate(rows) if r[side] is not None]
     shown = [rows[k][side] for k in at]
-    ax.errorbar([k + (i - 0.5) * 0.15 for k in at], [s["rate"] for s in shown], yerr=interval_errors(shown), capsize=3, marker="o",
-                color=f"C{i}", label=label_, linestyle=linestyle)
+    ax.errorbar(
+        [k + (i - 0.5) * 0.15 for k in at],
+        [s["rate"] for s in shown],
+        yerr=interval_errors(shown),
+        capsize=3,
+        marker="o",
+        color=f"C{i}",
+        label=label_,
+        linestyle=linestyle,
+    )

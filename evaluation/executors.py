@@ -10,7 +10,7 @@ from collections.abc import Callable
 from typing import Any
 
 from evaluation.protocol import EvaluationError, TrialSpec
-from evaluation.trial import EnvPool, Outcome, EvalRunConfig, run_trial, trial_record
+from evaluation.trial import EnvPool, EvalRunConfig, Outcome, run_trial, trial_record
 from runtime.pool import StopRun, TaskPool
 from runtime.ray_session import ray_session
 from serving.client import PolicyServerError
@@ -54,7 +54,13 @@ class _TrialHandler:
 
 def run_client_processes(specs: list[TrialSpec], config: EvalRunConfig, clients: int, on_result: OnResult) -> None:
     """N client processes (spawned: MuJoCo's GL context does not survive a fork)."""
-    pool = TaskPool(functools.partial(_TrialHandler, config), clients, name="client", max_attempts=MAX_ATTEMPTS, affinity=lambda spec: (spec.suite, spec.task_id))
+    pool = TaskPool(
+        functools.partial(_TrialHandler, config),
+        clients,
+        name="client",
+        max_attempts=MAX_ATTEMPTS,
+        affinity=lambda spec: (spec.suite, spec.task_id),
+    )
     try:
         pool.run(specs, on_result, lambda spec, why: on_result(_died(spec, config, why)))
     except StopRun as exc:

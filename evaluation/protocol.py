@@ -67,8 +67,14 @@ def max_steps(suite: str, override: int | None = None) -> int:
     return MAX_STEPS[suite]
 
 
-def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_task: int, camera_shifts: Sequence[str] = ("none",),
-                withhold: Sequence[tuple[str, ...]] = ((),), placements: str = BENCHMARK) -> list[TrialSpec]:
+def trial_specs(
+    suites: Sequence[str],
+    tasks: Sequence[int] | None,
+    trials_per_task: int,
+    camera_shifts: Sequence[str] = ("none",),
+    withhold: Sequence[tuple[str, ...]] = ((),),
+    placements: str = BENCHMARK,
+) -> list[TrialSpec]:
     """Every trial of the run at each camera shift under each withholding, ordered by suite, task,
     shift, withholding and trial (so a client keeps its env). Benchmark placements have as many
     trials as the task has init states; drawn ones any number."""
@@ -85,6 +91,10 @@ def trial_specs(suites: Sequence[str], tasks: Sequence[int] | None, trials_per_t
             n_init = len(simulator.init_states(suite, task_id))
             if placements == BENCHMARK and trials_per_task > n_init:
                 raise EvaluationError(f"{suite} task {task_id} has {n_init} init states; asked for {trials_per_task} trials")
-            specs += [TrialSpec(suite, task_id, k, shift, tuple(w), placements)
-                      for shift in camera_shifts for w in withhold for k in range(trials_per_task)]
+            specs += [
+                TrialSpec(suite, task_id, k, shift, tuple(w), placements)
+                for shift in camera_shifts
+                for w in withhold
+                for k in range(trials_per_task)
+            ]
     return specs

@@ -81,8 +81,11 @@ def _shift_summary(records: list[dict[str, Any]]) -> dict[str, Any]:
     if len(by_shift) == 1:
         return {**summarize(records), "camera_shift": next(iter(by_shift))}
     order = shift_order(by_shift)
-    return {"camera_shifts": {name: {**summarize(by_shift[name]), "camera_shift": name} for name in order},
-            "all": _row("all trials", records), "seeds": seed_rates(records)}
+    return {
+        "camera_shifts": {name: {**summarize(by_shift[name]), "camera_shift": name} for name in order},
+        "all": _row("all trials", records),
+        "seeds": seed_rates(records),
+    }
 
 
 def format_table(summary: dict[str, Any]) -> str:
@@ -167,8 +170,15 @@ def _plot_conditions(summary: dict[str, Any], path: Path, plt: Any) -> Path:
     for i, (name, at_shift) in enumerate(by_shift.items()):
         xs = [k + 0.1 * (i - (len(by_shift) - 1) / 2) for k, s in enumerate(shifts) if s in at_shift]
         rows = [at_shift[s] for s in shifts if s in at_shift]
-        ax.errorbar(xs, [r["all"]["rate"] for r in rows], yerr=interval_errors([r["all"] for r in rows]), marker="o", capsize=4, color=f"C{i}",
-                    label=f"withheld: {name}" if "withheld" in summary else None)
+        ax.errorbar(
+            xs,
+            [r["all"]["rate"] for r in rows],
+            yerr=interval_errors([r["all"] for r in rows]),
+            marker="o",
+            capsize=4,
+            color=f"C{i}",
+            label=f"withheld: {name}" if "withheld" in summary else None,
+        )
         for x, r in zip(xs, rows, strict=True):
             if r["seeds"]:
                 seed_points(ax, x, [p["rate"] for p in r["seeds"]["per_seed"]], legend)

@@ -103,8 +103,10 @@ def read_trials(out: Path) -> Trials:
         if key in first_line:
             withheld = f" with {label(key[4])} withheld" if key[4] else ""
             withheld += f" from {key[5]} placements" if key[5] != BENCHMARK else ""
-            raise EvaluationError(f"{path} line {i + 1} repeats trial {key[2]} of {key[0]}:{key[1]} at camera shift {key[3]}{withheld} "
-                                  f"(line {first_line[key]}): each trial is counted once")
+            raise EvaluationError(
+                f"{path} line {i + 1} repeats trial {key[2]} of {key[0]}:{key[1]} at camera shift {key[3]}{withheld} "
+                f"(line {first_line[key]}): each trial is counted once"
+            )
         first_line[key] = i + 1
         records.append(record)
     return Trials(records, skipped)
@@ -181,7 +183,9 @@ def check_camera_shifts(out: Path, shifts: dict[str, dict]) -> None:
     known = json.loads(path.read_text()) if path.is_file() else {}
     changed = sorted(name for name in shifts if name in known and known[name] != shifts[name])
     if changed:
-        raise EvaluationError(f"{out} holds trials of camera shift(s) {', '.join(changed)} with other bands; rename the spec file or use another --out")
+        raise EvaluationError(
+            f"{out} holds trials of camera shift(s) {', '.join(changed)} with other bands; rename the spec file or use another --out"
+        )
     if set(shifts) - set(known):
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(".json.tmp")

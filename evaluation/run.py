@@ -33,10 +33,23 @@ def server_metadata(server: str, api_key: str | None, connect_timeout_s: float =
     return metadata
 
 
-def run_trials(specs: list[TrialSpec], out: Path, *, server: str, seed: int = protocol.SEED, clients: int = 1, executor: str = "local",
-               address: str | None = None, videos_per_task: int = 2, max_steps: int | None = None, api_key: str | None = None,
-               progress: bool = True, camera_shifts: Sequence[NamedShift] = (), connect_timeout_s: float = 120.0,
-               placement: NamedPlacement = NamedPlacement(BENCHMARK)) -> dict[str, Any]:
+def run_trials(
+    specs: list[TrialSpec],
+    out: Path,
+    *,
+    server: str,
+    seed: int = protocol.SEED,
+    clients: int = 1,
+    executor: str = "local",
+    address: str | None = None,
+    videos_per_task: int = 2,
+    max_steps: int | None = None,
+    api_key: str | None = None,
+    progress: bool = True,
+    camera_shifts: Sequence[NamedShift] = (),
+    connect_timeout_s: float = 120.0,
+    placement: NamedPlacement = NamedPlacement(BENCHMARK),
+) -> dict[str, Any]:
     """Run the trials of `specs` not yet in `out` against `server` and return the run's summary
     (evaluation.report.summarize); writes `out/report.png`. `camera_shifts` defines the shifts
     the specs name that are not levels; `placement` is where every trial's objects start (a folder
@@ -51,13 +64,29 @@ def run_trials(specs: list[TrialSpec], out: Path, *, server: str, seed: int = pr
     metadata = server_metadata(server, api_key, connect_timeout_s)
     check_against_server({s.withhold for s in specs}, metadata["cameras"])
     # Placements as None for the init states: what a run.json written before placements reads as.
-    check_run(out, {"seed": seed, "max_steps_override": max_steps, "policy": json.loads(json.dumps(metadata, default=str)),
-                    "placements": None if placement.name == BENCHMARK else placement.as_dict()})
+    check_run(
+        out,
+        {
+            "seed": seed,
+            "max_steps_override": max_steps,
+            "policy": json.loads(json.dumps(metadata, default=str)),
+            "placements": None if placement.name == BENCHMARK else placement.as_dict(),
+        },
+    )
     check_camera_shifts(out, {s.name: s.as_dict() for s in camera_shifts})
     todo = pending(specs, out)
     print(f"{len(specs) - len(todo)} of {len(specs)} trials already in {out}; running {len(todo)}", file=sys.stderr)
-    config = EvalRunConfig(server=server, out=str(out), seed=seed, max_steps_override=max_steps, videos_per_task=videos_per_task, api_key=api_key,
-                       camera_shifts={s.name: s.shift for s in camera_shifts}, connect_timeout_s=connect_timeout_s, placement=placement)
+    config = EvalRunConfig(
+        server=server,
+        out=str(out),
+        seed=seed,
+        max_steps_override=max_steps,
+        videos_per_task=videos_per_task,
+        api_key=api_key,
+        camera_shifts={s.name: s.shift for s in camera_shifts},
+        connect_timeout_s=connect_timeout_s,
+        placement=placement,
+    )
     bar = tqdm(total=len(todo), desc="trials", unit="trial", disable=not progress)
     wins = [0, 0]
     with ResultsLog(out) as log:

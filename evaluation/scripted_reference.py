@@ -20,7 +20,7 @@ from tqdm.auto import tqdm
 
 from evaluation import protocol
 from evaluation.results import ResultsLog, pending, read_results, trial_key
-from evaluation.trial import EnvPool, Outcome, EvalRunConfig, trial_record
+from evaluation.trial import EnvPool, EvalRunConfig, Outcome, trial_record
 from libero_sim import simulator
 from libero_sim.episode_start import EpisodeSpec, start_episode
 from libero_sim.scripted_policy import LiveGeometry, ScriptedPickPlace, pick_place_goal
@@ -50,8 +50,10 @@ def compare(harness: Path, reference: Path) -> list[str]:
     for r in read_results(harness):
         other = ref.get(trial_key(r))
         if other is not None and (other["success"], other["steps"]) != (r["success"], r["steps"]):
-            lines.append(f"{r['suite']} task {r['task_id']} trial {r['trial']}: harness {r['success']} in {r['steps']} steps "
-                         f"({r['error']}), in process {other['success']} in {other['steps']} steps")
+            lines.append(
+                f"{r['suite']} task {r['task_id']} trial {r['trial']}: harness {r['success']} in {r['steps']} steps "
+                f"({r['error']}), in process {other['success']} in {other['steps']} steps"
+            )
     return lines
 
 
@@ -72,8 +74,13 @@ def main() -> None:
         print("\n".join(differ))
         return
     config = EvalRunConfig(server="in-process", out=str(args.out), max_steps_override=args.max_steps)
-    specs = [s for s in protocol.trial_specs(args.suites.split(","), [int(t) for t in args.tasks.split(",")], args.first_trial + args.trials_per_task)
-             if s.trial >= args.first_trial]
+    specs = [
+        s
+        for s in protocol.trial_specs(
+            args.suites.split(","), [int(t) for t in args.tasks.split(",")], args.first_trial + args.trials_per_task
+        )
+        if s.trial >= args.first_trial
+    ]
     envs = EnvPool()
     with ResultsLog(args.out) as log:
         for spec in tqdm(pending(specs, args.out), desc="reference trials"):

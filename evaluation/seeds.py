@@ -32,8 +32,10 @@ def read_seeds(folders: Sequence[Path]) -> Trials:
     for seed, folder in enumerate(folders):
         trials = read_trials(folder)
         if not trials.records:
-            raise EvaluationError(f"{folder} holds no finished trials ({folder}/results.jsonl)"
-                                  + (f"; {trials.skipped} line(s) are no trial records" if trials.skipped else ""))
+            raise EvaluationError(
+                f"{folder} holds no finished trials ({folder}/results.jsonl)"
+                + (f"; {trials.skipped} line(s) are no trial records" if trials.skipped else "")
+            )
         records += tag(trials.records, seed)
         skipped += trials.skipped
     return Trials(records, skipped)

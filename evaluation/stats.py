@@ -68,5 +68,10 @@ def _restricted_only_b(only_a: int, only_b: int, pairs: int, delta: float) -> fl
 
 def seed_spread(rates: list[float]) -> dict[str, Any]:
     """Mean, sample standard deviation (None for one seed), min and max of per-seed rates."""
-    return {"seeds": len(rates), "mean": statistics.fmean(rates) if rates else None, "sd": statistics.stdev(rates) if len(rates) > 1 else None,
-            "min": min(rates, default=None), "max": max(rates, default=None)}
+    return {
+        "seeds": len(rates),
+        "mean": statistics.fmean(rates) if rates else None,
+        "sd": statistics.stdev(rates) if len(rates) > 1 else None,
+        "min": min(rates, default=None),
+        "max": max(rates, default=None),
+    }

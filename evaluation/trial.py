@@ -28,8 +28,8 @@ from evaluation.protocol import TrialSpec
 from evaluation.video import TrialVideo
 from libero_sim import simulator
 from libero_sim.camera_shift import LEVELS, CameraMove, CameraShift, camera_record, draw
-from libero_sim.placements import BENCHMARK, NamedPlacement, objects_start, trial_seed, widened
 from libero_sim.episode_start import place_fresh, place_from_init_state, settle
+from libero_sim.placements import BENCHMARK, NamedPlacement, objects_start, trial_seed, widened
 from libero_sim.served_scripted_policy import privileged_observation
 from serving.client import PolicyClient, PolicyConnectionLost, PolicyRequestError, PolicyServerError
 
@@ -178,7 +178,9 @@ def rollout(
     return outcome
 
 
-def start_trial(env: OffScreenRenderEnv, spec: TrialSpec, config: EvalRunConfig, camera: CameraMove) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
+def start_trial(
+    env: OffScreenRenderEnv, spec: TrialSpec, config: EvalRunConfig, camera: CameraMove
+) -> tuple[dict[str, np.ndarray], dict[str, list[float]]]:
     """The episode start a recording uses too (libero_sim.episode_start): env.seed, reset, the
     camera moved, set_init_state(k) (benchmark placements) or the trial's own seeded placement
     (placements.trial_seed, never a recording's), then WAIT_STEPS no-op steps (gripper open).
@@ -220,7 +222,11 @@ def run_trial(spec: TrialSpec, config: EvalRunConfig, envs: EnvPool) -> dict[str
             if not isinstance(exc, PolicyConnectionLost) or drops == RECONNECTS:
                 raise
             lost = exc
-            print(f"warning: {exc}; {spec.suite} task {spec.task_id} trial {spec.trial} runs again from its start", file=sys.stderr, flush=True)
+            print(
+                f"warning: {exc}; {spec.suite} task {spec.task_id} trial {spec.trial} runs again from its start",
+                file=sys.stderr,
+                flush=True,
+            )
     video_file = None
     if video is not None:
         video_file = str(video.finish("success" if outcome.success else "failure").relative_to(config.out))

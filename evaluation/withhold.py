@@ -30,8 +30,10 @@ def parse_condition(text: str, where: str) -> Withhold:
     names = [n.strip() for n in text.split("+")]
     unknown = [n for n in names if n not in CAMERAS]
     if unknown or len(set(names)) != len(names):
-        raise EvaluationError(f"{where}: {text!r} is not a set of cameras to withhold; give {NOTHING}, {EVERY_CAMERA} or camera names "
-                              f"joined by + ({', '.join(CAMERAS)})")
+        raise EvaluationError(
+            f"{where}: {text!r} is not a set of cameras to withhold; give {NOTHING}, {EVERY_CAMERA} or camera names "
+            f"joined by + ({', '.join(CAMERAS)})"
+        )
     return tuple(c for c in CAMERAS if c in names)
 
 

@@ -34,20 +34,43 @@ def _interrupt(signum: int, frame: object) -> None:
 
 @main.command()
 @click.argument("spec_file", type=click.Path(path_type=Path), metavar="SPEC.json")
-@click.option("--out", type=click.Path(path_type=Path), required=True, help="Experiment folder (a rerun resumes it; new variants and seeds add to it).")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path),
+    required=True,
+    help="Experiment folder (a rerun resumes it; new variants and seeds add to it).",
+)
 @click.option("--variants", default=None, help="Comma-separated variants to run (default: the spec's).")
 @click.option("--tasks", default=None, metavar="SUITE:ID,...", help="Tasks to record and evaluate (default: the spec's).")
 @click.option("--trials-per-task", type=int, default=None, help="Evaluation trials per task (default: the spec's).")
 @click.option("--seeds", type=int, default=None, help="Seeds 0..N-1 of every variant (default: the spec's).")
-@click.option("--executor", type=click.Choice(["local", "ray"]), default="local", show_default=True,
-              help="local: this machine; ray: cache build, training runs and evaluation trials on a Ray cluster.")
+@click.option(
+    "--executor",
+    type=click.Choice(["local", "ray"]),
+    default="local",
+    show_default=True,
+    help="local: this machine; ray: cache build, training runs and evaluation trials on a Ray cluster.",
+)
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option("--num-gpus", type=float, default=0.0, show_default=True, help="GPUs per training run under --executor ray.")
-@click.option("--parallel", is_flag=True, help="Run steps side by side (an evaluation while the next variant trains) on a machine with few cores too.")
+@click.option(
+    "--parallel", is_flag=True, help="Run steps side by side (an evaluation while the next variant trains) on a machine with few cores too."
+)
 @click.option("--quiet", is_flag=True, help="No progress bars inside the steps (the step lines stay).")
 @exit_on_user_error
-def run(spec_file: Path, out: Path, variants: str | None, tasks: str | None, trials_per_task: int | None, seeds: int | None, executor: str,
-        address: str | None, num_gpus: float, parallel: bool, quiet: bool) -> None:
+def run(
+    spec_file: Path,
+    out: Path,
+    variants: str | None,
+    tasks: str | None,
+    trials_per_task: int | None,
+    seeds: int | None,
+    executor: str,
+    address: str | None,
+    num_gpus: float,
+    parallel: bool,
+    quiet: bool,
+) -> None:
     """Run (or resume) every step of the experiment, then write DIR/results.md, results.json and ablation.png."""
     from experiment.context import Context
     from experiment.index import write_index
@@ -65,7 +88,10 @@ def run(spec_file: Path, out: Path, variants: str | None, tasks: str | None, tri
     write_index(plan, out)
     try:
         with _ray(executor, address):
-            run_plan(Context(out, plan, progress=not quiet, executor=executor, address=address, num_gpus=num_gpus), side_by_side(parallel, executor))
+            run_plan(
+                Context(out, plan, progress=not quiet, executor=executor, address=address, num_gpus=num_gpus),
+                side_by_side(parallel, executor),
+            )
     except KeyboardInterrupt:
         click.echo("interrupted; the same command resumes it (finished steps are kept)", err=True)
         raise SystemExit(130) from None
@@ -100,10 +126,19 @@ def report_cmd(out: Path, as_json: bool) -> None:
 
 @main.command("results")
 @click.argument("records", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="RECORDS")
-@click.option("--out", type=click.Path(path_type=Path, dir_okay=False), default=Path("docs/results.md"), show_default=True,
-              help="The document; its figures go into the folder of the same name without the suffix.")
-@click.option("--specs", type=click.Path(path_type=Path, file_okay=False, exists=True), default=None,
-              help="Folder of the experiment specs, <experiment>.json [default: RECORDS' parent].")
+@click.option(
+    "--out",
+    type=click.Path(path_type=Path, dir_okay=False),
+    default=Path("docs/results.md"),
+    show_default=True,
+    help="The document; its figures go into the folder of the same name without the suffix.",
+)
+@click.option(
+    "--specs",
+    type=click.Path(path_type=Path, file_okay=False, exists=True),
+    default=None,
+    help="Folder of the experiment specs, <experiment>.json [default: RECORDS' parent].",
+)
 @exit_on_user_error
 def results_cmd(records: Path, out: Path, specs: Path | None) -> None:
     """Write the results document and its figures from committed trial records: RECORDS/<experiment>/<variant>-seed<k>/results.jsonl."""

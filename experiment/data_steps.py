@@ -27,8 +27,19 @@ def record(step: ExperimentStep, ctx: Context) -> None:
         return
     camera = NamedShift("none") if i.camera is None else NamedShift.from_dict(i.camera)
     placements = NamedPlacement.from_dict(i.placements) if isinstance(i.placements, dict) else i.placements  # fresh, benchmark: a name
-    record_libero(root, tasks=list(i.tasks), episodes_per_task=i.episodes_per_task, placements=placements, keep=i.keep,
-                  max_steps=i.max_steps, size=i.size, seed=i.seed, workers=options.workers, progress=ctx.progress, camera=camera)
+    record_libero(
+        root,
+        tasks=list(i.tasks),
+        episodes_per_task=i.episodes_per_task,
+        placements=placements,
+        keep=i.keep,
+        max_steps=i.max_steps,
+        size=i.size,
+        seed=i.seed,
+        workers=options.workers,
+        progress=ctx.progress,
+        camera=camera,
+    )
 
 
 def cache(step: ExperimentStep, ctx: Context) -> None:
@@ -43,8 +54,15 @@ def cache(step: ExperimentStep, ctx: Context) -> None:
     root, profile = resolve_dataset(o.dataset_root, o.profile)
     options = {name: value["path"] if isinstance(value, dict) else value for name, value in i.options.items()}  # file options by path
     teacher = TeacherSpec(i.teacher, options, BuildTarget(device=i.device))
-    config = BuildConfig(dataset_root=root, profile=profile, out=ctx.folder(step.key) / CACHE, teacher=teacher, output_transform=i.output_transform,
-                         shard_size=i.shard_size, with_rgb=i.with_rgb)
+    config = BuildConfig(
+        dataset_root=root,
+        profile=profile,
+        out=ctx.folder(step.key) / CACHE,
+        teacher=teacher,
+        output_transform=i.output_transform,
+        shard_size=i.shard_size,
+        with_rgb=i.with_rgb,
+    )
     executor, extra = o.executor, {}
     if ctx.executor == "ray":
         executor, extra = "ray", {"address": ctx.address, "num_gpus_per_worker": 1.0 if i.device.startswith("cuda") else 0.0}

@@ -34,17 +34,35 @@ def eval_step(step: ExperimentStep, ctx: Context) -> None:
     host, api_key = server_address(ctx)
     with policy_server(policy, out / SERVER_LOG, host=host, device=i.device, api_key=api_key) as url:
         specs = trial_specs(i.tasks, i.trials_per_task, [s.name for s in shifts] or ["none"], [(), *(i.withhold or ())], placement.name)
-        run_trials(specs, out, server=url, seed=i.seed,
-                   clients=options.clients, executor=ctx.executor, address=ctx.address, videos_per_task=i.videos_per_task,
-                   max_steps=i.max_steps, api_key=api_key, progress=ctx.progress, camera_shifts=shifts, placement=placement)
+        run_trials(
+            specs,
+            out,
+            server=url,
+            seed=i.seed,
+            clients=options.clients,
+            executor=ctx.executor,
+            address=ctx.address,
+            videos_per_task=i.videos_per_task,
+            max_steps=i.max_steps,
+            api_key=api_key,
+            progress=ctx.progress,
+            camera_shifts=shifts,
+            placement=placement,
+        )
 
 
-def trial_specs(tasks: Sequence[Task], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]], placements: str = BENCHMARK) -> list:
+def trial_specs(
+    tasks: Sequence[Task], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]], placements: str = BENCHMARK
+) -> list:
     """The trials of `tasks` ((suite, id) pairs, any suites) at each camera shift under each
     withholding (() withholds nothing), from `placements`, in the protocol's order per task."""
     from evaluation.protocol import trial_specs as protocol_specs
 
-    return [spec for suite, task_id in tasks for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts, withhold, placements)]
+    return [
+        spec
+        for suite, task_id in tasks
+        for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts, withhold, placements)
+    ]
 
 
 def server_address(ctx: Context) -> tuple[str, str | None]:

@@ -70,8 +70,15 @@ def success_vs_step_figure(summary: dict[str, Any], path: Path) -> Path | None:
     fig, ax = plt.subplots(figsize=(7, 4.2))
     for i, v in enumerate(curves):
         steps = [c["step"] for c in v["checkpoints"]]
-        ax.errorbar(steps, [c["rate"] for c in v["checkpoints"]], capsize=3, marker="o", color=f"C{i}", label=v["name"],
-                    yerr=interval_errors(v["checkpoints"]))
+        ax.errorbar(
+            steps,
+            [c["rate"] for c in v["checkpoints"]],
+            capsize=3,
+            marker="o",
+            color=f"C{i}",
+            label=v["name"],
+            yerr=interval_errors(v["checkpoints"]),
+        )
     ax.set_ylim(0, 1.05)
     ax.set_xlabel("training step")
     ax.set_ylabel("success rate (95% Wilson interval)")
@@ -100,8 +107,15 @@ def camera_shift_figure(summary: dict[str, Any], path: Path) -> Path | None:
         at = [k for k, name in enumerate(shifts) if name in v["by_shift"]]
         rows = [v["by_shift"][shifts[k]] for k in at]
         if rows:
-            success.errorbar(offsets(i, len(summary["variants"]), at), [r["rate"] for r in rows], capsize=3, marker="o",
-                             color=colours[v["name"]], label=v["name"], yerr=interval_errors(rows))
+            success.errorbar(
+                offsets(i, len(summary["variants"]), at),
+                [r["rate"] for r in rows],
+                capsize=3,
+                marker="o",
+                color=colours[v["name"]],
+                label=v["name"],
+                yerr=interval_errors(rows),
+            )
     success.set_ylim(0, 1.05)
     success.set_ylabel("success rate (95% Wilson interval)")
     success.set_title(f"{summary['experiment']}: success against camera shift")
@@ -109,8 +123,15 @@ def camera_shift_figure(summary: dict[str, Any], path: Path) -> Path | None:
         diffs = {name: v["vs_baseline_paired_by_shift"].get(name) or v["vs_baseline_by_shift"].get(name) for name in shifts}
         at = [k for k, name in enumerate(shifts) if diffs[name] is not None]
         rows = [diffs[shifts[k]] for k in at]
-        axes[0][1].errorbar(offsets(i, len(compared), at), [d["difference"] for d in rows], capsize=3, marker="o", color=colours[v["name"]],
-                            label=f"{v['name']} - {v['baseline']}", yerr=interval_errors(rows, "difference"))
+        axes[0][1].errorbar(
+            offsets(i, len(compared), at),
+            [d["difference"] for d in rows],
+            capsize=3,
+            marker="o",
+            color=colours[v["name"]],
+            label=f"{v['name']} - {v['baseline']}",
+            yerr=interval_errors(rows, "difference"),
+        )
     if compared:
         axes[0][1].axhline(0.0, color="black", linewidth=0.8)
         axes[0][1].set_ylabel("difference in success (95%, paired where trials pair)")

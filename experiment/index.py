@@ -1,12 +1,12 @@
 """Where a human finds things in an experiment folder, written when a run starts:
 
-    steps.json                the plan of the latest `run`: every step (kind, name, key, folder, the
-                              folders it reads), per (variant, seed) its training and evaluation
-                              folders, and each variant's baseline (the baseline trained on the same
-                              data); `g3vla-experiment report` reads it
-    runs/<variant>-seed<k>    symlink to the training run (g3vla-train's --out: metrics.jsonl,
-                              loss.png, policy.safetensors, checkpoints/)
-    evals/<variant>-seed<k>[-step<N>]   symlink to the evaluation (g3vla-eval's --out)
+steps.json                the plan of the latest `run`: every step (kind, name, key, folder, the
+                          folders it reads), per (variant, seed) its training and evaluation
+                          folders, and each variant's baseline (the baseline trained on the same
+                          data); `g3vla-experiment report` reads it
+runs/<variant>-seed<k>    symlink to the training run (g3vla-train's --out: metrics.jsonl,
+                          loss.png, policy.safetensors, checkpoints/)
+evals/<variant>-seed<k>[-step<N>]   symlink to the evaluation (g3vla-eval's --out)
 """
 
 from __future__ import annotations
@@ -17,21 +17,39 @@ from pathlib import Path
 from typing import Any
 
 from experiment.plan import Plan
-from experiment.variants import is_baseline
 from experiment.steps import write_json_atomic
+from experiment.variants import is_baseline
 
 INDEX = "steps.json"
 RUNS, EVALS = "runs", "evals"
 
 
 def write_index(plan: Plan, out: Path) -> None:
-    steps = [{"key": s.key, "kind": s.kind, "name": s.name, "folder": s.folder_name, "deps": [plan.steps[d].folder_name for d in s.deps]}
-             for s in plan.steps.values()]
-    runs = [{"variant": r.variant, "seed": r.seed, "train": plan.steps[r.train].folder_name,
-             "evals": [{"checkpoint": k, "folder": plan.steps[key].folder_name} for k, key in r.evals.items()]} for r in plan.runs]
+    steps = [
+        {"key": s.key, "kind": s.kind, "name": s.name, "folder": s.folder_name, "deps": [plan.steps[d].folder_name for d in s.deps]}
+        for s in plan.steps.values()
+    ]
+    runs = [
+        {
+            "variant": r.variant,
+            "seed": r.seed,
+            "train": plan.steps[r.train].folder_name,
+            "evals": [{"checkpoint": k, "folder": plan.steps[key].folder_name} for k, key in r.evals.items()],
+        }
+        for r in plan.runs
+    ]
     variants = [v.name for v in plan.spec.variants]
-    write_json_atomic(out / INDEX, {"experiment": plan.spec.name, "spec": plan.spec.as_dict(), "variants": variants,
-                                    "baselines": baselines(plan), "steps": steps, "runs": runs})
+    write_json_atomic(
+        out / INDEX,
+        {
+            "experiment": plan.spec.name,
+            "spec": plan.spec.as_dict(),
+            "variants": variants,
+            "baselines": baselines(plan),
+            "steps": steps,
+            "runs": runs,
+        },
+    )
     for run in runs:
         label = f"{run['variant']}-seed{run['seed']}"
         link(out / RUNS / label, run["train"])

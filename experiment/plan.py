@@ -41,6 +41,7 @@ from experiment.variants import MAIN, PI3X, PI3X_ALIGNED, variant_cache, variant
 if TYPE_CHECKING:
     from libero_sim.placements import NamedPlacement
 
+
 @dataclass(frozen=True)
 class Run:
     """One (variant, seed): its training step and its evaluation steps by checkpoint (None: the end)."""
@@ -83,7 +84,10 @@ def plan_experiment(spec: ExperimentSpec, out: Path) -> Plan:
         checkpoints = checkpoints_of(spec, variant.name)
         for seed in spec.seeds:
             train = plan.add(_train_step(variant.name, seed, {**patched, "seed": seed}, cache, checkpoints, root))
-            evals = {k: plan.add(_eval_step(spec, train, k, tasks, shifts, withhold if k is None else [], placement)).key for k in (None, *checkpoints)}
+            evals = {
+                k: plan.add(_eval_step(spec, train, k, tasks, shifts, withhold if k is None else [], placement)).key
+                for k in (None, *checkpoints)
+            }
             plan.runs.append(Run(variant.name, seed, train.key, evals, canonical_json(data_ref)))
     return plan
 
@@ -101,7 +105,7 @@ def _check_variants(spec: ExperimentSpec) -> None:
         raise G3VLAError(f"evaluation.checkpoint_variants names {', '.join(unknown)}, which the experiment does not run")
     pi3x = sorted(v.name for v in spec.variants if variant_cache(v) != MAIN)
     if pi3x and spec.pi3x_checkpoint is None:
-        raise G3VLAError(f"variant(s) {', '.join(pi3x)} need \"pi3x_checkpoint\": PATH (the released model.safetensors) in the spec")
+        raise G3VLAError(f'variant(s) {", ".join(pi3x)} need "pi3x_checkpoint": PATH (the released model.safetensors) in the spec')
 
 
 def evaluation_tasks(spec: ExperimentSpec) -> tuple[Task, ...]:
@@ -116,7 +120,9 @@ def evaluation_tasks(spec: ExperimentSpec) -> tuple[Task, ...]:
     if len(set(tasks)) != len(tasks):
         raise G3VLAError("evaluation.tasks names a task twice")
     for suite, task_id in tasks:
-        trial_specs([suite], [task_id], spec.evaluation.trials_per_task, placements=spec.evaluation.placements)  # only benchmark's are counted
+        trial_specs(
+            [suite], [task_id], spec.evaluation.trials_per_task, placements=spec.evaluation.placements
+        )  # only benchmark's are counted
     return tasks
 
 
@@ -129,7 +135,9 @@ def evaluation_placement(spec: ExperimentSpec, tasks: tuple[Task, ...]) -> dict[
     return None if named.name == BENCHMARK else named.as_dict()
 
 
-def _placements(text: str, radius: float | None, folder: Path, where: str, choices: tuple[str, ...], tasks: Sequence[Task]) -> NamedPlacement:
+def _placements(
+    text: str, radius: float | None, folder: Path, where: str, choices: tuple[str, ...], tasks: Sequence[Task]
+) -> NamedPlacement:
     """`<where>.placements` (a choice, or a JSON file of rings looked up like the spec's other
     paths) with `<where>.placement_radius`, checked on the tasks (libero_sim/placements.py)."""
     from libero_sim.placements import check_on_tasks, resolve
@@ -137,7 +145,6 @@ def _placements(text: str, radius: float | None, folder: Path, where: str, choic
     named = resolve(_shift_path(text, folder), radius, f"{where}.placements", choices, radius_where=f"{where}.placement_radius")
     check_on_tasks(named, list(tasks), f"{where}.placements")
     return named
-
 
 
 def camera_shifts(spec: ExperimentSpec, tasks: tuple[Task, ...]) -> list[dict[str, Any]]:
@@ -235,10 +242,16 @@ def _record_step(data: RecordData, folder: Path) -> ExperimentStep:
     if placement.bands is not None:
         name += f"-placements-{placement.name}"
     # A widened placement by its name and rings; fresh and benchmark by name, as keys had them before.
-    inputs = RecordInputs(tasks=tuple(tasks), episodes_per_task=data.episodes_per_task,
-                          placements=placement.name if placement.bands is None else placement.as_dict(), keep=data.keep,
-                          max_steps=data.max_steps, seed=data.seed, size=IMAGE_SIZE,
-                          camera=camera.as_dict() if camera.shift.moves else None)
+    inputs = RecordInputs(
+        tasks=tuple(tasks),
+        episodes_per_task=data.episodes_per_task,
+        placements=placement.name if placement.bands is None else placement.as_dict(),
+        keep=data.keep,
+        max_steps=data.max_steps,
+        seed=data.seed,
+        size=IMAGE_SIZE,
+        camera=camera.as_dict() if camera.shift.moves else None,
+    )
     return ExperimentStep(name, inputs, RecordOptions(workers=data.workers))
 
 
@@ -262,12 +275,23 @@ def _cache_step(spec: ExperimentSpec, teacher: str, options: dict[str, Any], dat
     from teacher.registry import TeacherSpec
 
     own = TeacherSpec(teacher, options).own_options()  # an unknown option, or another teacher's, is an error here
-    resolved = {name: _file_identity(value, spec.folder) if _is_path_option(teacher, name) and value is not None else value for name, value in own.items()}
-    inputs = CacheInputs(data=data_ref, teacher=teacher, options=resolved, shard_size=spec.cache.shard_size, device=spec.cache.device,
-                         with_rgb=True, output_transform="none")
+    resolved = {
+        name: _file_identity(value, spec.folder) if _is_path_option(teacher, name) and value is not None else value
+        for name, value in own.items()
+    }
+    inputs = CacheInputs(
+        data=data_ref,
+        teacher=teacher,
+        options=resolved,
+        shard_size=spec.cache.shard_size,
+        device=spec.cache.device,
+        with_rgb=True,
+        output_transform="none",
+    )
     profile = _profile_arg(spec.data, spec.folder) if isinstance(spec.data, DatasetData) else None
-    run = CacheOptions(profile=profile, executor=spec.cache.executor, workers=spec.cache.workers, batch_size=spec.cache.batch_size,
-                       dataset_root=str(root))
+    run = CacheOptions(
+        profile=profile, executor=spec.cache.executor, workers=spec.cache.workers, batch_size=spec.cache.batch_size, dataset_root=str(root)
+    )
     return ExperimentStep(teacher, inputs, run)
 
 
@@ -306,7 +330,9 @@ def _base_recipe(spec: ExperimentSpec) -> dict[str, Any]:
     return deep_merge(recipe, spec.recipe_overrides)
 
 
-def _train_step(variant: str, seed: int, recipe_dict: dict[str, Any], cache: ExperimentStep, checkpoints: tuple[int, ...], root: Path) -> ExperimentStep:
+def _train_step(
+    variant: str, seed: int, recipe_dict: dict[str, Any], cache: ExperimentStep, checkpoints: tuple[int, ...], root: Path
+) -> ExperimentStep:
     """The recipe's seed is the run's seed."""
     from trainer.recipe import recipe_from_dict
 
@@ -327,17 +353,35 @@ def check_checkpoints(recipe, checkpoints: tuple[int, ...], name: str) -> None:
         ends.append(total)
     for k in checkpoints:
         if k >= total or (k % recipe.checkpoint_every and k not in ends):
-            raise G3VLAError(f"evaluation.checkpoints: step {k} is not a checkpoint of run {name} (it saves every {recipe.checkpoint_every} "
-                             f"steps and at its stage ends {ends}, and trains {total} steps)")
+            raise G3VLAError(
+                f"evaluation.checkpoints: step {k} is not a checkpoint of run {name} (it saves every {recipe.checkpoint_every} "
+                f"steps and at its stage ends {ends}, and trains {total} steps)"
+            )
 
 
-def _eval_step(spec: ExperimentSpec, train: ExperimentStep, checkpoint: int | None, tasks: tuple[Task, ...], shifts: list[dict[str, Any]],
-               withhold: list[list[str]], placement: dict[str, Any] | None) -> ExperimentStep:
+def _eval_step(
+    spec: ExperimentSpec,
+    train: ExperimentStep,
+    checkpoint: int | None,
+    tasks: tuple[Task, ...],
+    shifts: list[dict[str, Any]],
+    withhold: list[list[str]],
+    placement: dict[str, Any] | None,
+) -> ExperimentStep:
     ev = spec.evaluation
     trials = ev.trials_per_task if checkpoint is None or ev.checkpoint_trials_per_task is None else ev.checkpoint_trials_per_task
-    inputs = EvalInputs(train=train.key, checkpoint=checkpoint, tasks=tasks, trials_per_task=trials, seed=ev.seed, max_steps=ev.max_steps,
-                        videos_per_task=ev.videos_per_task, device=ev.device,
-                        camera_shifts=None if [s["name"] for s in shifts] == ["none"] else tuple(shifts),
-                        withhold=tuple(map(tuple, withhold)) or None, placements=placement)
+    inputs = EvalInputs(
+        train=train.key,
+        checkpoint=checkpoint,
+        tasks=tasks,
+        trials_per_task=trials,
+        seed=ev.seed,
+        max_steps=ev.max_steps,
+        videos_per_task=ev.videos_per_task,
+        device=ev.device,
+        camera_shifts=None if [s["name"] for s in shifts] == ["none"] else tuple(shifts),
+        withhold=tuple(map(tuple, withhold)) or None,
+        placements=placement,
+    )
     name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"
     return ExperimentStep(name, inputs, EvalOptions(clients=ev.clients))

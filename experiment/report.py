@@ -6,8 +6,16 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from experiment.figures import (ABLATION, CAMERA_SHIFT, LOSSES, SUCCESS_VS_STEP, ablation_figure, camera_shift_figure, loss_figure,
-                                success_vs_step_figure)
+from experiment.figures import (
+    ABLATION,
+    CAMERA_SHIFT,
+    LOSSES,
+    SUCCESS_VS_STEP,
+    ablation_figure,
+    camera_shift_figure,
+    loss_figure,
+    success_vs_step_figure,
+)
 from experiment.results import summarize
 from experiment.scheduler import seconds
 from experiment.steps import write_json_atomic
@@ -21,8 +29,11 @@ def write_report(out: Path) -> dict[str, Any]:
     figures = {}
     if any(v["pooled"] for v in summary["variants"]):
         figures["ablation"] = ablation_figure(summary, out / ABLATION).name
-    for name, made in (("losses", loss_figure(summary, out, out / LOSSES)), ("success_vs_step", success_vs_step_figure(summary, out / SUCCESS_VS_STEP)),
-                       ("camera_shift", camera_shift_figure(summary, out / CAMERA_SHIFT))):
+    for name, made in (
+        ("losses", loss_figure(summary, out, out / LOSSES)),
+        ("success_vs_step", success_vs_step_figure(summary, out / SUCCESS_VS_STEP)),
+        ("camera_shift", camera_shift_figure(summary, out / CAMERA_SHIFT)),
+    ):
         if made is not None:
             figures[name] = made.name
     summary["figures"] = figures
@@ -57,8 +68,15 @@ def format_markdown(summary: dict[str, Any]) -> str:
     if not summary["protocol_step_limits"]:
         lines += ["Step limits overridden (evaluation.max_steps): not the paper's protocol.", ""]
     baseline = summary["baseline"] or "baseline"
-    head = ["variant", "success", "95% Wilson", "over seeds (mean ± sd)", f"vs {baseline} [95%]", f"paired vs {baseline} [95%]",
-            *(f"{s} {t}" for s, t in tasks)]
+    head = [
+        "variant",
+        "success",
+        "95% Wilson",
+        "over seeds (mean ± sd)",
+        f"vs {baseline} [95%]",
+        f"paired vs {baseline} [95%]",
+        *(f"{s} {t}" for s, t in tasks),
+    ]
     lines += ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for v in variants:
         by_task = {(t["suite"], t["task_id"]): t for t in v["tasks"]}
@@ -67,18 +85,35 @@ def format_markdown(summary: dict[str, Any]) -> str:
             continue
         p = v["pooled"]
         other = "" if v["vs_baseline"] is None or v["baseline"] == summary["baseline"] else f" vs {v['baseline']}"
-        cells = [v["name"] + ("" if v["complete"] else " (partial)"), f"{p['successes']}/{p['trials']} ({p['rate']:.1%})", interval(p["ci95"]),
-                 seeds_cell(v["over_seeds"]), difference_cell(v["vs_baseline"]) + other, paired_cell(v["vs_baseline_paired"]) + other]
-        cells += [f"{by_task[t]['successes']}/{by_task[t]['trials']} {interval(by_task[t]['ci95'])}" if t in by_task else "-" for t in tasks]
+        cells = [
+            v["name"] + ("" if v["complete"] else " (partial)"),
+            f"{p['successes']}/{p['trials']} ({p['rate']:.1%})",
+            interval(p["ci95"]),
+            seeds_cell(v["over_seeds"]),
+            difference_cell(v["vs_baseline"]) + other,
+            paired_cell(v["vs_baseline_paired"]) + other,
+        ]
+        cells += [
+            f"{by_task[t]['successes']}/{by_task[t]['trials']} {interval(by_task[t]['ci95'])}" if t in by_task else "-" for t in tasks
+        ]
         lines.append("| " + " | ".join(cells) + " |")
-    lines += ["", f"Difference to the baseline (the baseline trained on the same data): {summary['difference_method']}.",
-              f"Paired: {summary['paired_method']}; (k:m of n) counts the n matched trials that only the variant (k) or only the "
-              "baseline (m) succeeded in.", "Over seeds: each seed's rate over its own trials, their mean and sample standard deviation.", ""]
+    lines += [
+        "",
+        f"Difference to the baseline (the baseline trained on the same data): {summary['difference_method']}.",
+        f"Paired: {summary['paired_method']}; (k:m of n) counts the n matched trials that only the variant (k) or only the "
+        "baseline (m) succeeded in.",
+        "Over seeds: each seed's rate over its own trials, their mean and sample standard deviation.",
+        "",
+    ]
     lines += _blind_notes(summary) + _withheld_table(summary)
     if summary["camera_shifts"] != ["none"] and summary["camera_shifts"]:
         lines += _shift_table(summary)
-    for name, title in (("ablation", "Ablation"), ("losses", "Training loss"), ("success_vs_step", "Success during training"),
-                        ("camera_shift", "Success against camera shift")):
+    for name, title in (
+        ("ablation", "Ablation"),
+        ("losses", "Training loss"),
+        ("success_vs_step", "Success during training"),
+        ("camera_shift", "Success against camera shift"),
+    ):
         if name in summary.get("figures", {}):
             lines += [f"![{title}]({summary['figures'][name]})", ""]
     lines += ["## Training runs", "", "| variant | seed | steps | final loss | wall | loss curve |", "|---|---|---|---|---|---|"]
@@ -86,14 +121,26 @@ def format_markdown(summary: dict[str, Any]) -> str:
         for t in v["training"]:
             loss = "-" if t["final_loss"] is None else f"{t['final_loss']:.4f}"
             curve = f"[loss.png]({t['loss_curve']})" if t["loss_curve"] else "-"
-            lines.append(f"| {v['name']} | {t['seed']} | {t['steps']} | {loss} | {seconds(t['wall_s']) if t['wall_s'] is not None else '-'} | {curve} |")
+            lines.append(
+                f"| {v['name']} | {t['seed']} | {t['steps']} | {loss} | {seconds(t['wall_s']) if t['wall_s'] is not None else '-'} | {curve} |"
+            )
     checkpointed = [v for v in variants if len(v["checkpoints"]) > 1]
     if checkpointed:
         lines += ["", "## Success by training step", "", "| variant | step | success | 95% Wilson |", "|---|---|---|---|"]
         for v in checkpointed:
-            lines += [f"| {v['name']} | {c['step']} | {c['successes']}/{c['trials']} ({c['rate']:.1%}) | {interval(c['ci95'])} |" for c in v["checkpoints"]]
-    lines += ["", "## Steps", "", "Wall time of the attempt that finished each step (an interrupted attempt's time is not counted).", "",
-              "| step | folder | status | wall |", "|---|---|---|---|"]
+            lines += [
+                f"| {v['name']} | {c['step']} | {c['successes']}/{c['trials']} ({c['rate']:.1%}) | {interval(c['ci95'])} |"
+                for c in v["checkpoints"]
+            ]
+    lines += [
+        "",
+        "## Steps",
+        "",
+        "Wall time of the attempt that finished each step (an interrupted attempt's time is not counted).",
+        "",
+        "| step | folder | status | wall |",
+        "|---|---|---|---|",
+    ]
     for s in summary["steps"]:
         wall = seconds(s["wall_s"]) + (" (resumed)" if s["resumed"] else "") if s["wall_s"] is not None else "-"
         lines.append(f"| {s['kind']} {s['name']} | {s['folder']} | {s['status']} | {wall} |")
@@ -105,13 +152,18 @@ def _blind_notes(summary: dict[str, Any]) -> list[str]:
     lines = []
     for b in summary.get("blind_controls", []):
         p = b["pooled"]
-        said = (f"Blind control: {b['variant']} (every image a constant) succeeds in {p['successes']}/{p['trials']} ({p['rate']:.1%}), "
-                f"{difference_cell(b['vs_baseline'])} against {b['baseline']}")
+        said = (
+            f"Blind control: {b['variant']} (every image a constant) succeeds in {p['successes']}/{p['trials']} ({p['rate']:.1%}), "
+            f"{difference_cell(b['vs_baseline'])} against {b['baseline']}"
+        )
         if b["images_matter"]:
             lines += [f"{said}: the images matter on these trials.", ""]
         else:
-            lines += [f"**{said}: the state and the prompt alone do as well as the baseline here, so these trials cannot show what the images "
-                      "are used for, and the differences between variants above say nothing about vision.**", ""]
+            lines += [
+                f"**{said}: the state and the prompt alone do as well as the baseline here, so these trials cannot show what the images "
+                "are used for, and the differences between variants above say nothing about vision.**",
+                "",
+            ]
     return lines
 
 
@@ -121,12 +173,20 @@ def _withheld_table(summary: dict[str, Any]) -> list[str]:
     rows = [(v, w) for v in summary["variants"] for w in v.get("withheld", [])]
     if not rows:
         return []
-    lines = ["## Success with cameras withheld", "", "A withheld camera is sent as a mid-grey image with its true K and pose.", "",
-             "| variant | withheld | success | 95% Wilson | over seeds (mean ± sd) | vs nothing withheld, paired [95%] |", "|---|---|---|---|---|---|"]
+    lines = [
+        "## Success with cameras withheld",
+        "",
+        "A withheld camera is sent as a mid-grey image with its true K and pose.",
+        "",
+        "| variant | withheld | success | 95% Wilson | over seeds (mean ± sd) | vs nothing withheld, paired [95%] |",
+        "|---|---|---|---|---|---|",
+    ]
     for v, w in rows:
         seeds = seeds_cell(w["seeds"]["spread"]) if w["seeds"] else "-"
-        lines.append(f"| {v['name']} | {w['name']} | {w['successes']}/{w['trials']} ({w['rate']:.1%}) | {interval(w['ci95'])} | {seeds} | "
-                     f"{paired_cell(w['vs_nothing_withheld_paired'])} |")
+        lines.append(
+            f"| {v['name']} | {w['name']} | {w['successes']}/{w['trials']} ({w['rate']:.1%}) | {interval(w['ci95'])} | {seeds} | "
+            f"{paired_cell(w['vs_nothing_withheld_paired'])} |"
+        )
     return [*lines, ""]
 
 
@@ -141,10 +201,19 @@ def _shift_table(summary: dict[str, Any]) -> list[str]:
         lines.append(f"| {v['name']} | " + " | ".join(cells) + " |")
     compared = [v for v in summary["variants"] if v["vs_baseline_by_shift"]]
     if compared:
-        lines += ["", "Difference to the baseline trained on the same data, paired (k:m of n as above) and unpaired (Newcombe):", "",
-                  f"| variant | interval | {head} |", "|---|---|" + "---|" * len(shifts)]
+        lines += [
+            "",
+            "Difference to the baseline trained on the same data, paired (k:m of n as above) and unpaired (Newcombe):",
+            "",
+            f"| variant | interval | {head} |",
+            "|---|---|" + "---|" * len(shifts),
+        ]
         for v in compared:
             pair = f"{v['name']} - {v['baseline']}"
-            lines.append(f"| {pair} | paired | " + " | ".join(paired_cell(v["vs_baseline_paired_by_shift"].get(name)) for name in shifts) + " |")
-            lines.append(f"| {pair} | Newcombe | " + " | ".join(difference_cell(v["vs_baseline_by_shift"].get(name)) for name in shifts) + " |")
+            lines.append(
+                f"| {pair} | paired | " + " | ".join(paired_cell(v["vs_baseline_paired_by_shift"].get(name)) for name in shifts) + " |"
+            )
+            lines.append(
+                f"| {pair} | Newcombe | " + " | ".join(difference_cell(v["vs_baseline_by_shift"].get(name)) for name in shifts) + " |"
+            )
     return [*lines, ""]

@@ -14,8 +14,8 @@ from collections import defaultdict
 from pathlib import Path
 from typing import Any
 
-from evaluation.protocol import MAX_STEPS
 from evaluation.compare import outcomes, paired
+from evaluation.protocol import MAX_STEPS
 from evaluation.results import read_results, withheld
 from evaluation.seeds import SEED_FIELD, seed_rates, tag
 from evaluation.stats import newcombe_difference, rate, seed_spread
@@ -23,15 +23,19 @@ from evaluation.withhold import in_order, label
 from experiment.index import EVALS, RUNS, read_index
 from experiment.steps import STEP_FILE, is_done, read_done
 
-DIFFERENCE_METHOD = ("Newcombe's hybrid score interval (his method 10, from the two Wilson intervals) for the difference of two "
-                     "independent proportions, over all trials pooled across tasks and seeds; the variants are evaluated on the same "
-                     "init states, a pairing it does not use, which makes it wider than a paired interval when outcomes on an init "
-                     "state tend to agree")
+DIFFERENCE_METHOD = (
+    "Newcombe's hybrid score interval (his method 10, from the two Wilson intervals) for the difference of two "
+    "independent proportions, over all trials pooled across tasks and seeds; the variants are evaluated on the same "
+    "init states, a pairing it does not use, which makes it wider than a paired interval when outcomes on an init "
+    "state tend to agree"
+)
 
-PAIRED_METHOD = ("Tango's score interval for the difference of paired proportions (Tango 1998, Statistics in Medicine 17:891), "
-                 "over trials matched on (training seed, suite, task, init state, trial, camera shift, evaluation seed): each variant starts a trial "
-                 "from the same init state and camera as its baseline, so only the trials where the two disagree move it; seed s's trial k "
-                 "of the variant pairs with seed s's trial k of the baseline, over all seeds")
+PAIRED_METHOD = (
+    "Tango's score interval for the difference of paired proportions (Tango 1998, Statistics in Medicine 17:891), "
+    "over trials matched on (training seed, suite, task, init state, trial, camera shift, evaluation seed): each variant starts a trial "
+    "from the same init state and camera as its baseline, so only the trials where the two disagree move it; seed s's trial k "
+    "of the variant pairs with seed s's trial k of the baseline, over all seeds"
+)
 
 
 def summarize(out: Path) -> dict[str, Any]:
@@ -73,15 +77,27 @@ def _blind_control(v: dict[str, Any]) -> dict[str, Any]:
     """What a blind variant says about the benchmark: the images matter on it only where the blind
     policy is clearly below its baseline (the paired interval where every trial pairs)."""
     diff = v["vs_baseline_paired"] or v["vs_baseline"]
-    return {"variant": v["name"], "baseline": v["baseline"], "pooled": v["pooled"], "vs_baseline": diff, "images_matter": diff["ci95"][1] < 0}
+    return {
+        "variant": v["name"],
+        "baseline": v["baseline"],
+        "pooled": v["pooled"],
+        "vs_baseline": diff,
+        "images_matter": diff["ci95"][1] < 0,
+    }
 
 
 def _step_status(out: Path, step: dict[str, Any]) -> dict[str, Any]:
     folder = out / step["folder"]
     done = read_done(folder)
     status = "done" if done else "started" if (folder / STEP_FILE).is_file() else "pending"
-    return {"kind": step["kind"], "name": step["name"], "folder": step["folder"], "status": status,
-            "wall_s": done["wall_s"] if done else None, "resumed": done["resumed"] if done else None}
+    return {
+        "kind": step["kind"],
+        "name": step["name"],
+        "folder": step["folder"],
+        "status": status,
+        "wall_s": done["wall_s"] if done else None,
+        "resumed": done["resumed"] if done else None,
+    }
 
 
 def _variant(out: Path, index: dict[str, Any], name: str) -> dict[str, Any]:
@@ -98,8 +114,14 @@ def _variant(out: Path, index: dict[str, Any], name: str) -> dict[str, Any]:
             if ev["checkpoint"] is None:
                 records += seen
                 withheld_trials += [r for r in found if withheld(r)]
-                per_seed.append({"seed": run["seed"], **rate(_wins(seen), len(seen)), "eval": f"{EVALS}/{name}-seed{run['seed']}",
-                                 "eval_wall_s": read_done(out / ev["folder"])["wall_s"]})
+                per_seed.append(
+                    {
+                        "seed": run["seed"],
+                        **rate(_wins(seen), len(seen)),
+                        "eval": f"{EVALS}/{name}-seed{run['seed']}",
+                        "eval_wall_s": read_done(out / ev["folder"])["wall_s"],
+                    }
+                )
     return {
         "name": name,
         "complete": len(per_seed) == len(runs),
@@ -130,8 +152,14 @@ def _training(out: Path, variant: str, run: dict[str, Any]) -> dict[str, Any]:
     done = read_done(folder)
     metrics = read_metrics(folder / "metrics.jsonl")
     link = f"{RUNS}/{variant}-seed{run['seed']}"
-    return {"seed": run["seed"], "run": link, "steps": _total_steps(folder), "wall_s": done["wall_s"] if done else None,
-            "final_loss": metrics[-1]["loss"] if metrics else None, "loss_curve": f"{link}/loss.png" if (folder / "loss.png").is_file() else None}
+    return {
+        "seed": run["seed"],
+        "run": link,
+        "steps": _total_steps(folder),
+        "wall_s": done["wall_s"] if done else None,
+        "final_loss": metrics[-1]["loss"] if metrics else None,
+        "loss_curve": f"{link}/loss.png" if (folder / "loss.png").is_file() else None,
+    }
 
 
 def _recipe(train_folder: Path) -> dict[str, Any]:
@@ -159,9 +187,16 @@ def _withheld(trials: list[dict[str, Any]], seen: list[dict[str, Any]]) -> list[
     groups: dict[tuple[str, ...], list] = defaultdict(list)
     for r in trials:
         groups[withheld(r)].append(r)
-    return [{"withhold": list(w), "name": label(w), **rate(_wins(groups[w]), len(groups[w])), "seeds": seed_rates(groups[w]),
-             "vs_nothing_withheld_paired": paired(outcomes(groups[w], (SEED_FIELD,)), outcomes(seen, (SEED_FIELD,)))}
-            for w in in_order(groups)]
+    return [
+        {
+            "withhold": list(w),
+            "name": label(w),
+            **rate(_wins(groups[w]), len(groups[w])),
+            "seeds": seed_rates(groups[w]),
+            "vs_nothing_withheld_paired": paired(outcomes(groups[w], (SEED_FIELD,)), outcomes(seen, (SEED_FIELD,))),
+        }
+        for w in in_order(groups)
+    ]
 
 
 def _paired(a: list[dict[str, Any]], b: list[dict[str, Any]]) -> dict[str, Any] | None:

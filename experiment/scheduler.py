@@ -59,7 +59,9 @@ def run_step(step: ExperimentStep, ctx: Context) -> None:
     try:
         ACTIONS[step.kind](step, ctx)
     except BaseException as exc:
-        say(f"stop  {step.title} after {seconds(time.perf_counter() - t0)} ({'interrupted' if isinstance(exc, KeyboardInterrupt) else 'failed'})")
+        say(
+            f"stop  {step.title} after {seconds(time.perf_counter() - t0)} ({'interrupted' if isinstance(exc, KeyboardInterrupt) else 'failed'})"
+        )
         raise
     wall = time.perf_counter() - t0
     mark_done(folder, step, wall, resumed)

@@ -182,8 +182,14 @@ def spec_from_dict(data: Any, default_name: str, folder: Path, where: str = "spe
     return spec
 
 
-def with_overrides(spec: ExperimentSpec, *, variants: str | None = None, tasks: str | None = None, trials_per_task: int | None = None,
-                   seeds: int | None = None) -> ExperimentSpec:
+def with_overrides(
+    spec: ExperimentSpec,
+    *,
+    variants: str | None = None,
+    tasks: str | None = None,
+    trials_per_task: int | None = None,
+    seeds: int | None = None,
+) -> ExperimentSpec:
     """The spec as the command line changes it; `--tasks` changes the recorded tasks too."""
     if variants is not None:
         defined = {v.name: v for v in spec.variants}

@@ -60,8 +60,11 @@ def keyed_recipe(recipe: dict[str, Any]) -> dict[str, Any]:
     RECIPE_KEYED_AT_DEFAULT at their default), and without `blind` while false."""
     from trainer.recipe import RUN_ONLY_RECIPE_KEYS  # here: reading a spec needs no torch
 
-    keyed = {k: v for k, v in recipe.items()
-             if k not in RUN_ONLY_RECIPE_KEYS and not (k in RECIPE_KEYED_UNLESS_DEFAULT and v == RECIPE_KEYED_UNLESS_DEFAULT[k])}
+    keyed = {
+        k: v
+        for k, v in recipe.items()
+        if k not in RUN_ONLY_RECIPE_KEYS and not (k in RECIPE_KEYED_UNLESS_DEFAULT and v == RECIPE_KEYED_UNLESS_DEFAULT[k])
+    }
     return {**keyed, **RECIPE_KEYED_AT_DEFAULT}
 
 

@@ -84,14 +84,26 @@ def claim(folder: Path, step: ExperimentStep) -> bool:
         if json.loads(path.read_text()).get("key") != step.key:
             raise G3VLAError(f"{folder} holds another step (its {STEP_FILE} has another key); move it away")
         return True
-    write_json_atomic(path, {"kind": step.kind, "name": step.name, "key": step.key, "inputs": keyed(step.inputs), "deps": list(step.deps),
-                             "options": {} if step.options is None else asdict(step.options), "format": FORMAT})
+    write_json_atomic(
+        path,
+        {
+            "kind": step.kind,
+            "name": step.name,
+            "key": step.key,
+            "inputs": keyed(step.inputs),
+            "deps": list(step.deps),
+            "options": {} if step.options is None else asdict(step.options),
+            "format": FORMAT,
+        },
+    )
     return False
 
 
 def mark_done(folder: Path, step: ExperimentStep, wall_s: float, resumed: bool) -> None:
     """`wall_s`: the finishing attempt's seconds (an interrupted attempt's time is not counted)."""
-    write_json_atomic(Path(folder) / DONE_FILE, {"key": step.key, "finished_at": time.time(), "wall_s": round(wall_s, 3), "resumed": resumed})
+    write_json_atomic(
+        Path(folder) / DONE_FILE, {"key": step.key, "finished_at": time.time(), "wall_s": round(wall_s, 3), "resumed": resumed}
+    )
 
 
 def write_json_atomic(path: Path, value: Any) -> None:

@@ -111,5 +111,7 @@ def is_baseline(variant: Variant) -> bool:
 
 def _built_in(name: str) -> tuple[Callable[[Recipe], Recipe], str]:
     if name not in BUILT_IN:
-        raise G3VLAError(f"unknown variant {name!r} (built in: {', '.join(BUILT_IN)}; or define it in the spec as {{\"name\": ..., \"overrides\": {{...}}}})")
+        raise G3VLAError(
+            f'unknown variant {name!r} (built in: {", ".join(BUILT_IN)}; or define it in the spec as {{"name": ..., "overrides": {{...}}}})'
+        )
     return BUILT_IN[name]

@@ -69,6 +69,7 @@ class CameraShift:
 
     def change(self, unit: np.ndarray) -> CameraChange:
         """The change UNIT_DRAWS numbers in [-1, 1] pick from the bands (one of them the offset's direction)."""
+
         def signed(band: tuple[float, float], u: float) -> float:
             lo, hi = band
             return math.copysign(lo + (hi - lo) * abs(u), u)
@@ -103,12 +104,15 @@ class CameraChange:
 # levels; `large` moves all together, to about its middle levels.
 LEVELS: dict[str, CameraShift] = {
     "none": CameraShift(),
-    "small": CameraShift(azimuth_deg=(0, 10), elevation_deg=(0, 5), distance_fraction=(0, 0.1), roll_deg=(0, 2),
-                         lookat_offset_m=(0, 0.03), fovy_deg=(0, 3)),
-    "medium": CameraShift(azimuth_deg=(0, 25), elevation_deg=(0, 10), distance_fraction=(0, 0.25), roll_deg=(0, 4),
-                          lookat_offset_m=(0, 0.06), fovy_deg=(0, 5)),
-    "large": CameraShift(azimuth_deg=(0, 50), elevation_deg=(0, 15), distance_fraction=(0, 0.4), roll_deg=(0, 6),
-                         lookat_offset_m=(0, 0.1), fovy_deg=(0, 8)),
+    "small": CameraShift(
+        azimuth_deg=(0, 10), elevation_deg=(0, 5), distance_fraction=(0, 0.1), roll_deg=(0, 2), lookat_offset_m=(0, 0.03), fovy_deg=(0, 3)
+    ),
+    "medium": CameraShift(
+        azimuth_deg=(0, 25), elevation_deg=(0, 10), distance_fraction=(0, 0.25), roll_deg=(0, 4), lookat_offset_m=(0, 0.06), fovy_deg=(0, 5)
+    ),
+    "large": CameraShift(
+        azimuth_deg=(0, 50), elevation_deg=(0, 15), distance_fraction=(0, 0.4), roll_deg=(0, 6), lookat_offset_m=(0, 0.1), fovy_deg=(0, 8)
+    ),
 }
 UNIT_DRAWS = 7
 
@@ -214,7 +218,9 @@ def moved(nominal: CameraPose, surface_z: float, change: CameraChange) -> Camera
     direction = math.radians(change.lookat_direction_deg)
     target = target + change.lookat_offset_m * np.array([math.cos(direction), math.sin(direction), 0.0])
     distance *= 1.0 + change.distance_fraction
-    position = target + distance * np.array([math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)])
+    position = target + distance * np.array(
+        [math.cos(elevation) * math.cos(azimuth), math.cos(elevation) * math.sin(azimuth), math.sin(elevation)]
+    )
     residual = look_at(nominal.position, surface_point(nominal, surface_z)).T @ nominal.rotation
     c, s = math.cos(math.radians(change.roll_deg)), math.sin(math.radians(change.roll_deg))
     roll = np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
@@ -328,10 +334,14 @@ def check_on_scenes(named: NamedShift, tasks: list[tuple[str, int]], where: str)
         lowest = distance * (1 - shift.distance_fraction[1]) * math.sin(math.radians(elevation - shift.elevation_deg[1]))
         label = f"{where}: {named.name} on {suite}:{task_id}"
         if lowest < MIN_HEIGHT_M:
-            raise G3VLAError(f"{label}: elevation {elevation:.1f} - {shift.elevation_deg[1]} deg at {1 - shift.distance_fraction[1]:.2f} of the distance "
-                             f"puts the camera {lowest:.3f} m above the work surface (at least {MIN_HEIGHT_M} m): under the table")
+            raise G3VLAError(
+                f"{label}: elevation {elevation:.1f} - {shift.elevation_deg[1]} deg at {1 - shift.distance_fraction[1]:.2f} of the distance "
+                f"puts the camera {lowest:.3f} m above the work surface (at least {MIN_HEIGHT_M} m): under the table"
+            )
         if elevation + shift.elevation_deg[1] > MAX_ELEVATION_DEG:
-            raise G3VLAError(f"{label}: elevation {elevation:.1f} + {shift.elevation_deg[1]} deg passes {MAX_ELEVATION_DEG} deg, over the top of the look-at point")
+            raise G3VLAError(
+                f"{label}: elevation {elevation:.1f} + {shift.elevation_deg[1]} deg passes {MAX_ELEVATION_DEG} deg, over the top of the look-at point"
+            )
         low, high = nominal.fovy_deg - shift.fovy_deg[1], nominal.fovy_deg + shift.fovy_deg[1]
         if not (0 < low and high < 180):
             raise G3VLAError(f"{label}: fovy {nominal.fovy_deg:g} +- {shift.fovy_deg[1]} deg leaves (0, 180) degrees")

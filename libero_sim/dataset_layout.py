@@ -63,9 +63,7 @@ def dataset_features(size: int) -> dict[str, dict]:
     return features
 
 
-def dataset_frame(
-    frames: dict[str, simulator.CameraFrame], state: np.ndarray, action: np.ndarray, task: str
-) -> dict[str, object]:
+def dataset_frame(frames: dict[str, simulator.CameraFrame], state: np.ndarray, action: np.ndarray, task: str) -> dict[str, object]:
     """One `add_frame` dict from the cameras and robot state of a step and the action taken."""
     frame: dict[str, object] = {}
     for camera, view in frames.items():

@@ -70,8 +70,9 @@ def start_episode(env: OffScreenRenderEnv, spec: EpisodeSpec, seed: int, camera:
     return settle(env, place_from_init_state(env, spec.suite, spec.task_id, spec.init_index, seed, camera))
 
 
-def place_from_init_state(env: OffScreenRenderEnv, suite: str, task_id: int, init_index: int, seed: int,
-                          camera: CameraMove | None = None) -> dict[str, np.ndarray]:
+def place_from_init_state(
+    env: OffScreenRenderEnv, suite: str, task_id: int, init_index: int, seed: int, camera: CameraMove | None = None
+) -> dict[str, np.ndarray]:
     env.seed(seed)
     with simulator.rendering(env, on=False):  # settle renders the first frame; these images are never read
         simulator.reset(env)

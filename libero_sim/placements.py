@@ -134,8 +134,9 @@ def _bands_dict(bands: PlacementBands) -> dict[str, Any]:
     return {"default": ring(bands.default), "objects": {k: ring(v) for k, v in sorted(bands.objects.items())}}
 
 
-def resolve(text: str, radius_m: float | None, where: str, choices: Sequence[str] = RECORDING_CHOICES,
-            radius_where: str = "--placement-radius") -> NamedPlacement:
+def resolve(
+    text: str, radius_m: float | None, where: str, choices: Sequence[str] = RECORDING_CHOICES, radius_where: str = "--placement-radius"
+) -> NamedPlacement:
     """A choice or a JSON file of rings, checked; `radius_m` applies to `wide` alone (None: the default)."""
     text = text.strip()
     if radius_m is not None and text != WIDE:
@@ -172,8 +173,10 @@ def check_on_tasks(named: NamedPlacement, tasks: Sequence[tuple[str, int]], wher
             here |= {category, *names}
     unknown = sorted(set(named.bands.objects) - here - simulator.object_classes())
     if unknown:
-        raise G3VLAError(f"{where} {named.name}: {', '.join(unknown)} names no LIBERO object class nor an object of "
-                         f"{', '.join(f'{s}:{t}' for s, t in tasks)} (theirs: {', '.join(sorted(here))})")
+        raise G3VLAError(
+            f"{where} {named.name}: {', '.join(unknown)} names no LIBERO object class nor an object of "
+            f"{', '.join(f'{s}:{t}' for s, t in tasks)} (theirs: {', '.join(sorted(here))})"
+        )
 
 
 def trial_seed(seed: int, suite: str, task_id: int, trial: int) -> int:
@@ -255,8 +258,10 @@ class _WideRegion:
             raise RandomizationError(f"{self.name}: no room in its ring")  # LIBERO's env redraws the scene
         # LIBERO's env retries a reset on any exception, so the reset ends, and `widened` refuses it.
         names = ", ".join(obj.name for obj in self.mujoco_objects)
-        self.reset.failure = (f"cannot place {names} in its ring [{self.ring.min_m}, {self.ring.max_m}] m apart from the objects placed "
-                              f"before it ({MAX_DEAD_ENDS} scenes drawn); narrow the rings")
+        self.reset.failure = (
+            f"cannot place {names} in its ring [{self.ring.min_m}, {self.ring.max_m}] m apart from the objects placed "
+            f"before it ({MAX_DEAD_ENDS} scenes drawn); narrow the rings"
+        )
         return placed or super().sample(fixtures, reference, on_top)
 
     @staticmethod

@@ -101,7 +101,9 @@ def record_libero(
     scenes = sorted({(e.suite, e.task_id) for e in plan})
     check_on_scenes(camera, scenes, "--camera-randomization")
     check_on_tasks(placements, scenes, "--placements")
-    recording = Recording(tuple(plan), max_steps=max_steps, size=size, seed=seed, keep=keep, repo_id=repo_id, camera=camera, placements=placements)
+    recording = Recording(
+        tuple(plan), max_steps=max_steps, size=size, seed=seed, keep=keep, repo_id=repo_id, camera=camera, placements=placements
+    )
     return record(root, recording, workers=workers, progress=progress)
 
 
@@ -122,7 +124,14 @@ def record(root: Path, recording: Recording, workers: int = WORKERS, progress: b
         failures = sum(r.failures + (r.frames == 0) for r in results.values())
         bar.set_postfix(success=f"{sum(r.success for r in results.values())}/{len(results)}", failed_attempts=failures, refresh=False)
         bar.update(1)
-        log.info("%s: %d frames, success %s after %d failed attempts, %.1f s", result.episode.name, result.frames, result.success, result.failures, result.seconds)
+        log.info(
+            "%s: %d frames, success %s after %d failed attempts, %.1f s",
+            result.episode.name,
+            result.frames,
+            result.success,
+            result.failures,
+            result.seconds,
+        )
 
     if workers == 1 or len(todo) <= 1:
         recorder = EpisodeRecorder(recording, parts, progress)
@@ -132,8 +141,12 @@ def record(root: Path, recording: Recording, workers: int = WORKERS, progress: b
         finally:
             recorder.close()
     else:
-        pool = TaskPool(functools.partial(EpisodeRecorder, recording, parts), min(workers, len(todo)), name="recorder",
-                        affinity=lambda e: (e.suite, e.task_id))
+        pool = TaskPool(
+            functools.partial(EpisodeRecorder, recording, parts),
+            min(workers, len(todo)),
+            name="recorder",
+            affinity=lambda e: (e.suite, e.task_id),
+        )
 
         def lost(episode: Episode, why: str) -> None:
             raise DatasetError(f"{episode.name}: {why}; rerun to record the missing episodes")
@@ -147,6 +160,9 @@ def record(root: Path, recording: Recording, workers: int = WORKERS, progress: b
     attempts = sum(r.failures + 1 for r in ordered)
     successes = sum(r.success for r in ordered)
     rate = len(todo) / elapsed * 60 if todo and elapsed > 0 else 0.0
-    print(f"recorded {len(todo)} episodes in {elapsed:.0f} s ({rate:.1f} episodes/min; {len(ordered) - len(todo)} were already there); "
-          f"kept {kept} of {len(ordered)}, {successes} successful; scripted success {successes}/{attempts} attempts -> {root}", file=sys.stderr)
+    print(
+        f"recorded {len(todo)} episodes in {elapsed:.0f} s ({rate:.1f} episodes/min; {len(ordered) - len(todo)} were already there); "
+        f"kept {kept} of {len(ordered)}, {successes} successful; scripted success {successes}/{attempts} attempts -> {root}",
+        file=sys.stderr,
+    )
     return root

@@ -91,8 +91,16 @@ def merge_parts(root: Path, parts: Path, recording: Recording, results: list[Epi
     with _quiet_lerobot():
         aggregate_datasets([recording.repo_id] * len(kept), recording.repo_id, roots=[parts / n for n in names], aggr_root=partial)
     record_file = partial / RECORDING_FILE
-    record_file.write_text(json.dumps({"recording": recording.as_dict(), "episodes": [asdict(r) for r in kept],
-                                       "dropped": [asdict(r) for r in results if r.frames == 0]}, indent=1))
+    record_file.write_text(
+        json.dumps(
+            {
+                "recording": recording.as_dict(),
+                "episodes": [asdict(r) for r in kept],
+                "dropped": [asdict(r) for r in results if r.frames == 0],
+            },
+            indent=1,
+        )
+    )
     partial.rename(root)
     shutil.rmtree(parts)
 

@@ -101,7 +101,9 @@ def check_task(suite: str, task_id: int) -> tuple[str, int]:
     if not 0 <= task_id < n:
         raise DatasetError(f"{suite} has tasks 0-{n - 1}, not {task_id}")
     if pick_place_goal(suite, task_id) is None:
-        raise DatasetError(f"{suite}:{task_id} ('{simulator.task_language(suite, task_id)}') is not one pick-and-place; the scripted recorder cannot do it")
+        raise DatasetError(
+            f"{suite}:{task_id} ('{simulator.task_language(suite, task_id)}') is not one pick-and-place; the scripted recorder cannot do it"
+        )
     return suite, task_id
 
 
@@ -118,7 +120,9 @@ def check_keep(keep: str, where: str) -> None:
 
 def check_max_steps(max_steps: int, where: str) -> None:
     if max_steps < MIN_EPISODE_FRAMES:
-        raise DatasetError(f"{where} {max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames (LeRobot's depth video encoder fails on fewer)")
+        raise DatasetError(
+            f"{where} {max_steps}: an episode needs at least {MIN_EPISODE_FRAMES} frames (LeRobot's depth video encoder fails on fewer)"
+        )
 
 
 def task_episodes(tasks: Sequence[tuple[str, int]], per_task: int, placements: str) -> list[Episode]:

@@ -171,9 +171,7 @@ def _replay_file(
         env.close()
 
 
-def _replay_demo(
-    env: OffScreenRenderEnv, demo: h5py.Group, task: str, dataset: LeRobotDataset, progress: bool
-) -> None:
+def _replay_demo(env: OffScreenRenderEnv, demo: h5py.Group, task: str, dataset: LeRobotDataset, progress: bool) -> None:
     """One demo group as one episode: every recorded state rendered, with its recorded action."""
     states, actions = np.asarray(demo["states"]), np.asarray(demo["actions"])
     expected = env.get_sim_state().size

@@ -45,9 +45,7 @@ class ScriptedStep:
     action: np.ndarray  # (7,) action taken from it
 
 
-def scripted_episode(
-    env: OffScreenRenderEnv, goal: PickPlaceGoal, obs: dict[str, np.ndarray], max_steps: int
-) -> Iterator[ScriptedStep]:
+def scripted_episode(env: OffScreenRenderEnv, goal: PickPlaceGoal, obs: dict[str, np.ndarray], max_steps: int) -> Iterator[ScriptedStep]:
     """Run the scripted policy from `obs`, one ScriptedStep per control step, until the task
     succeeds, the script ends, or `max_steps`. The simulator still holds a step's state while it is
     being consumed (read its cameras then); afterwards `env.check_success()` tells the outcome."""
@@ -79,7 +77,9 @@ class EpisodeRecorder:
         failures = 0
         for attempt in range(MAX_ATTEMPTS if episode.init_index is None else 1):
             env_seed = placement_seed(self.recording.seed, episode, attempt) if episode.init_index is None else None
-            camera = CameraMove(self.recording.camera.shift, draw(self.recording.seed, episode.suite, episode.task_id, episode.slot, attempt))
+            camera = CameraMove(
+                self.recording.camera.shift, draw(self.recording.seed, episode.suite, episode.task_id, episode.slot, attempt)
+            )
             frames, objects, success = self._attempt(episode, env_seed, camera)
             if success or self.recording.keep == KEEP_ALL:
                 break
@@ -105,8 +105,14 @@ class EpisodeRecorder:
         obs = settle(env, placed)
         task = simulator.task_language(episode.suite, episode.task_id)
         frames = []
-        for step in tqdm(scripted_episode(env, pick_place_goal(episode.suite, episode.task_id), obs, self.recording.max_steps),
-                         desc=episode.name, total=self.recording.max_steps, unit="step", leave=False, disable=not self.progress):
+        for step in tqdm(
+            scripted_episode(env, pick_place_goal(episode.suite, episode.task_id), obs, self.recording.max_steps),
+            desc=episode.name,
+            total=self.recording.max_steps,
+            unit="step",
+            leave=False,
+            disable=not self.progress,
+        ):
             views = simulator.camera_frames(env, step.obs)
             frames.append(dataset_frame(views, simulator.robot_state(step.obs), step.action, task))
         return frames, objects, bool(env.check_success())

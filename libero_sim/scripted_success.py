@@ -23,8 +23,8 @@ from pathlib import Path
 
 from cache_schemas.errors import G3VLAError
 from libero_sim import simulator
-from libero_sim.placements import BENCHMARK, DEFAULT_RADIUS_M, RECORDING_CHOICES, check_on_tasks, objects_start, resolve, widened
 from libero_sim.episode_start import matching_init_state, place_fresh, settle
+from libero_sim.placements import BENCHMARK, DEFAULT_RADIUS_M, RECORDING_CHOICES, check_on_tasks, objects_start, resolve, widened
 from libero_sim.recording_plan import MAX_STEPS, SEED, Episode, parse_tasks, placement_seed
 from libero_sim.scripted_policy import pick_place_goal
 from libero_sim.scripted_rollout import scripted_episode
@@ -42,8 +42,16 @@ def run_episode(env, episode: Episode, seed: int, bands, max_steps: int) -> dict
         objects = objects_start(env)
         steps = sum(1 for _ in scripted_episode(env, pick_place_goal(episode.suite, episode.task_id), settle(env, placed), max_steps))
         success = bool(env.check_success())
-    return {"suite": episode.suite, "task_id": episode.task_id, "slot": episode.slot, "placement_seed": env_seed, "success": success,
-            "steps": steps, "objects_start": objects, "seconds": round(time.perf_counter() - t0, 1)}
+    return {
+        "suite": episode.suite,
+        "task_id": episode.task_id,
+        "slot": episode.slot,
+        "placement_seed": env_seed,
+        "success": success,
+        "steps": steps,
+        "objects_start": objects,
+        "seconds": round(time.perf_counter() - t0, 1),
+    }
 
 
 def rates(lines: list[dict]) -> dict[str, tuple[int, int]]:
@@ -60,7 +68,9 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--tasks", required=True, help="SUITE:ID,...")
     parser.add_argument("--episodes-per-task", type=int, default=30)
-    parser.add_argument("--placements", default="wide", help=f"{', '.join(c for c in RECORDING_CHOICES if c != BENCHMARK)} or a JSON file of rings")
+    parser.add_argument(
+        "--placements", default="wide", help=f"{', '.join(c for c in RECORDING_CHOICES if c != BENCHMARK)} or a JSON file of rings"
+    )
     parser.add_argument("--placement-radius", type=float, default=None, help=f"wide's half-width in metres [default: {DEFAULT_RADIUS_M}]")
     parser.add_argument("--seed", type=int, default=SEED, help="the recording seed")
     parser.add_argument("--max-steps", type=int, default=MAX_STEPS)
@@ -72,8 +82,15 @@ def main() -> None:
         check_on_tasks(named, tasks, "--placements")
     except G3VLAError as exc:
         sys.exit(f"error: {exc}")
-    request = {"request": {"tasks": [list(t) for t in tasks], "episodes_per_task": args.episodes_per_task, "placements": named.as_dict(),
-                           "seed": args.seed, "max_steps": args.max_steps}}
+    request = {
+        "request": {
+            "tasks": [list(t) for t in tasks],
+            "episodes_per_task": args.episodes_per_task,
+            "placements": named.as_dict(),
+            "seed": args.seed,
+            "max_steps": args.max_steps,
+        }
+    }
     lines = [json.loads(t) for t in args.out.read_text().splitlines() if t.strip()] if args.out.is_file() else []
     if lines and lines[0] != json.loads(json.dumps(request)):
         sys.exit(f"error: {args.out} holds episodes of another request ({lines[0]}); use another --out")
@@ -94,8 +111,12 @@ def main() -> None:
                     out.write(json.dumps(line) + "\n")
                     out.flush()
                     lines.append(line)
-                    print(f"{suite}:{task_id} episode {k}: {'success' if line['success'] else 'failure'} in {line['steps']} steps, "
-                          f"{line['seconds']} s", file=sys.stderr, flush=True)
+                    print(
+                        f"{suite}:{task_id} episode {k}: {'success' if line['success'] else 'failure'} in {line['steps']} steps, "
+                        f"{line['seconds']} s",
+                        file=sys.stderr,
+                        flush=True,
+                    )
             finally:
                 env.close()
     for task, (wins, n) in rates(lines[1:]).items():

@@ -67,7 +67,9 @@ def _field(observation: dict[str, Any], key: str) -> Any:
     try:
         return observation[PREFIX + key]
     except KeyError:
-        raise ValueError(f"the scripted policy needs {PREFIX}{key}: the client must send privileged observations when the metadata asks") from None
+        raise ValueError(
+            f"the scripted policy needs {PREFIX}{key}: the client must send privileged observations when the metadata asks"
+        ) from None
 
 
 class SnapshotGeometry:
@@ -79,7 +81,7 @@ class SnapshotGeometry:
     def entity_names(self) -> list[str]:
         _field(self._obs, "gripper_points")  # only a first request carries every entity
         start = f"{PREFIX}bounds/"
-        return [k[len(start):] for k in self._obs if k.startswith(start)]
+        return [k[len(start) :] for k in self._obs if k.startswith(start)]
 
     def bounds(self, name: str) -> tuple[np.ndarray, np.ndarray]:
         lo, hi = np.asarray(_field(self._obs, f"bounds/{name}"), dtype=np.float64)
@@ -129,7 +131,7 @@ class ServedScriptedPolicy:
         controller = self._controller(observation)
         controller.scene = SnapshotGeometry(observation)  # this step's ground truth
         start = f"{PREFIX}obs/"
-        obs = {k[len(start):]: np.asarray(v) for k, v in observation.items() if k.startswith(start)}
+        obs = {k[len(start) :]: np.asarray(v) for k, v in observation.items() if k.startswith(start)}
         action = controller(obs)
         return {"actions": action.astype(np.float32)[None]}
 

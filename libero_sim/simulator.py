@@ -90,9 +90,7 @@ def assets_dir() -> Path:
     if configured:
         path = Path(configured).expanduser()
         if not (path / "scenes").is_dir():
-            raise FileNotFoundError(
-                f"{ASSETS_ENV_VAR}={configured} is not a LIBERO asset folder (it has no scenes/ folder)"
-            )
+            raise FileNotFoundError(f"{ASSETS_ENV_VAR}={configured} is not a LIBERO asset folder (it has no scenes/ folder)")
         return path
     missing = [name for name in ASSET_DISTRIBUTIONS if not _is_installed(name)]
     spec = importlib.util.find_spec(_ASSET_PACKAGE)
@@ -253,9 +251,7 @@ def make_env_from_bddl(bddl: Path, size: int = 256, depth: bool = True, hard_res
     if robosuite.macros.IMAGE_CONVENTION != "opengl":
         # pinhole_from_raw assumes robosuite's default bottom-up rows; a private robosuite macro
         # file that flips them would silently mirror every image and calibration.
-        raise RuntimeError(
-            f"robosuite.macros.IMAGE_CONVENTION is {robosuite.macros.IMAGE_CONVENTION!r}; expected 'opengl'"
-        )
+        raise RuntimeError(f"robosuite.macros.IMAGE_CONVENTION is {robosuite.macros.IMAGE_CONVENTION!r}; expected 'opengl'")
     from libero.libero.envs import OffScreenRenderEnv
 
     env = OffScreenRenderEnv(
@@ -402,9 +398,7 @@ def robot_state(obs: dict[str, np.ndarray]) -> np.ndarray:
     """(8,) float32: eef position, eef orientation as axis-angle, the two gripper finger joints."""
     from robosuite.utils.transform_utils import quat2axisangle
 
-    return np.concatenate(
-        [obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]
-    ).astype(np.float32)
+    return np.concatenate([obs["robot0_eef_pos"], quat2axisangle(obs["robot0_eef_quat"]), obs["robot0_gripper_qpos"]]).astype(np.float32)
 
 
 def body_geom_ids(env: OffScreenRenderEnv, body: str, rendered_only: bool = True) -> np.ndarray:

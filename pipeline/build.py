@@ -15,8 +15,8 @@ from pathlib import Path
 from cache_schemas.camera import ImageTransform
 from cache_schemas.errors import CacheError
 from cache_schemas.format import Cache, check_fingerprint, create_cache, open_cache
-from pipeline.sources.lerobot_source import LeRobotSource
 from cache_schemas.profiles import DatasetProfile
+from pipeline.sources.lerobot_source import LeRobotSource
 from teacher.base import Teacher, TeacherInfo
 from teacher.registry import TeacherSpec, build_teacher, describe_teacher
 
@@ -102,7 +102,9 @@ def _check_same_build(cache: Cache, config: BuildConfig, teacher: TeacherInfo) -
     a = cache.attrs
     mismatches = []
     if a["teacher"] != json.loads(json.dumps(teacher.as_attrs())):
-        mismatches.append(f"teacher {a['teacher']['name']} (sha256 {a['teacher']['checkpoint_sha256']}) vs {teacher.name} (sha256 {teacher.checkpoint_sha256}) or its configuration")
+        mismatches.append(
+            f"teacher {a['teacher']['name']} (sha256 {a['teacher']['checkpoint_sha256']}) vs {teacher.name} (sha256 {teacher.checkpoint_sha256}) or its configuration"
+        )
     if a["shard_size"] != config.shard_size:
         mismatches.append(f"shard size {a['shard_size']} vs {config.shard_size}")
     if a["cameras"] != [c.name for c in config.profile.cameras]:

@@ -9,8 +9,8 @@ import numpy as np
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import RESOLUTION
 from cache_schemas.frames import convert_view
-from pipeline.sources.lerobot_source import FrameBatch
 from cache_schemas.profiles import DatasetProfile
+from pipeline.sources.lerobot_source import FrameBatch
 
 
 @dataclass(frozen=True)

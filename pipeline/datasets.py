@@ -32,7 +32,9 @@ def resolve_dataset(name_or_path: str, profile: str | Path | None = None, camera
     if name_or_path in EMBEDDED:
         root = embedded_root(name_or_path)
         if not is_lerobot_dataset(root):
-            raise DatasetError(f"the embedded '{name_or_path}' dataset is not recorded yet at {root}; run `g3vla-cache record-libero --out {root}` (or `make cache`)")
+            raise DatasetError(
+                f"the embedded '{name_or_path}' dataset is not recorded yet at {root}; run `g3vla-cache record-libero --out {root}` (or `make cache`)"
+            )
     else:
         root = Path(name_or_path)
         if not root.exists():
@@ -58,7 +60,11 @@ def _check_format_version(root: Path, version: str) -> None:
     """LeRobot v2.x datasets (openpi's LIBERO copy is v2.0) must be converted with LeRobot's own
     converter first; lerobot 0.6.1 reads v3.0 only."""
     if version.startswith("v2"):
-        step = " (a v2.0 dataset first needs LeRobot's v2.0->v2.1 step, convert_dataset_v20_to_v21 of lerobot <= 0.3)" if version == "v2.0" else ""
+        step = (
+            " (a v2.0 dataset first needs LeRobot's v2.0->v2.1 step, convert_dataset_v20_to_v21 of lerobot <= 0.3)"
+            if version == "v2.0"
+            else ""
+        )
         raise DatasetError(
             f"{root} is a LeRobot {version} dataset; this tool reads v3.0: convert it with LeRobot's v2.1->v3.0 converter, "
             f"`{V3_CONVERTER.format(root=root)}`{step}"

@@ -23,8 +23,8 @@ from cache_schemas.errors import TeacherError
 from cache_schemas.format import RESOLUTION, Cache, open_cache
 from pipeline.build import BuildConfig
 from pipeline.convert import convert_batch
-from pipeline.teacher_batch import TeacherBatching, choose_batch_size
 from pipeline.record import ShardRecord, join
+from pipeline.teacher_batch import TeacherBatching, choose_batch_size
 from pipeline.writer import write_shard
 
 
@@ -132,4 +132,3 @@ def run_records(steps: list[Step], records: list[ShardRecord]) -> list[ShardReco
     for step in steps:
         records = step(records)
     return records
-

@@ -44,7 +44,9 @@ class TeacherBatching:
             _free_device_memory()
             views = int(batch.valid.shape[1])
             self.size = max(views, self.size // 2)
-            print(f"teacher ran out of device memory at {rows * views} view-frames; batch size now {self.size}", file=sys.stderr, flush=True)
+            print(
+                f"teacher ran out of device memory at {rows * views} view-frames; batch size now {self.size}", file=sys.stderr, flush=True
+            )
             half = rows // 2
             return np.concatenate([self.predict(batch.rows(0, half)), self.predict(batch.rows(half, rows))])
 

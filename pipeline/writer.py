@@ -41,8 +41,10 @@ def check_finite_targets(cache: Cache, record: ShardRecord, targets: np.ndarray)
         return
     row, view, channel = (int(i[0]) for i in np.nonzero(bad.any(axis=(3, 4))))
     value = float(record.targets[row, view, channel][bad[row, view, channel]][0])
-    raise CacheError(f"dataset row {int(record.index[row])}, camera '{cache.cameras[view]}': the teacher's {CHANNELS[channel]} target is not finite "
-                     f"in float16, which the cache stores (a value {value:.3g}); shard {record.shard} not written")
+    raise CacheError(
+        f"dataset row {int(record.index[row])}, camera '{cache.cameras[view]}': the teacher's {CHANNELS[channel]} target is not finite "
+        f"in float16, which the cache stores (a value {value:.3g}); shard {record.shard} not written"
+    )
 
 
 def to_float16(x: np.ndarray) -> np.ndarray:

@@ -68,8 +68,16 @@ class _Worker:
 
 
 class TaskPool:
-    def __init__(self, make_handler: Callable[[], Handler], workers: int, *, name: str = "worker", max_attempts: int = 3,
-                 affinity: Callable[[Any], Hashable] = lambda task: None, context: str = "spawn"):
+    def __init__(
+        self,
+        make_handler: Callable[[], Handler],
+        workers: int,
+        *,
+        name: str = "worker",
+        max_attempts: int = 3,
+        affinity: Callable[[Any], Hashable] = lambda task: None,
+        context: str = "spawn",
+    ):
         """`make_handler`: picklable, called once in each worker. `affinity`: tasks of the same key
         go to the worker that ran the last one where possible (it holds their state: an env)."""
         self.make_handler, self.workers, self.name, self.max_attempts = make_handler, workers, name, max_attempts

@@ -25,7 +25,9 @@ ERROR = "error"  # the event kind of a child's own failure: ("error", exception)
 
 
 class ProcessGroup:
-    def __init__(self, what: str, *, start_method: str = "spawn", preload: Sequence[str] = (), user_errors: tuple[type[BaseException], ...] = ()):
+    def __init__(
+        self, what: str, *, start_method: str = "spawn", preload: Sequence[str] = (), user_errors: tuple[type[BaseException], ...] = ()
+    ):
         """`what`: how a child is called in an error ("build stage process"). `preload`: modules the
         fork server imports before it forks any child (forkserver only), so each starts warm."""
         self.what, self.user_errors = what, user_errors
@@ -89,7 +91,9 @@ class ProcessGroup:
                     raise event[1] from None
 
 
-def _report_failure(events: mp.Queue, what: str, user_errors: tuple[type[BaseException], ...], main: Callable[..., None], args: tuple) -> None:
+def _report_failure(
+    events: mp.Queue, what: str, user_errors: tuple[type[BaseException], ...], main: Callable[..., None], args: tuple
+) -> None:
     """A child of the group: a failure goes to the parent as one event, then the child exits 1."""
     try:
         main(*args)

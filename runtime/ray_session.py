@@ -21,4 +21,3 @@ def ray_session(address: str | None = None, log_to_driver: bool = False) -> Iter
     finally:
         if started_here:
             ray.shutdown()
-

@@ -57,17 +57,46 @@ def load(policy: str, device: str) -> Any:
 @click.option("--port", type=click.IntRange(0, 65535), default=8000, show_default=True, help="Port; 0 picks a free one.")
 @click.option("--device", default="cpu", show_default=True, help="cpu, cuda, cuda:N, auto.")
 @click.option("--api-key", default=None, help="Refuse connections without the header 'Authorization: Api-Key KEY'.")
-@click.option("--batch-window-ms", type=FiniteFloatRange(min=0), default=5.0, show_default=True, help="How long a batch waits for more requests.")
+@click.option(
+    "--batch-window-ms", type=FiniteFloatRange(min=0), default=5.0, show_default=True, help="How long a batch waits for more requests."
+)
 @click.option("--max-batch", type=click.IntRange(min=1), default=16, show_default=True, help="Largest batch; 1 turns batching off.")
-@click.option("--max-message-bytes", type=click.IntRange(min=1024), default=DEFAULT_MAX_MESSAGE_BYTES, show_default=True, help="Larger requests are refused (connection closed, code 1009).")
-@click.option("--max-inflight-bytes", type=click.IntRange(min=1024), default=DEFAULT_MAX_INFLIGHT_BYTES, show_default=True,
-              help="Requests received and not yet answered may hold this much in all; more are answered 'server busy'.")
+@click.option(
+    "--max-message-bytes",
+    type=click.IntRange(min=1024),
+    default=DEFAULT_MAX_MESSAGE_BYTES,
+    show_default=True,
+    help="Larger requests are refused (connection closed, code 1009).",
+)
+@click.option(
+    "--max-inflight-bytes",
+    type=click.IntRange(min=1024),
+    default=DEFAULT_MAX_INFLIGHT_BYTES,
+    show_default=True,
+    help="Requests received and not yet answered may hold this much in all; more are answered 'server busy'.",
+)
 @exit_on_user_error
-def main(policy: str, host: str, port: int, device: str, api_key: str | None, batch_window_ms: float, max_batch: int, max_message_bytes: int,
-         max_inflight_bytes: int) -> None:
+def main(
+    policy: str,
+    host: str,
+    port: int,
+    device: str,
+    api_key: str | None,
+    batch_window_ms: float,
+    max_batch: int,
+    max_message_bytes: int,
+    max_inflight_bytes: int,
+) -> None:
     """Serve a policy over openpi's websocket protocol until interrupted."""
-    config = ServerConfig(host=host, port=port, api_key=api_key, batch_window_ms=batch_window_ms, max_batch=max_batch,
-                          max_message_bytes=max_message_bytes, max_inflight_bytes=max_inflight_bytes)
+    config = ServerConfig(
+        host=host,
+        port=port,
+        api_key=api_key,
+        batch_window_ms=batch_window_ms,
+        max_batch=max_batch,
+        max_message_bytes=max_message_bytes,
+        max_inflight_bytes=max_inflight_bytes,
+    )
     loaded = load(policy, device)
 
     def ready(bound_host: str, bound_port: int) -> None:

@@ -52,8 +52,15 @@ class PolicyClient:
             try:
                 # Entered as a context manager (websockets 17.1 deprecates holding a bare connect());
                 # close() ends it.
-                return connect(self.url, additional_headers=headers, compression=None, max_size=None, open_timeout=10,
-                               ping_interval=protocol.PING_INTERVAL_S, ping_timeout=protocol.PING_TIMEOUT_S).__enter__()
+                return connect(
+                    self.url,
+                    additional_headers=headers,
+                    compression=None,
+                    max_size=None,
+                    open_timeout=10,
+                    ping_interval=protocol.PING_INTERVAL_S,
+                    ping_timeout=protocol.PING_TIMEOUT_S,
+                ).__enter__()
             except InvalidStatus as exc:  # the server answered and said no (e.g. 401): final
                 raise PolicyServerError(f"{self.url} refused the connection: HTTP {exc.response.status_code}") from None
             except (OSError, TimeoutError, InvalidHandshake) as exc:
@@ -67,7 +74,9 @@ class PolicyClient:
             self._ws.send(codec.packb(observation))
             reply = self._ws.recv(timeout=self.reply_timeout_s)
         except ConnectionClosed as exc:
-            raise PolicyConnectionLost(f"the policy server at {self.url} closed the connection ({exc.rcvd.code if exc.rcvd else 'no close frame'})") from None
+            raise PolicyConnectionLost(
+                f"the policy server at {self.url} closed the connection ({exc.rcvd.code if exc.rcvd else 'no close frame'})"
+            ) from None
         except TimeoutError:
             raise PolicyServerError(f"the policy server at {self.url} sent no reply within {self.reply_timeout_s} s") from None
         if isinstance(reply, str):

@@ -49,7 +49,9 @@ def _decode(obj: dict) -> Any:
         shape = tuple(int(n) for n in _field(obj, b"shape"))
         data = _field(obj, b"data")
         if not isinstance(data, bytes) or any(n < 0 for n in shape) or len(data) != dtype.itemsize * int(np.prod(shape)):
-            raise CodecError(f"array of dtype {dtype} and shape {shape} does not match its {len(data) if isinstance(data, bytes) else 0} data bytes")
+            raise CodecError(
+                f"array of dtype {dtype} and shape {shape} does not match its {len(data) if isinstance(data, bytes) else 0} data bytes"
+            )
         return np.frombuffer(data, dtype=dtype).reshape(shape)
     except CodecError:
         raise

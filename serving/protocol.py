@@ -79,7 +79,11 @@ def wire_metadata(policy_metadata: dict[str, Any]) -> dict[str, Any]:
     if missing:
         raise ProtocolError(f"the policy's metadata lacks {', '.join(missing)}, which the protocol needs")
     cameras = list(policy_metadata["cameras"])
-    return {**policy_metadata, "protocol_version": PROTOCOL_VERSION, "observation_keys": observation_keys(cameras, int(policy_metadata["state_dim"]))}
+    return {
+        **policy_metadata,
+        "protocol_version": PROTOCOL_VERSION,
+        "observation_keys": observation_keys(cameras, int(policy_metadata["state_dim"])),
+    }
 
 
 def encode_observation(obs: Observation, noise_seed: int | None = None) -> dict[str, Any]:
@@ -104,14 +108,18 @@ def decode_request(message: Any, cameras: list[str], state_dim: int) -> tuple[Ob
     for cam in cameras:
         images[cam] = _image(message, IMAGE_KEY.format(camera=cam), cameras)
         size = images[cam].shape[:2]
-        intrinsics[cam] = _matrix(message, INTRINSICS_KEY.format(camera=cam), (3, 3), lambda K, key, size=size: check_intrinsics(K, key, size))
+        intrinsics[cam] = _matrix(
+            message, INTRINSICS_KEY.format(camera=cam), (3, 3), lambda K, key, size=size: check_intrinsics(K, key, size)
+        )
         extrinsics[cam] = _matrix(message, EXTRINSICS_KEY.format(camera=cam), (4, 4), check_pose)
     state = _float_array(message, STATE_KEY, (state_dim,))
     prompt = message.get(PROMPT_KEY)
     if not isinstance(prompt, str):
         raise ProtocolError(f"{PROMPT_KEY} must be a str, got {'nothing' if prompt is None else type(prompt).__name__}")
     privileged = {k: v for k, v in message.items() if isinstance(k, str) and k.startswith(PRIVILEGED_PREFIX)}
-    return Observation(images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=state, prompt=prompt, privileged=privileged), _noise_seed(message)
+    return Observation(
+        images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=state, prompt=prompt, privileged=privileged
+    ), _noise_seed(message)
 
 
 def _required(message: dict, key: str, cameras: list[str] | None = None) -> Any:
@@ -164,7 +172,9 @@ def check_actions(reply: Any) -> None:
         raise PolicyOutputError(f"the policy's reply has no numeric actions array (got {type(actions).__name__}); nothing sent")
     bad = int(actions.size - np.count_nonzero(np.isfinite(actions)))
     if bad:
-        raise PolicyOutputError(f"the policy produced non-finite actions ({bad} of {actions.size} values NaN or infinite) for this observation; nothing sent")
+        raise PolicyOutputError(
+            f"the policy produced non-finite actions ({bad} of {actions.size} values NaN or infinite) for this observation; nothing sent"
+        )
 
 
 def _noise_seed(message: dict) -> int | None:

@@ -127,7 +127,9 @@ class Batcher:
         loop = asyncio.get_running_loop()
         start = time.perf_counter()
         try:
-            replies = await loop.run_in_executor(self.executor, self.infer_batch, [p.observation for p in batch], [p.noise_seed for p in batch])
+            replies = await loop.run_in_executor(
+                self.executor, self.infer_batch, [p.observation for p in batch], [p.noise_seed for p in batch]
+            )
         except Exception as exc:  # noqa: BLE001 -- one bad observation must not fail the others
             if len(batch) > 1:
                 for p in batch:  # alone, so only the failing request gets the error
@@ -185,7 +187,10 @@ class PolicyServer:
                         log.exception("request failed")
                     await ws.send(f"error: {one_line(exc)}")
                     continue
-                reply["server_timing"] = {**reply["server_timing"], **({"prev_total_ms": prev_total_ms} if prev_total_ms is not None else {})}
+                reply["server_timing"] = {
+                    **reply["server_timing"],
+                    **({"prev_total_ms": prev_total_ms} if prev_total_ms is not None else {}),
+                }
                 await ws.send(codec.packb(reply))
                 prev_total_ms = 1000.0 * (time.perf_counter() - received)
         except ConnectionClosed:
@@ -196,8 +201,10 @@ class PolicyServer:
         server's memory stays bounded however many clients send large requests at once."""
         limit = self.config.max_inflight_bytes
         if self.inflight_bytes and self.inflight_bytes + size > limit:
-            raise ServerBusy(f"server busy: {self.inflight_bytes} bytes of requests in flight, and this one's {size} would pass "
-                             f"--max-inflight-bytes {limit}; retry")
+            raise ServerBusy(
+                f"server busy: {self.inflight_bytes} bytes of requests in flight, and this one's {size} would pass "
+                f"--max-inflight-bytes {limit}; retry"
+            )
 
     def decode(self, message: str | bytes) -> tuple[Observation, int | None]:
         """A request frame -> the observation the policy gets (and its noise seed), or an error."""
@@ -217,9 +224,14 @@ class PolicyServer:
         batcher_task = asyncio.create_task(self.batcher.run())
         server: Server
         async with serve(
-            self.handle, self.config.host, self.config.port,
-            process_request=self.process_request, max_size=self.config.max_message_bytes, compression=None,
-            ping_interval=protocol.PING_INTERVAL_S, ping_timeout=protocol.PING_TIMEOUT_S,
+            self.handle,
+            self.config.host,
+            self.config.port,
+            process_request=self.process_request,
+            max_size=self.config.max_message_bytes,
+            compression=None,
+            ping_interval=protocol.PING_INTERVAL_S,
+            ping_timeout=protocol.PING_TIMEOUT_S,
         ) as server:
             host, port = server.sockets[0].getsockname()[:2]
             if on_ready is not None:

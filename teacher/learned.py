@@ -27,8 +27,15 @@ def check_batch_size(batch_size: int) -> int:
     return batch_size
 
 
-def learned_info(name: str, version: str, checkpoint_sha256: str | None, config: dict[str, Any], dtype: torch.dtype,
-                 licence: str | None, repo_id: str | None) -> TeacherInfo:
+def learned_info(
+    name: str,
+    version: str,
+    checkpoint_sha256: str | None,
+    config: dict[str, Any],
+    dtype: torch.dtype,
+    licence: str | None,
+    repo_id: str | None,
+) -> TeacherInfo:
     """The info of a learned teacher: random weights when there is no checkpoint, and then no
     licence (there are no weights to license)."""
     return TeacherInfo(

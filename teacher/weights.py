@@ -27,9 +27,15 @@ CHECKPOINT = TeacherOption(
     "learned teachers: the released weights, as a file, a Hub snapshot folder, or hf://REPO[@REVISION] (downloaded with huggingface_hub).",
     kind="checkpoint",
 )
-RANDOM_INIT = TeacherOption("random_init", "learned teachers with seeded random weights (tests and benchmarks only; the cache says so).", kind="flag", default=False)
+RANDOM_INIT = TeacherOption(
+    "random_init", "learned teachers with seeded random weights (tests and benchmarks only; the cache says so).", kind="flag", default=False
+)
 TEACHER_SIZE = TeacherOption(
-    "teacher_size", "learned teachers' configuration with --random-init (tiny: for tests).", kind="choice", default="full", choices=("full", "tiny")
+    "teacher_size",
+    "learned teachers' configuration with --random-init (tiny: for tests).",
+    kind="choice",
+    default="full",
+    choices=("full", "tiny"),
 )
 
 HUB_PREFIX = "hf://"
@@ -85,13 +91,21 @@ def resolve_checkpoint(text: str | Path, teacher: str, files: tuple[str, ...]) -
     except Exception as exc:  # offline, unknown repo, gated: the reason goes into the one line
         fetch = f"hf download {repo_id}{f' --revision {revision}' if revision else ''} {' '.join(files)} --local-dir DIR"
         reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"cannot download {text} ({reason}); on a machine with a network run `{fetch}` and pass --checkpoint DIR") from None
+        raise CheckpointError(
+            f"cannot download {text} ({reason}); on a machine with a network run `{fetch}` and pass --checkpoint DIR"
+        ) from None
     match = _SNAPSHOT.search(str(Path(folder).resolve()))
     return Checkpoint(Path(folder), repo_id, revision or (match["revision"] if match else None))
 
 
-def check_keys(path: Path, stored: Mapping[str, Sequence[int]], expected: Mapping[str, Sequence[int]], is_skipped: Callable[[str], bool],
-               what: str, prefix: str = "") -> tuple[str, ...]:
+def check_keys(
+    path: Path,
+    stored: Mapping[str, Sequence[int]],
+    expected: Mapping[str, Sequence[int]],
+    is_skipped: Callable[[str], bool],
+    what: str,
+    prefix: str = "",
+) -> tuple[str, ...]:
     """Every key of `expected` (the network's names and shapes) is in `stored` with its shape, and
     every other stored key is one `is_skipped` allows; else a CheckpointError naming the first that
     is not, in `what`'s words. Keys are compared without `prefix` (a checkpoint that stores the

@@ -7,10 +7,10 @@ import pickle
 from pathlib import Path
 
 import pytest
-
-from cache_schemas.camera import ImageTransform
 from support.builds import build_cache, cache_digest
 from support.libero import LIBERO_SIZE, LIBERO_STEPS, LIBERO_SUITES, record_with_frames
+
+from cache_schemas.camera import ImageTransform
 
 # Fixtures that run the LIBERO simulator (once per test run): every test that asks for one is slow.
 SIMULATOR_FIXTURES = {"libero_recording", "libero_dataset", "libero_cache"}
@@ -93,8 +93,16 @@ def libero_recording(tmp_path_factory) -> tuple[Path, list[dict]]:
     root, frames_file = shared / "dataset", shared / "frames.pickle"
     with FileLock(str(shared / ".lock")):
         if not frames_file.is_file():
-            _, frames = record_with_frames(root, episodes=len(LIBERO_SUITES), suites=LIBERO_SUITES, max_steps=LIBERO_STEPS, size=LIBERO_SIZE, seed=0,
-                                           placements="benchmark", keep="all")
+            _, frames = record_with_frames(
+                root,
+                episodes=len(LIBERO_SUITES),
+                suites=LIBERO_SUITES,
+                max_steps=LIBERO_STEPS,
+                size=LIBERO_SIZE,
+                seed=0,
+                placements="benchmark",
+                keep="all",
+            )
             frames_file.write_bytes(pickle.dumps(frames))  # the test run's own data, read back by this run only
     return root, pickle.loads(frames_file.read_bytes())
 

@@ -18,7 +18,7 @@ POINT = np.array([[0.13, -0.07, 1.3]])  # in front of the camera (OpenCV: z forw
 
 
 def _batch(views: int = 2, samples: int = 3) -> dict[str, torch.Tensor]:
-    (u, v), = project(K0, C2W, POINT)[0]
+    ((u, v),) = project(K0, C2W, POINT)[0]
     rgb = torch.zeros(samples, views, 3, H, W, dtype=torch.uint8)
     rgb[..., int(v), int(u)] = 255  # the point's pixel, lit
     rays = torch.from_numpy(ray_map(K0, H, W))
@@ -36,7 +36,7 @@ def test_a_shifted_image_and_its_k_agree_on_a_known_point() -> None:
     for b in range(3):
         for k in range(2):
             K = out["K"][b, k].double().numpy()
-            (u, v), = project(K, C2W, POINT)[0]
+            ((u, v),) = project(K, C2W, POINT)[0]
             lit = np.argwhere(out["rgb"][b, k, 0].numpy() == 255)
             assert lit.tolist() == [[int(v), int(u)]]  # the content sits where the new K projects the point
             moved += (K[0, 2], K[1, 2]) != (K0[0, 2], K0[1, 2])
@@ -71,7 +71,7 @@ def test_coarse_targets_shift_in_whole_coarse_pixels() -> None:
     batch = _batch()
     batch["targets"] = pooled_targets(batch["targets"], 56)
     out = random_shift(batch, max_shift=8, generator=torch.Generator().manual_seed(11))
-    shifts = (out["K"][..., :2, 2] - batch["K"][..., :2, 2])
+    shifts = out["K"][..., :2, 2] - batch["K"][..., :2, 2]
     assert bool((shifts % 4 == 0).all()) and bool((shifts != 0).any())
     for b in range(3):
         for k in range(2):
@@ -80,5 +80,5 @@ def test_coarse_targets_shift_in_whole_coarse_pixels() -> None:
             covered = torch.isfinite(target[CONF_LOGIT])
             err = (target[RAY] - torch.from_numpy(ray_map(coarse, 56, 56))).abs()[:, covered]
             assert float(err.max()) < 2e-3
-            (u, v), = project(out["K"][b, k].double().numpy(), C2W, POINT)[0]
+            ((u, v),) = project(out["K"][b, k].double().numpy(), C2W, POINT)[0]
             assert np.argwhere(out["rgb"][b, k, 0].numpy() == 255).tolist() == [[int(v), int(u)]]

@@ -38,13 +38,19 @@ def test_unknown_dataset_name(tmp_path):
 
 def test_missing_camera_key(tmp_path, dataset):
     profile = _profile(tmp_path, dataset, rgb_key="observation.images.nope")
-    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"), "observation.images.nope", "not in the dataset")
+    assert_one_line_error(
+        *invoke_build("--dataset", dataset[0], "--profile", profile, "--out", tmp_path / "c"),
+        "observation.images.nope",
+        "not in the dataset",
+    )
     assert not (tmp_path / "c").exists()
 
 
 @pytest.mark.slow
 def test_unknown_camera_name(tmp_path, dataset):
-    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top")
+    assert_one_line_error(
+        *invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--cameras", "front,top", "--out", tmp_path / "c"), "top"
+    )
 
 
 def _reflection() -> list:
@@ -67,7 +73,10 @@ BAD_PROFILES = {
     "pose not rigid": ({"extrinsics_key": None, "fixed_c2w": (2 * np.eye(4) - np.diag([0, 0, 0, 1])).tolist()}, ["not a rigid transform"]),
     "pose a reflection": ({"extrinsics_key": None, "fixed_c2w": _reflection()}, ["det -1", "reflection"]),
     "two calibration sources": ({"fixed_K": _K(100.0)}, ["more than one calibration source", "intrinsics_key, extrinsics_key, fixed_K"]),
-    "depth_key names an RGB video": ({"depth_key": "observation.images.front"}, ["depth_key 'observation.images.front' is not a depth map"]),
+    "depth_key names an RGB video": (
+        {"depth_key": "observation.images.front"},
+        ["depth_key 'observation.images.front' is not a depth map"],
+    ),
     "unknown transform": ({"stored_from_pinhole": "rot90"}, ["stored_from_pinhole", "'rot180'", '"rot90"']),
     "unknown pose_axes": ({"pose_axes": "gl"}, ["pose_axes", "'opencv' or 'opengl'"]),
     "unknown pixel_centre": ({"pixel_centre": 0.25}, ["pixel_centre", "0.5 or 0.0", "0.25"]),
@@ -80,7 +89,9 @@ BAD_PROFILES = {
 def test_bad_profile_is_one_line_before_anything_is_made(tmp_path, dataset, case):
     change, needles = BAD_PROFILES[case]
     out = tmp_path / "c"
-    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **change), "--out", out), *needles)
+    assert_one_line_error(
+        *invoke_build("--dataset", dataset[0], "--profile", _profile(tmp_path, dataset, **change), "--out", out), *needles
+    )
     assert not out.exists()
 
 
@@ -88,7 +99,10 @@ def test_a_camera_named_twice(tmp_path, dataset):
     data = json.loads(dataset[1].read_text())
     data["cameras"][1]["name"] = data["cameras"][0]["name"]
     (tmp_path / "profile.json").write_text(json.dumps(data))
-    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", tmp_path / "profile.json", "--out", tmp_path / "c"), "camera name(s) front given more than once")
+    assert_one_line_error(
+        *invoke_build("--dataset", dataset[0], "--profile", tmp_path / "profile.json", "--out", tmp_path / "c"),
+        "camera name(s) front given more than once",
+    )
     assert not (tmp_path / "c").exists()
 
 
@@ -130,7 +144,9 @@ def test_corrupt_video_file(tmp_path, dataset):
     data = video.read_bytes()
     video.write_bytes(data[:100] + bytes(len(data) - 100))  # header kept, every frame zeroed
     out = tmp_path / "c"
-    assert_one_line_error(*invoke_build("--dataset", root, "--profile", dataset[1], "--out", out), "cannot decode", "observation.images.side")
+    assert_one_line_error(
+        *invoke_build("--dataset", root, "--profile", dataset[1], "--out", out), "cannot decode", "observation.images.side"
+    )
     cache = open_cache(out, require_complete=False)
     assert not cache.done_mask().any(), "a shard whose video could not be decoded was marked done"
 
@@ -187,33 +203,57 @@ def test_non_finite_and_zero_depth_are_gated_off_not_a_crash():
     assert np.all(1 / (1 + np.exp(-out[0, 3])) < 0.1)
 
 
-@pytest.mark.parametrize(("teacher", "needle"), [
-    ("no_such_module:PLUGIN", "cannot load teacher 'no_such_module:PLUGIN': No module named 'no_such_module'"),
-    ("os:path", "teacher 'os:path' is a module, not a TeacherPlugin"),
-])
+@pytest.mark.parametrize(
+    ("teacher", "needle"),
+    [
+        ("no_such_module:PLUGIN", "cannot load teacher 'no_such_module:PLUGIN': No module named 'no_such_module'"),
+        ("os:path", "teacher 'os:path' is a module, not a TeacherPlugin"),
+    ],
+)
 def test_a_teacher_by_import_path_that_is_no_plugin(tmp_path, dataset, teacher, needle):
-    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", teacher, "--out", tmp_path / "c"), needle)
+    assert_one_line_error(
+        *invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", teacher, "--out", tmp_path / "c"), needle
+    )
     assert not (tmp_path / "c").exists()
 
 
-@pytest.mark.parametrize(("args", "needle"), [
-    (["--batch-size", "0"], "Invalid value for '--batch-size': 0 is not in the range x>=1"),
-    (["--shard-size", "0"], "Invalid value for '--shard-size': 0 is not in the range x>=1"),
-    (["--shard-size", "x"], "'x' is not a valid integer"),
-    (["--shard-size", "100000000"], "needs"),
-    (["--workers", "0"], "--workers"),
-    (["--bogus"], "No such option '--bogus'"),
-])
+@pytest.mark.parametrize(
+    ("args", "needle"),
+    [
+        (["--batch-size", "0"], "Invalid value for '--batch-size': 0 is not in the range x>=1"),
+        (["--shard-size", "0"], "Invalid value for '--shard-size': 0 is not in the range x>=1"),
+        (["--shard-size", "x"], "'x' is not a valid integer"),
+        (["--shard-size", "100000000"], "needs"),
+        (["--workers", "0"], "--workers"),
+        (["--bogus"], "No such option '--bogus'"),
+    ],
+)
 def test_bad_build_arguments_are_one_line_before_anything_is_made(tmp_path, dataset, args, needle):
     executor = "local" if "100000000" in args else "serial"  # the local executor's shards in flight live in /dev/shm
-    result = CliRunner().invoke(main, ["build", "--dataset", str(dataset[0]), "--profile", str(dataset[1]), "--out", str(tmp_path / "c"), "--quiet",
-                                       "--executor", executor, *args])
+    result = CliRunner().invoke(
+        main,
+        [
+            "build",
+            "--dataset",
+            str(dataset[0]),
+            "--profile",
+            str(dataset[1]),
+            "--out",
+            str(tmp_path / "c"),
+            "--quiet",
+            "--executor",
+            executor,
+            *args,
+        ],
+    )
     assert_one_line_error(result.exit_code, result.stderr, needle)
     assert not any(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize(("device", "needle"), [("cuda", "--device cuda asked for, but this machine has no CUDA device"),
-                                                ("gpu", "--device 'gpu' is not a device")])
+@pytest.mark.parametrize(
+    ("device", "needle"),
+    [("cuda", "--device cuda asked for, but this machine has no CUDA device"), ("gpu", "--device 'gpu' is not a device")],
+)
 def test_a_device_this_machine_lacks(tmp_path, dataset, device, needle):
     if device == "cuda":
         import torch
@@ -221,7 +261,9 @@ def test_a_device_this_machine_lacks(tmp_path, dataset, device, needle):
         if torch.cuda.is_available():
             pytest.skip("this machine has a CUDA device")
     for teacher in (["--teacher", "sim_depth"], ["--teacher", "pi3x", "--random-init"]):
-        assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], *teacher, "--device", device, "--out", tmp_path / "c"), needle)
+        assert_one_line_error(
+            *invoke_build("--dataset", dataset[0], "--profile", dataset[1], *teacher, "--device", device, "--out", tmp_path / "c"), needle
+        )
         assert not (tmp_path / "c").exists()
 
 
@@ -230,28 +272,49 @@ def test_a_teacher_that_produces_non_finite_targets(tmp_path, dataset, plugin, n
     """Row 5 is in shard 1 (shards of 4): the build stops there with one line naming the row; the
     cache stays incomplete, so nothing downstream takes it, and what was written verifies."""
     out = tmp_path / "c"
-    assert_one_line_error(*invoke_build("--dataset", dataset[0], "--profile", dataset[1], "--teacher", f"support.nan_teacher:{plugin}", "--shard-size", "4",
-                                  "--out", out), "dataset row 5, camera 'front'", "ray_x target is not finite in float16", needle, "shard 1 not written")
+    assert_one_line_error(
+        *invoke_build(
+            "--dataset",
+            dataset[0],
+            "--profile",
+            dataset[1],
+            "--teacher",
+            f"support.nan_teacher:{plugin}",
+            "--shard-size",
+            "4",
+            "--out",
+            out,
+        ),
+        "dataset row 5, camera 'front'",
+        "ray_x target is not finite in float16",
+        needle,
+        "shard 1 not written",
+    )
     cache = open_cache(out, require_complete=False)
     assert not cache.is_complete() and not cache.done_mask()[1]
     result = CliRunner().invoke(main, ["verify", str(out), "--quiet"])
     assert "damaged shards none" in result.output + result.stderr
 
 
-@pytest.mark.parametrize("args", [["--episodes", "0"], ["--tasks", "libero_object:0", "--episodes-per-task", "0"], ["--workers", "0"],
-                                  ["--max-steps", "0"]])
+@pytest.mark.parametrize(
+    "args", [["--episodes", "0"], ["--tasks", "libero_object:0", "--episodes-per-task", "0"], ["--workers", "0"], ["--max-steps", "0"]]
+)
 def test_recording_nothing_is_refused(tmp_path, args):
     result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "d"), "--quiet", *args])
     assert_one_line_error(result.exit_code, result.stderr, "is not in the range x>=1")
     assert not any(tmp_path.iterdir())
 
 
-@pytest.mark.parametrize(("value", "needle"), [("nan", "'--connect-timeout': nan is not a finite number"), ("-1", "-1.0 is not in the range 0<=x<=86400")])
+@pytest.mark.parametrize(
+    ("value", "needle"), [("nan", "'--connect-timeout': nan is not a finite number"), ("-1", "-1.0 is not in the range 0<=x<=86400")]
+)
 def test_a_connect_timeout_that_is_no_duration_is_refused(tmp_path, value, needle):
     """NaN passes click's own range check, and a deadline of NaN is never reached: the client would retry forever."""
     from evaluation.cli import main as eval_main
 
-    result = CliRunner().invoke(eval_main, ["libero", "--connect-timeout", value, "--suites", "libero_object", "--out", str(tmp_path / "e"), "--quiet"])
+    result = CliRunner().invoke(
+        eval_main, ["libero", "--connect-timeout", value, "--suites", "libero_object", "--out", str(tmp_path / "e"), "--quiet"]
+    )
     assert_one_line_error(result.exit_code, result.stderr, needle)
     assert not any(tmp_path.iterdir())
 

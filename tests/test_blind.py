@@ -72,8 +72,10 @@ def test_the_blind_variant_is_the_baseline_with_blind_images() -> None:
     blind = variant_recipe(TINY_RECIPE, Variant("blind"))
     assert blind == {**baseline(TINY_RECIPE), "blind": True} and recipe_from_dict(blind).blind
     cache = ExperimentStep("pi3x", AlignInputs(teacher_cache="t", gt_cache="g", method="median"))
-    keyed = {name: _train_step(name, 0, recipe, cache, (), Path("dataset")).inputs.recipe for name, recipe in
-             (("blind", blind), ("baseline", baseline(TINY_RECIPE)))}
+    keyed = {
+        name: _train_step(name, 0, recipe, cache, (), Path("dataset")).inputs.recipe
+        for name, recipe in (("blind", blind), ("baseline", baseline(TINY_RECIPE)))
+    }
     # Blind is keyed; a run that is not keeps the key it had before the switch existed.
     assert keyed["blind"]["blind"] is True and "blind" not in keyed["baseline"]
 

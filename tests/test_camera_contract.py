@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from support.camera_mutations import MUTATIONS
+from support.synthetic_scene import SPHERE_CENTRE, default_cameras, render
 
 import cache_schemas.frames as frames_module
 from cache_schemas import camera
@@ -15,8 +17,6 @@ from cache_schemas.camera import ImageTransform, project, ray_map, transform_ima
 from cache_schemas.frames import convert_view
 from diagnostics.consistency import cross_view_agreement
 from teacher.base import TeacherBatch
-from support.camera_mutations import MUTATIONS
-from support.synthetic_scene import SPHERE_CENTRE, default_cameras, render
 from teacher.sim_depth import SimDepthTeacher
 
 T = ImageTransform
@@ -93,7 +93,9 @@ def _cache_views(stored: ImageTransform, t: float = 0.3):
     for cam in default_cameras(t=t):
         rgb, depth = render(cam)
         view = convert_view(transform_image(rgb, stored), transform_image(depth, stored), cam.K, cam.c2w, stored)
-        target = teacher.predict(TeacherBatch(view.rgb[None, None], view.K[None, None], view.depth[None, None], np.ones((1, 1), bool)))[0, 0]
+        target = teacher.predict(TeacherBatch(view.rgb[None, None], view.K[None, None], view.depth[None, None], np.ones((1, 1), bool)))[
+            0, 0
+        ]
         out.append((target, view))
     return out
 
@@ -101,7 +103,9 @@ def _cache_views(stored: ImageTransform, t: float = 0.3):
 def _agreement(stored: ImageTransform):
     (ta, va), (tb, vb) = _cache_views(stored)
     gate_a, gate_b = ta[3] > 0, tb[3] > 0
-    return cross_view_agreement(ta, gate_a, va.c2w, tb, gate_b, vb.K, vb.c2w), cross_view_agreement(tb, gate_b, vb.c2w, ta, gate_a, va.K, va.c2w)
+    return cross_view_agreement(ta, gate_a, va.c2w, tb, gate_b, vb.K, vb.c2w), cross_view_agreement(
+        tb, gate_b, vb.c2w, ta, gate_a, va.K, va.c2w
+    )
 
 
 @pytest.mark.parametrize("stored", list(T))

@@ -11,11 +11,22 @@ import math
 import numpy as np
 import pytest
 from click.testing import CliRunner
-from support.cli import assert_one_line_error
 from support.builds import build_cache
+from support.cli import assert_one_line_error
 
 from cache_schemas.errors import G3VLAError
-from libero_sim.camera_shift import LEVELS, CameraChange, CameraMove, CameraPose, draw, look_at, moved, nominal_pose, resolve_shift, surface_point
+from libero_sim.camera_shift import (
+    LEVELS,
+    CameraChange,
+    CameraMove,
+    CameraPose,
+    draw,
+    look_at,
+    moved,
+    nominal_pose,
+    resolve_shift,
+    surface_point,
+)
 
 NOMINAL = CameraPose(np.array([0.9, 0.0, 0.65]), look_at(np.array([0.9, 0.0, 0.65]), np.array([-0.1, 0.0, 0.0])), 45.0)
 
@@ -82,7 +93,16 @@ def test_a_band_is_a_size_range_so_a_held_out_level_lies_outside_the_training_on
         ({"roll_deg": [0, 181]}, ["roll_deg", "at most 180 degrees"]),
         ({"elevation_deg": [0, "10"]}, ["elevation_deg[1]", "valid number"]),
     ],
-    ids=["unknown-level", "unknown-key", "band-reversed", "distance-through", "fovy-outside", "azimuth-huge", "roll-over-half-turn", "string-number"],
+    ids=[
+        "unknown-level",
+        "unknown-key",
+        "band-reversed",
+        "distance-through",
+        "fovy-outside",
+        "azimuth-huge",
+        "roll-over-half-turn",
+        "string-number",
+    ],
 )
 def test_bad_bands_are_one_line(tmp_path, bands, needles) -> None:
     if isinstance(bands, dict):
@@ -123,9 +143,10 @@ def start(env, level: str | None, trial: int = 3):
 def test_the_moved_camera_renders_where_its_recorded_calibration_says(env) -> None:
     """Object meshes projected with the moved camera's recorded K and c2w fall on the objects'
     rendered silhouettes within 2 px; with the nominal camera's, every one misses by over 3 times that."""
+    from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box
+
     from cache_schemas.camera import project
     from libero_sim import simulator
-    from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box
 
     nominal = start(env, "none")
     frame = start(env, "large")
@@ -162,8 +183,10 @@ def test_a_shift_that_puts_the_camera_under_the_table_is_refused_before_recordin
     spec = tmp_path / "low.json"
     spec.write_text(json.dumps({"elevation_deg": [0, 40]}))  # libero_object's camera looks down at 32 degrees
     out = tmp_path / "data"
-    result = CliRunner().invoke(main, ["record-libero", "--out", str(out), "--tasks", "libero_object:0", "--episodes-per-task", "1",
-                                       "--camera-randomization", str(spec)])
+    result = CliRunner().invoke(
+        main,
+        ["record-libero", "--out", str(out), "--tasks", "libero_object:0", "--episodes-per-task", "1", "--camera-randomization", str(spec)],
+    )
     assert_one_line_error(result.exit_code, result.stderr, "low on libero_object:0", "under the table")
     assert not out.exists() and not (tmp_path / "data.parts").exists()
 
@@ -180,8 +203,16 @@ def test_a_randomized_recording_passes_the_cross_view_audit(tmp_path) -> None:
     from libero_sim.recorder import record_libero
     from libero_sim.recording_parts import recording_record
 
-    root = record_libero(tmp_path / "data", tasks=[(SUITE, TASK)], episodes_per_task=2, max_steps=12, size=128, keep="all", progress=False,
-                         camera=resolve_shift("large", "--camera-randomization"))
+    root = record_libero(
+        tmp_path / "data",
+        tasks=[(SUITE, TASK)],
+        episodes_per_task=2,
+        max_steps=12,
+        size=128,
+        keep="all",
+        progress=False,
+        camera=resolve_shift("large", "--camera-randomization"),
+    )
     episodes = recording_record(root)["episodes"]
     cameras = [np.array(e["camera"]["c2w"]).reshape(4, 4) for e in episodes]
     assert not np.allclose(cameras[0], cameras[1], atol=1e-3)
@@ -198,10 +229,14 @@ def test_a_randomized_recording_passes_the_cross_view_audit(tmp_path) -> None:
     nominal = start_nominal_calibration(cache.array("K")[0, 0].copy())
     targets, K = cache.array("targets")[:].astype(np.float32), cache.array("K")[:]
     gate = gate_mask(targets[:, :, 3], cache.attrs["gate_tau"])
-    wrong = [cross_view_agreement(targets[r, 1], gate[r, 1], c2w[r, 1], targets[r, 0], gate[r, 0], nominal[0], nominal[1]).consistent
-             for r in range(len(targets))]
-    right = [cross_view_agreement(targets[r, 1], gate[r, 1], c2w[r, 1], targets[r, 0], gate[r, 0], K[r, 0], c2w[r, 0]).consistent
-             for r in range(len(targets))]
+    wrong = [
+        cross_view_agreement(targets[r, 1], gate[r, 1], c2w[r, 1], targets[r, 0], gate[r, 0], nominal[0], nominal[1]).consistent
+        for r in range(len(targets))
+    ]
+    right = [
+        cross_view_agreement(targets[r, 1], gate[r, 1], c2w[r, 1], targets[r, 0], gate[r, 0], K[r, 0], c2w[r, 0]).consistent
+        for r in range(len(targets))
+    ]
     assert np.mean(right) >= 0.9 and np.mean(wrong) <= 0.1, (np.mean(right), np.mean(wrong))
 
 
@@ -222,11 +257,15 @@ def start_nominal_calibration(K_moved: np.ndarray) -> tuple[np.ndarray, np.ndarr
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize(("shift", "needles"), [
-    ("none,sideways", ["--camera-shift 'sideways'", "not a level"]),
-    ("large,large", ["names a camera shift twice"]),
-    ("low.json", ["low on libero_object:0", "under the table"]),
-], ids=["unknown-level", "twice", "under-the-table"])
+@pytest.mark.parametrize(
+    ("shift", "needles"),
+    [
+        ("none,sideways", ["--camera-shift 'sideways'", "not a level"]),
+        ("large,large", ["names a camera shift twice"]),
+        ("low.json", ["low on libero_object:0", "under the table"]),
+    ],
+    ids=["unknown-level", "twice", "under-the-table"],
+)
 def test_bad_camera_shifts_stop_an_evaluation_before_it_asks_a_server(tmp_path, monkeypatch, libero_loaded, shift, needles) -> None:
     from evaluation.cli import main
 
@@ -234,7 +273,24 @@ def test_bad_camera_shifts_stop_an_evaluation_before_it_asks_a_server(tmp_path, 
     monkeypatch.chdir(tmp_path)
     out = tmp_path / "eval"
     # No server listens on the port: reaching it would be a different error.
-    result = CliRunner().invoke(main, ["libero", "--server", "ws://127.0.0.1:9", "--suites", "libero_object", "--tasks", "0", "--trials-per-task", "1",
-                                       "--camera-shift", shift, "--out", str(out), "--quiet"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "libero",
+            "--server",
+            "ws://127.0.0.1:9",
+            "--suites",
+            "libero_object",
+            "--tasks",
+            "0",
+            "--trials-per-task",
+            "1",
+            "--camera-shift",
+            shift,
+            "--out",
+            str(out),
+            "--quiet",
+        ],
+    )
     assert_one_line_error(result.exit_code, result.stderr, *needles)
     assert not out.exists()

@@ -11,9 +11,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import zarr
+from matplotlib.image import imread
 from support.builds import build_cache
 from support.cli import run_cli
-from matplotlib.image import imread
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.checksums import record_checksums
@@ -193,7 +193,9 @@ def test_aligning_a_cache_to_itself_changes_nothing(gt_path, tmp_path):
     for name in ("targets", "K", "c2w", "valid", "episode_index", "frame_index", "rgb"):
         assert aligned.array(name)[:].tobytes() == gt.array(name)[:].tobytes(), name
     # The seal key is a hash of what a cache is made from, which for the aligned one includes aligned_to.
-    assert {k: v for k, v in aligned.attrs.items() if k not in ("created_at", "aligned_to", "seal_key")} == {k: v for k, v in gt.attrs.items() if k not in ("created_at", "seal_key")}
+    assert {k: v for k, v in aligned.attrs.items() if k not in ("created_at", "aligned_to", "seal_key")} == {
+        k: v for k, v in gt.attrs.items() if k not in ("created_at", "seal_key")
+    }
 
 
 def test_align_leaves_maps_without_joint_pixels_unshifted(distorted, gt_path, tmp_path):
@@ -270,7 +272,9 @@ def test_compare_and_align_from_the_command_line(times_3, gt_path, tmp_path):
     assert result.exit_code == 0, result.stderr
     assert result.stdout.strip().splitlines()[-1] == str(tmp_path / "aligned")
     aligned, gt = open_cache(tmp_path / "aligned"), open_cache(gt_path)
-    np.testing.assert_allclose(aligned.array("targets")[:, :, 2].astype(np.float32), gt.array("targets")[:, :, 2].astype(np.float32), atol=3e-3)
+    np.testing.assert_allclose(
+        aligned.array("targets")[:, :, 2].astype(np.float32), gt.array("targets")[:, :, 2].astype(np.float32), atol=3e-3
+    )
     result = runner.invoke(main, ["align", str(times_3), "--to", str(gt_path), "--out", str(tmp_path / "aligned"), "--quiet"])
     assert result.exit_code == 1 and result.stderr.startswith("error: ")
 

@@ -32,8 +32,8 @@ def with_far_bands(depth: np.ndarray) -> np.ndarray:
     q = SIZE // 4
     depth = depth.copy()
     depth[:, :q] = far_clip()
-    depth[:, 3 * q:] = 3 * far_clip()
-    depth[:q, q:3 * q] = 0.97 * far_clip()
+    depth[:, 3 * q :] = 3 * far_clip()
+    depth[:q, q : 3 * q] = 0.97 * far_clip()
     return depth
 
 
@@ -69,8 +69,8 @@ def test_decoded_depth_at_and_beyond_the_far_clip_is_nan(dataset):
             written = expected_depth(f)[j]
             q = SIZE // 4
             assert np.isnan(decoded[f][:, :q]).all(), "depth exactly at the far clip decoded as a surface"
-            assert np.isnan(decoded[f][:, 3 * q:]).all(), "depth beyond the far clip decoded as a surface"
-            np.testing.assert_allclose(decoded[f][:q, q:3 * q], 0.97 * far_clip(), rtol=3e-3)
+            assert np.isnan(decoded[f][:, 3 * q :]).all(), "depth beyond the far clip decoded as a surface"
+            np.testing.assert_allclose(decoded[f][:q, q : 3 * q], 0.97 * far_clip(), rtol=3e-3)
             surface = np.isfinite(written) & (written > 0) & (written < far_clip())
             assert np.array_equal(np.isfinite(decoded[f]), surface)
             np.testing.assert_allclose(decoded[f][surface], written[surface], rtol=3e-3)
@@ -82,7 +82,9 @@ def test_far_clip_depth_is_gated_off_in_a_sim_depth_cache(dataset, tmp_path):
 
     root, profile = dataset
     out = tmp_path / "cache"
-    result = CliRunner().invoke(main, ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "2", "--quiet"])
+    result = CliRunner().invoke(
+        main, ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "2", "--quiet"]
+    )
     assert result.exit_code == 0, result.output
     cache = open_cache(out)
     targets = cache.array("targets")[:].astype(np.float32)

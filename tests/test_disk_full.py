@@ -10,8 +10,8 @@ import subprocess
 from pathlib import Path
 
 import pytest
-from support.cli import assert_one_line_error, invoke_build
 from support.builds import cache_digest
+from support.cli import assert_one_line_error, invoke_build
 
 from cache_schemas.errors import CacheError
 from cache_schemas.profiles import load_profile
@@ -68,7 +68,13 @@ class FillTheDiskAfter(Step):
 @pytest.mark.slow
 def test_a_build_that_cannot_fit_stops_after_its_first_shard(long_dataset, long_reference, small_fs):
     out = small_fs("3M") / "cache"  # the cache takes ~16 MB; one shard ~1 MB
-    assert_one_line_error(*invoke_build("--dataset", long_dataset[0], "--profile", long_dataset[1], "--out", out, "--shard-size", "4"), "not enough disk space", str(out), "estimated from shard 0", "MB free")
+    assert_one_line_error(
+        *invoke_build("--dataset", long_dataset[0], "--profile", long_dataset[1], "--out", out, "--shard-size", "4"),
+        "not enough disk space",
+        str(out),
+        "estimated from shard 0",
+        "MB free",
+    )
     _done_shards_are_complete(out)
     assert verify_cache(out, progress=False)["shards_done"] == 1
 

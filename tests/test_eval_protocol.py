@@ -11,8 +11,8 @@ import pytest
 
 pytest.importorskip("libero")
 
-from support.libero import LIBERO_SUITES  # noqa: E402
 from support.fake_policy_server import FakeServer, KnownActions  # noqa: E402
+from support.libero import LIBERO_SUITES  # noqa: E402
 
 from evaluation import protocol  # noqa: E402
 from evaluation.protocol import TrialSpec  # noqa: E402
@@ -62,13 +62,25 @@ def test_protocol_constants() -> None:
     assert episode_start.SETTLE_STEPS == protocol.WAIT_STEPS  # the recorder's episode start is the protocol's
     assert protocol.max_steps("libero_10") == 520 and protocol.max_steps("libero_10", 3) == 3
     specs = protocol.trial_specs(["libero_object"], [0, 3], 2)
-    assert [s.key[:3] for s in specs] == [("libero_object", 0, 0), ("libero_object", 0, 1), ("libero_object", 3, 0), ("libero_object", 3, 1)]
+    assert [s.key[:3] for s in specs] == [
+        ("libero_object", 0, 0),
+        ("libero_object", 0, 1),
+        ("libero_object", 3, 0),
+        ("libero_object", 3, 1),
+    ]
     assert {s.camera_shift for s in specs} == {"none"}
     shifted = protocol.trial_specs(["libero_object"], [0], 2, ["none", "large"])  # each trial at each shift, a task's together
-    assert [s.key for s in shifted] == [("libero_object", 0, 0, "none", (), "benchmark"), ("libero_object", 0, 1, "none", (), "benchmark"),
-                                        ("libero_object", 0, 0, "large", (), "benchmark"), ("libero_object", 0, 1, "large", (), "benchmark")]
+    assert [s.key for s in shifted] == [
+        ("libero_object", 0, 0, "none", (), "benchmark"),
+        ("libero_object", 0, 1, "none", (), "benchmark"),
+        ("libero_object", 0, 0, "large", (), "benchmark"),
+        ("libero_object", 0, 1, "large", (), "benchmark"),
+    ]
     withheld = protocol.trial_specs(["libero_object"], [0], 1, ["none"], [(), ("wrist",)])  # each trial under each withholding
-    assert [s.key for s in withheld] == [("libero_object", 0, 0, "none", (), "benchmark"), ("libero_object", 0, 0, "none", ("wrist",), "benchmark")]
+    assert [s.key for s in withheld] == [
+        ("libero_object", 0, 0, "none", (), "benchmark"),
+        ("libero_object", 0, 0, "none", ("wrist",), "benchmark"),
+    ]
     assert all(s.init_state == s.trial for s in specs)
     with pytest.raises(protocol.EvaluationError):
         protocol.trial_specs(["libero_object"], [10], 1)
@@ -84,7 +96,7 @@ def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> No
     with FakeServer(policy) as server, PolicyClient(server.url) as client:
         outcome = rollout(env, client, TrialSpec(SUITE, TASK, 1), config)
     assert outcome.success is False and outcome.steps == 12
-    wait, acted = env.actions[: protocol.WAIT_STEPS], env.actions[protocol.WAIT_STEPS:]
+    wait, acted = env.actions[: protocol.WAIT_STEPS], env.actions[protocol.WAIT_STEPS :]
     np.testing.assert_array_equal(np.stack(wait), np.broadcast_to(protocol.WAIT_ACTION, (protocol.WAIT_STEPS, 7)))
     assert len(policy.chunks) == len(server.requests) == 3  # 5 + 5 + 2 actions
     expected = np.concatenate([c[: protocol.REPLAN_STEPS] for c in policy.chunks])[:12].astype(np.float64)
@@ -140,12 +152,21 @@ def test_observation_equals_the_recorders_frame(envs, libero_recording, tmp_path
     spec = episode_start.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)[0]
     recorded = frames[0]  # the first frame of the first episode
     with FakeServer(KnownActions(horizon=1)) as server, PolicyClient(server.url) as client:
-        rollout(envs.get(spec.suite, spec.task_id), client, TrialSpec(spec.suite, spec.task_id, spec.init_index), EvalRunConfig(server="", out=str(tmp_path), max_steps_override=1))
+        rollout(
+            envs.get(spec.suite, spec.task_id),
+            client,
+            TrialSpec(spec.suite, spec.task_id, spec.init_index),
+            EvalRunConfig(server="", out=str(tmp_path), max_steps_override=1),
+        )
     sent = server.requests[0]
     for camera in simulator.CAMERAS:
         np.testing.assert_array_equal(sent[f"observation/images/{camera}"], recorded[f"observation.images.{camera}"])
-        np.testing.assert_allclose(sent[f"observation/intrinsics/{camera}"], recorded[f"observation.calib.{camera}.intrinsics"].reshape(3, 3), atol=1e-6)
-        np.testing.assert_allclose(sent[f"observation/extrinsics/{camera}"], recorded[f"observation.calib.{camera}.extrinsics"].reshape(4, 4), atol=1e-6)
+        np.testing.assert_allclose(
+            sent[f"observation/intrinsics/{camera}"], recorded[f"observation.calib.{camera}.intrinsics"].reshape(3, 3), atol=1e-6
+        )
+        np.testing.assert_allclose(
+            sent[f"observation/extrinsics/{camera}"], recorded[f"observation.calib.{camera}.extrinsics"].reshape(4, 4), atol=1e-6
+        )
     np.testing.assert_array_equal(sent["observation/state"], recorded["observation.state"])
     assert sent["prompt"] == recorded["task"]
 
@@ -171,4 +192,7 @@ def test_a_shifted_trial_tells_the_policy_where_its_moved_camera_is(envs, tmp_pa
     expected_f = 0.5 * protocol.IMAGE_SIZE / np.tan(np.radians(records["large"]["camera"]["fovy"]) / 2)
     assert sent["large"][f"observation/intrinsics/{CAMERA}"][0, 0] == pytest.approx(expected_f)
     np.testing.assert_array_equal(sent["large"]["observation/extrinsics/wrist"], sent["none"]["observation/extrinsics/wrist"])
-    assert np.abs(sent["large"][f"observation/images/{CAMERA}"].astype(int) - sent["none"][f"observation/images/{CAMERA}"].astype(int)).mean() > 10
+    assert (
+        np.abs(sent["large"][f"observation/images/{CAMERA}"].astype(int) - sent["none"][f"observation/images/{CAMERA}"].astype(int)).mean()
+        > 10
+    )

@@ -10,16 +10,24 @@ from pathlib import Path
 from types import SimpleNamespace
 
 import pytest
+from support.cli import REPO
 
 from evaluation import report
 from evaluation.protocol import EvaluationError
 from evaluation.results import ResultsLog, check_camera_shifts, check_run, read_results
-from support.cli import REPO
 
 
 def _record(suite: str, task_id: int, trial: int, success: bool, max_steps: int | None = None) -> dict:
-    return {"suite": suite, "task_id": task_id, "trial": trial, "task": f"task {task_id}", "success": success,
-            "max_steps": max_steps or report.protocol.MAX_STEPS[suite], "error": None, "steps": 1}
+    return {
+        "suite": suite,
+        "task_id": task_id,
+        "trial": trial,
+        "task": f"task {task_id}",
+        "success": success,
+        "max_steps": max_steps or report.protocol.MAX_STEPS[suite],
+        "error": None,
+        "steps": 1,
+    }
 
 
 def test_summary_rows_and_macro(tmp_path: Path) -> None:
@@ -27,7 +35,10 @@ def test_summary_rows_and_macro(tmp_path: Path) -> None:
     records += [_record("libero_spatial", 2, k, k == 0) for k in range(2)]
     summary = report.summarize(records)
     assert [(t["name"], t["successes"], t["trials"]) for t in summary["tasks"]] == [
-        ("libero_object task 0", 3, 4), ("libero_object task 1", 4, 4), ("libero_spatial task 2", 1, 2)]
+        ("libero_object task 0", 3, 4),
+        ("libero_object task 1", 4, 4),
+        ("libero_spatial task 2", 1, 2),
+    ]
     assert [(s["suite"], s["successes"], s["trials"]) for s in summary["suites"]] == [("libero_object", 7, 8), ("libero_spatial", 1, 2)]
     assert summary["all"]["successes"] == 8 and summary["all"]["trials"] == 10
     assert summary["macro_rate"] == pytest.approx((7 / 8 + 1 / 2) / 2)  # suites weigh alike, not trials
@@ -84,7 +95,11 @@ def test_trials_at_several_camera_shifts_are_reported_per_shift(tmp_path: Path) 
     summary = report.load_summary(tmp_path)
     by_shift = summary["camera_shifts"]
     assert list(by_shift) == ["none", "small", "large"]  # the levels' order
-    assert [(n, s["all"]["successes"], s["all"]["trials"]) for n, s in by_shift.items()] == [("none", 2, 2), ("small", 0, 1), ("large", 1, 2)]
+    assert [(n, s["all"]["successes"], s["all"]["trials"]) for n, s in by_shift.items()] == [
+        ("none", 2, 2),
+        ("small", 0, 1),
+        ("large", 1, 2),
+    ]
     table = report.format_table(summary)
     assert "camera shift large:" in table and "by camera shift:" in table
     assert report.plot(summary, tmp_path / "r.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
@@ -145,7 +160,7 @@ GOOD = [_record("libero_object", 0, 0, True), _record("libero_object", 0, 1, Fal
 BAD_RESULTS = {
     "a duplicated trial": ([*GOOD, GOOD[0]], ["line 3 repeats trial 0 of libero_object:0 at camera shift none (line 1)"]),
     "a success that is a number": ([GOOD[0], {**GOOD[1], "success": 1}], ["line 2: success: input should be a valid boolean (got 1)"]),
-    "a success that is a string": ([GOOD[0], {**GOOD[1], "success": "yes"}], ["line 2: success", "\"yes\""]),
+    "a success that is a string": ([GOOD[0], {**GOOD[1], "success": "yes"}], ["line 2: success", '"yes"']),
     "a trial record without its steps": ([{k: v for k, v in GOOD[0].items() if k != "steps"}], ["line 1: steps: missing"]),
 }
 
@@ -167,4 +182,8 @@ def test_report_skips_and_counts_lines_that_are_no_trial_records(tmp_path: Path)
     assert summary["all"]["successes"] == 1 and summary["all"]["trials"] == 2 and summary["skipped_lines"] == 3
     assert "note: skipped 3 line(s) of results.jsonl that are no trial records" in _report(folder).stdout
     only_notes = _report(_write_lines(tmp_path / "notes", {"note": 1}))
-    assert only_notes.returncode == 1 and "holds no finished trials" in only_notes.stderr and "1 line(s) are no trial records" in only_notes.stderr
+    assert (
+        only_notes.returncode == 1
+        and "holds no finished trials" in only_notes.stderr
+        and "1 line(s) are no trial records" in only_notes.stderr
+    )

@@ -27,7 +27,6 @@ from support.fake_policy_server import FakeServer, HeldReplies, KnownActions  # 
 
 from evaluation.results import read_results  # noqa: E402
 
-
 EVAL = [sys.executable, "-m", "evaluation.cli"]
 SMOKE = ["--suites", "libero_object", "--tasks", "0", "--videos-per-task", "0", "--quiet"]
 
@@ -41,7 +40,9 @@ def run_eval(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
 
 
 def start_eval(*args: str) -> subprocess.Popen:
-    return subprocess.Popen([*EVAL, *map(str, args)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), start_new_session=True)
+    return subprocess.Popen(
+        [*EVAL, *map(str, args)], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=_env(), start_new_session=True
+    )
 
 
 def _free_port() -> int:
@@ -98,13 +99,30 @@ def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
 def test_server_going_away_mid_run(tmp_path: Path) -> None:
     port = _free_port()
     # One request per trial (max-steps 4 <= 5 of a chunk of 8); the server dies at the second.
-    server = subprocess.Popen([sys.executable, "-m", "support.fake_policy_server", "--port", str(port), "--exit-after", "1"],
-                              cwd=REPO, env={**_env(), "PYTHONPATH": f"{REPO / 'tests'}{os.pathsep}{_env()['PYTHONPATH']}"}, stdout=subprocess.PIPE, text=True)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "support.fake_policy_server", "--port", str(port), "--exit-after", "1"],
+        cwd=REPO,
+        env={**_env(), "PYTHONPATH": f"{REPO / 'tests'}{os.pathsep}{_env()['PYTHONPATH']}"},
+        stdout=subprocess.PIPE,
+        text=True,
+    )
     try:
         assert "serving on" in server.stdout.readline()
         out = tmp_path / "eval"
-        proc = run_eval("libero", "--server", f"ws://127.0.0.1:{port}", "--trials-per-task", "3", "--max-steps", "4", "--out", out,
-                        "--connect-timeout", "1", *SMOKE)
+        proc = run_eval(
+            "libero",
+            "--server",
+            f"ws://127.0.0.1:{port}",
+            "--trials-per-task",
+            "3",
+            "--max-steps",
+            "4",
+            "--out",
+            out,
+            "--connect-timeout",
+            "1",
+            *SMOKE,
+        )
     finally:
         server.kill()
         server.wait()
@@ -127,7 +145,9 @@ def test_killed_client_process_has_its_trial_run_again(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     policy = HeldReplies(KnownActions(horizon=8))
     with FakeServer(policy) as server:
-        proc = start_eval("libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
+        proc = start_eval(
+            "libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE
+        )
         deadline = time.monotonic() + 300
         while len(clients := _client_processes(proc.pid)) < 2 and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
@@ -153,7 +173,9 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     out = tmp_path / "eval"
     policy = HeldReplies(KnownActions(horizon=8))
     with FakeServer(policy) as server:
-        proc = start_eval("libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE)
+        proc = start_eval(
+            "libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE
+        )
         deadline = time.monotonic() + 300
         while not (victims := _ray_trial_processes()) and time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.2)
@@ -197,16 +219,37 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     from evaluation.scripted_reference import reference_trial
     from evaluation.trial import EnvPool, EvalRunConfig
 
-    server = subprocess.Popen([sys.executable, "-m", "serving.cli", "--policy", "scripted", "--port", "0"],
-                              cwd=REPO, env=_env(), stderr=subprocess.PIPE, text=True)
+    server = subprocess.Popen(
+        [sys.executable, "-m", "serving.cli", "--policy", "scripted", "--port", "0"],
+        cwd=REPO,
+        env=_env(),
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     try:
         ready = server.stderr.readline()  # "serving scripted on ws://127.0.0.1:PORT (GET /healthz)"
         assert "serving scripted on ws://127.0.0.1:" in ready, ready
         url = ready.split(" on ")[1].split()[0]
         threading.Thread(target=server.stderr.read, daemon=True).start()  # drained, so the server never blocks on it
         out = tmp_path / "eval"
-        proc = start_eval("libero", "--server", url, "--clients", "2", "--trials-per-task", "2", "--out", out,
-                          "--suites", "libero_object", "--tasks", "0", "--videos-per-task", "1", "--quiet")
+        proc = start_eval(
+            "libero",
+            "--server",
+            url,
+            "--clients",
+            "2",
+            "--trials-per-task",
+            "2",
+            "--out",
+            out,
+            "--suites",
+            "libero_object",
+            "--tasks",
+            "0",
+            "--videos-per-task",
+            "1",
+            "--quiet",
+        )
         _frozen_when_connected(proc, int(url.rsplit(":", 1)[1]))
         _, stderr = proc.communicate(timeout=1500)
     finally:

@@ -12,10 +12,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 from scipy.optimize import minimize_scalar
+from support.eval_results import results_folder, run_compare, trial_record
 
 from evaluation.stats import Z95, newcombe_difference, paired_difference, wilson
 from experiment.results import _paired
-from support.eval_results import results_folder, run_compare, trial_record
 
 
 def test_wilson_interval() -> None:
@@ -53,8 +53,9 @@ def _restricted_score(only_a: int, only_b: int, pairs: int, delta: float) -> flo
     return (only_a - only_b - pairs * delta) / math.sqrt(pairs * (2 * q + delta - delta * delta))
 
 
-@pytest.mark.parametrize(("only_a", "only_b", "pairs"),
-                         [(3, 8, 30), (0, 0, 30), (5, 0, 30), (0, 7, 30), (10, 10, 30), (12, 3, 150), (29, 0, 30)])
+@pytest.mark.parametrize(
+    ("only_a", "only_b", "pairs"), [(3, 8, 30), (0, 0, 30), (5, 0, 30), (0, 7, 30), (10, 10, 30), (12, 3, 150), (29, 0, 30)]
+)
 def test_paired_interval_ends_are_where_the_score_test_turns(only_a: int, only_b: int, pairs: int) -> None:
     r = paired_difference(only_a, only_b, pairs)
     lower, upper = r["ci95"]
@@ -89,8 +90,16 @@ def test_paired_interval_is_narrower_than_unpaired_when_outcomes_agree() -> None
 
 
 def _trial(task: int, trial: int, success: bool, shift: str = "none", seed: int = 0) -> dict:
-    return {"_train_seed": seed, "suite": "libero_object", "task_id": task, "init_state": trial, "trial": trial, "camera_shift": shift,
-            "seed": 7, "success": success}
+    return {
+        "_train_seed": seed,
+        "suite": "libero_object",
+        "task_id": task,
+        "init_state": trial,
+        "trial": trial,
+        "camera_shift": shift,
+        "seed": 7,
+        "success": success,
+    }
 
 
 def test_trials_pair_on_what_starts_them_alike() -> None:
@@ -120,7 +129,11 @@ def test_compare_pairs_two_folders_trial_by_trial(tmp_path: Path) -> None:
     assert none["unpaired"] == newcombe_difference(8, 10, 6, 10)
     assert (small["paired"]["only_a"], small["paired"]["only_b"], small["paired"]["pairs"]) == (0, 0, 9) and small["unmatched"] == [1, 0]
     assert small["unpaired"] == newcombe_difference(6, 10, 6, 9)
-    assert summary["all"]["paired"] == paired_difference(3, 1, 19) and summary["all"]["a"]["trials"] == 20 and summary["all"]["b"]["trials"] == 19
+    assert (
+        summary["all"]["paired"] == paired_difference(3, 1, 19)
+        and summary["all"]["a"]["trials"] == 20
+        and summary["all"]["b"]["trials"] == 19
+    )
     assert (folder_a / "compare-baseline.png").is_file()
     table = run_compare(str(folder_a), str(folder_b)).stdout
     assert "(3:1 of 10)" in table and "1 trial(s) of A and 0 of B have no twin" in table

@@ -21,7 +21,6 @@ from cache_schemas.format import open_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError
 from pipeline.record import ShardRecord
 
-
 PI3X_TINY = {"random_init": True, "teacher_size": "tiny"}
 
 
@@ -74,9 +73,18 @@ def test_pi3x_equals_the_serial_build(workers, pi3x_dataset, serial_pi3x, tmp_pa
 
 def test_the_record_codec_round_trips_every_array():
     rng = np.random.default_rng(0)
-    record = ShardRecord(3, 12, 16, index=np.arange(12, 16), episode_index=np.zeros(4, np.int64), frame_index=np.arange(4),
-                         rgb=rng.integers(0, 255, (4, 2, 8, 8, 3), dtype=np.uint8), K=rng.random((4, 2, 3, 3)), c2w=rng.random((4, 2, 4, 4)),
-                         targets=rng.random((4, 2, 4, 8, 8), dtype=np.float32))
+    record = ShardRecord(
+        3,
+        12,
+        16,
+        index=np.arange(12, 16),
+        episode_index=np.zeros(4, np.int64),
+        frame_index=np.arange(4),
+        rgb=rng.integers(0, 255, (4, 2, 8, 8, 3), dtype=np.uint8),
+        K=rng.random((4, 2, 3, 3)),
+        c2w=rng.random((4, 2, 4, 4)),
+        targets=rng.random((4, 2, 4, 8, 8), dtype=np.float32),
+    )
     record.times.read, record.times.frames = 0.25, 4
     back = ShardRecord.from_arrays(record.to_arrays())
     assert (back.shard, back.start, back.stop, back.times) == (3, 12, 16, record.times) and back.depth is None
@@ -146,13 +154,14 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
 @pytest.mark.slow
 def test_a_stalled_teacher_holds_the_readers_back(long_dataset, tmp_path):
     from benchmarks.standin_teacher import standin_spec
-
     from cache_schemas.profiles import load_profile
     from pipeline.build import BuildConfig
     from pipeline.executors.local import LocalExecutor
 
     root, profile = long_dataset
-    config = BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4, teacher=standin_spec(32.0, needs_depth=True))
+    config = BuildConfig(
+        dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4, teacher=standin_spec(32.0, needs_depth=True)
+    )
     # 32 view-frames (four shards) per second: the readers could read all 15 shards long before it is done.
     report = LocalExecutor(config, workers=2, batch_size=8, progress=False).build()
     assert report.num_shards == 15 and report.frames == 60

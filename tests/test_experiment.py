@@ -19,9 +19,6 @@ import pytest
 pytest.importorskip("libero")
 
 from click.testing import CliRunner
-
-from evaluation.results import read_results
-from experiment.cli import main
 from support.cli import REPO, assert_one_line_error
 from support.experiment import (
     assert_new_from,
@@ -34,6 +31,9 @@ from support.experiment import (
     record_change,
     spec_change,
 )
+
+from evaluation.results import read_results
+from experiment.cli import main
 
 # One worker runs the module: its tests share one experiment folder (a module fixture).
 pytestmark = pytest.mark.xdist_group("experiment")
@@ -52,7 +52,9 @@ def write_spec(folder: Path, **changes) -> Path:
 
 def start(spec: Path, out: Path, log: Path, *args: str) -> subprocess.Popen:
     with open(log, "w") as sink:
-        return subprocess.Popen([*EXPERIMENT, "run", str(spec), "--out", str(out), "--quiet", *args], cwd=REPO, stdout=subprocess.DEVNULL, stderr=sink)
+        return subprocess.Popen(
+            [*EXPERIMENT, "run", str(spec), "--out", str(out), "--quiet", *args], cwd=REPO, stdout=subprocess.DEVNULL, stderr=sink
+        )
 
 
 def run_to_end(spec: Path, out: Path, log: Path, *args: str) -> str:
@@ -101,7 +103,12 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
 
     # 2. Killed in the middle of evaluation: its policy server is up, no trial is finished.
     proc = start(spec, out, base / "2.log")
-    wait_for(lambda: any("serving" in p.read_text() for p in out.glob("eval-full-seed0-*/server.log")), proc, base / "2.log", "a serving policy server")
+    wait_for(
+        lambda: any("serving" in p.read_text() for p in out.glob("eval-full-seed0-*/server.log")),
+        proc,
+        base / "2.log",
+        "a serving policy server",
+    )
     experiment_process = psutil.Process(proc.pid)
     experiment_process.suspend()
     servers = [p for p in experiment_process.children(recursive=True) if "serving.cli" in " ".join(p.cmdline())]
@@ -112,7 +119,9 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
 
     # 3. Run to the end.
     last = run_to_end(spec, out, base / "3.log")
-    return SimpleNamespace(base=base, spec=spec, out=out, logs=[(base / f"{k}.log").read_text() for k in (1, 2)] + [last], servers_left=alive)
+    return SimpleNamespace(
+        base=base, spec=spec, out=out, logs=[(base / f"{k}.log").read_text() for k in (1, 2)] + [last], servers_left=alive
+    )
 
 
 @pytest.mark.slow
@@ -204,10 +213,18 @@ def test_a_viewpoint_experiment_compares_each_variant_with_its_own_datas_baselin
     from libero_sim.recording_parts import recording_record
 
     fixed = {"camera_randomization": "none"}
-    variants = ["full", {"name": "full_fixed", "like": "full", "record": fixed}, {"name": "baseline_fixed", "like": "baseline", "record": fixed}]
+    variants = [
+        "full",
+        {"name": "full_fixed", "like": "full", "record": fixed},
+        {"name": "baseline_fixed", "like": "baseline", "record": fixed},
+    ]
     record = {**micro_spec()["data"]["record"], "camera_randomization": "small"}
-    spec = write_spec(tmp_path / "spec", data={"record": record}, variants=variants,
-                      evaluation={**micro_spec()["evaluation"], "camera_shifts": ["none", "small"]})
+    spec = write_spec(
+        tmp_path / "spec",
+        data={"record": record},
+        variants=variants,
+        evaluation={**micro_spec()["evaluation"], "camera_shifts": ["none", "small"]},
+    )
     out = tmp_path / "out"
     run_to_end(spec, out, tmp_path / "run.log")
     moved = recording_record(one(out, "record-libero-camera-small-*") / "dataset")
@@ -217,7 +234,11 @@ def test_a_viewpoint_experiment_compares_each_variant_with_its_own_datas_baselin
     results = json.loads((out / "results.json").read_text())
     by_name = {v["name"]: v for v in results["variants"]}
     # full's data has no baseline trained on it; full_fixed's has
-    assert {n: v["baseline"] for n, v in by_name.items()} == {"full": None, "full_fixed": "baseline_fixed", "baseline_fixed": "baseline_fixed"}
+    assert {n: v["baseline"] for n, v in by_name.items()} == {
+        "full": None,
+        "full_fixed": "baseline_fixed",
+        "baseline_fixed": "baseline_fixed",
+    }
     assert results["camera_shifts"] == ["none", "small"]
     for v in by_name.values():
         assert {k: r["trials"] for k, r in v["by_shift"].items()} == {"none": 1, "small": 1}
@@ -287,19 +308,33 @@ def test_side_by_side_steps_wait_for_their_inputs_and_lanes(tmp_path, monkeypatc
 
     monkeypatch.setattr(scheduler, "ACTIONS", {"record": act, "train": act, "eval": act})
     plan = Plan(spec=None)
-    data = plan.add(ExperimentStep("data", RecordInputs(tasks=(("libero_object", 0),), episodes_per_task=1, placements="fresh", keep="all", max_steps=5,
-                                              seed=0, size=128)))
+    data = plan.add(
+        ExperimentStep(
+            "data",
+            RecordInputs(tasks=(("libero_object", 0),), episodes_per_task=1, placements="fresh", keep="all", max_steps=5, seed=0, size=128),
+        )
+    )
     steps = [data]
     for variant in ("a", "b"):
         train = plan.add(ExperimentStep(variant, TrainInputs(cache=data.key, recipe={"v": variant}, checkpoints=())))
-        evaluation = EvalInputs(train=train.key, checkpoint=None, tasks=(("libero_object", 0),), trials_per_task=1, seed=7, max_steps=5,
-                                videos_per_task=0, device="cpu")
+        evaluation = EvalInputs(
+            train=train.key,
+            checkpoint=None,
+            tasks=(("libero_object", 0),),
+            trials_per_task=1,
+            seed=7,
+            max_steps=5,
+            videos_per_task=0,
+            device="cpu",
+        )
         steps += [train, plan.add(ExperimentStep(variant, evaluation))]
     scheduler.run_plan(Context(tmp_path, plan, progress=False), parallel=True)
     for step in steps:
         assert is_done(tmp_path / step.folder_name)
         for dep in step.deps:
-            assert events.index(("start", step.folder_name)) > events.index(("end", plan.steps[dep].folder_name)), f"{step.folder_name} started before {dep}"
+            assert events.index(("start", step.folder_name)) > events.index(("end", plan.steps[dep].folder_name)), (
+                f"{step.folder_name} started before {dep}"
+            )
     assert training[1] == 1, "two training runs at once"
     assert not side_by_side.broken, "the evaluation of a did not run beside the training of b"
 
@@ -385,11 +420,20 @@ def test_a_changed_evaluation_input_makes_new_evaluation_steps_only(tmp_path, li
 # The micro experiment's data steps keyed as they were when step inputs were dicts (they read no
 # recipe, so only a change of their own inputs, or of steps.FORMAT, moves them).
 DATA_KEYS = {
-    "fixed camera": (None, {("record", "libero"): "c07946ccdcca24699428a68557b8f9534538d69f5ab0ecbdd70097c348459f77",
-                            ("cache", "sim_depth"): "cf9804e6fa7ee7056e1fa84683daefcdd651c5aa0115282f25c4b6d73be91b3a"}),
-    "moving camera": (record_change(camera_randomization="small"),
-                      {("record", "libero-camera-small"): "262c5b5e47e95c7f158963c9a5dcef252241a598ac1668949ca66456a027773d",
-                       ("cache", "sim_depth"): "0683d41163efecb4e7d42cd55835dcbbaff99e49be24eae38e1cd6847be54f50"}),
+    "fixed camera": (
+        None,
+        {
+            ("record", "libero"): "c07946ccdcca24699428a68557b8f9534538d69f5ab0ecbdd70097c348459f77",
+            ("cache", "sim_depth"): "cf9804e6fa7ee7056e1fa84683daefcdd651c5aa0115282f25c4b6d73be91b3a",
+        },
+    ),
+    "moving camera": (
+        record_change(camera_randomization="small"),
+        {
+            ("record", "libero-camera-small"): "262c5b5e47e95c7f158963c9a5dcef252241a598ac1668949ca66456a027773d",
+            ("cache", "sim_depth"): "0683d41163efecb4e7d42cd55835dcbbaff99e49be24eae38e1cd6847be54f50",
+        },
+    ),
 }
 
 
@@ -416,8 +460,10 @@ def test_inputs_added_before_the_format_rule_are_keyed_only_when_set(tmp_path, l
     plain = fields()
     assert plain["record"] == {"tasks", "episodes_per_task", "placements", "keep", "max_steps", "seed", "size"}
     assert plain["eval"] == {"train", "checkpoint", "tasks", "trials_per_task", "seed", "max_steps", "videos_per_task", "device"}
-    every = fields(record_change(camera_randomization="small"),
-                   evaluation_change(camera_shifts=["none", "small"], withhold=["wrist"], placements="wide"))
+    every = fields(
+        record_change(camera_randomization="small"),
+        evaluation_change(camera_shifts=["none", "small"], withhold=["wrist"], placements="wide"),
+    )
     assert every["record"] == plain["record"] | {"camera"}
     assert every["eval"] == plain["eval"] | {"camera_shifts", "withhold", "placements"}
 
@@ -452,8 +498,13 @@ def test_what_changes_only_how_a_step_runs_keeps_every_key(tmp_path, libero_load
     """Worker counts, executors, batch sizes of the teacher, clients and the recipe keys the
     trainer's own resume ignores change how a step runs, not what it writes."""
     before = planned_keys(tmp_path)
-    after = planned_keys(tmp_path, record_change(workers=2), cache_change(executor="local", workers=2, batch_size=4),
-                         evaluation_change(clients=2), lambda spec, recipe: recipe.update(workers=3, log_every=7, checkpoint_every=500, grad_accum=2))
+    after = planned_keys(
+        tmp_path,
+        record_change(workers=2),
+        cache_change(executor="local", workers=2, batch_size=4),
+        evaluation_change(clients=2),
+        lambda spec, recipe: recipe.update(workers=3, log_every=7, checkpoint_every=500, grad_accum=2),
+    )
     assert after == before
 
 
@@ -480,8 +531,9 @@ def test_a_changed_dataset_makes_new_cache_training_and_evaluation_steps(tmp_pat
     that changed at the same path (more episodes) or is read through another profile is new data."""
     import shutil
 
-    from cache_schemas.camera import ImageTransform
     from support.synthetic_scene import profile_json
+
+    from cache_schemas.camera import ImageTransform
 
     def place(episodes: int, stored: ImageTransform) -> None:
         root, _ = synthetic_dataset(ImageTransform.ROT180, episodes=episodes, frames=3)
@@ -526,16 +578,34 @@ def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
         ({}, ["--tasks", "libero_goal:0"], ["libero_goal:0", "the scripted recorder cannot do it"]),
         ({"evaluation": {"checkpoints": [4]}}, [], ["step 4 is not a checkpoint", "[3, 6]"]),
         ({"evaluation": {"tasks": ["libero_object:0", "libero_object:0"]}}, [], ["evaluation.tasks names a task twice"]),
-        ({"data": {"record": {**micro_spec()["data"]["record"], "tasks": ["libero_object:0", "libero_object:0"]}},
-          "evaluation": {"tasks": ["libero_object:0"]}}, [], ["data.record.tasks names a task twice"]),
+        (
+            {
+                "data": {"record": {**micro_spec()["data"]["record"], "tasks": ["libero_object:0", "libero_object:0"]}},
+                "evaluation": {"tasks": ["libero_object:0"]},
+            },
+            [],
+            ["data.record.tasks names a task twice"],
+        ),
         ({"variants": ["full", "baseline", "full"]}, [], ["a variant is named twice"]),
         ({"seeds": [0, 0]}, [], ["seeds: give distinct seeds"]),
         ({"evaluation": {"camera_shifts": ["none", "small", "none"]}}, [], ["evaluation.camera_shifts: give distinct shifts"]),
         ({"evaluation": {"withhold": ["wrist", "agentview", "wrist"]}}, [], ["evaluation.withhold: give distinct conditions"]),
     ],
-    ids=["unknown-key", "unknown-variant", "zero-trials", "pi3x-without-checkpoint", "missing-recipe", "task-not-recordable",
-         "not-a-checkpoint", "evaluation-task-twice", "recorded-task-twice", "variant-twice", "seed-twice", "camera-shift-twice",
-         "withheld-camera-twice"],
+    ids=[
+        "unknown-key",
+        "unknown-variant",
+        "zero-trials",
+        "pi3x-without-checkpoint",
+        "missing-recipe",
+        "task-not-recordable",
+        "not-a-checkpoint",
+        "evaluation-task-twice",
+        "recorded-task-twice",
+        "variant-twice",
+        "seed-twice",
+        "camera-shift-twice",
+        "withheld-camera-twice",
+    ],
 )
 def test_bad_input_is_one_error_line_before_anything_runs(tmp_path, libero_loaded, changes, args, needles) -> None:
     spec, out = write_spec(tmp_path / "spec", **changes), tmp_path / "out"
@@ -554,12 +624,17 @@ def test_a_spec_reads_each_form_a_field_may_take(tmp_path) -> None:
     spec = spec_from_dict(micro_spec(seeds=3, variants=["full", own]), "micro", tmp_path, "micro.json")
     assert spec.seeds == (0, 1, 2) and spec.folder == tmp_path and spec.data.tasks == (("libero_object", 0),)
     assert spec.variants == (Variant("full"), Variant("mine", {"peak_lr": 1e-3}, "full"))
-    listed = spec_from_dict(micro_spec(seeds=[4, 1], data={"dataset": "ds", "profile": "p.json"}, evaluation={"tasks": ["libero_object:2"]}),
-                            "micro", tmp_path)
-    assert listed.seeds == (4, 1) and listed.data == DatasetData(Path("ds"), "p.json") and listed.evaluation.tasks == (("libero_object", 2),)
+    listed = spec_from_dict(
+        micro_spec(seeds=[4, 1], data={"dataset": "ds", "profile": "p.json"}, evaluation={"tasks": ["libero_object:2"]}), "micro", tmp_path
+    )
+    assert (
+        listed.seeds == (4, 1) and listed.data == DatasetData(Path("ds"), "p.json") and listed.evaluation.tasks == (("libero_object", 2),)
+    )
     with pytest.raises(G3VLAError, match=r"^micro.json: seeds: give distinct seeds, at least one \(got \[1, 1\]\)$"):
         spec_from_dict(micro_spec(seeds=[1, 1]), "micro", tmp_path, "micro.json")
-    with pytest.raises(G3VLAError, match=r"^micro.json: evaluation.tasks\[0\]: expected SUITE:ID, e.g. libero_object:0 \(got \"object0\"\)$"):
+    with pytest.raises(
+        G3VLAError, match=r"^micro.json: evaluation.tasks\[0\]: expected SUITE:ID, e.g. libero_object:0 \(got \"object0\"\)$"
+    ):
         spec_from_dict(micro_spec(evaluation={"tasks": ["object0"]}), "micro", tmp_path, "micro.json")
     with pytest.raises(G3VLAError, match=r"^micro.json: unknown key 'folder' \(known: name, data, recipe,"):
         spec_from_dict(micro_spec(folder="elsewhere"), "micro", tmp_path, "micro.json")

@@ -10,7 +10,18 @@ from pathlib import Path
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
-PACKAGES = ("cache_schemas", "runtime", "teacher", "pipeline", "diagnostics", "libero_sim", "trainer", "serving", "evaluation", "experiment")
+PACKAGES = (
+    "cache_schemas",
+    "runtime",
+    "teacher",
+    "pipeline",
+    "diagnostics",
+    "libero_sim",
+    "trainer",
+    "serving",
+    "evaluation",
+    "experiment",
+)
 
 # package -> the project packages it may import (itself always allowed).
 ALLOWED: dict[str, set[str]] = {
@@ -88,7 +99,9 @@ def import_graph(root: Path = ROOT) -> dict[str, set[str]]:
     """Module -> the product's modules it imports when it runs (at module level or inside a
     function; not the type checker's `if TYPE_CHECKING:` imports). `from package import name`
     counts as importing the submodule `package.name` where there is one, else the package."""
-    modules = {module_name(path, root): path for package in PACKAGES if (root / package).is_dir() for path in (root / package).rglob("*.py")}
+    modules = {
+        module_name(path, root): path for package in PACKAGES if (root / package).is_dir() for path in (root / package).rglob("*.py")
+    }
     graph: dict[str, set[str]] = {}
     for name, path in modules.items():
         tree = ast.parse(path.read_text(), filename=str(path))

@@ -14,8 +14,8 @@ import cache_schemas.frames as frames_module
 from cache_schemas.camera import ImageTransform, transform_image
 from cache_schemas.format import open_cache
 from cache_schemas.gate import gate_mask
-from pipeline.cli import main
 from diagnostics.consistency import cross_view_agreement
+from pipeline.cli import main
 from pipeline.datasets import resolve_dataset
 from pipeline.sources.lerobot_source import LeRobotSource
 from teacher.base import TeacherBatch
@@ -84,8 +84,15 @@ def _stored_agreements(batch, stored: ImageTransform) -> list:
         views = {}
         for cam in ("agentview", "wrist"):
             f = batch.cameras[cam]
-            view = frames_module.convert_view(transform_image(f.rgb[i], stored), transform_image(f.depth[i], stored), f.K[i], f.c2w[i], stored)
-            views[cam] = (teacher.predict(TeacherBatch(view.rgb[None, None], view.K[None, None], view.depth[None, None], np.ones((1, 1), bool)))[0, 0], view)
+            view = frames_module.convert_view(
+                transform_image(f.rgb[i], stored), transform_image(f.depth[i], stored), f.K[i], f.c2w[i], stored
+            )
+            views[cam] = (
+                teacher.predict(TeacherBatch(view.rgb[None, None], view.K[None, None], view.depth[None, None], np.ones((1, 1), bool)))[
+                    0, 0
+                ],
+                view,
+            )
         (ta, va), (tw, vw) = views["agentview"], views["wrist"]
         results.append(cross_view_agreement(tw, tw[3] > 0, vw.c2w, ta, ta[3] > 0, va.K, va.c2w))
     return results

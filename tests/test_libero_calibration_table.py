@@ -10,13 +10,13 @@ from __future__ import annotations
 import json
 
 import numpy as np
+import pytest
 from support.cli import run_cli
 
 from cache_schemas.profiles import builtin_table_path, load_profile
 from cache_schemas.task_calibration import PerTask, TaskCamera, normalise_instruction
 from libero_sim import simulator
 from libero_sim.calibration_tables import TABLE_NAME
-import pytest
 
 # The tests of the simulator, processes or builds are marked slow (`make test-fast` leaves them out).
 
@@ -84,8 +84,10 @@ def test_an_instruction_finds_its_task_with_and_without_a_final_full_stop():
         c2w[0, 3] = x
         return tuple(map(tuple, c2w))
 
-    entries = (TaskCamera("suite_a", 0, ("put the bowl on the plate",), K, at(1.0)),
-               TaskCamera("suite_a", 1, ("put the bowl on the stove.",), K, at(2.0)))
+    entries = (
+        TaskCamera("suite_a", 0, ("put the bowl on the plate",), K, at(1.0)),
+        TaskCamera("suite_a", 1, ("put the bowl on the stove.",), K, at(2.0)),
+    )
     table = PerTask(entries=entries, image_size=(256, 256), table="two tasks")
     assert table.lookup("put the bowl on the plate.", 256, 256)[1][0, 3] == 1.0
     assert table.lookup("put the bowl on the stove", 256, 256)[1][0, 3] == 2.0
@@ -99,7 +101,9 @@ def test_an_instruction_two_suites_share_under_one_camera_is_not_ambiguous():
     c2w[:3, 3] = [0.6, 0.0, 1.4]
     rounded = c2w.copy()
     rounded[0, 3] += 1e-12
-    entries = tuple(TaskCamera(suite, 3, ("put the bowl on the plate",), K, tuple(map(tuple, pose)))
-                    for suite, pose in (("suite_a", c2w), ("suite_b", rounded)))
+    entries = tuple(
+        TaskCamera(suite, 3, ("put the bowl on the plate",), K, tuple(map(tuple, pose)))
+        for suite, pose in (("suite_a", c2w), ("suite_b", rounded))
+    )
     _, found = PerTask(entries=entries, image_size=(256, 256), table="two suites").lookup("put the bowl on the plate", 256, 256)
     np.testing.assert_allclose(found, c2w, rtol=0, atol=1e-9)

@@ -29,8 +29,22 @@ STEPS = 4
 
 
 def _args(out: Path, workers: int) -> list[str]:
-    return ["record-libero", "--out", str(out), "--tasks", TASKS, "--episodes-per-task", str(PER_TASK),
-            "--max-steps", str(STEPS), "--keep", "all", "--workers", str(workers), "--quiet"]
+    return [
+        "record-libero",
+        "--out",
+        str(out),
+        "--tasks",
+        TASKS,
+        "--episodes-per-task",
+        str(PER_TASK),
+        "--max-steps",
+        str(STEPS),
+        "--keep",
+        "all",
+        "--workers",
+        str(workers),
+        "--quiet",
+    ]
 
 
 @pytest.fixture(scope="module")

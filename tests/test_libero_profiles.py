@@ -12,9 +12,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support.libero import LIBERO_STEPS
-from support.cli import assert_one_line_error, invoke_build
 from support.builds import build_cache
+from support.cli import assert_one_line_error, invoke_build
+from support.libero import LIBERO_STEPS
 from support.libero_replica import DEPTH_KEYS, LAYOUTS, profile_with_depth, write_replica
 
 from cache_schemas.fingerprint import profile_feature_keys
@@ -74,7 +74,9 @@ def test_hand_eye_wrist_pose_is_the_simulators_over_whole_episodes(libero_episod
     state = cols["observation.state"]
     truth = cols["observation.calib.wrist.extrinsics"].reshape(-1, 4, 4)
     position, rotation = _pose_errors(_camera("libero_hub", "wrist").hand_eye.c2w(state), truth)
-    print(f"wrist pose from state vs simulator, {len(state)} frames: position max {position.max():.2e} m, rotation max {rotation.max():.2e} rad")
+    print(
+        f"wrist pose from state vs simulator, {len(state)} frames: position max {position.max():.2e} m, rotation max {rotation.max():.2e} rad"
+    )
     assert position.max() < POSITION_TOL and rotation.max() < ROTATION_TOL
     # What the check covers: both suites, and the fingers closing and opening within each episode.
     import pandas as pd
@@ -115,6 +117,7 @@ def replicas(libero_episodes, tmp_path_factory):
 
 def _matching_rows(reference, cache) -> np.ndarray:
     """Row of `reference` holding each row's (episode, frame) of `cache`."""
+
     def pairs(c):
         return zip(c.array("episode_index")[:].tolist(), c.array("frame_index")[:].tolist(), strict=True)
 
@@ -132,7 +135,9 @@ def test_replica_cache_matches_the_recorder_cache_frame_by_frame(layout, replica
     position, rotation = _pose_errors(ref.array("c2w")[:][rows], rep.array("c2w")[:])
     ref_rgb, rep_rgb = ref.array("rgb")[:][rows].astype(np.int16), rep.array("rgb")[:].astype(np.int16)
     rgb_err, mirrored_err = np.abs(ref_rgb - rep_rgb).mean(), np.abs(ref_rgb[..., ::-1] - rep_rgb).mean()
-    print(f"{layout}: K {K_err:.1e}, position {position.max():.1e} m, rotation {rotation.max():.1e} rad, rgb mean |diff| {rgb_err:.2f} (mirrored {mirrored_err:.1f})")
+    print(
+        f"{layout}: K {K_err:.1e}, position {position.max():.1e} m, rotation {rotation.max():.1e} rad, rgb mean |diff| {rgb_err:.2f} (mirrored {mirrored_err:.1f})"
+    )
     assert K_err < K_TOL and position.max() < POSITION_TOL and rotation.max() < ROTATION_TOL
     # The replica's frames went through a second lossy encoding; a wrong orientation is 10x worse.
     assert rgb_err < 3.0 and mirrored_err > 10 * rgb_err
@@ -141,7 +146,9 @@ def test_replica_cache_matches_the_recorder_cache_frame_by_frame(layout, replica
 
     by_name = LeRobotSource(root, load_profile(layout)).read(0, rep.num_frames, with_depth=False)
     for v, cam in enumerate(rep.cameras):
-        position, rotation = _pose_errors(_stored_pose(by_name.cameras[cam], rep.attrs["conventions"]["cameras"][cam]), rep.array("c2w")[:, v])
+        position, rotation = _pose_errors(
+            _stored_pose(by_name.cameras[cam], rep.attrs["conventions"]["cameras"][cam]), rep.array("c2w")[:, v]
+        )
         assert position.max() < POSITION_TOL and rotation.max() < ROTATION_TOL
 
 
@@ -188,7 +195,10 @@ def test_cache_records_and_audit_prints_the_calibrations_provenance(replicas):
     state = np.array([[0.1, -0.2, 1.0, 3.0, 0.1, -0.2, 0.03, -0.03]])
     np.testing.assert_array_equal(again.camera("wrist").hand_eye.c2w(state), builtin.camera("wrist").hand_eye.c2w(state))
     instruction = "pick up the ketchup and place it in the basket"
-    np.testing.assert_array_equal(again.camera("agentview").per_task.lookup(instruction, 256, 256)[1], builtin.camera("agentview").per_task.lookup(instruction, 256, 256)[1])
+    np.testing.assert_array_equal(
+        again.camera("agentview").per_task.lookup(instruction, 256, 256)[1],
+        builtin.camera("agentview").per_task.lookup(instruction, 256, 256)[1],
+    )
 
 
 def test_audit_cross_view_agreement_passes_through_the_replica_profile(replicas):
@@ -254,7 +264,9 @@ def tiny_replica(libero_episodes, tmp_path_factory):
 
     def make(task: str | None) -> Path:
         if task not in made:
-            made[task] = write_replica(libero_episodes, tmp_path_factory.mktemp("tiny_replica") / "dataset", "libero_hub", frames_per_episode=3, task=task)
+            made[task] = write_replica(
+                libero_episodes, tmp_path_factory.mktemp("tiny_replica") / "dataset", "libero_hub", frames_per_episode=3, task=task
+            )
         return made[task]
 
     return make
@@ -271,7 +283,10 @@ def _hub_profile(tmp_path: Path, edit) -> Path:
 
 def test_task_not_in_the_table(tiny_replica, tmp_path):
     root = tiny_replica("stack the three red blocks")
-    assert_one_line_error(*invoke_build("--dataset", root, "--profile", "libero_hub", "--out", tmp_path / "c"), "'stack the three red blocks' is not in calibration table 'libero_calibration'")
+    assert_one_line_error(
+        *invoke_build("--dataset", root, "--profile", "libero_hub", "--out", tmp_path / "c"),
+        "'stack the three red blocks' is not in calibration table 'libero_calibration'",
+    )
     assert not (tmp_path / "c").exists()
 
 
@@ -279,20 +294,33 @@ def test_task_ambiguous_across_suites(tiny_replica, tmp_path):
     root = tiny_replica(None)
     instruction = "pick up the ketchup and place it in the basket"  # the replica's libero_object task
     entry = {"instructions": [instruction], "K": [[309.0, 0, 128], [0, 309.0, 128], [0, 0, 1]]}
-    tasks = [{**entry, "suite": "suite_a", "task_id": 0, "c2w": np.eye(4).tolist()}, {**entry, "suite": "suite_b", "task_id": 3, "c2w": np.diag([1.0, -1, -1, 1]).tolist()}]
+    tasks = [
+        {**entry, "suite": "suite_a", "task_id": 0, "c2w": np.eye(4).tolist()},
+        {**entry, "suite": "suite_b", "task_id": 3, "c2w": np.diag([1.0, -1, -1, 1]).tolist()},
+    ]
     profile = _hub_profile(tmp_path, lambda cams: cams["agentview"].update(per_task={"tasks": tasks, "image_size": [256, 256]}))
-    assert_one_line_error(*invoke_build("--dataset", root, "--profile", profile, "--out", tmp_path / "c"), "is ambiguous", "suite_a task 0, suite_b task 3")
+    assert_one_line_error(
+        *invoke_build("--dataset", root, "--profile", profile, "--out", tmp_path / "c"), "is ambiguous", "suite_a task 0, suite_b task 3"
+    )
     assert not (tmp_path / "c").exists()
 
 
 def test_state_too_short_for_the_hand_eye_slices(tiny_replica, tmp_path):
     profile = _hub_profile(tmp_path, lambda cams: cams["wrist"]["hand_eye"].update(axis_angle=[6, 9]))
-    assert_one_line_error(*invoke_build("--dataset", tiny_replica(None), "--profile", profile, "--out", tmp_path / "c"), "'observation.state' has 8 entries", "needs 9")
+    assert_one_line_error(
+        *invoke_build("--dataset", tiny_replica(None), "--profile", profile, "--out", tmp_path / "c"),
+        "'observation.state' has 8 entries",
+        "needs 9",
+    )
     assert not (tmp_path / "c").exists()
 
 
 def test_unknown_profile_name(tiny_replica, tmp_path):
-    assert_one_line_error(*invoke_build("--dataset", tiny_replica(None), "--profile", "libero_hubb", "--out", tmp_path / "c"), "unknown profile 'libero_hubb'", "libero_hub, libero_openpi")
+    assert_one_line_error(
+        *invoke_build("--dataset", tiny_replica(None), "--profile", "libero_hubb", "--out", tmp_path / "c"),
+        "unknown profile 'libero_hubb'",
+        "libero_hub, libero_openpi",
+    )
     assert not (tmp_path / "c").exists()
 
 
@@ -302,13 +330,24 @@ def test_v2_dataset_names_lerobots_converter(tmp_path):
     root = tmp_path / "libero_v2"
     (root / "meta").mkdir(parents=True)
     info = {
-        "codebase_version": "v2.0", "robot_type": "panda", "total_episodes": 1, "total_frames": 2, "total_tasks": 1, "fps": 10,
+        "codebase_version": "v2.0",
+        "robot_type": "panda",
+        "total_episodes": 1,
+        "total_frames": 2,
+        "total_tasks": 1,
+        "fps": 10,
         "data_path": "data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet",
-        "features": {"image": {"dtype": "image", "shape": [256, 256, 3]}, "wrist_image": {"dtype": "image", "shape": [256, 256, 3]},
-                     "state": {"dtype": "float32", "shape": [8]}, "actions": {"dtype": "float32", "shape": [7]}},
+        "features": {
+            "image": {"dtype": "image", "shape": [256, 256, 3]},
+            "wrist_image": {"dtype": "image", "shape": [256, 256, 3]},
+            "state": {"dtype": "float32", "shape": [8]},
+            "actions": {"dtype": "float32", "shape": [7]},
+        },
     }
     (root / "meta" / "info.json").write_text(json.dumps(info))
-    (root / "meta" / "tasks.jsonl").write_text(json.dumps({"task_index": 0, "task": "pick up the ketchup and place it in the basket"}) + "\n")
+    (root / "meta" / "tasks.jsonl").write_text(
+        json.dumps({"task_index": 0, "task": "pick up the ketchup and place it in the basket"}) + "\n"
+    )
     code, stderr = invoke_build("--dataset", root, "--profile", "libero_openpi", "--out", tmp_path / "c")
     assert_one_line_error(code, stderr, "LeRobot v2.0 dataset", "lerobot.scripts.convert_dataset_v21_to_v30", str(root))
     assert not (tmp_path / "c").exists()
@@ -337,4 +376,6 @@ def test_resuming_with_another_profile_is_refused(synthetic_dataset, tmp_path):
     data["version"] = 2
     changed = tmp_path / "changed.json"
     changed.write_text(json.dumps(data))
-    assert_one_line_error(*invoke_build("--dataset", root, "--profile", changed, "--out", out, "--shard-size", "4"), "different build", "dataset profile")
+    assert_one_line_error(
+        *invoke_build("--dataset", root, "--profile", changed, "--out", out, "--shard-size", "4"), "different build", "dataset profile"
+    )

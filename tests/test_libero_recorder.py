@@ -9,8 +9,8 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from support.libero import LIBERO_SIZE, LIBERO_STEPS, LIBERO_SUITES
 from support.cli import assert_one_line_error
+from support.libero import LIBERO_SIZE, LIBERO_STEPS, LIBERO_SUITES
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")
@@ -142,7 +142,9 @@ def test_too_short_episodes_are_refused_before_anything_is_written(tmp_path: Pat
 
     from pipeline.cli import main
 
-    result = CliRunner().invoke(main, ["record-libero", "--out", str(tmp_path / "ds"), "--max-steps", str(dataset_layout.MIN_EPISODE_FRAMES - 1)])
+    result = CliRunner().invoke(
+        main, ["record-libero", "--out", str(tmp_path / "ds"), "--max-steps", str(dataset_layout.MIN_EPISODE_FRAMES - 1)]
+    )
     assert_one_line_error(result.exit_code, result.stderr, "--max-steps 2", "at least 3 frames")
     assert not any(tmp_path.iterdir())
 

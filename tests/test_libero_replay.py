@@ -18,7 +18,8 @@ pytest.importorskip("lerobot")
 h5py = pytest.importorskip("h5py")
 
 from cache_schemas.errors import DatasetError  # noqa: E402
-from libero_sim import dataset_layout, episode_start, replay as libero_replay, scripted_policy, scripted_rollout, simulator  # noqa: E402
+from libero_sim import dataset_layout, episode_start, scripted_policy, scripted_rollout, simulator  # noqa: E402
+from libero_sim import replay as libero_replay
 from pipeline.cli import main  # noqa: E402
 from pipeline.datasets import resolve_dataset  # noqa: E402
 
@@ -35,13 +36,19 @@ def write_demo_file(path: Path, bddl: Path, language: str, states: np.ndarray, a
     """One demo in the layout of LIBERO's scripts/create_dataset.py output, with the author's
     machine's absolute BDDL path (as the released files have)."""
     foreign_bddl = f"/home/someone/LIBERO/libero/libero/bddl_files/{bddl.parent.name}/{bddl.name}"
-    env_args = {"type": 1, "env_name": "Libero_Floor_Manipulation", "problem_name": "libero_floor_manipulation",
-                "bddl_file": foreign_bddl, "env_kwargs": {"control_freq": 20}}
+    env_args = {
+        "type": 1,
+        "env_name": "Libero_Floor_Manipulation",
+        "problem_name": "libero_floor_manipulation",
+        "bddl_file": foreign_bddl,
+        "env_kwargs": {"control_freq": 20},
+    }
     with h5py.File(path, "w") as f:
         data = f.create_group("data")
         data.attrs["env_name"] = env_args["env_name"]
-        data.attrs["problem_info"] = json.dumps({"problem_name": env_args["problem_name"], "domain_name": "robosuite",
-                                                 "language_instruction": language})
+        data.attrs["problem_info"] = json.dumps(
+            {"problem_name": env_args["problem_name"], "domain_name": "robosuite", "language_instruction": language}
+        )
         data.attrs["macros_image_convention"] = "opengl"
         data.attrs["bddl_file_name"] = foreign_bddl
         data.attrs["bddl_file_content"] = bddl.read_text()
@@ -82,8 +89,13 @@ def episode(tmp_path_factory: pytest.TempPathFactory) -> dict:
     root = folder / "replayed"
     result = replay_command(demo, "--out", root, "--size", SIZE)
     assert result.exit_code == 0, result.output
-    return {"root": root, "stdout": result.stdout, "actions": actions, "robot_states": np.stack([r[2] for r in rows]),
-            "frames": [r[3] for r in rows]}
+    return {
+        "root": root,
+        "stdout": result.stdout,
+        "actions": actions,
+        "robot_states": np.stack([r[2] for r in rows]),
+        "frames": [r[3] for r in rows],
+    }
 
 
 @pytest.mark.slow
@@ -108,9 +120,7 @@ def test_replay_matches_the_recorded_episode(episode: dict) -> None:
             assert np.abs(rgb - seen.rgb).mean() < 6.0  # lossy video of the same render
             error = np.abs(item[f"observation.depth.{camera}"].numpy()[0] - seen.depth)
             assert np.median(error) < 2e-3 and (error > 0.01).mean() < 0.02  # large only at depth edges
-            np.testing.assert_allclose(
-                item[f"observation.calib.{camera}.extrinsics"].numpy().reshape(4, 4), seen.c2w, atol=3e-3
-            )
+            np.testing.assert_allclose(item[f"observation.calib.{camera}.extrinsics"].numpy().reshape(4, 4), seen.c2w, atol=3e-3)
             np.testing.assert_allclose(item[f"observation.calib.{camera}.intrinsics"].numpy().reshape(3, 3), seen.K)
 
 
@@ -193,8 +203,11 @@ def test_packaged_task_found_from_a_foreign_path() -> None:
 
 def test_unpackaged_task_uses_the_stored_bddl(tmp_path: Path) -> None:
     content = simulator.bddl_path(SUITE, TASK_ID).read_text()
-    attrs = {"bddl_file_name": "/elsewhere/custom/my_task.bddl", "bddl_file_content": content,
-             "problem_info": json.dumps({"language_instruction": "put it there"})}
+    attrs = {
+        "bddl_file_name": "/elsewhere/custom/my_task.bddl",
+        "bddl_file_content": content,
+        "problem_info": json.dumps({"language_instruction": "put it there"}),
+    }
     bddl, language = libero_replay.demo_task(attrs, tmp_path)
     assert bddl.read_text() == content and language == "put it there"
     with pytest.raises(DatasetError, match="no BDDL text"):

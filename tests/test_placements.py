@@ -45,8 +45,20 @@ from libero_sim.placements import (
         ("ring.json", None, "{not json", ["ring.json is not valid JSON"]),
         ("wide.json", None, {}, ["its name 'wide' is a placement choice's"]),
     ],
-    ids=["negative-radius", "nan-radius", "radius-without-wide", "unknown-choice", "ring-reversed", "object-ring-reversed", "ring-of-no-width", "unknown-key",
-         "negative-ring", "yaw-over-half-turn", "malformed-file", "file-named-like-a-choice"],
+    ids=[
+        "negative-radius",
+        "nan-radius",
+        "radius-without-wide",
+        "unknown-choice",
+        "ring-reversed",
+        "object-ring-reversed",
+        "ring-of-no-width",
+        "unknown-key",
+        "negative-ring",
+        "yaw-over-half-turn",
+        "malformed-file",
+        "file-named-like-a-choice",
+    ],
 )
 def test_bad_placements_are_one_line(tmp_path: Path, text: str, radius: float | None, rings, needles: list[str]) -> None:
     if rings is not None:
@@ -81,18 +93,25 @@ def test_evaluation_placements_never_use_a_recordings_seed() -> None:
 
     assert trial_seed(7, "libero_object", 0, 0) == trial_seed(7, "libero_object", 0, 0) == 3468383720
     evaluation = {trial_seed(s, "libero_object", t, k) for s in range(8) for t in range(3) for k in range(20)}
-    recording = {placement_seed(s, Episode("libero_object", t, k, None), a) for s in range(8) for t in range(3) for k in range(20) for a in range(10)}
+    recording = {
+        placement_seed(s, Episode("libero_object", t, k, None), a) for s in range(8) for t in range(3) for k in range(20) for a in range(10)
+    }
     assert len(evaluation) == 8 * 3 * 20 and not evaluation & recording
 
 
 def test_a_file_naming_an_object_no_task_has_is_refused(tmp_path: Path) -> None:
     pytest.importorskip("libero")
     named = NamedPlacement("rings", PlacementBands(objects={"teapot": Ring(), "basket": Ring()}))
-    with pytest.raises(G3VLAError, match=r"--placements rings: teapot names no LIBERO object class nor an object of libero_object:0 \(theirs: .*basket_1"):
+    with pytest.raises(
+        G3VLAError, match=r"--placements rings: teapot names no LIBERO object class nor an object of libero_object:0 \(theirs: .*basket_1"
+    ):
         check_on_tasks(named, [("libero_object", 0)], "--placements")
     # an object of the task by name or class, or any class of LIBERO's (libero_object:0 has no ketchup)
-    check_on_tasks(NamedPlacement("rings", PlacementBands(objects={"basket_1": Ring(), "alphabet_soup": Ring(), "ketchup": Ring()})),
-                   [("libero_object", 0)], "--placements")
+    check_on_tasks(
+        NamedPlacement("rings", PlacementBands(objects={"basket_1": Ring(), "alphabet_soup": Ring(), "ketchup": Ring()})),
+        [("libero_object", 0)],
+        "--placements",
+    )
     with pytest.raises(G3VLAError, match="ketchup_1 names no LIBERO object class"):
         check_on_tasks(NamedPlacement("rings", PlacementBands(objects={"ketchup_1": Ring()})), [("libero_object", 0)], "--placements")
     heldout = resolve(str(REPO / "experiments/placements_heldout.json"), None, "--placements")  # the README's held-out ring
@@ -109,8 +128,25 @@ def test_the_commands_refuse_bad_placements_in_one_line(tmp_path: Path, libero_l
     assert_one_line_error(result.exit_code, result.stderr, "--placement-radius -1.0")
     rings = tmp_path / "rings.json"
     rings.write_text(json.dumps({"objects": {"teapot": {"max_m": 0.02}}}))
-    result = runner.invoke(eval_main, ["libero", "--server", "ws://127.0.0.1:9", "--suites", "libero_object", "--tasks", "0", "--trials-per-task", "1",
-                                       "--placements", str(rings), "--out", str(tmp_path / "eval"), "--quiet"])
+    result = runner.invoke(
+        eval_main,
+        [
+            "libero",
+            "--server",
+            "ws://127.0.0.1:9",
+            "--suites",
+            "libero_object",
+            "--tasks",
+            "0",
+            "--trials-per-task",
+            "1",
+            "--placements",
+            str(rings),
+            "--out",
+            str(tmp_path / "eval"),
+            "--quiet",
+        ],
+    )
     assert_one_line_error(result.exit_code, result.stderr, "teapot names no LIBERO object class")
     assert not (tmp_path / "ds").exists() and not (tmp_path / "eval").exists()
 
@@ -170,8 +206,8 @@ def env():
 def place(env, seed: int, bands: PlacementBands | None) -> dict[str, list[float]]:
     """The objects where the recorder's seeded reset puts them, under `bands` (None: LIBERO's own regions)."""
     from libero_sim import simulator
-    from libero_sim.placements import objects_start, widened
     from libero_sim.episode_start import place_fresh
+    from libero_sim.placements import objects_start, widened
 
     with simulator.rendering(env, on=False), widened(env, bands):
         place_fresh(env, seed)
@@ -202,8 +238,11 @@ def turned(a: float, b: float) -> float:
 def draws(env) -> dict:
     from libero_sim.placements import wide
 
-    return {"default": place(env, SEEDS[0], None), "wide": [place(env, s, wide()) for s in SEEDS],
-            "ring": [place(env, s, PlacementBands(default=RING)) for s in SEEDS]}
+    return {
+        "default": place(env, SEEDS[0], None),
+        "wide": [place(env, s, wide()) for s in SEEDS],
+        "ring": [place(env, s, PlacementBands(default=RING)) for s in SEEDS],
+    }
 
 
 @pytest.mark.slow
@@ -247,11 +286,18 @@ def overlapping(env) -> list[tuple[str, str]]:
         boxes[name] = (xy.min(axis=0), xy.max(axis=0))
         owner.update(dict.fromkeys(ids.tolist(), name))
     names = sorted(boxes)
-    pairs = {(a, b) for i, a in enumerate(names) for b in names[i + 1:]
-             if np.all(boxes[a][0] < boxes[b][1]) and np.all(boxes[b][0] < boxes[a][1])}
+    pairs = {
+        (a, b)
+        for i, a in enumerate(names)
+        for b in names[i + 1 :]
+        if np.all(boxes[a][0] < boxes[b][1]) and np.all(boxes[b][0] < boxes[a][1])
+    }
     data = env.sim.data
-    pairs |= {tuple(sorted((owner[c.geom1], owner[c.geom2]))) for c in data.contact[: data.ncon]
-              if c.geom1 in owner and c.geom2 in owner and owner[c.geom1] != owner[c.geom2]}
+    pairs |= {
+        tuple(sorted((owner[c.geom1], owner[c.geom2])))
+        for c in data.contact[: data.ncon]
+        if c.geom1 in owner and c.geom2 in owner and owner[c.geom1] != owner[c.geom2]
+    }
     return sorted(pairs)
 
 
@@ -294,8 +340,8 @@ def test_wide_placements_come_to_rest_on_the_surface(env) -> None:
     """After the recorder's settle steps every object rests on the floor (its lowest point within
     millimetres of it), where it was placed, as it was turned: nothing fell, tipped or was pushed."""
     from libero_sim import simulator
-    from libero_sim.placements import objects_start, wide, widened
     from libero_sim.episode_start import place_fresh, settle
+    from libero_sim.placements import objects_start, wide, widened
 
     with simulator.rendering(env, on=False):
         with widened(env, wide()):

@@ -9,9 +9,9 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
-from support.cli import assert_one_line_error
 from safetensors import safe_open
 from safetensors.torch import load_file, save_file
+from support.cli import assert_one_line_error
 from support.serving import train_tiny
 from support.trainer import synthetic_cache
 
@@ -32,7 +32,12 @@ def test_the_file_holds_everything_to_act(run_dir):
     assert (meta["format"], meta["format_version"], meta["policy"]) == ("g3vla_policy", 1, "small")
     assert meta["recipe"]["name"] == "tiny_test" and meta["tokenizer"] == {"name": "bytes", "max_length": 24}
     spec = meta["data_spec"]
-    assert spec["cameras"] == ["front", "side"] and (spec["state_dim"], spec["action_dim"], spec["chunk_size"], spec["image_size"]) == (8, 7, 4, 224)
+    assert spec["cameras"] == ["front", "side"] and (spec["state_dim"], spec["action_dim"], spec["chunk_size"], spec["image_size"]) == (
+        8,
+        7,
+        4,
+        224,
+    )
     # The synthetic dataset stores the pinhole view rotated 180 degrees and the cache keeps it so.
     assert meta["image"]["cameras"]["front"] == {"cache_from_pinhole": "rot180", "handedness": 1}
     assert len(meta["normalisation"]["observation.state"]["mean"]) == 8 and len(meta["normalisation"]["action"]["std"]) == 7
@@ -81,9 +86,15 @@ CASES = {
     "no such path": (lambda run_dir, tmp_path: str(tmp_path / "nothing"), "no policy at"),
     "run folder without a policy": (lambda run_dir, tmp_path: str(tmp_path), "holds no policy.safetensors"),
     "truncated": (_truncated, "not a readable safetensors file"),
-    "not safetensors": (lambda run_dir, tmp_path: (tmp_path / "p.safetensors").write_text("hello") and str(tmp_path / "p.safetensors"), "not a readable safetensors file"),
+    "not safetensors": (
+        lambda run_dir, tmp_path: (tmp_path / "p.safetensors").write_text("hello") and str(tmp_path / "p.safetensors"),
+        "not a readable safetensors file",
+    ),
     "no metadata": (lambda run_dir, tmp_path: _rewritten(run_dir, tmp_path, lambda raw: {}), "has no g3vla policy metadata"),
-    "another format version": (lambda run_dir, tmp_path: _rewritten(run_dir, tmp_path, _other_version), "version 2; this tool reads 'g3vla_policy' version 1"),
+    "another format version": (
+        lambda run_dir, tmp_path: _rewritten(run_dir, tmp_path, _other_version),
+        "version 2; this tool reads 'g3vla_policy' version 1",
+    ),
 }
 
 

@@ -21,11 +21,11 @@ import pytest
 
 pytest.importorskip("libero")
 
+from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box  # noqa: E402
+
 from cache_schemas.camera import ImageTransform, backproject, project, resize_nearest, scale_intrinsics, transform_image  # noqa: E402
 from cache_schemas.frames import convert_view  # noqa: E402
 from libero_sim import simulator  # noqa: E402
-from support.sim_masks import isolated_silhouette, mesh_objects, pixel_box  # noqa: E402
-
 
 RENDER = 256  # the dataset's image size
 STORED = 224  # the cache's image size
@@ -45,8 +45,7 @@ def scene(request: pytest.FixtureRequest) -> Iterator[dict]:
         obs = env.set_init_state(simulator.init_states(suite, task_id)[0])
         frames = simulator.camera_frames(env, obs)
         silhouettes = {
-            camera: {name: isolated_silhouette(env, camera, name, RENDER) for name in mesh_objects(env)}
-            for camera in simulator.CAMERAS
+            camera: {name: isolated_silhouette(env, camera, name, RENDER) for name in mesh_objects(env)} for camera in simulator.CAMERAS
         }
         vertices = {name: simulator.object_vertices(env, name) for name in mesh_objects(env)}
         yield {"frames": frames, "silhouettes": silhouettes, "vertices": vertices, "min_objects": MIN_OBJECTS[request.param]}

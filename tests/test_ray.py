@@ -13,7 +13,6 @@ from support.builds import cache_digest, start_build, wait_for_done_shards
 
 from cache_schemas.format import open_cache
 
-
 STAGE_ACTORS = ("ray::MapWorker(MapBatches(StepActor)",)  # the actors of every step's pool
 
 

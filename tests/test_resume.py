@@ -86,6 +86,7 @@ def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(datas
     assert proc.poll() is None, "the build ended before it could be killed"
     os.killpg(proc.pid, signal.SIGKILL)
     proc.wait()
+
     def leftovers(kind: str) -> list[Path]:
         return sorted(Path(SHARED_MEMORY).glob(f"{kind}{slot_prefix(out)}-*"))
 
@@ -118,7 +119,9 @@ class SecondBuildAfterTheFirstShard(Step):
 @pytest.mark.slow
 def test_second_build_on_the_same_cache_is_refused(dataset, reference, tmp_path):
     root, profile = dataset
-    first = SerialExecutor(BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4), progress=False)
+    first = SerialExecutor(
+        BuildConfig(dataset_root=root, profile=load_profile(profile), out=tmp_path / "cache", shard_size=4), progress=False
+    )
     second = SecondBuildAfterTheFirstShard(first.config, dataset)
     first.steps.append(second)
     first.build()

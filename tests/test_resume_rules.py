@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 import zarr
 from click.testing import CliRunner
-from support.cli import assert_one_line_error
 from support.builds import cache_digest
+from support.cli import assert_one_line_error
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import open_cache
@@ -35,7 +35,21 @@ def dataset(synthetic_dataset):
 
 
 def build(dataset_root: Path, profile: Path, out: Path, *extra: str) -> tuple[int, str]:
-    args = ["build", "--dataset", str(dataset_root), "--profile", str(profile), "--out", str(out), "--shard-size", str(SHARD_SIZE), "--quiet", "--executor", "serial", *extra]
+    args = [
+        "build",
+        "--dataset",
+        str(dataset_root),
+        "--profile",
+        str(profile),
+        "--out",
+        str(out),
+        "--shard-size",
+        str(SHARD_SIZE),
+        "--quiet",
+        "--executor",
+        "serial",
+        *extra,
+    ]
     result = CliRunner().invoke(main, args)
     return result.exit_code, result.stderr
 

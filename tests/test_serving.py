@@ -71,7 +71,13 @@ def test_round_trip_metadata_and_healthz(server, policy):
     with PolicyClient(server.url, api_key=API_KEY) as client:
         meta = client.metadata
         assert meta["cameras"] == ["front", "side"] and (meta["state_dim"], meta["action_dim"], meta["action_horizon"]) == (8, 7, 4)
-        assert set(meta["observation_keys"]) >= {"observation/images/front", "observation/intrinsics/side", "observation/extrinsics/front", "observation/state", "prompt"}
+        assert set(meta["observation_keys"]) >= {
+            "observation/images/front",
+            "observation/intrinsics/side",
+            "observation/extrinsics/front",
+            "observation/state",
+            "prompt",
+        }
         obs = make_observation(meta["cameras"], 0)
         reply = client.infer(protocol.encode_observation(obs, noise_seed=11))
     assert reply["actions"].shape == (4, 7) and reply["actions"].dtype == np.float32
@@ -99,13 +105,21 @@ print(json.dumps({"cameras": meta["cameras"], "actions": reply["actions"].tolist
 """
 
 
-@pytest.mark.skipif(not OPENPI_PYTHON.is_file(), reason=f"openpi's client needs its own venv: make openpi-client (or set G3VLA_OPENPI_PYTHON); looked for {OPENPI_PYTHON}")
+@pytest.mark.skipif(
+    not OPENPI_PYTHON.is_file(),
+    reason=f"openpi's client needs its own venv: make openpi-client (or set G3VLA_OPENPI_PYTHON); looked for {OPENPI_PYTHON}",
+)
 def test_openpis_own_client(server, policy, tmp_path):
     obs = make_observation(["front", "side"], 3)
     wire = protocol.encode_observation(obs, noise_seed=5)
     np.savez(tmp_path / "obs.npz", **wire)
-    proc = subprocess.run([str(OPENPI_PYTHON), "-c", OPENPI_SCRIPT, server.host, str(server.port), API_KEY, str(tmp_path / "obs.npz")],
-                          capture_output=True, text=True, timeout=120, check=False)
+    proc = subprocess.run(
+        [str(OPENPI_PYTHON), "-c", OPENPI_SCRIPT, server.host, str(server.port), API_KEY, str(tmp_path / "obs.npz")],
+        capture_output=True,
+        text=True,
+        timeout=120,
+        check=False,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     out = json.loads(proc.stdout)
     assert out["numpy"].startswith("1.")  # really the other venv
@@ -153,9 +167,15 @@ BAD_REQUESTS = {
     "integer K": (_bad(observation__intrinsics__front=np.eye(3, dtype=np.int64)), "float array"),
     "non-rigid pose": (_bad(observation__extrinsics__side=_nonrigid()), "not orthonormal"),
     "NaN state": (_bad(observation__state=np.full(8, np.nan, np.float32)), "not finite in float32"),
-    "state that overflows float32": (_bad(observation__state=np.full(8, 1e300)), "observation/state holds values that are not finite in float32"),
+    "state that overflows float32": (
+        _bad(observation__state=np.full(8, 1e300)),
+        "observation/state holds values that are not finite in float32",
+    ),
     "focal length 1e-30": (_bad(observation__intrinsics__front=np.diag([1e-30, 1e-30, 1.0])), "focal lengths"),
-    "principal point outside the image": (_bad(observation__intrinsics__front=np.array([[100.0, 0, 900], [0, 100, 48], [0, 0, 1]])), "principal point is outside the 128x96"),
+    "principal point outside the image": (
+        _bad(observation__intrinsics__front=np.array([[100.0, 0, 900], [0, 100, 48], [0, 0, 1]])),
+        "principal point is outside the 128x96",
+    ),
     "mirrored pose": (_bad(observation__extrinsics__side=np.diag([-1.0, 1.0, 1.0, 1.0])), "det -1"),
     "short state": (_bad(observation__state=np.zeros(7, np.float32)), "shape (8,)"),
     "no prompt": (_bad(prompt=None), "prompt must be a str"),
@@ -206,7 +226,9 @@ def test_concurrent_clients_each_get_their_own_answer(server, policy, clients):
     ids = [(c, r) for c in range(clients) for r in range(per_client)]
     observations = {k: make_observation(["front", "side"], 100 * clients + 10 * k[0] + k[1]) for k in ids}
     seeds = {k: 1000 * clients + 10 * k[0] + k[1] for k in ids}
-    expected = dict(zip(ids, (r["actions"] for r in policy.infer_batch([observations[k] for k in ids], [seeds[k] for k in ids])), strict=True))
+    expected = dict(
+        zip(ids, (r["actions"] for r in policy.infer_batch([observations[k] for k in ids], [seeds[k] for k in ids])), strict=True)
+    )
     replies: dict[tuple[int, int], dict] = {}
     errors: list[BaseException] = []
 

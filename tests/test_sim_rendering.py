@@ -14,7 +14,6 @@ from libero_sim import simulator  # noqa: E402
 from libero_sim.camera_shift import LEVELS, CameraMove, camera_record, draw  # noqa: E402
 from libero_sim.episode_start import EpisodeSpec, start_episode  # noqa: E402
 
-
 SUITE, TASK, SIZE, SEED = "libero_object", 0, 96, 7
 
 
@@ -68,8 +67,12 @@ def test_shifted_after_unshifted_and_back_render_their_records(hard_env, soft_en
     _, nominal_frames, nominal_record = _start(hard_env, 2)
     _, shifted_frames, shifted_record = _start(hard_env, 3, "large")
     assert shifted_record != nominal_record  # the shift moved the camera
-    for shift, init, frames, record in (("none", 2, nominal_frames, nominal_record), ("large", 3, shifted_frames, shifted_record),
-                                        ("none", 2, nominal_frames, nominal_record), ("large", 3, shifted_frames, shifted_record)):
+    for shift, init, frames, record in (
+        ("none", 2, nominal_frames, nominal_record),
+        ("large", 3, shifted_frames, shifted_record),
+        ("none", 2, nominal_frames, nominal_record),
+        ("large", 3, shifted_frames, shifted_record),
+    ):
         _play(soft_env, 5)
         _, got, got_record = _start(soft_env, init, shift)
         assert got_record == record, shift

@@ -10,9 +10,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from support.threads import torch_threads
 from safetensors.torch import save_file, save_model
 from support.teacher_reference import needs_reference, run_reference
+from support.threads import torch_threads
 
 from cache_schemas.camera import ray_map
 from cache_schemas.errors import TeacherError
@@ -308,7 +308,10 @@ def test_loaded_teacher_reproduces_the_saved_network(tiny_folder: Path, tiny_net
 
 def test_gs_head_keys_are_skipped_and_anything_else_is_an_error(tiny_folder: Path) -> None:
     state = _state(tiny_folder)
-    save_file({**state, "model.gs_head.projects.0.weight": torch.zeros(2, 2), "model.gs_adapter.x": torch.zeros(1)}, str(tiny_folder / "model.safetensors"))
+    save_file(
+        {**state, "model.gs_head.projects.0.weight": torch.zeros(2, 2), "model.gs_adapter.x": torch.zeros(1)},
+        str(tiny_folder / "model.safetensors"),
+    )
     with torch.device("meta"):
         report = inspect_checkpoint(DA3Net(TINY), tiny_folder)
     assert sorted(report.skipped) == ["model.gs_adapter.x", "model.gs_head.projects.0.weight"]
@@ -320,7 +323,9 @@ def test_missing_and_misshaped_keys(tiny_folder: Path) -> None:
     state = _state(tiny_folder)
     save_file({k: v for k, v in state.items() if k != "model.cam_enc.trunk.0.attn.qkv.bias"}, str(tiny_folder / "model.safetensors"))
     assert "missing key 'model.cam_enc.trunk.0.attn.qkv.bias' (shape [96])" in _error(tiny_folder)
-    save_file({k: v for k, v in state.items() if k != "model.head.scratch.output_conv2_aux.0.2.weight"}, str(tiny_folder / "model.safetensors"))
+    save_file(
+        {k: v for k, v in state.items() if k != "model.head.scratch.output_conv2_aux.0.2.weight"}, str(tiny_folder / "model.safetensors")
+    )
     assert "missing key 'model.head.scratch.output_conv2_aux.0.2.weight'" in _error(tiny_folder)  # no alias left
     save_file({**state, "model.head.scratch.output_conv2.2.weight": torch.zeros(3, 8, 1, 1)}, str(tiny_folder / "model.safetensors"))
     assert "'model.head.scratch.output_conv2.2.weight' has shape [3, 8, 1, 1], the network expects [2, 8, 1, 1]" in _error(tiny_folder)
@@ -542,7 +547,11 @@ def test_seeded_init_and_info() -> None:
 def test_bf16_autocast_runs_the_backbone_in_bf16_and_the_rest_in_fp32() -> None:
     teacher = DA3Teacher.random_init(TINY, seed=0, dtype=torch.bfloat16, resolution=56, condition_on_cameras=True)
     seen: dict[str, torch.dtype] = {}
-    for name, module in (("block", teacher.net.backbone.pretrained.blocks[4].attn.qkv), ("head", teacher.net.head.scratch.output_conv2), ("cam_enc", teacher.net.cam_enc)):
+    for name, module in (
+        ("block", teacher.net.backbone.pretrained.blocks[4].attn.qkv),
+        ("head", teacher.net.head.scratch.output_conv2),
+        ("cam_enc", teacher.net.cam_enc),
+    ):
         module.register_forward_hook(lambda _m, _i, out, name=name: seen.__setitem__(name, out.dtype))
     images = torch.rand(1, 2, 3, 56, 56, generator=torch.Generator().manual_seed(2))
     K, c2w = _cameras(2)

@@ -18,9 +18,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-from support.threads import torch_threads
 from support.cli import REPO
 from support.teacher_reference import needs_reference, run_reference
+from support.threads import torch_threads
 
 from cache_schemas.camera import ray_map
 from cache_schemas.errors import TeacherError
@@ -219,9 +219,18 @@ def test_checkpoint_round_trip(tmp_path: Path, tiny_net: MoGe2Net) -> None:
 
 
 MOGE1_CONFIG = {  # moge/model/v1.py's arguments, as Ruicheng/moge-vitl holds them
-    "encoder": "dinov2_vitl14", "intermediate_layers": 4, "dim_proj": 512, "dim_upsample": [256, 128, 64],
-    "dim_times_res_block_hidden": 2, "num_res_blocks": 2, "remap_output": "exp", "res_block_norm": "layer_norm",
-    "num_tokens_range": [1200, 2500], "last_res_blocks": 0, "last_conv_channels": 32, "last_conv_size": 1,
+    "encoder": "dinov2_vitl14",
+    "intermediate_layers": 4,
+    "dim_proj": 512,
+    "dim_upsample": [256, 128, 64],
+    "dim_times_res_block_hidden": 2,
+    "num_res_blocks": 2,
+    "remap_output": "exp",
+    "res_block_norm": "layer_norm",
+    "num_tokens_range": [1200, 2500],
+    "last_res_blocks": 0,
+    "last_conv_channels": 32,
+    "last_conv_size": 1,
 }
 
 
@@ -265,7 +274,9 @@ def test_unexpected_key_and_normal_head_only_with_its_config(tmp_path: Path, tin
 def test_model_config_that_does_not_fit(tmp_path: Path, tiny_state: dict[str, torch.Tensor]) -> None:
     config = TINY.as_dict()
     config["encoder"]["backbone"] = "dinov2_vitg14"
-    with pytest.raises(CheckpointError, match=r"a.pt: model_config: encoder.backbone: input should be 'dinov2_vits14', .* \(got \"dinov2_vitg14\"\)$"):
+    with pytest.raises(
+        CheckpointError, match=r"a.pt: model_config: encoder.backbone: input should be 'dinov2_vits14', .* \(got \"dinov2_vitg14\"\)$"
+    ):
         inspect_checkpoint(_save(tmp_path / "a.pt", tiny_state, config))
     config = TINY.as_dict()
     config["neck"]["dim_in"] = [33, 2, 2, 2, 2]
@@ -288,12 +299,24 @@ def _with(path: tuple[str, ...], value: object) -> dict:
     ("path", "value", "line"),
     [
         (("remap_output",), "log", "model_config: remap_output: input should be 'linear', 'sinh', 'exp' or 'sinh_exp' (got \"log\")"),
-        (("neck", "dim_res_blocks"), [32, 16.0, 16, 8, 8], "model_config: neck.dim_res_blocks[1]: input should be a valid integer (got 16.0)"),
-        (("neck", "resamplers"), ["bilinear", "pixel_shuffle"], "model_config: neck.resamplers[1]: input should be 'conv_transpose', 'bilinear' or 'nearest' (got \"pixel_shuffle\")"),
+        (
+            ("neck", "dim_res_blocks"),
+            [32, 16.0, 16, 8, 8],
+            "model_config: neck.dim_res_blocks[1]: input should be a valid integer (got 16.0)",
+        ),
+        (
+            ("neck", "resamplers"),
+            ["bilinear", "pixel_shuffle"],
+            "model_config: neck.resamplers[1]: input should be 'conv_transpose', 'bilinear' or 'nearest' (got \"pixel_shuffle\")",
+        ),
         (("neck", "dim_in"), [34, 2, 2], "model_config: neck.dim_in is [34, 2, 2]; expected at least 5 entries (or one value for all)"),
         (("encoder", "intermediate_layers"), [1, 0], "model_config: encoder.intermediate_layers is [1, 0], not valid for 2 blocks"),
         (("encoder", "dim_proj"), 512, "model_config: encoder: unknown key 'dim_proj' (known: backbone, intermediate_layers, dim_out)"),
-        (("trained_area_range",), [1, 2], "model_config: unknown key 'trained_area_range' (known: encoder, neck, points_head, mask_head, normal_head, scale_head, remap_output, num_tokens_range)"),
+        (
+            ("trained_area_range",),
+            [1, 2],
+            "model_config: unknown key 'trained_area_range' (known: encoder, neck, points_head, mask_head, normal_head, scale_head, remap_output, num_tokens_range)",
+        ),
         (("mask_head",), None, "model_config: no mask_head; the moge2 teacher needs the points, mask and scale heads"),
         (("scale_head", "dims"), [31, 16, 1], "model_config: scale_head.dims is [31, 16, 1]; expected [32, ..., 1]"),
     ],

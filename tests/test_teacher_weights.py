@@ -7,8 +7,8 @@ from __future__ import annotations
 import pytest
 import torch
 from click.testing import CliRunner
-from support.cli import assert_one_line_error
 from support.builds import build_cache
+from support.cli import assert_one_line_error
 
 from cache_schemas.camera import ImageTransform
 from cache_schemas.format import ATTRS_KEY, open_cache
@@ -17,12 +17,15 @@ from pipeline.cli import main
 from teacher.weights import CheckpointError, parse_hub, resolve_checkpoint, spread_init_
 
 
-@pytest.mark.parametrize(("text", "expected"), [
-    ("hf://yyfz233/Pi3X", ("yyfz233/Pi3X", None)),
-    ("hf://depth-anything/DA3-BASE@2a1b3c", ("depth-anything/DA3-BASE", "2a1b3c")),
-    ("/models/model.safetensors", None),
-    ("hf_models/model.pt", None),
-])
+@pytest.mark.parametrize(
+    ("text", "expected"),
+    [
+        ("hf://yyfz233/Pi3X", ("yyfz233/Pi3X", None)),
+        ("hf://depth-anything/DA3-BASE@2a1b3c", ("depth-anything/DA3-BASE", "2a1b3c")),
+        ("/models/model.safetensors", None),
+        ("hf_models/model.pt", None),
+    ],
+)
 def test_hub_names(text, expected):
     assert parse_hub(text) == expected
 
@@ -60,25 +63,72 @@ def test_a_hub_checkpoint_without_a_network_is_one_line_saying_how_to_fetch_it(t
     import huggingface_hub.constants
 
     monkeypatch.setattr(huggingface_hub.constants, "HF_HUB_OFFLINE", True)
-    result = CliRunner().invoke(main, ["build", "--dataset", str(dataset[0]), "--profile", str(dataset[1]), "--teacher", "pi3x",
-                                       "--checkpoint", "hf://yyfz233/Pi3X", "--out", str(tmp_path / "c"), "--quiet", "--executor", "serial"])
-    assert_one_line_error(result.exit_code, result.stderr, "cannot download hf://yyfz233/Pi3X",
-                          "run `hf download yyfz233/Pi3X model.safetensors --local-dir DIR` and pass --checkpoint DIR")
+    result = CliRunner().invoke(
+        main,
+        [
+            "build",
+            "--dataset",
+            str(dataset[0]),
+            "--profile",
+            str(dataset[1]),
+            "--teacher",
+            "pi3x",
+            "--checkpoint",
+            "hf://yyfz233/Pi3X",
+            "--out",
+            str(tmp_path / "c"),
+            "--quiet",
+            "--executor",
+            "serial",
+        ],
+    )
+    assert_one_line_error(
+        result.exit_code,
+        result.stderr,
+        "cannot download hf://yyfz233/Pi3X",
+        "run `hf download yyfz233/Pi3X model.safetensors --local-dir DIR` and pass --checkpoint DIR",
+    )
     assert not (tmp_path / "c").exists()
 
 
-@pytest.mark.parametrize(("teacher", "args", "needle"), [
-    ("pi3x", ["--random-init", "--da3-resolution", "224"], "--da3-resolution only applies to the da3 teacher"),
-    ("da3", ["--random-init", "--moge2-num-tokens", "400"], "--moge2-num-tokens only applies to the moge2 teacher"),
-    ("sim_depth", ["--random-init"], "--random-init only applies to the pi3x or da3 or moge2 teacher"),
-    # A size past any sane run is refused before a frame is read, not at the first forward pass's out-of-memory.
-    ("da3", ["--random-init", "--da3-resolution", "14000000000"], "--da3-resolution must be at most 2016 (4 times upstream's 504), got 14000000000"),
-    ("moge2", ["--random-init", "--moge2-num-tokens", "1000000000000"],
-     "--moge2-num-tokens must be at most 57600 (16 times the released models' 3600), got 1000000000000"),
-])
+@pytest.mark.parametrize(
+    ("teacher", "args", "needle"),
+    [
+        ("pi3x", ["--random-init", "--da3-resolution", "224"], "--da3-resolution only applies to the da3 teacher"),
+        ("da3", ["--random-init", "--moge2-num-tokens", "400"], "--moge2-num-tokens only applies to the moge2 teacher"),
+        ("sim_depth", ["--random-init"], "--random-init only applies to the pi3x or da3 or moge2 teacher"),
+        # A size past any sane run is refused before a frame is read, not at the first forward pass's out-of-memory.
+        (
+            "da3",
+            ["--random-init", "--da3-resolution", "14000000000"],
+            "--da3-resolution must be at most 2016 (4 times upstream's 504), got 14000000000",
+        ),
+        (
+            "moge2",
+            ["--random-init", "--moge2-num-tokens", "1000000000000"],
+            "--moge2-num-tokens must be at most 57600 (16 times the released models' 3600), got 1000000000000",
+        ),
+    ],
+)
 def test_an_option_of_another_teacher_or_out_of_range(tmp_path, dataset, teacher, args, needle):
-    result = CliRunner().invoke(main, ["build", "--dataset", str(dataset[0]), "--profile", str(dataset[1]), "--teacher", teacher, *args,
-                                       "--out", str(tmp_path / "c"), "--quiet", "--executor", "serial"])
+    result = CliRunner().invoke(
+        main,
+        [
+            "build",
+            "--dataset",
+            str(dataset[0]),
+            "--profile",
+            str(dataset[1]),
+            "--teacher",
+            teacher,
+            *args,
+            "--out",
+            str(tmp_path / "c"),
+            "--quiet",
+            "--executor",
+            "serial",
+        ],
+    )
     assert_one_line_error(result.exit_code, result.stderr, needle)
     assert not (tmp_path / "c").exists()
 

@@ -23,7 +23,6 @@ from serving.server import PolicyServer, ServerConfig
 from trainer.data import CacheTrainingDataset
 from trainer.inference import load_policy, noise_from_seed
 
-
 MODEL_KEYS = ("rgb", "K", "c2w", "valid", "state", "tokens", "token_mask")
 
 
@@ -64,7 +63,9 @@ def test_served_observation_gives_the_training_batch(trained):
         # State normalised with the dataset's own statistics (read here from meta/stats.json).
         stats = json.loads((data.dataset_root / "meta" / "stats.json").read_text())["observation.state"]
         raw = lerobot_dataset(data.dataset_root)[row]["observation.state"].numpy()
-        np.testing.assert_allclose(served["state"][0].numpy(), (raw - np.array(stats["mean"])) / (np.array(stats["std"]) + 1e-8), atol=1e-4, rtol=1e-5)
+        np.testing.assert_allclose(
+            served["state"][0].numpy(), (raw - np.array(stats["mean"])) / (np.array(stats["std"]) + 1e-8), atol=1e-4, rtol=1e-5
+        )
 
 
 @pytest.mark.slow

@@ -56,7 +56,9 @@ def test_dataset_changed(trainer_cache, tmp_path):
     assert_one_line_error(*_train(tmp_path, cache), "built from another dataset", "rebuild the cache")
 
 
-@pytest.mark.parametrize(("key", "other"), [("rgb_key", "observation.images.side"), ("extrinsics_key", "observation.calib.side.extrinsics")])
+@pytest.mark.parametrize(
+    ("key", "other"), [("rgb_key", "observation.images.side"), ("extrinsics_key", "observation.calib.side.extrinsics")]
+)
 def test_cache_whose_camera_reads_another_feature(trainer_cache, tmp_path, key, other):
     """The same dataset, unchanged, but the cache's profile says camera 'front' is another feature:
     not the data the cache was built from."""
@@ -78,7 +80,9 @@ def test_dataset_that_moved_is_found_with_dataset_option(trainer_cache, tmp_path
 
 
 def test_fewer_views_than_the_policy_expects(trainer_cache, tmp_path):
-    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=tiny_recipe(num_views=3, stage1_steps=1)), "2 camera view(s)", "fewer than", "(3)")
+    assert_one_line_error(
+        *_train(tmp_path, trainer_cache, recipe=tiny_recipe(num_views=3, stage1_steps=1)), "2 camera view(s)", "fewer than", "(3)"
+    )
 
 
 @pytest.mark.parametrize(
@@ -133,7 +137,9 @@ def test_non_finite_loss_stops_the_run(trainer_cache, tmp_path, monkeypatch):
 
     monkeypatch.setattr(trainer.train, "gated_distillation_sum", nan_at_third_step)
     recipe = tiny_recipe(stage1_steps=4, stage2_steps=0, checkpoint_every=2)
-    assert_one_line_error(*_train(tmp_path, trainer_cache, recipe=recipe), "step 3", "non-finite", "distillation loss nan", "no policy was written")
+    assert_one_line_error(
+        *_train(tmp_path, trainer_cache, recipe=recipe), "step 3", "non-finite", "distillation loss nan", "no policy was written"
+    )
     kept = latest_checkpoint(tmp_path / "run")
     assert kept is not None and read_state(kept)["global_step"] == 2
     assert not (tmp_path / "run" / "policy.safetensors").exists()
@@ -157,4 +163,6 @@ def test_pi0_without_pretrained_weights(trainer_cache, tmp_path):
 def test_resume_with_another_recipe(trainer_cache, tmp_path):
     code, stderr = _train(tmp_path, trainer_cache)
     assert code == 0, stderr
-    assert_one_line_error(*_train(tmp_path, trainer_cache, "--resume", recipe=tiny_recipe(stage1_steps=1, stage2_steps=0, seed=5)), "cannot resume", "seed")
+    assert_one_line_error(
+        *_train(tmp_path, trainer_cache, "--resume", recipe=tiny_recipe(stage1_steps=1, stage2_steps=0, seed=5)), "cannot resume", "seed"
+    )

@@ -14,7 +14,6 @@ from cache_schemas.rows import CacheRows
 from trainer.data import CacheTrainingDataset, batch_rows, make_loader
 from trainer.text import ByteTokenizer
 
-
 CHUNK = 4
 
 
@@ -30,8 +29,13 @@ def lerobot(data):
     from lerobot.datasets import LeRobotDataset
 
     fps = data.spec.fps
-    return LeRobotDataset("local/dataset", root=data.dataset_root, download_videos=False, video_backend="pyav",
-                          delta_timestamps={"action": [k / fps for k in range(CHUNK)]})
+    return LeRobotDataset(
+        "local/dataset",
+        root=data.dataset_root,
+        download_videos=False,
+        video_backend="pyav",
+        delta_timestamps={"action": [k / fps for k in range(CHUNK)]},
+    )
 
 
 def test_spec_comes_from_the_cache_and_the_dataset(data):

@@ -68,7 +68,17 @@ def test_two_ranks_under_torchrun_equal_one_rank(cache, one_rank, tmp_path):
     recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     # Each rank with a DataLoader worker of its own: workers do not change what a rank reads.
-    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", "-m", "trainer.cli", *_cli_args(cache, recipe, out, "--workers", "1")]
+    cmd = [
+        sys.executable,
+        "-m",
+        "torch.distributed.run",
+        "--standalone",
+        "--nproc-per-node",
+        "2",
+        "-m",
+        "trainer.cli",
+        *_cli_args(cache, recipe, out, "--workers", "1"),
+    ]
     done = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=600, check=False)
     assert done.returncode == 0, done.stderr[-3000:]
     assert done.stdout.strip().splitlines() == [str(out)]  # rank 0 alone reports
@@ -171,6 +181,12 @@ def test_a_gpu_count_that_is_not_finite_is_one_line(tmp_path):
 def test_more_gpus_than_the_ray_cluster_has_is_one_line(cache, tmp_path):
     """Before any worker starts: Ray would otherwise wait for the GPUs without end."""
     recipe = write_recipe(tmp_path / "recipe.json", RECIPE)
-    result = CliRunner().invoke(main, _cli_args(cache, recipe, tmp_path / "run", "--executor", "ray", "--nproc", "2", "--gpus-per-worker", "1000"))
+    result = CliRunner().invoke(
+        main, _cli_args(cache, recipe, tmp_path / "run", "--executor", "ray", "--nproc", "2", "--gpus-per-worker", "1000")
+    )
     assert result.exit_code == 1
-    assert result.stderr.strip().splitlines()[-1].startswith("error: 2 worker(s) x --gpus-per-worker 1000.0 need 2000 GPUs; the Ray cluster has ")
+    assert (
+        result.stderr.strip()
+        .splitlines()[-1]
+        .startswith("error: 2 worker(s) x --gpus-per-worker 1000.0 need 2000 GPUs; the Ray cluster has ")
+    )

@@ -14,7 +14,6 @@ from trainer.policies import build_policy
 from trainer.ray_embedding import RayEmbedding
 from trainer.recipe import recipe_from_dict
 
-
 SPEC = DataSpec(cameras=("front", "side"), state_dim=8, action_dim=7, chunk_size=4, image_size=224, fps=10)
 
 

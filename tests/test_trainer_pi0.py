@@ -14,13 +14,24 @@ from trainer.data import CacheTrainingDataset
 from trainer.policies import build_policy
 from trainer.recipe import recipe_from_dict
 
-
-REDUCED = {"width": 32, "depth": 1, "mlp_dim": 64, "expert_width": 32, "expert_mlp_dim": 64, "head_dim": 8,
-           "vision_width": 32, "vision_depth": 1, "vision_heads": 2, "vision_mlp_dim": 64}
+REDUCED = {
+    "width": 32,
+    "depth": 1,
+    "mlp_dim": 64,
+    "expert_width": 32,
+    "expert_mlp_dim": 64,
+    "head_dim": 8,
+    "vision_width": 32,
+    "vision_depth": 1,
+    "vision_heads": 2,
+    "vision_mlp_dim": 64,
+}
 
 
 def pi0_recipe(**changes) -> dict:
-    recipe = tiny_recipe(policy="pi0", pi0={"random_init": True, "reduced": REDUCED, "dtype": "float32", "tokenizer_max_length": 16}, **changes)
+    recipe = tiny_recipe(
+        policy="pi0", pi0={"random_init": True, "reduced": REDUCED, "dtype": "float32", "tokenizer_max_length": 16}, **changes
+    )
     recipe.pop("small")
     return recipe
 

@@ -11,10 +11,10 @@ import shutil
 from pathlib import Path
 
 import pytest
-from support.cache_damage import DAMAGES, damage, shard_path
 from click.testing import CliRunner
-from support.cli import assert_one_line_error, run_cli
 from support.builds import build_cache, cache_digest
+from support.cache_damage import DAMAGES, damage, shard_path
+from support.cli import assert_one_line_error, run_cli
 from support.trainer import tiny_recipe, write_recipe
 
 from cache_schemas.camera import ImageTransform
@@ -158,7 +158,21 @@ def test_repair_of_a_sound_cache_changes_nothing(reference, tmp_path):
 def _repair(cache: Path):
     """`build --repair` with the options of the cache's build (the synthetic dataset's profile)."""
     dataset = Path(json.loads((cache / "zarr.json").read_text())["attributes"]["g3vla_cache"]["dataset"]["root"])
-    args = ["build", "--dataset", str(dataset), "--profile", str(dataset.parent / "profile.json"), "--out", str(cache), "--shard-size", "4", "--quiet", "--repair", "--executor", "serial"]
+    args = [
+        "build",
+        "--dataset",
+        str(dataset),
+        "--profile",
+        str(dataset.parent / "profile.json"),
+        "--out",
+        str(cache),
+        "--shard-size",
+        "4",
+        "--quiet",
+        "--repair",
+        "--executor",
+        "serial",
+    ]
     return CliRunner().invoke(cache_cli, args)
 
 

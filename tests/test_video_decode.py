@@ -18,7 +18,9 @@ def dataset(long_dataset):
     return root, ds.meta, ds.hf_dataset.with_format("numpy")
 
 
-@pytest.mark.parametrize("key", ["observation.images.front", "observation.depth.front", "observation.images.side", "observation.depth.side"])
+@pytest.mark.parametrize(
+    "key", ["observation.images.front", "observation.depth.front", "observation.images.side", "observation.depth.side"]
+)
 @pytest.mark.parametrize("rows", ["whole episode", "scattered"])
 def test_pyav_frames_equal_lerobots(dataset, key, rows):
     root, meta, columns = dataset

@@ -14,8 +14,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 from support.cli import REPO, assert_one_line_error
-from support.fake_policy_server import FakeServer, KnownActions
 from support.eval_results import results_folder, run_compare, trial_record
+from support.fake_policy_server import FakeServer, KnownActions
 
 from cache_schemas.errors import G3VLAError
 from evaluation.protocol import EvaluationError, TrialSpec
@@ -73,7 +73,9 @@ def test_a_withheld_camera_reaches_the_server_grey_with_its_true_calibration(tmp
     assert pending([TrialSpec(SUITE, TASK, 0)], out) == [TrialSpec(SUITE, TASK, 0)]
     assert list(load_summary(out)["withheld"]) == ["wrist", "agentview+wrist"]
     figure = str(tmp_path / "c.png")
-    across = json.loads(run_compare(str(out), str(out), "--json", "--a-withheld", "images", "--b-withheld", "wrist", "--figure", figure).stdout)
+    across = json.loads(
+        run_compare(str(out), str(out), "--json", "--a-withheld", "images", "--b-withheld", "wrist", "--figure", figure).stdout
+    )
     assert across["all"]["paired"]["pairs"] == 1 and across["a_name"] == "eval (withheld: agentview+wrist)"
 
 
@@ -86,11 +88,19 @@ def test_withholding_a_camera_the_server_does_not_take_is_refused_before_any_tri
     assert not (tmp_path / "eval").exists()
 
 
-@pytest.mark.parametrize("value, needle", [("foo", "'foo' is not a set of cameras to withhold"), ("wrist,wrist", "give distinct conditions")])
+@pytest.mark.parametrize(
+    "value, needle", [("foo", "'foo' is not a set of cameras to withhold"), ("wrist,wrist", "give distinct conditions")]
+)
 def test_a_bad_withhold_is_one_error_line(value: str, needle: str) -> None:
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    proc = subprocess.run([sys.executable, "-m", "evaluation.cli", "libero", "--withhold", value, "--suites", SUITE, "--quiet"], cwd=REPO,
-                          capture_output=True, text=True, env=env, timeout=120)
+    proc = subprocess.run(
+        [sys.executable, "-m", "evaluation.cli", "libero", "--withhold", value, "--suites", SUITE, "--quiet"],
+        cwd=REPO,
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert_one_line_error(proc.returncode, proc.stderr, "--withhold", needle)
 
 
@@ -126,7 +136,9 @@ def test_the_experiment_reports_withheld_trials_apart_paired_seed_by_seed() -> N
     from experiment.results import _withheld
 
     seen = tag([trial_record(0, k, True) for k in range(5)], 0) + tag([trial_record(0, k, False) for k in range(5)], 1)
-    wrist = [r for seed, wins in ((0, 2), (1, 1)) for r in tag([{**trial_record(0, k, k < wins), "withhold": ["wrist"]} for k in range(5)], seed)]
+    wrist = [
+        r for seed, wins in ((0, 2), (1, 1)) for r in tag([{**trial_record(0, k, k < wins), "withhold": ["wrist"]} for k in range(5)], seed)
+    ]
     (row,) = _withheld(wrist, seen)
     assert (row["name"], row["successes"], row["trials"]) == ("wrist", 3, 10)
     assert row["vs_nothing_withheld_paired"] == paired_difference(1, 3, 10)
@@ -138,8 +150,12 @@ def _plan(folder: Path, withhold: list[str] | None):
     from experiment.spec import spec_from_dict
 
     evaluation = {"trials_per_task": 1, **({} if withhold is None else {"withhold": withhold})}
-    spec = {"data": {"record": {"tasks": ["libero_object:0"], "episodes_per_task": 1}}, "recipe": "trainer/recipes/small_cpu.json",
-            "variants": ["baseline", "blind"], "evaluation": evaluation}
+    spec = {
+        "data": {"record": {"tasks": ["libero_object:0"], "episodes_per_task": 1}},
+        "recipe": "trainer/recipes/small_cpu.json",
+        "variants": ["baseline", "blind"],
+        "evaluation": evaluation,
+    }
     return plan_experiment(spec_from_dict(spec, "withhold", folder), folder / "out")
 
 
@@ -147,8 +163,10 @@ def test_an_experiment_evaluates_its_final_policies_with_cameras_withheld(tmp_pa
     from experiment.step_inputs import keyed
 
     plain, withheld = _plan(tmp_path, None), _plan(tmp_path, ["wrist", "images"])
-    keys = {name: {kind: {s.key for s in plan.steps.values() if s.kind == kind} for kind in ("record", "cache", "train", "eval")}
-            for name, plan in (("plain", plain), ("withheld", withheld))}
+    keys = {
+        name: {kind: {s.key for s in plan.steps.values() if s.kind == kind} for kind in ("record", "cache", "train", "eval")}
+        for name, plan in (("plain", plain), ("withheld", withheld))
+    }
     assert all(keys["plain"][kind] == keys["withheld"][kind] for kind in ("record", "cache", "train"))
     assert keys["plain"]["eval"].isdisjoint(keys["withheld"]["eval"])  # new evaluations, the old ones' keys as before withholding
     evals = [s for s in withheld.steps.values() if s.kind == "eval"]

@@ -37,8 +37,9 @@ def checkpoint_dir(out: Path, global_step: int) -> Path:
     return Path(out) / CHECKPOINTS / f"step_{global_step:07d}"
 
 
-def save_checkpoint(path: Path, policy: torch.nn.Module, optimizer: torch.optim.Optimizer | None, names: list[str], state: dict,
-                    ranks: Ranks = ONE_RANK) -> Path:
+def save_checkpoint(
+    path: Path, policy: torch.nn.Module, optimizer: torch.optim.Optimizer | None, names: list[str], state: dict, ranks: Ranks = ONE_RANK
+) -> Path:
     """Called by every rank: a sharded policy writes its shards from each, otherwise rank 0 writes."""
     path = Path(path)
     tmp = path.with_name(path.name + ".tmp")
@@ -101,7 +102,9 @@ def load_optimizer(optimizer: torch.optim.Optimizer, names: list[str], path: Pat
     moments = saved_moments(path, names)
     if policy is not None and is_sharded(policy):
         groups = [{**{k: v for k, v in g.items() if k != "params"}, "params": names} for g in optimizer.param_groups]
-        set_optimizer_state_dict(policy, optimizer, {"state": moments, "param_groups": groups}, options=StateDictOptions(full_state_dict=True))
+        set_optimizer_state_dict(
+            policy, optimizer, {"state": moments, "param_groups": groups}, options=StateDictOptions(full_state_dict=True)
+        )
         return
     state_dict = optimizer.state_dict()  # param_groups with integer ids, in `names` order
     state_dict["state"] = {i: moments[name] for i, name in enumerate(names) if name in moments}
@@ -148,7 +151,9 @@ def read_state(path: Path) -> dict:
 
 
 def latest_checkpoint(out: Path) -> Path | None:
-    found = sorted(p for p in (Path(out) / CHECKPOINTS).glob("step_*") if p.is_dir() and not p.name.endswith(".tmp") and (p / "state.json").is_file())
+    found = sorted(
+        p for p in (Path(out) / CHECKPOINTS).glob("step_*") if p.is_dir() and not p.name.endswith(".tmp") and (p / "state.json").is_file()
+    )
     return found[-1] if found else None
 
 

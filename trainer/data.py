@@ -70,7 +70,9 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.cache = CacheReader(self.cache_path, require_complete=not allow_incomplete)
         self.attrs = self.cache.attrs
         self.dataset_root = _dataset_root(self.cache, dataset_root)
-        check_fingerprint(self.cache.cache, _fingerprint_now(self.dataset_root, self.attrs), str(self.dataset_root), remedy="rebuild the cache")
+        check_fingerprint(
+            self.cache.cache, _fingerprint_now(self.dataset_root, self.attrs), str(self.dataset_root), remedy="rebuild the cache"
+        )
         lerobot = open_lerobot_dataset(self.dataset_root, self.attrs["dataset"].get("repo_id"), video_backend)
         profile = DatasetProfile.from_attrs(self.attrs["dataset"]["profile"])
         columns = _read_columns(lerobot, self.dataset_root, profile)
@@ -86,8 +88,18 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.task = columns.task
 
         self.has_rgb = self.cache.has_rgb
-        self.video = None if self.has_rgb else VideoFrames(  # frames decoded only for a cache without rgb
-            self.dataset_root, lerobot.meta, cameras_from_attrs(self.attrs), self.episode_index, columns.timestamp, self.transforms.image_size, video_backend
+        self.video = (
+            None
+            if self.has_rgb
+            else VideoFrames(  # frames decoded only for a cache without rgb
+                self.dataset_root,
+                lerobot.meta,
+                cameras_from_attrs(self.attrs),
+                self.episode_index,
+                columns.timestamp,
+                self.transforms.image_size,
+                video_backend,
+            )
         )
         self.tau = float(self.attrs.get("gate_tau", 0.1))
         self.spec = DataSpec(
@@ -130,7 +142,9 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.cache.targets.read(rows, out=targets.numpy())
         extra = {"index": rows, "actions": self.action[steps], "action_is_pad": action_is_pad}
         batch = {"targets": targets, **{k: torch.from_numpy(np.ascontiguousarray(x)) for k, x in extra.items()}}
-        model = self.transforms.model_batch(rgb, self.cache.K[rows], self.cache.c2w[rows], self.cache.valid[rows], self.state[rows], list(self.task[rows]))
+        model = self.transforms.model_batch(
+            rgb, self.cache.K[rows], self.cache.c2w[rows], self.cache.valid[rows], self.state[rows], list(self.task[rows])
+        )
         return {**model, **batch}
 
 
@@ -191,7 +205,10 @@ def _joined_rows(cache: CacheReader, columns: DatasetColumns, root: Path) -> np.
     rows = cache.written_rows()
     if len(rows) == 0:
         raise CacheError(f"{cache.path} has no finished shard to train on")
-    if not (np.array_equal(cache.episode_index[rows], columns.episode_index[rows]) and np.array_equal(cache.frame_index[rows], columns.frame_index[rows])):
+    if not (
+        np.array_equal(cache.episode_index[rows], columns.episode_index[rows])
+        and np.array_equal(cache.frame_index[rows], columns.frame_index[rows])
+    ):
         raise CacheError(f"the rows of {cache.path} are not the frames of {root} (episode or frame index differs)")
     return rows
 
@@ -257,8 +274,18 @@ def _as_batch(batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     return batch  # __getitems__ already returns the collated batch
 
 
-def make_loader(dataset: CacheTrainingDataset, *, batch_size: int, seed: int, start: int, stop: int, workers: int, pin_memory: bool = False,
-                ranks: Ranks = ONE_RANK, accum: int = 1) -> torch.utils.data.DataLoader:
+def make_loader(
+    dataset: CacheTrainingDataset,
+    *,
+    batch_size: int,
+    seed: int,
+    start: int,
+    stop: int,
+    workers: int,
+    pin_memory: bool = False,
+    ranks: Ranks = ONE_RANK,
+    accum: int = 1,
+) -> torch.utils.data.DataLoader:
     """Micro-batches of this rank for global steps [start, stop), `accum` of them a step."""
     return torch.utils.data.DataLoader(
         dataset,

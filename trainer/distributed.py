@@ -123,8 +123,9 @@ def wrap(policy: torch.nn.Module, ranks: Ranks, device: torch.device) -> torch.n
     parameters that require a gradient when it is built, and a stage change changes which do."""
     if not ranks.distributed or is_sharded(policy):
         return policy
-    return torch.nn.parallel.DistributedDataParallel(policy, device_ids=[device.index] if device.type == "cuda" else None,
-                                                     broadcast_buffers=False)
+    return torch.nn.parallel.DistributedDataParallel(
+        policy, device_ids=[device.index] if device.type == "cuda" else None, broadcast_buffers=False
+    )
 
 
 @contextmanager

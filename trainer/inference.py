@@ -60,7 +60,10 @@ class TrainedPolicy:
 
     def _noise(self, seeds: Sequence[int | None]) -> torch.Tensor:
         spec = self.file.spec
-        rows = [noise_from_seed(s, spec.chunk_size, spec.action_dim) if s is not None else torch.randn(spec.chunk_size, spec.action_dim) for s in seeds]
+        rows = [
+            noise_from_seed(s, spec.chunk_size, spec.action_dim) if s is not None else torch.randn(spec.chunk_size, spec.action_dim)
+            for s in seeds
+        ]
         return torch.stack(rows).to(self.device)
 
     def infer_batch(self, observations: Sequence[Observation], noise_seeds: Sequence[int | None] | None = None) -> list[dict[str, Any]]:
@@ -81,8 +84,11 @@ class TrainedPolicy:
         s = spec.image_size
         K = np.array([[s, 0.0, s / 2], [0.0, s, s / 2], [0.0, 0.0, 1.0]])
         blank = Observation(
-            images={c: np.zeros((s, s, 3), np.uint8) for c in spec.cameras}, intrinsics={c: K for c in spec.cameras},
-            extrinsics={c: np.eye(4) for c in spec.cameras}, state=self.transforms.state.mean, prompt="",
+            images={c: np.zeros((s, s, 3), np.uint8) for c in spec.cameras},
+            intrinsics={c: K for c in spec.cameras},
+            extrinsics={c: np.eye(4) for c in spec.cameras},
+            state=self.transforms.state.mean,
+            prompt="",
         )
         self.infer(blank, noise_seed=0)
 
@@ -94,11 +100,15 @@ def load_policy(path_or_run_dir: Path | str, device: str = "cpu") -> TrainedPoli
     recipe = recipe_from_dict(file.metadata["recipe"], f"{file.path} (recipe)")
     model = build_policy(recipe, file.spec)
     if model.tokenizer.name != file.metadata["tokenizer"]["name"]:
-        raise PolicyFileError(f"{file.path} was trained with tokenizer {file.metadata['tokenizer']['name']!r}, but its policy now builds {model.tokenizer.name!r}")
+        raise PolicyFileError(
+            f"{file.path} was trained with tokenizer {file.metadata['tokenizer']['name']!r}, but its policy now builds {model.tokenizer.name!r}"
+        )
     missing, unexpected = model.load_state_dict(file.tensors, strict=False)
     missing = [k for k in missing if not k.startswith("point_head.")]  # training-only, never saved
     if missing or unexpected:
-        raise PolicyFileError(f"{file.path} does not fit its {recipe.policy} policy: {len(missing)} missing and {len(unexpected)} unexpected weights (e.g. {(missing or unexpected)[0]})")
+        raise PolicyFileError(
+            f"{file.path} does not fit its {recipe.policy} policy: {len(missing)} missing and {len(unexpected)} unexpected weights (e.g. {(missing or unexpected)[0]})"
+        )
     model.to(dev).eval()
     try:
         policy = TrainedPolicy(model, file.transforms(model.tokenizer), file, dev)

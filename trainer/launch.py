@@ -12,15 +12,22 @@ import socket
 import uuid
 
 from cache_schemas.errors import G3VLAError
-from trainer.train import TrainRunConfig, RunResult, train
+from trainer.train import RunResult, TrainRunConfig, train
 
 
 def run_local_ranks(run: TrainRunConfig, nproc: int) -> RunResult:
     from torch.distributed.launcher.api import LaunchConfig, elastic_launch
 
     config = LaunchConfig(
-        min_nodes=1, max_nodes=1, nproc_per_node=nproc, run_id=uuid.uuid4().hex, rdzv_backend="c10d",
-        rdzv_endpoint=f"127.0.0.1:{free_port()}", max_restarts=0, monitor_interval=0.2, start_method="spawn",
+        min_nodes=1,
+        max_nodes=1,
+        nproc_per_node=nproc,
+        run_id=uuid.uuid4().hex,
+        rdzv_backend="c10d",
+        rdzv_endpoint=f"127.0.0.1:{free_port()}",
+        max_restarts=0,
+        monitor_interval=0.2,
+        start_method="spawn",
     )
     results = elastic_launch(config, rank_main)(run)
     errors = {r for r in results.values() if isinstance(r, str)}

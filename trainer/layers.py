@@ -56,7 +56,9 @@ class Attention(nn.Module):
         self.q_norm = nn.LayerNorm(self.head_dim) if qk_norm else nn.Identity()
         self.k_norm = nn.LayerNorm(self.head_dim) if qk_norm else nn.Identity()
 
-    def forward(self, x: Tensor, mask: Tensor | None = None, pos: PositionalTransform | None = None, context: Tensor | None = None) -> Tensor:
+    def forward(
+        self, x: Tensor, mask: Tensor | None = None, pos: PositionalTransform | None = None, context: Tensor | None = None
+    ) -> Tensor:
         """x (B, S, dim); mask broadcastable to (B, heads, S, S_ctx), True = may attend."""
         b, s, _ = x.shape
         ctx = x if context is None else context

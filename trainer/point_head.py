@@ -71,7 +71,9 @@ class PointHead(nn.Module):
         x = self.norm(x).transpose(1, 2).reshape(b * v, -1, self.grid, self.grid)
         x = self.upsample(x)
         out = F.interpolate(
-            torch.cat([self.ray_out(x), self.log_z_out(x)], dim=1), size=(self.output_size, self.output_size), mode="bilinear", align_corners=False
+            torch.cat([self.ray_out(x), self.log_z_out(x)], dim=1),
+            size=(self.output_size, self.output_size),
+            mode="bilinear",
+            align_corners=False,
         )
         return out.reshape(b, v, 3, self.output_size, self.output_size)
-

@@ -57,11 +57,18 @@ def policy_metadata(recipe, data, policy) -> dict[str, Any]:
         "image": {
             "pixel_centre": conventions["pixel_centre"],
             "camera_frame": conventions["camera_frame"],
-            "cameras": {c.name: {"cache_from_pinhole": c.cache_from_pinhole.value, "handedness": c.cache_from_pinhole.handedness} for c in data.transforms.cameras},
+            "cameras": {
+                c.name: {"cache_from_pinhole": c.cache_from_pinhole.value, "handedness": c.cache_from_pinhole.handedness}
+                for c in data.transforms.cameras
+            },
         },
         "normalisation": {STATE_KEY: data.transforms.state.as_dict(), ACTION_KEY: data.transforms.action.as_dict()},
         "tokenizer": {"name": policy.tokenizer.name, "max_length": policy.tokenizer.max_length},
-        "trained_on": {"cache": str(Path(data.cache_path).resolve()), "repo_id": data.attrs["dataset"].get("repo_id"), "fingerprint": data.attrs["dataset"]["fingerprint"]},
+        "trained_on": {
+            "cache": str(Path(data.cache_path).resolve()),
+            "repo_id": data.attrs["dataset"].get("repo_id"),
+            "fingerprint": data.attrs["dataset"]["fingerprint"],
+        },
     }
 
 
@@ -79,7 +86,14 @@ class PolicyFile:
     @property
     def spec(self) -> DataSpec:
         d = self.metadata["data_spec"]
-        return DataSpec(cameras=tuple(d["cameras"]), state_dim=d["state_dim"], action_dim=d["action_dim"], chunk_size=d["chunk_size"], image_size=d["image_size"], fps=d["fps"])
+        return DataSpec(
+            cameras=tuple(d["cameras"]),
+            state_dim=d["state_dim"],
+            action_dim=d["action_dim"],
+            chunk_size=d["chunk_size"],
+            image_size=d["image_size"],
+            fps=d["fps"],
+        )
 
     def transforms(self, tokenizer) -> PolicyTransforms:
         cams = self.metadata["image"]["cameras"]
@@ -116,7 +130,9 @@ def read_policy_file(path_or_run_dir: Path) -> PolicyFile:
         tensors = load_file(str(path))
     except Exception as exc:  # noqa: BLE001 -- safetensors raises several types for a bad file
         detail = " ".join(str(exc).split())[:160]
-        raise PolicyFileError(f"{path} is not a readable safetensors file (truncated or corrupt?): {type(exc).__name__}: {detail}") from None
+        raise PolicyFileError(
+            f"{path} is not a readable safetensors file (truncated or corrupt?): {type(exc).__name__}: {detail}"
+        ) from None
     if METADATA_KEY not in raw:
         raise PolicyFileError(f"{path} has no g3vla policy metadata (not written by g3vla-train, or by a version before the policy format)")
     try:

@@ -103,7 +103,9 @@ class PRoPE:
     `use_cameras=False` keeps only the patch RoPE (the no-PRoPE ablation: same attention, no camera).
     """
 
-    def __init__(self, K: Tensor, c2w: Tensor, valid: Tensor | None, *, grid: int, head_dim: int, image_size: int, use_cameras: bool = True):
+    def __init__(
+        self, K: Tensor, c2w: Tensor, valid: Tensor | None, *, grid: int, head_dim: int, image_size: int, use_cameras: bool = True
+    ):
         if head_dim % 8:
             raise ValueError(f"PRoPE needs a head width divisible by 8, got {head_dim}")
         self.views = K.shape[1]

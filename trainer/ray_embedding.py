@@ -38,17 +38,21 @@ class RayEmbedding(nn.Module):
         w = self.proj.weight  # (D, 2, p, p): channel 0 is ray_x, channel 1 ray_y
         p = w.shape[-1]
         offsets = torch.arange(p, dtype=w.dtype, device=w.device)
-        basis = torch.stack([
-            (w[:, 0] * offsets[None, None, :]).sum((1, 2)),  # sum of ray_x weights times the column within the patch
-            w[:, 0].sum((1, 2)),
-            (w[:, 1] * offsets[None, :, None]).sum((1, 2)),  # ray_y weights times the row within the patch
-            w[:, 1].sum((1, 2)),
-        ])  # (4, D)
+        basis = torch.stack(
+            [
+                (w[:, 0] * offsets[None, None, :]).sum((1, 2)),  # sum of ray_x weights times the column within the patch
+                w[:, 0].sum((1, 2)),
+                (w[:, 1] * offsets[None, :, None]).sum((1, 2)),  # ray_y weights times the row within the patch
+                w[:, 1].sum((1, 2)),
+            ]
+        )  # (4, D)
         K = K.to(w.dtype)
         fx, fy, cx, cy = (K[..., 0, 0, None], K[..., 1, 1, None], K[..., 0, 2, None], K[..., 1, 2, None])  # (B, V, 1)
         corner = torch.arange(self.grid, dtype=w.dtype, device=w.device) * p + 0.5
         i0, j0 = corner.repeat_interleave(self.grid), corner.repeat(self.grid)  # row-major patches
-        features = torch.stack([(1 / fx).expand(*fx.shape[:-1], len(j0)), (j0 - cx) / fx, (1 / fy).expand(*fy.shape[:-1], len(i0)), (i0 - cy) / fy], dim=-1)
+        features = torch.stack(
+            [(1 / fx).expand(*fx.shape[:-1], len(j0)), (j0 - cx) / fx, (1 / fy).expand(*fy.shape[:-1], len(i0)), (i0 - cy) / fy], dim=-1
+        )
         emb = features @ basis + self.proj.bias  # (B, V, N, D)
         return tokens + emb.to(tokens.dtype)
 

@@ -127,7 +127,9 @@ def with_overrides(
             stages[i] = dataclasses.replace(stages[i], steps=steps)
     if one_stage:
         stages = [dataclasses.replace(stages[-1], steps=sum(s.steps for s in stages))]
-    geometry = dataclasses.replace(recipe.geometry, ray_embedding=recipe.geometry.ray_embedding and not no_ray, prope=recipe.geometry.prope and not no_prope)
+    geometry = dataclasses.replace(
+        recipe.geometry, ray_embedding=recipe.geometry.ray_embedding and not no_ray, prope=recipe.geometry.prope and not no_prope
+    )
     pi0 = dataclasses.replace(recipe.pi0, pretrained=pretrained) if pretrained is not None else recipe.pi0
     out = dataclasses.replace(
         recipe,

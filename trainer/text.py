@@ -46,5 +46,7 @@ class HFTokenizer:
 
     def __call__(self, texts: list[str]) -> tuple[np.ndarray, np.ndarray]:
         texts = [t if (not self.newline or t.endswith("\n")) else t + "\n" for t in texts]
-        enc = self.tokenizer(texts, max_length=self.max_length, padding="max_length", truncation=True, padding_side="right", return_tensors="np")
+        enc = self.tokenizer(
+            texts, max_length=self.max_length, padding="max_length", truncation=True, padding_side="right", return_tensors="np"
+        )
         return enc["input_ids"].astype(np.int64), enc["attention_mask"].astype(bool)

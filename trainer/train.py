@@ -143,12 +143,25 @@ def train_rank(run: TrainRunConfig, ranks: Ranks, device: torch.device) -> RunRe
     if not ranks.is_main:
         return RunResult(run.out, step, True, [], time.perf_counter() - t_start)
     if metrics.records:
-        plot_losses(metrics.records, run.out / "loss.png", title=f"{recipe.name}: {recipe.policy} on {'/'.join(Path(run.cache).resolve().parts[-2:])}")
+        plot_losses(
+            metrics.records,
+            run.out / "loss.png",
+            title=f"{recipe.name}: {recipe.policy} on {'/'.join(Path(run.cache).resolve().parts[-2:])}",
+        )
     return RunResult(run.out, step, True, metrics.records, time.perf_counter() - t_start)
 
 
-def run_stage(run: TrainRunConfig, policy: G3Policy, data: CacheTrainingDataset, device: torch.device, ranks: Ranks, si: int, step: int,
-              resumed: Path | None, metrics: MetricsLog | None) -> int:
+def run_stage(
+    run: TrainRunConfig,
+    policy: G3Policy,
+    data: CacheTrainingDataset,
+    device: torch.device,
+    ranks: Ranks,
+    si: int,
+    step: int,
+    resumed: Path | None,
+    metrics: MetricsLog | None,
+) -> int:
     """Global steps [step, end of stage si); `resumed` is the checkpoint whose optimiser state
     continues a stage begun earlier. Returns the global step reached (early with --stop-after)."""
     recipe, stage = run.recipe, run.recipe.stages[si]
@@ -159,10 +172,25 @@ def run_stage(run: TrainRunConfig, policy: G3Policy, data: CacheTrainingDataset,
     optimizer = make_optimizer(params, recipe)
     if resumed is not None:
         load_optimizer(optimizer, names, resumed, policy)
-    loader = make_loader(data, batch_size=recipe.batch_size, seed=recipe.seed, start=step, stop=first + stage.steps,
-                         workers=recipe.workers, pin_memory=device.type == "cuda", ranks=ranks, accum=recipe.grad_accum)
-    bar = tqdm(total=stage.steps, initial=step - first, desc=f"stage {si + 1}/{len(recipe.stages)} ({stage.name})", file=sys.stderr,
-               disable=not (run.progress and ranks.is_main), dynamic_ncols=True)
+    loader = make_loader(
+        data,
+        batch_size=recipe.batch_size,
+        seed=recipe.seed,
+        start=step,
+        stop=first + stage.steps,
+        workers=recipe.workers,
+        pin_memory=device.type == "cuda",
+        ranks=ranks,
+        accum=recipe.grad_accum,
+    )
+    bar = tqdm(
+        total=stage.steps,
+        initial=step - first,
+        desc=f"stage {si + 1}/{len(recipe.stages)} ({stage.name})",
+        file=sys.stderr,
+        disable=not (run.progress and ranks.is_main),
+        dynamic_ncols=True,
+    )
     t_last = time.perf_counter()
     for micro_batches in itertools.batched(loader, recipe.grad_accum):
         k = step - first  # step within the stage
@@ -173,23 +201,43 @@ def run_stage(run: TrainRunConfig, policy: G3Policy, data: CacheTrainingDataset,
         except NonFiniteStep as exc:
             bar.close()
             kept = latest_checkpoint(run.out)
-            raise NonFiniteStep(f"step {step + 1} of {run.out}: {exc}; training stopped before applying it, "
-                                f"{f'the last checkpoint {kept} is kept' if kept else 'no checkpoint was saved'} and no policy was written") from None
+            raise NonFiniteStep(
+                f"step {step + 1} of {run.out}: {exc}; training stopped before applying it, "
+                f"{f'the last checkpoint {kept} is kept' if kept else 'no checkpoint was saved'} and no policy was written"
+            ) from None
         step += 1
         stage_done = k == stage.steps - 1
         now = time.perf_counter()
         if metrics is not None and (step % recipe.log_every == 0 or stage_done):  # .item() waits for the device: only here
-            record = {"step": step, "stage": si + 1, "stage_step": k + 1, **{name: v.item() for name, v in losses.items()}, "lr": lr,
-                      "step_time_s": round(now - t_last, 4)}
+            record = {
+                "step": step,
+                "stage": si + 1,
+                "stage_step": k + 1,
+                **{name: v.item() for name, v in losses.items()},
+                "lr": lr,
+                "step_time_s": round(now - t_last, 4),
+            }
             metrics.log(record)
-            bar.set_postfix(loss=f"{record['loss']:.4f}", act=f"{record['loss_act']:.4f}", distill=f"{record['loss_distill']:.4f}", refresh=False)
+            bar.set_postfix(
+                loss=f"{record['loss']:.4f}", act=f"{record['loss_act']:.4f}", distill=f"{record['loss_distill']:.4f}", refresh=False
+            )
         t_last = now
         bar.update(1)
         if stage_done or step % recipe.checkpoint_every == 0:
             path = save_checkpoint(
-                checkpoint_dir(run.out, step), policy, optimizer, names,
-                {"global_step": step, "stage_index": si, "stage_step": k + 1, "stage_complete": stage_done,
-                 "recipe": recipe.as_dict(), "cache": str(Path(run.cache).resolve()), "dataset_fingerprint": data.attrs["dataset"]["fingerprint"]},
+                checkpoint_dir(run.out, step),
+                policy,
+                optimizer,
+                names,
+                {
+                    "global_step": step,
+                    "stage_index": si,
+                    "stage_step": k + 1,
+                    "stage_complete": stage_done,
+                    "recipe": recipe.as_dict(),
+                    "cache": str(Path(run.cache).resolve()),
+                    "dataset_fingerprint": data.attrs["dataset"]["fingerprint"],
+                },
                 ranks,
             )
             if ranks.is_main:
@@ -211,7 +259,9 @@ def step_draws(policy: G3Policy, recipe: Recipe, step: int, spec: DataSpec) -> d
     return draws
 
 
-def prepare_batch(batch: dict, draws: dict[str, torch.Tensor], first: int, policy: G3Policy, device: torch.device) -> dict[str, torch.Tensor]:
+def prepare_batch(
+    batch: dict, draws: dict[str, torch.Tensor], first: int, policy: G3Policy, device: torch.device
+) -> dict[str, torch.Tensor]:
     """A micro-batch on the device with its slice [first, first + n) of the step's draws: targets
     pooled to the point head's grid, images shifted, noise and time attached."""
     n = len(batch["index"])
@@ -224,9 +274,19 @@ def prepare_batch(batch: dict, draws: dict[str, torch.Tensor], first: int, polic
     return {**batch, "noise": part["noise"].to(device), "time": part["time"].to(device)}
 
 
-def train_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, params: list, micro_batches: tuple[dict, ...],
-               draws: dict[str, torch.Tensor], device: torch.device, ranks: Ranks, recipe: Recipe, stage: Stage, lr: float,
-               tau: float) -> dict[str, torch.Tensor]:
+def train_step(
+    model: torch.nn.Module,
+    optimizer: torch.optim.Optimizer,
+    params: list,
+    micro_batches: tuple[dict, ...],
+    draws: dict[str, torch.Tensor],
+    device: torch.device,
+    ranks: Ranks,
+    recipe: Recipe,
+    stage: Stage,
+    lr: float,
+    tau: float,
+) -> dict[str, torch.Tensor]:
     """One optimiser step of lambda_act L_act + lambda_distill L_distill over the global batch: this
     rank's micro-batches, each loss a sum over the global batch's count (counted, and all-reduced,
     before any forward pass), so the gradients that accumulate and that DDP averages over the ranks
@@ -235,11 +295,15 @@ def train_step(model: torch.nn.Module, optimizer: torch.optim.Optimizer, params:
     for group in optimizer.param_groups:
         group["lr"] = lr
     with_points = stage.lambda_distill > 0
-    batches = [prepare_batch(b, draws, ranks.first_position(recipe.batch_size, recipe.grad_accum, a), policy, device)
-               for a, b in enumerate(micro_batches)]
+    batches = [
+        prepare_batch(b, draws, ranks.first_position(recipe.batch_size, recipe.grad_accum, a), policy, device)
+        for a, b in enumerate(micro_batches)
+    ]
     keeps = [kept_steps(b["action_is_pad"]) for b in batches]
     gates = [distillation_gate(b["targets"], b["valid"], tau) if with_points else None for b in batches]
-    counts = all_sum(torch.stack([sum(k.sum() for k in keeps), sum(g.sum().float() for g in gates) if with_points else torch.zeros((), device=device)]))
+    counts = all_sum(
+        torch.stack([sum(k.sum() for k in keeps), sum(g.sum().float() for g in gates) if with_points else torch.zeros((), device=device)])
+    )
     act_count, distill_count = counts[0].clamp_min(1.0), counts[1] + DISTILL_EPS
     sums = torch.zeros(2, device=device)  # this rank's action and distillation sums, for the logged losses
     optimizer.zero_grad(set_to_none=True)
@@ -277,8 +341,9 @@ def check_finite(loss_act: torch.Tensor, loss_distill: torch.Tensor, grad_norm: 
 
 def open_data(run: TrainRunConfig) -> CacheTrainingDataset:
     """The run's cache joined with its dataset, as training and every export of the run read it."""
-    return CacheTrainingDataset(run.cache, chunk_size=run.recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete,
-                                blind=run.recipe.blind)
+    return CacheTrainingDataset(
+        run.cache, chunk_size=run.recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete, blind=run.recipe.blind
+    )
 
 
 def save_policy(path: Path, recipe: Recipe, data: CacheTrainingDataset, policy: G3Policy, ranks: Ranks = Ranks()) -> None:

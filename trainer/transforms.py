@@ -103,7 +103,15 @@ class PolicyTransforms:
         """The observation's cameras as the trained view layout: rgb (V, 3, S, S) uint8, K (V, 3, 3)
         and c2w (V, 4, 4) float32 of the stored images, valid (V,)."""
         converted = [
-            convert_view(obs.images[c.name], None, obs.intrinsics[c.name], obs.extrinsics[c.name], ImageTransform.NONE, c.cache_from_pinhole, self.image_size)
+            convert_view(
+                obs.images[c.name],
+                None,
+                obs.intrinsics[c.name],
+                obs.extrinsics[c.name],
+                ImageTransform.NONE,
+                c.cache_from_pinhole,
+                self.image_size,
+            )
             for c in self.cameras
         ]
         return {

@@ -40,7 +40,16 @@ def cameras_from_attrs(attrs: dict) -> list[CameraVideo]:
 class VideoFrames:
     """`read(rows)` -> (n, V, 3, size, size) uint8 frames of the given global indices."""
 
-    def __init__(self, root: Path, meta, cameras: list[CameraVideo], episode_index: np.ndarray, timestamp: np.ndarray, size: int, backend: str = "pyav"):
+    def __init__(
+        self,
+        root: Path,
+        meta,
+        cameras: list[CameraVideo],
+        episode_index: np.ndarray,
+        timestamp: np.ndarray,
+        size: int,
+        backend: str = "pyav",
+    ):
         self.root = Path(root)
         self.cameras = cameras
         self.size = size

@@ -11,8 +11,17 @@ from pipeline.executors.base import PipelineExecutor
 EXECUTORS = ("serial", "local", "ray")
 
 
-def make_executor(name: str, config: BuildConfig, *, workers: int | None = None, batch_size: int | None = None, progress: bool = True, repair: bool = False,
-                  address: str | None = None, num_gpus_per_worker: float = 0.0) -> PipelineExecutor:
+def make_executor(
+    name: str,
+    config: BuildConfig,
+    *,
+    workers: int | None = None,
+    batch_size: int | None = None,
+    progress: bool = True,
+    repair: bool = False,
+    address: str | None = None,
+    num_gpus_per_worker: float = 0.0,
+) -> PipelineExecutor:
     """The executor the command line names: "serial" (this process), "local" (stage processes) or
     "ray" (a Ray cluster). Each is imported only when named: the Ray one imports Ray."""
     common = {"batch_size": batch_size, "progress": progress, "repair": repair}

@@ -120,14 +120,32 @@ class PipelineExecutor(ABC):
         if tally is None:
             return BuildReport(0, elapsed, t1 - t0, StageTimes(), resumed, self.cache.num_shards)
         self.record_times(tally.times)
-        return BuildReport(tally.times.frames, elapsed, t1 - t0, tally.times, resumed, self.cache.num_shards, tally.first_shard_s, tally.first_shard_frames,
-                           tally.peak_in_flight)
+        return BuildReport(
+            tally.times.frames,
+            elapsed,
+            t1 - t0,
+            tally.times,
+            resumed,
+            self.cache.num_shards,
+            tally.first_shard_s,
+            tally.first_shard_frames,
+            tally.peak_in_flight,
+        )
 
     def record_times(self, times: StageTimes) -> None:
         """The teacher's speed on this run, for `g3vla-cache compare` (cache_schemas/build_times.py)."""
         target = self.config.teacher.target
-        append_build_run(self.cache.path, {"frames": times.frames, "teacher_s": times.teacher, "executor": self.name, "device": target.device,
-                                           "views": len(self.cache.cameras), "at": time.strftime("%Y-%m-%dT%H:%M:%S%z")})
+        append_build_run(
+            self.cache.path,
+            {
+                "frames": times.frames,
+                "teacher_s": times.teacher,
+                "executor": self.name,
+                "device": target.device,
+                "views": len(self.cache.cameras),
+                "at": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
+            },
+        )
 
     def check_resources(self, num_frames: int) -> None:
         """Raise a one-line error, before the cache exists, when this machine cannot run the build
@@ -161,4 +179,3 @@ def check_device(device: str) -> None:
         raise TeacherError(f"--device {device} asked for, but this machine has no CUDA device")
     if parsed.type == "cuda" and parsed.index is not None and parsed.index >= torch.cuda.device_count():
         raise TeacherError(f"--device {device} asked for, but this machine has {torch.cuda.device_count()} CUDA device(s)")
-

@@ -76,8 +76,10 @@ class LocalExecutor(PipelineExecutor):
         layout = SlotLayout(self.config.shard_size, self.config.num_views)
         need, free = workers * MAX_IN_FLIGHT * layout.nbytes, shutil.disk_usage(SHARED_MEMORY).free
         if need > free:
-            raise CacheError(f"--shard-size {self.config.shard_size} needs {need / 2**30:.1f} GiB of shared memory for {workers} worker(s) x "
-                             f"{MAX_IN_FLIGHT} shards in flight, and {SHARED_MEMORY} has {free / 2**30:.1f} GiB free; use a smaller --shard-size or fewer --workers")
+            raise CacheError(
+                f"--shard-size {self.config.shard_size} needs {need / 2**30:.1f} GiB of shared memory for {workers} worker(s) x "
+                f"{MAX_IN_FLIGHT} shards in flight, and {SHARED_MEMORY} has {free / 2**30:.1f} GiB free; use a smaller --shard-size or fewer --workers"
+            )
 
     def run(self, todo: list[ShardRecord]) -> Tally:
         read, teacher, write = self.steps
@@ -86,7 +88,14 @@ class LocalExecutor(PipelineExecutor):
         slots = Slots.create(SlotLayout(self.config.shard_size, self.config.num_views), workers * MAX_IN_FLIGHT, prefix)
         with named_semaphores(prefix):
             group = ProcessGroup("build stage process", start_method="forkserver", preload=PRELOAD, user_errors=(G3VLAError,))
-            ch = _Channels(group.queue(), group.queue(maxsize=workers), [group.queue() for _ in range(workers)], group.events, slots.layout, slots.names)
+            ch = _Channels(
+                group.queue(),
+                group.queue(maxsize=workers),
+                [group.queue() for _ in range(workers)],
+                group.events,
+                slots.layout,
+                slots.names,
+            )
         try:
             with group:
                 group.start("teacher", _teacher, ch, teacher, workers)

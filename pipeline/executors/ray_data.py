@@ -59,7 +59,9 @@ class RayDataExecutor(PipelineExecutor):
     name = "ray"
     teacher_runs_here = False  # its actors may sit on GPU nodes this driver machine does not have
 
-    def __init__(self, config: BuildConfig, workers: int | None = None, address: str | None = None, num_gpus_per_worker: float = 0.0, **options):
+    def __init__(
+        self, config: BuildConfig, workers: int | None = None, address: str | None = None, num_gpus_per_worker: float = 0.0, **options
+    ):
         super().__init__(config, **options)
         self.workers, self.address, self.num_gpus_per_worker = workers, address, num_gpus_per_worker
 
@@ -95,9 +97,18 @@ class RayDataExecutor(PipelineExecutor):
         for step in self.steps:
             if step.on_device:
                 shards_per_call = self._shards_per_call(ray, step, share, gpus)
-                ds = ds.map_batches(StepActor, fn_constructor_args=(step,), batch_size=shards_per_call, compute=ray.data.ActorPoolStrategy(size=teachers), num_cpus=share, num_gpus=gpus)
+                ds = ds.map_batches(
+                    StepActor,
+                    fn_constructor_args=(step,),
+                    batch_size=shards_per_call,
+                    compute=ray.data.ActorPoolStrategy(size=teachers),
+                    num_cpus=share,
+                    num_gpus=gpus,
+                )
             else:
-                ds = ds.map_batches(StepActor, fn_constructor_args=(step,), batch_size=1, compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=share)
+                ds = ds.map_batches(
+                    StepActor, fn_constructor_args=(step,), batch_size=1, compute=ray.data.ActorPoolStrategy(size=workers), num_cpus=share
+                )
         with Tally(todo, f"build (ray, {workers} workers)", self.progress) as tally:
             for row in ds.iter_rows():
                 tally.done(ShardRecord.from_arrays(row))

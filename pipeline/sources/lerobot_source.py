@@ -16,8 +16,8 @@ import numpy as np
 from cache_schemas.errors import DatasetError
 from cache_schemas.fingerprint import dataset_fingerprint, profile_feature_keys
 from cache_schemas.lerobot_dataset import open_lerobot_dataset
-from cache_schemas.video import decode_episode_frames, episode_video
 from cache_schemas.profiles import TASK_INDEX_KEY, CameraProfile, DatasetProfile
+from cache_schemas.video import decode_episode_frames, episode_video
 
 
 @dataclass(frozen=True)
@@ -160,4 +160,3 @@ def _runs(values: np.ndarray) -> list[slice]:
     edges = np.flatnonzero(np.diff(values)) + 1
     bounds = [0, *edges.tolist(), len(values)]
     return [slice(a, b) for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
-

@@ -91,7 +91,10 @@ class CameraEnc(nn.Module):
         super().__init__()
         dim = config.embed_dim
         self.trunk = nn.Sequential(
-            *(Block(dim, config.cam_enc_heads, config.cam_enc_mlp_ratio, config.cam_enc_layer_scale_init, ln_eps=1e-5) for _ in range(config.cam_enc_depth))
+            *(
+                Block(dim, config.cam_enc_heads, config.cam_enc_mlp_ratio, config.cam_enc_layer_scale_init, ln_eps=1e-5)
+                for _ in range(config.cam_enc_depth)
+            )
         )
         self.token_norm = nn.LayerNorm(dim)
         self.trunk_norm = nn.LayerNorm(dim)
@@ -117,4 +120,6 @@ class CameraDec(nn.Module):
     def forward(self, token: Tensor) -> Tensor:
         B, S = token.shape[:2]
         feat = self.backbone(token.reshape(B * S, -1)).float()
-        return torch.cat([self.fc_t(feat).reshape(B, S, 3), self.fc_qvec(feat).reshape(B, S, 4), self.fc_fov(feat).reshape(B, S, 2)], dim=-1)
+        return torch.cat(
+            [self.fc_t(feat).reshape(B, S, 3), self.fc_qvec(feat).reshape(B, S, 4), self.fc_fov(feat).reshape(B, S, 2)], dim=-1
+        )

@@ -77,7 +77,9 @@ def read_preset(config_path: Path, expected: str | None = None) -> str:
     # loadable config.json may hold keys beside model_name.
     name = config.get("model_name") if isinstance(config, dict) else None
     if not isinstance(name, str):
-        raise CheckpointError(f"{config_path} names no model_name; not a Depth Anything 3 checkpoint (its config.json reads {{\"model_name\": \"da3-large\"}})")
+        raise CheckpointError(
+            f'{config_path} names no model_name; not a Depth Anything 3 checkpoint (its config.json reads {{"model_name": "da3-large"}})'
+        )
     if name in UNSUPPORTED_MODEL_NAMES:
         raise CheckpointError(
             f"{config_path}: model {name!r} is not supported; the da3 teacher builds the any-view models {', '.join(MODEL_NAMES.values())}"
@@ -162,7 +164,9 @@ def load_checkpoint(net: nn.Module, path: str | Path, preset: str | None = None)
     return report
 
 
-def _check_keys(path: Path, shapes: dict[str, tuple[int, ...]], expected: dict[str, tuple[int, ...]], groups: list[list[str]]) -> tuple[str, ...]:
+def _check_keys(
+    path: Path, shapes: dict[str, tuple[int, ...]], expected: dict[str, tuple[int, ...]], groups: list[list[str]]
+) -> tuple[str, ...]:
     """Check the stored keys against the network; return the tied names filled from a twin."""
     if not any(k.startswith(PREFIX + "backbone.") for k in shapes):
         sample = ", ".join(list(shapes)[:3]) or "none"
@@ -180,5 +184,6 @@ def _check_keys(path: Path, shapes: dict[str, tuple[int, ...]], expected: dict[s
                 filled.append(PREFIX + name)
     check_keys(path, names, expected, is_unbuilt, "a checkpoint of the DA3 preset", prefix=PREFIX)
     return tuple(filled)
+
 
 __all__ = ["CheckpointError", "FILES", "LoadReport", "checkpoint_files", "inspect_checkpoint", "load_checkpoint", "read_preset"]

@@ -24,7 +24,12 @@ MODEL_NAMES = {preset: f"da3-{preset}" for preset in PRESETS}
 UNSUPPORTED_MODEL_NAMES = ("da3metric-large", "da3mono-large", "da3nested-giant-large")
 # The weights' licences (SPDX), from the Hub model cards of depth-anything/DA3-*; the code is Apache-2.0.
 LICENCES = {"small": "Apache-2.0", "base": "Apache-2.0", "large": "CC-BY-NC-4.0", "giant": "CC-BY-NC-4.0"}
-REPO_IDS = {"small": "depth-anything/DA3-SMALL", "base": "depth-anything/DA3-BASE", "large": "depth-anything/DA3-LARGE", "giant": "depth-anything/DA3-GIANT"}
+REPO_IDS = {
+    "small": "depth-anything/DA3-SMALL",
+    "base": "depth-anything/DA3-BASE",
+    "large": "depth-anything/DA3-LARGE",
+    "giant": "depth-anything/DA3-GIANT",
+}
 
 # Upstream's processing resolution (DepthAnything3.inference's process_res).
 DEFAULT_RESOLUTION = 504

@@ -50,7 +50,9 @@ class DA3Net(nn.Module):
         std = torch.tensor(IMAGENET_STD, dtype=images.dtype, device=images.device).view(3, 1, 1)
         return (images - mean) / std
 
-    def forward(self, x: Tensor, w2c: Tensor | None = None, intrinsics: Tensor | None = None, predict_intrinsics: bool = False) -> DA3Output:
+    def forward(
+        self, x: Tensor, w2c: Tensor | None = None, intrinsics: Tensor | None = None, predict_intrinsics: bool = False
+    ) -> DA3Output:
         """x (B, S, 3, H, W) ImageNet-normalised, H and W multiples of the patch size.
 
         With `w2c` (B, S, 4, 4) world-to-camera (OpenCV, normalised as camera.normalise_extrinsics)
@@ -71,8 +73,8 @@ class DA3Net(nn.Module):
         feats = self.backbone(x, cam_token=cam_token)
         with torch.autocast(device_type=x.device.type, enabled=False):
             patches = [f.float().flatten(0, 1) for f, _ in feats]
-            logits = torch.cat(
-                [self.head([p[i : i + HEAD_CHUNK] for p in patches], H, W) for i in range(0, B * S, HEAD_CHUNK)]
-            ).unflatten(0, (B, S))
+            logits = torch.cat([self.head([p[i : i + HEAD_CHUNK] for p in patches], H, W) for i in range(0, B * S, HEAD_CHUNK)]).unflatten(
+                0, (B, S)
+            )
             K = intrinsics_from_pose_encoding(self.cam_dec(feats[-1][1].float()), (H, W)) if predict_intrinsics else None
         return DA3Output(log_depth=logits[:, :, 0], conf_logit=logits[:, :, 1], intrinsics=K)

@@ -63,7 +63,9 @@ def _random_config(options: Mapping[str, Any]) -> DA3Config:
 
 def _checkpoint(options: Mapping[str, Any]) -> Checkpoint:
     if options.get("checkpoint") is None:
-        raise TeacherError("teacher da3 needs --checkpoint (a Hub folder or hf://depth-anything/DA3-...) or --random-init for tests and benchmarks")
+        raise TeacherError(
+            "teacher da3 needs --checkpoint (a Hub folder or hf://depth-anything/DA3-...) or --random-init for tests and benchmarks"
+        )
     if (options.get("teacher_size") or "full") != "full":
         raise TeacherError("--teacher-size applies to --random-init only; a checkpoint has its preset's configuration")
     return resolve_checkpoint(options["checkpoint"], "da3", FILES)
@@ -86,7 +88,9 @@ def describe(options: Mapping[str, Any], target: BuildTarget) -> TeacherInfo:
     config = DA3Config.from_preset(preset)
     with torch.device("meta"):  # names and shapes only
         sha256 = inspect_checkpoint(DA3Net(config), checkpoint.path, preset).sha256
-    return DA3Teacher.describe(config, sha256, target.device, resolution=resolution, condition_on_cameras=condition, repo_id=checkpoint.repo_id)
+    return DA3Teacher.describe(
+        config, sha256, target.device, resolution=resolution, condition_on_cameras=condition, repo_id=checkpoint.repo_id
+    )
 
 
 def build(options: Mapping[str, Any], target: BuildTarget):

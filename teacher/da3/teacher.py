@@ -88,7 +88,9 @@ class DA3Teacher:
         self.resolution = check_resolution(resolution)
         self.condition_on_cameras = bool(condition_on_cameras)
         self.net = net.to(self.device).eval().requires_grad_(False)
-        self.info = self.describe(net.config, checkpoint_sha256, self.device, self.dtype, self.resolution, self.condition_on_cameras, repo_id)
+        self.info = self.describe(
+            net.config, checkpoint_sha256, self.device, self.dtype, self.resolution, self.condition_on_cameras, repo_id
+        )
 
     @staticmethod
     def describe(
@@ -110,8 +112,15 @@ class DA3Teacher:
             "reference_view_strategy": "saddle_balanced",
             "rays": "known_K",
         }
-        return learned_info("da3", f"g3vla-da3 {IMPLEMENTATION_VERSION} ({UPSTREAM})", checkpoint_sha256, config_attrs,
-                            compute_dtype(device, dtype), config.licence, repo_id)
+        return learned_info(
+            "da3",
+            f"g3vla-da3 {IMPLEMENTATION_VERSION} ({UPSTREAM})",
+            checkpoint_sha256,
+            config_attrs,
+            compute_dtype(device, dtype),
+            config.licence,
+            repo_id,
+        )
 
     @classmethod
     def from_checkpoint(
@@ -250,7 +259,9 @@ def _world_to_camera(c2w: np.ndarray) -> np.ndarray:
     A mirrored stored camera (det R < 0) has no quaternion, so the encoder cannot take it."""
     det = np.linalg.det(c2w[..., :3, :3])
     if (det <= 0).any():
-        raise TeacherError("--da3-condition-on-cameras needs proper rotations; a view's c2w is mirrored (det R < 0), e.g. a flipped stored image")
+        raise TeacherError(
+            "--da3-condition-on-cameras needs proper rotations; a view's c2w is mirrored (det R < 0), e.g. a flipped stored image"
+        )
     R, t = c2w[..., :3, :3], c2w[..., :3, 3:]
     w2c = np.zeros_like(c2w)
     w2c[..., :3, :3] = np.swapaxes(R, -1, -2)

@@ -120,7 +120,11 @@ def load_checkpoint(path: str | Path):
     report = LoadReport(sha256=file_sha256(path), config=config, skipped=skipped)
     log.info(
         "loaded moge2 checkpoint %s (sha256 %s, %s): %d tensors; skipped %d of unbuilt modules (%s)",
-        path, report.sha256[:12], config.backbone, len(tensors), len(skipped),
+        path,
+        report.sha256[:12],
+        config.backbone,
+        len(tensors),
+        len(skipped),
         ", ".join(sorted({k.rsplit(".", 1)[0] if k in UNBUILT_PARAMETERS else k.split(".")[0] for k in skipped})) or "none",
     )
     return net, report

@@ -113,8 +113,15 @@ class MoGe2Teacher:
             "force_projection": True,
             "conf_logit": "mask head logit",
         }
-        return learned_info("moge2", f"g3vla-moge2 {IMPLEMENTATION_VERSION} ({UPSTREAM})", checkpoint_sha256, config_attrs,
-                            compute_dtype(device, dtype), WEIGHTS_LICENCE, repo_id)
+        return learned_info(
+            "moge2",
+            f"g3vla-moge2 {IMPLEMENTATION_VERSION} ({UPSTREAM})",
+            checkpoint_sha256,
+            config_attrs,
+            compute_dtype(device, dtype),
+            WEIGHTS_LICENCE,
+            repo_id,
+        )
 
     @classmethod
     def from_checkpoint(
@@ -236,10 +243,10 @@ class MoGe2Teacher:
             log.warning(
                 "moge2: K is not MoGe's camera (principal point off-centre by up to %.3g of the image, fy/fx off 1 by up to %.3g); "
                 "MoGe's rays assume the centre and square pixels, so the ray channels do not follow K's cx, cy, fy",
-                float(off.max()), float(aspect.max()),
+                float(off.max()),
+                float(aspect.max()),
             )
 
 
 def resolve_num_tokens(config: MoGe2Config, num_tokens: int | None) -> int:
     return config.default_num_tokens() if num_tokens is None else check_num_tokens(num_tokens)
-

@@ -68,9 +68,7 @@ class TransformerBlock(nn.Module):
     caller passes rotary positions (the encoder passes none).
     """
 
-    def __init__(
-        self, dim: int, num_heads: int, mlp_ratio: int, *, qk_norm: bool, layer_scale: float | None
-    ) -> None:
+    def __init__(self, dim: int, num_heads: int, mlp_ratio: int, *, qk_norm: bool, layer_scale: float | None) -> None:
         super().__init__()
         self.norm1 = nn.LayerNorm(dim, eps=BLOCK_NORM_EPS)
         self.attn = SelfAttention(dim, num_heads, qk_norm)

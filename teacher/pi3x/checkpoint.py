@@ -87,7 +87,10 @@ def load_checkpoint(net: Pi3XNet, path: str | Path) -> LoadReport:
     net.load_state_dict(tensors, strict=True, assign=True)
     log.info(
         "loaded pi3X checkpoint %s (sha256 %s): %d tensors; skipped %d of unbuilt modules (%s)",
-        path, report.sha256[:12], len(tensors), len(report.skipped),
+        path,
+        report.sha256[:12],
+        len(tensors),
+        len(report.skipped),
         ", ".join(sorted({k.split(".")[0] for k in report.skipped})) or "none",
     )
     return report

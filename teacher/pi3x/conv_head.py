@@ -66,10 +66,7 @@ class ConvHead(nn.Module):
                     nn.ConvTranspose2d(c_in + 2, c_out, kernel_size=2, stride=2),
                     _conv3x3(c_out, c_out),
                 ),
-                *(
-                    ResidualConvBlock(c_out, config.head_res_hidden_mult * c_out)
-                    for _ in range(config.head_res_blocks)
-                ),
+                *(ResidualConvBlock(c_out, config.head_res_hidden_mult * c_out) for _ in range(config.head_res_blocks)),
             )
             for c_in, c_out in zip(widths_in, config.head_channels)
         )

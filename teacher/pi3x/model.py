@@ -58,9 +58,7 @@ class Pi3XNet(nn.Module):
         registers = self.register_token[0].expand(batch, -1, -1)
         tokens = torch.cat([registers, patches], dim=1)
         num_registers = registers.shape[1]
-        rope = RotaryPositions(
-            token_positions(grid_h, grid_w, num_registers, images.device), self.config.rope_base
-        )
+        rope = RotaryPositions(token_positions(grid_h, grid_w, num_registers, images.device), self.config.rope_base)
         features = self.decoder(tokens, rope)
 
         point_tokens = self.point_decoder(features, rope)[:, num_registers:]

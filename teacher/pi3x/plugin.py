@@ -63,7 +63,9 @@ def build(options: Mapping[str, Any], target: BuildTarget):
     if options.get("random_init"):
         return Pi3XTeacher.random_init(config, device=target.device, batch_size=target.batch_size)
     checkpoint = _checkpoint(options)
-    return Pi3XTeacher.from_checkpoint(checkpoint.file(WEIGHTS_FILE), device=target.device, batch_size=target.batch_size, repo_id=checkpoint.repo_id)
+    return Pi3XTeacher.from_checkpoint(
+        checkpoint.file(WEIGHTS_FILE), device=target.device, batch_size=target.batch_size, repo_id=checkpoint.repo_id
+    )
 
 
 PLUGIN = TeacherPlugin(

@@ -19,9 +19,7 @@ def token_positions(grid_h: int, grid_w: int, num_special: int, device: torch.de
     Patches sit at (row + 1, column + 1); the special (register) tokens that precede them sit at
     (0, 0), so RoPE gives them no position of their own.
     """
-    ys, xs = torch.meshgrid(
-        torch.arange(grid_h, device=device), torch.arange(grid_w, device=device), indexing="ij"
-    )
+    ys, xs = torch.meshgrid(torch.arange(grid_h, device=device), torch.arange(grid_w, device=device), indexing="ij")
     patches = torch.stack([ys.reshape(-1), xs.reshape(-1)], dim=-1) + 1
     special = torch.zeros(num_special, 2, dtype=patches.dtype, device=device)
     return torch.cat([special, patches], dim=0)

@@ -18,9 +18,7 @@ class TaskDecoder(nn.Module):
         super().__init__()
         self.projects = nn.Linear(2 * config.decoder_dim, config.task_dim)
         self.blocks = nn.ModuleList(
-            TransformerBlock(
-                config.task_dim, config.task_heads, config.mlp_ratio, qk_norm=False, layer_scale=None
-            )
+            TransformerBlock(config.task_dim, config.task_heads, config.mlp_ratio, qk_norm=False, layer_scale=None)
             for _ in range(config.task_depth)
         )
         self.linear_out = nn.Linear(config.task_dim, config.task_out_dim)

@@ -47,12 +47,23 @@ class Pi3XTeacher:
 
     @staticmethod
     def describe(
-        config: Pi3XConfig, checkpoint_sha256: str | None, device: str | torch.device = "cpu", dtype: torch.dtype | None = None, repo_id: str | None = None
+        config: Pi3XConfig,
+        checkpoint_sha256: str | None,
+        device: str | torch.device = "cpu",
+        dtype: torch.dtype | None = None,
+        repo_id: str | None = None,
     ) -> TeacherInfo:
         """The info of a teacher built with these arguments, without building it (a Ray driver
         describes the teacher that its GPU workers load)."""
-        return learned_info("pi3x", f"g3vla-pi3x {IMPLEMENTATION_VERSION} ({UPSTREAM})", checkpoint_sha256, config.as_dict(),
-                            compute_dtype(device, dtype), WEIGHTS_LICENCE, repo_id)
+        return learned_info(
+            "pi3x",
+            f"g3vla-pi3x {IMPLEMENTATION_VERSION} ({UPSTREAM})",
+            checkpoint_sha256,
+            config.as_dict(),
+            compute_dtype(device, dtype),
+            WEIGHTS_LICENCE,
+            repo_id,
+        )
 
     @classmethod
     def from_checkpoint(

@@ -17,8 +17,19 @@ from cache_schemas.format import BUILD_TIMES_FILE
 from support.cli import CLI, REPO
 
 
-def build_cache(dataset: str | Path, out: Path, profile: str | Path | None = None, *, executor: str = "serial", teacher: str = "sim_depth",
-                teacher_options: dict | None = None, shard_size: int = 4, output_transform: str = "none", with_rgb: bool = True, **options):
+def build_cache(
+    dataset: str | Path,
+    out: Path,
+    profile: str | Path | None = None,
+    *,
+    executor: str = "serial",
+    teacher: str = "sim_depth",
+    teacher_options: dict | None = None,
+    shard_size: int = 4,
+    output_transform: str = "none",
+    with_rgb: bool = True,
+    **options,
+):
     """A build in this process, as `g3vla-cache build` makes it (the serial executor unless told),
     for tests where the command line is not what is tested; returns the BuildReport."""
     from pipeline.build import BuildConfig
@@ -27,8 +38,15 @@ def build_cache(dataset: str | Path, out: Path, profile: str | Path | None = Non
     from teacher.registry import TeacherSpec
 
     root, resolved = resolve_dataset(str(dataset), None if profile is None else str(profile), None)
-    config = BuildConfig(dataset_root=root, profile=resolved, out=Path(out), teacher=TeacherSpec(teacher, teacher_options or {}),
-                         shard_size=shard_size, output_transform=output_transform, with_rgb=with_rgb)
+    config = BuildConfig(
+        dataset_root=root,
+        profile=resolved,
+        out=Path(out),
+        teacher=TeacherSpec(teacher, teacher_options or {}),
+        shard_size=shard_size,
+        output_transform=output_transform,
+        with_rgb=with_rgb,
+    )
     return make_executor(executor, config, progress=False, **options).build()
 
 

@@ -10,8 +10,19 @@ from evaluation.results import ResultsLog
 
 def trial_record(task: int, trial: int, success: bool, shift: str = "none", seed: int = 7) -> dict:
     """A results.jsonl line of g3vla-eval (the fields a trial record carries that compare reads)."""
-    return {"suite": "libero_object", "task_id": task, "trial": trial, "init_state": trial, "task": f"task {task}", "success": success,
-            "max_steps": 280, "steps": 1, "error": None, "camera_shift": shift, "seed": seed}
+    return {
+        "suite": "libero_object",
+        "task_id": task,
+        "trial": trial,
+        "init_state": trial,
+        "task": f"task {task}",
+        "success": success,
+        "max_steps": 280,
+        "steps": 1,
+        "error": None,
+        "camera_shift": shift,
+        "seed": seed,
+    }
 
 
 def results_folder(path: Path, records: list[dict]) -> Path:

@@ -17,15 +17,33 @@ def micro_recipe() -> dict:
     recipe["stages"][1].update(steps=3, warmup=1)
     recipe["geometry"].update(heads=2)
     recipe["point_head"] = {"width": 32, "depth": 1, "heads": 2, "mlp_ratio": 4.0, "layerscale": 0.01, "channels": [16, 8, 8]}
-    recipe["small"] = {"width": 32, "depth": 1, "heads": 2, "prefix_depth": 1, "expert_width": 32, "expert_depth": 1, "expert_heads": 2,
-                       "text_length": 24, "patch": 14}
+    recipe["small"] = {
+        "width": 32,
+        "depth": 1,
+        "heads": 2,
+        "prefix_depth": 1,
+        "expert_width": 32,
+        "expert_depth": 1,
+        "expert_heads": 2,
+        "text_length": 24,
+        "patch": 14,
+    }
     return recipe
 
 
 def micro_spec(**changes) -> dict:
     spec = {
         "name": "micro",
-        "data": {"record": {"tasks": ["libero_object:0"], "episodes_per_task": 2, "placements": "fresh", "keep": "all", "max_steps": 5, "workers": 1}},
+        "data": {
+            "record": {
+                "tasks": ["libero_object:0"],
+                "episodes_per_task": 2,
+                "placements": "fresh",
+                "keep": "all",
+                "max_steps": 5,
+                "workers": 1,
+            }
+        },
         "cache": {"teacher": "sim_depth", "shard_size": 8, "executor": "serial"},
         "recipe": "recipe.json",  # beside the spec
         "variants": ["full", "baseline"],

@@ -19,7 +19,12 @@ import numpy as np
 
 # The public layouts: our camera name -> their feature key; plus their state and action keys.
 LAYOUTS = {
-    "libero_hub": {"agentview": "observation.images.image", "wrist": "observation.images.image2", "state": "observation.state", "action": "action"},
+    "libero_hub": {
+        "agentview": "observation.images.image",
+        "wrist": "observation.images.image2",
+        "state": "observation.state",
+        "action": "action",
+    },
     "libero_openpi": {"agentview": "image", "wrist": "wrist_image", "state": "state", "action": "actions"},
 }
 # Depth keys of a replica that keeps depth (not in any public dataset). No "image" in them: LeRobot's
@@ -56,7 +61,12 @@ def write_replica(
     features = {keys[c]: {"dtype": "video", "shape": (*size, 3), "names": ["height", "width", "channels"]} for c in CAMERAS}
     if with_depth:
         for c in CAMERAS:
-            features[DEPTH_KEYS[c]] = {"dtype": "video", "shape": (*size, 1), "names": ["height", "width", "channels"], "info": {"is_depth_map": True}}
+            features[DEPTH_KEYS[c]] = {
+                "dtype": "video",
+                "shape": (*size, 1),
+                "names": ["height", "width", "channels"],
+                "info": {"is_depth_map": True},
+            }
     features[keys["state"]] = {"dtype": "float32", "shape": (8,), "names": None}
     features[keys["action"]] = {"dtype": "float32", "shape": (7,), "names": None}
 

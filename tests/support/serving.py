@@ -87,7 +87,9 @@ def observation_from_frame(item: dict, cache_attrs: dict) -> Observation:
         images[cam["name"]] = transform_image(stored, ImageTransform.parse(cam["stored_from_pinhole"]).inverse())
         intrinsics[cam["name"]] = item[cam["intrinsics_key"]].numpy().reshape(3, 3)
         extrinsics[cam["name"]] = item[cam["extrinsics_key"]].numpy().reshape(4, 4)
-    return Observation(images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=item["observation.state"].numpy(), prompt=item["task"])
+    return Observation(
+        images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=item["observation.state"].numpy(), prompt=item["task"]
+    )
 
 
 def wait_until(predicate, timeout_s: float = 30.0, step_s: float = 0.1) -> bool:

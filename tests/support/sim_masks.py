@@ -13,9 +13,7 @@ def mesh_objects(env) -> list[str]:
 
     model = env.sim.model._model
     return [
-        name
-        for name in env.env.objects_dict
-        if np.all(model.geom_type[simulator.object_geom_ids(env, name)] == mujoco.mjtGeom.mjGEOM_MESH)
+        name for name in env.env.objects_dict if np.all(model.geom_type[simulator.object_geom_ids(env, name)] == mujoco.mjtGeom.mjGEOM_MESH)
     ]
 
 

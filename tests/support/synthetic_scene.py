@@ -103,7 +103,12 @@ def render(cam: PinholeCamera) -> tuple[np.ndarray, np.ndarray]:
 
 
 def write_lerobot_dataset(
-    root: Path, stored: ImageTransform, episodes: int = 2, frames: int = 6, size: int = 128, fps: int = 10,
+    root: Path,
+    stored: ImageTransform,
+    episodes: int = 2,
+    frames: int = 6,
+    size: int = 128,
+    fps: int = 10,
     depth_edit: Callable[[np.ndarray], np.ndarray] | None = None,
 ) -> None:
     """The scene as a LeRobot v3 dataset in the recorder's layout, frames stored under `stored`;
@@ -117,13 +122,22 @@ def write_lerobot_dataset(
     }
     for name in names:
         features[f"observation.images.{name}"] = {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
-        features[f"observation.depth.{name}"] = {"dtype": "video", "shape": (size, size, 1), "names": ["height", "width", "channels"], "info": {"is_depth_map": True}}
+        features[f"observation.depth.{name}"] = {
+            "dtype": "video",
+            "shape": (size, size, 1),
+            "names": ["height", "width", "channels"],
+            "info": {"is_depth_map": True},
+        }
         features[f"observation.calib.{name}.intrinsics"] = {"dtype": "float32", "shape": (9,), "names": None}
         features[f"observation.calib.{name}.extrinsics"] = {"dtype": "float32", "shape": (16,), "names": None}
     ds = LeRobotDataset.create("g3vla/synthetic", fps=fps, features=features, root=root, use_videos=True)
     for ep in range(episodes):
         for f in range(frames):
-            frame: dict = {"task": "look at the sphere", "observation.state": np.zeros(8, np.float32), "action": np.full(7, f / frames, np.float32)}
+            frame: dict = {
+                "task": "look at the sphere",
+                "observation.state": np.zeros(8, np.float32),
+                "action": np.full(7, f / frames, np.float32),
+            }
             for cam in default_cameras(size, t=ep + f / frames):
                 rgb, depth = render(cam)
                 depth = depth if depth_edit is None else depth_edit(depth)

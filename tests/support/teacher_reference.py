@@ -30,6 +30,8 @@ needs_reference = pytest.mark.skipif(
 def run_reference(script: str, *args: str | Path, timeout: float = 600) -> None:
     """Run `script` (Python source) with the official packages importable; fail with its output."""
     env = {**os.environ, "PYTHONPATH": str(REFERENCE), "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "2")}
-    done = subprocess.run([sys.executable, "-c", script, *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout, cwd=REFERENCE)
+    done = subprocess.run(
+        [sys.executable, "-c", script, *map(str, args)], env=env, capture_output=True, text=True, timeout=timeout, cwd=REFERENCE
+    )
     if done.returncode != 0:
         pytest.fail(f"reference script failed ({done.returncode}):\n{done.stdout[-4000:]}\n{done.stderr[-4000:]}")

@@ -33,7 +33,16 @@ TINY_RECIPE = {
     ],
     "geometry": {"heads": 2, "mlp_ratio": 0.0, "layerscale": 0.01},
     "point_head": {"width": 32, "depth": 2, "heads": 2, "channels": [16, 8, 8]},
-    "small": {"width": 32, "depth": 1, "heads": 2, "prefix_depth": 1, "expert_width": 32, "expert_depth": 1, "expert_heads": 2, "text_length": 24},
+    "small": {
+        "width": 32,
+        "depth": 1,
+        "heads": 2,
+        "prefix_depth": 1,
+        "expert_width": 32,
+        "expert_depth": 1,
+        "expert_heads": 2,
+        "text_length": 24,
+    },
 }
 
 
@@ -88,4 +97,3 @@ def run(cache: Path, out: Path, recipe: dict, **kw):
 def write_recipe(path: Path, recipe: dict) -> Path:
     path.write_text(json.dumps(recipe))
     return path
-

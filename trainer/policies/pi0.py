@@ -74,8 +74,12 @@ def reduced_size(size: ReducedSize):
 
     get_config, paligemma_cls = modeling_pi0.get_gemma_config, modeling_pi0.PaliGemmaForConditionalGenerationWithPiGemma
     # LeRobot's joint attention hard-codes 8 heads, so both towers keep 8 heads of `head_dim`.
-    vlm = modeling_pi0.GemmaConfig(width=size.width, depth=size.depth, mlp_dim=size.mlp_dim, num_heads=8, num_kv_heads=1, head_dim=size.head_dim)
-    expert = modeling_pi0.GemmaConfig(width=size.expert_width, depth=size.depth, mlp_dim=size.expert_mlp_dim, num_heads=8, num_kv_heads=1, head_dim=size.head_dim)
+    vlm = modeling_pi0.GemmaConfig(
+        width=size.width, depth=size.depth, mlp_dim=size.mlp_dim, num_heads=8, num_kv_heads=1, head_dim=size.head_dim
+    )
+    expert = modeling_pi0.GemmaConfig(
+        width=size.expert_width, depth=size.depth, mlp_dim=size.expert_mlp_dim, num_heads=8, num_kv_heads=1, head_dim=size.head_dim
+    )
 
     def small_paligemma(config):
         vc = config.vision_config
@@ -106,7 +110,9 @@ class PI0G3Policy(G3Policy):
         self.spec, self.options = spec, options
         self.num_views = spec.num_views
         if options.pretrained is None and not options.random_init:
-            raise G3VLAError("--policy pi0 needs --pretrained PATH (a LeRobot PI0 checkpoint folder); random weights only with the recipe's pi0.random_init")
+            raise G3VLAError(
+                "--policy pi0 needs --pretrained PATH (a LeRobot PI0 checkpoint folder); random weights only with the recipe's pi0.random_init"
+            )
         config = self._config(options, spec)
         logging.getLogger("lerobot").setLevel(logging.ERROR)
         with reduced_size(options.reduced) if options.reduced else contextlib.nullcontext():
@@ -150,7 +156,9 @@ class PI0G3Policy(G3Policy):
                 tokenizer_max_length=options.tokenizer_max_length,
             )
         if spec.state_dim > config.max_state_dim or spec.action_dim > config.max_action_dim:
-            raise G3VLAError(f"state {spec.state_dim} / action {spec.action_dim} exceed pi0's max_state_dim {config.max_state_dim} / max_action_dim {config.max_action_dim}")
+            raise G3VLAError(
+                f"state {spec.state_dim} / action {spec.action_dim} exceed pi0's max_state_dim {config.max_state_dim} / max_action_dim {config.max_action_dim}"
+            )
         if tuple(config.image_resolution) != (spec.image_size, spec.image_size):
             raise G3VLAError(f"pi0 expects {config.image_resolution} images; the cache holds {spec.image_size}x{spec.image_size}")
         return config
@@ -167,7 +175,9 @@ class PI0G3Policy(G3Policy):
         missing, unexpected = self.pi0.load_state_dict(state, strict=False)
         missing = [k for k in missing if not k.endswith("lm_head.weight")]  # tied to the token embedding
         if missing or unexpected:
-            raise G3VLAError(f"--pretrained {path}: {len(missing)} missing and {len(unexpected)} unexpected weights (e.g. {(missing or unexpected)[0]})")
+            raise G3VLAError(
+                f"--pretrained {path}: {len(missing)} missing and {len(unexpected)} unexpected weights (e.g. {(missing or unexpected)[0]})"
+            )
 
     @staticmethod
     def _tokenizer(options: PI0Options):

@@ -54,7 +54,6 @@ class SmallConfig:
     stem_channels: tuple[Positive, ...] = (32, 64)
 
 
-
 class ConvStem(nn.Module):
     """A `patch` x `patch` patchify convolution to channels[0], then a stride-2 3x3 convolution per
     further channel count and a last one to `width` (GroupNorm and GELU between): a grid of
@@ -197,7 +196,11 @@ class SmallPolicy(G3Policy):
         fused = self.geometry(self.encode_views(batch["rgb"]), batch["K"], batch["c2w"], batch["valid"])
         context, mask = self.prefix(fused, batch["valid"], batch["tokens"], batch["token_mask"])
         b = fused.shape[0]
-        x = noise.to(fused.device, fused.dtype) if noise is not None else torch.randn(b, self.spec.chunk_size, self.spec.action_dim, device=fused.device)
+        x = (
+            noise.to(fused.device, fused.dtype)
+            if noise is not None
+            else torch.randn(b, self.spec.chunk_size, self.spec.action_dim, device=fused.device)
+        )
         dt = -1.0 / num_steps
         for k in range(num_steps):
             t = torch.full((b,), 1.0 + k * dt, device=fused.device)
