@@ -150,8 +150,11 @@ def main(argv: list[str] | None = None) -> dict:
     b, t, v = result["build"], result["training_read"], result["verify"]
     print(
         f"checksums on {root}: build {b['with_checksums_frames_per_s']:.1f} vs {b['without_checksums_frames_per_s']:.1f} frames/s "
-        f"(ratio {b['ratio']:.3f}; write stage {b['write_stage_ms_per_frame_with']:.2f} vs {b['write_stage_ms_per_frame_without']:.2f} ms a frame; bytes {b['bytes_with']} vs {b['bytes_without']}); training read {t['with_checks_rows_per_s']:.0f} vs "
-        f"{t['without_checks_rows_per_s']:.0f} rows/s (ratio {t['ratio']:.3f}); open check {result['open']['check_ms_per_shard']:.2f} ms per shard; verify {v}"
+        f"(ratio {b['ratio']:.3f}; write stage {b['write_stage_ms_per_frame_with']:.2f} "
+        f"vs {b['write_stage_ms_per_frame_without']:.2f} ms a frame; "
+        f"bytes {b['bytes_with']} vs {b['bytes_without']}); training read {t['with_checks_rows_per_s']:.0f} vs "
+        f"{t['without_checks_rows_per_s']:.0f} rows/s (ratio {t['ratio']:.3f}); "
+        f"open check {result['open']['check_ms_per_shard']:.2f} ms per shard; verify {v}"
     )
     write_json(args.json, result)
     return result

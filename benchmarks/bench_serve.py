@@ -250,18 +250,22 @@ def table(result: dict) -> str:
     for r in result["rows"]:
         u, b = r["unbatched"], r["batched"]
         lines.append(
-            f"| {r['clients']} | {u['requests_per_s']:.2f} | {u['p50_ms']:.0f} | {u['p99_ms']:.0f} | {b['requests_per_s']:.2f} | {b['p50_ms']:.0f} | {b['p99_ms']:.0f} | {b['mean_batch_size']:.2f} | {r['throughput_ratio']:.2f} |"
+            f"| {r['clients']} | {u['requests_per_s']:.2f} | {u['p50_ms']:.0f} | {u['p99_ms']:.0f} "
+            f"| {b['requests_per_s']:.2f} | {b['p50_ms']:.0f} | {b['p99_ms']:.0f} "
+            f"| {b['mean_batch_size']:.2f} | {r['throughput_ratio']:.2f} |"
         )
     s = result["serialisation"]
     lines.append(
-        f"\nload average {result['load_average_at_start']:.1f} at the start, {result['load_average_at_end']:.1f} at the end; torch threads {result['torch_threads']}"
+        f"\nload average {result['load_average_at_start']:.1f} at the start, {result['load_average_at_end']:.1f} at the end; "
+        f"torch threads {result['torch_threads']}"
     )
     lines.append(
-        f"serialisation of a two-camera {result['image_px']} px observation ({s['message_bytes']} bytes): pack+unpack+decode {s['pack_unpack_decode_ms']:.2f} ms, "
-        f"forward {s['forward_ms']:.1f} ms, ratio {s['ratio']:.4f}"
+        f"serialisation of a two-camera {result['image_px']} px observation ({s['message_bytes']} bytes): "
+        f"pack+unpack+decode {s['pack_unpack_decode_ms']:.2f} ms, forward {s['forward_ms']:.1f} ms, ratio {s['ratio']:.4f}"
     )
     lines.append(
-        f"forward per observation in process: batch 1 {s['forward_ms_per_observation_batch1']:.1f} ms, batch 8 {s['forward_ms_per_observation_batch8']:.1f} ms "
+        f"forward per observation in process: batch 1 {s['forward_ms_per_observation_batch1']:.1f} ms, "
+        f"batch 8 {s['forward_ms_per_observation_batch8']:.1f} ms "
         f"(ratio {s['batch8_over_batch1_per_observation']:.2f}: what batching can save at most)"
     )
     return "\n".join(lines)

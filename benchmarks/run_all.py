@@ -149,8 +149,10 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
         add(
             f"policy server, {row['clients']} clients: batched / unbatched req/s",
             row["throughput_ratio"],
-            f"small policy, CPU; batched {row['batched']['requests_per_s']:.2f} req/s (mean batch {row['batched']['mean_batch_size']:.2f}), "
-            f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms",
+            f"small policy, CPU; batched {row['batched']['requests_per_s']:.2f} req/s "
+            f"(mean batch {row['batched']['mean_batch_size']:.2f}), "
+            f"p50/p99 {row['batched']['p50_ms']:.0f}/{row['batched']['p99_ms']:.0f} ms "
+            f"vs {row['unbatched']['p50_ms']:.0f}/{row['unbatched']['p99_ms']:.0f} ms",
         )
     add(
         "wire format / forward pass",
@@ -194,7 +196,8 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
             add(
                 f"{teacher['teacher']} frames/s, batch {row['batch_size']}",
                 row["frames_per_s"],
-                f"predict on 224 x 224 frames{f' ({native})' if native else ''}, random weights, {get('teachers', 'device')}, {teacher['compute_dtype']}",
+                f"predict on 224 x 224 frames{f' ({native})' if native else ''}, random weights, "
+                f"{get('teachers', 'device')}, {teacher['compute_dtype']}",
                 "{:.3f}",
             )
     return out

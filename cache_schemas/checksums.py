@@ -44,7 +44,10 @@ _OPEN_THREADS = 8
 def repair_command(cache_path: Path, attrs: dict[str, Any]) -> str:
     dataset = attrs.get("dataset", {}).get("root", "DATASET")
     teacher = attrs.get("teacher", {}).get("name", "TEACHER")
-    return f"g3vla-cache build --dataset {dataset} --teacher {teacher} --shard-size {attrs.get('shard_size')} --out {cache_path} --repair (with the original build's other options)"
+    return (
+        f"g3vla-cache build --dataset {dataset} --teacher {teacher} --shard-size {attrs.get('shard_size')} --out {cache_path} --repair "
+        "(with the original build's other options)"
+    )
 
 
 def damaged(cache_path: Path, attrs: dict[str, Any], array: str, shard: int, reason: str) -> DamagedCacheError:

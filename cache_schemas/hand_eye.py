@@ -52,7 +52,8 @@ class HandEye:
         if state.ndim != 2 or state.shape[1] < self.state_dim_needed:
             raise DatasetError(
                 f"'{self.state_key}' has {state.shape[-1] if state.ndim else 0} entries per frame, but the hand-eye "
-                f"calibration reads entries up to {self.state_dim_needed} (position {list(self.position)}, axis-angle {list(self.axis_angle)})"
+                f"calibration reads entries up to {self.state_dim_needed} "
+                f"(position {list(self.position)}, axis-angle {list(self.axis_angle)})"
             )
         if not np.all(np.isfinite(state[:, : self.state_dim_needed])):
             raise DatasetError(f"'{self.state_key}' holds non-finite end-effector poses")

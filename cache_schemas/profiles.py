@@ -108,7 +108,8 @@ class CameraProfile:
             if dim < self.hand_eye.state_dim_needed:
                 raise DatasetError(
                     f"camera '{self.name}': '{self.hand_eye.state_key}' has {dim} entries, but the hand-eye calibration reads "
-                    f"position {list(self.hand_eye.position)} and axis-angle {list(self.hand_eye.axis_angle)} (needs {self.hand_eye.state_dim_needed})"
+                    f"position {list(self.hand_eye.position)} and axis-angle {list(self.hand_eye.axis_angle)} "
+                    f"(needs {self.hand_eye.state_dim_needed})"
                 )
         if self.hand_eye is None and self.per_task is None:
             if self.intrinsics_key is None and self.fixed_K is None:

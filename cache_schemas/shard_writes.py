@@ -46,7 +46,8 @@ def write_shard_arrays(cache: Cache, shard: int, values: dict[str, np.ndarray]) 
     except OSError as exc:
         if exc.errno in (errno.ENOSPC, errno.EDQUOT):
             raise CacheError(
-                f"disk full: shard {shard} of cache {cache.path} could not be written; {_space_line(cache)}; free space and rerun the build to resume"
+                f"disk full: shard {shard} of cache {cache.path} could not be written; {_space_line(cache)}; "
+                "free space and rerun the build to resume"
             ) from None
         raise
     if not cache.space_checked:

@@ -192,7 +192,8 @@ def format_report(report: dict[str, Any]) -> str:
     if report["non_commercial_teacher"]:
         lines.append(
             f"WARNING    NON-COMMERCIAL WEIGHTS: the teacher's weights are {report['teacher']['licence']}"
-            f"{' (' + report['teacher']['repo_id'] + ')' if report['teacher'].get('repo_id') else ''}; a policy trained on these targets may not be usable commercially"
+            f"{' (' + report['teacher']['repo_id'] + ')' if report['teacher'].get('repo_id') else ''}; "
+            "a policy trained on these targets may not be usable commercially"
         )
     lines.append(f"sampled    {report['frames_sampled']} frames; gate tau = {report['tau']}")
     for cam, e in report["per_camera"].items():
@@ -205,7 +206,8 @@ def format_report(report: dict[str, Any]) -> str:
             lines.append(f"  depth m p1 {d['p1']:.3f}  p50 {d['p50']:.3f}  p99 {d['p99']:.3f}")
         k = e["K"]
         lines.append(
-            f"  K       fx {k['fx']['min']:.2f}..{k['fx']['max']:.2f}  fy {k['fy']['min']:.2f}..{k['fy']['max']:.2f}  cx {k['cx']['min']:.2f}..{k['cx']['max']:.2f}  cy {k['cy']['min']:.2f}..{k['cy']['max']:.2f}"
+            f"  K       fx {k['fx']['min']:.2f}..{k['fx']['max']:.2f}  fy {k['fy']['min']:.2f}..{k['fy']['max']:.2f}  "
+            f"cx {k['cx']['min']:.2f}..{k['cx']['max']:.2f}  cy {k['cy']['min']:.2f}..{k['cy']['max']:.2f}"
         )
         p = e["pose"]
         lines.append(f"  pose    centre {p['centre_min']} .. {p['centre_max']}  det R {p['det_R']}  handedness {p['handedness']:+d}")

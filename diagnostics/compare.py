@@ -255,7 +255,8 @@ def format_comparison(report: dict[str, Any]) -> str:
         lines.append(f"[{cam}] gate pass teacher {100 * p['teacher']:.1f}%  gt {100 * p['gt']:.1f}%  both {100 * p['both']:.1f}%")
         if r["count"]:
             lines.append(
-                f"  r         median {r['median']:+.4f} (x{math.exp(r['median']):.4g})  mean {r['mean']:+.4f}  std {r['std']:.4f}  p5 {r['p5']:+.4f}  p95 {r['p95']:+.4f}"
+                f"  r         median {r['median']:+.4f} (x{math.exp(r['median']):.4g})  mean {r['mean']:+.4f}  std {r['std']:.4f}  "
+                f"p5 {r['p5']:+.4f}  p95 {r['p95']:+.4f}"
             )
         if s["count"]:
             lines.append(f"  SI error  median {s['median']:.4f}  mean {s['mean']:.4f}  p95 {s['p95']:.4f}")

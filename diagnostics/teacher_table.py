@@ -236,7 +236,8 @@ def format_table(report: dict[str, Any], camera: str, markdown: bool = False) ->
 
 def format_teachers(report: dict[str, Any]) -> str:
     lines = [
-        f"ground truth {report['gt']['path']} ({report['gt']['teacher']}); {report['frames_compared']} of {report['num_frames']} frames compared"
+        f"ground truth {report['gt']['path']} ({report['gt']['teacher']}); "
+        f"{report['frames_compared']} of {report['num_frames']} frames compared"
     ]
     for cam in report["cameras"]:
         lines += [f"[{cam}]", format_table(report, cam)]

@@ -199,7 +199,8 @@ def format_table(summary: dict[str, Any]) -> str:
             p = r["paired"]
             pair = "-" if p is None else f"{_difference(p)} ({p['only_a']}:{p['only_b']} of {p['pairs']})"
             lines.append(
-                f"{'  ' * bool(title) + r['name']:28.28s} {_rate(r['a']):>30s} {_rate(r['b']):>30s} {pair:>38s} {_difference(r['unpaired']):>22s}"
+                f"{'  ' * bool(title) + r['name']:28.28s} {_rate(r['a']):>30s} {_rate(r['b']):>30s} "
+                f"{pair:>38s} {_difference(r['unpaired']):>22s}"
             )
     if seeds:
         a_sd, b_sd = (
@@ -210,7 +211,8 @@ def format_table(summary: dict[str, Any]) -> str:
     unmatched = summary["all"]["unmatched"]
     if any(unmatched):
         lines.append(
-            f"note: {unmatched[0]} trial(s) of A and {unmatched[1]} of B have no twin on the other side; they count only in the unpaired interval"
+            f"note: {unmatched[0]} trial(s) of A and {unmatched[1]} of B have no twin on the other side; "
+            "they count only in the unpaired interval"
         )
     over = "the twin trials only (--twins-only)" if summary["twins_only"] else "all trials of each side"
     lines += [

@@ -119,7 +119,10 @@ def _seeds_line(seeds: dict[str, Any]) -> str:
 
 def _line(row: dict[str, Any], indent: str = "") -> str:
     lo, hi = row["ci95"]
-    return f"{indent + row['name']:44.44s} {row['successes']:>5d}/{row['trials']:<5d} {row['rate']:6.1%}  [{lo:5.1%}, {hi:5.1%}]  {row['errors']}"
+    return (
+        f"{indent + row['name']:44.44s} {row['successes']:>5d}/{row['trials']:<5d} {row['rate']:6.1%}  "
+        f"[{lo:5.1%}, {hi:5.1%}]  {row['errors']}"
+    )
 
 
 def _table(summary: dict[str, Any]) -> str:

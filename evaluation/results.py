@@ -167,7 +167,8 @@ def check_run(out: Path, run: dict[str, Any]) -> None:
         changed = sorted(k for k in run if previous.get(k) != run[k])
         if changed:
             raise EvaluationError(
-                f"{out} holds results of a run with other settings ({', '.join(f'{k}: {previous.get(k)!r} -> {run[k]!r}' for k in changed)}); use another --out"
+                f"{out} holds results of a run with other settings "
+                f"({', '.join(f'{k}: {previous.get(k)!r} -> {run[k]!r}' for k in changed)}); use another --out"
             )
         return
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -122,7 +122,8 @@ def format_markdown(summary: dict[str, Any]) -> str:
             loss = "-" if t["final_loss"] is None else f"{t['final_loss']:.4f}"
             curve = f"[loss.png]({t['loss_curve']})" if t["loss_curve"] else "-"
             lines.append(
-                f"| {v['name']} | {t['seed']} | {t['steps']} | {loss} | {seconds(t['wall_s']) if t['wall_s'] is not None else '-'} | {curve} |"
+                f"| {v['name']} | {t['seed']} | {t['steps']} | {loss} "
+                f"| {seconds(t['wall_s']) if t['wall_s'] is not None else '-'} | {curve} |"
             )
     checkpointed = [v for v in variants if len(v["checkpoints"]) > 1]
     if checkpointed:

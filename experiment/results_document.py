@@ -166,7 +166,7 @@ def _preamble(records: Path) -> list[str]:
 
 
 def _experiment_section(experiment: RecordedExperiment, figures: Path, doc_folder: Path) -> list[str]:
-    spec, found = experiment.spec, experiment.folders
+    found = experiment.folders
     trials = {name: _seen(read_seeds(list(seeds.values())).records) for name, seeds in found.items()}
     summaries = {name: eval_report.summarize(rs) for name, rs in trials.items()}
     lines = [f"## {experiment.name}", ""]

@@ -60,7 +60,8 @@ def run_step(step: ExperimentStep, ctx: Context) -> None:
         ACTIONS[step.kind](step, ctx)
     except BaseException as exc:
         say(
-            f"stop  {step.title} after {seconds(time.perf_counter() - t0)} ({'interrupted' if isinstance(exc, KeyboardInterrupt) else 'failed'})"
+            f"stop  {step.title} after {seconds(time.perf_counter() - t0)} "
+            f"({'interrupted' if isinstance(exc, KeyboardInterrupt) else 'failed'})"
         )
         raise
     wall = time.perf_counter() - t0

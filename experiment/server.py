@@ -40,7 +40,8 @@ def wait_until_serving(process: subprocess.Popen, log: Path, start: int = 0, tim
         if process.poll() is not None:
             lines = output.strip().splitlines()
             raise G3VLAError(
-                f"the policy server exited with status {process.returncode} before serving: {lines[-1] if lines else 'no output'} (log: {log})"
+                f"the policy server exited with status {process.returncode} before serving: "
+                f"{lines[-1] if lines else 'no output'} (log: {log})"
             )
         time.sleep(0.2)
     raise G3VLAError(f"the policy server did not start serving within {timeout_s:.0f} s (log: {log})")

@@ -335,12 +335,14 @@ def check_on_scenes(named: NamedShift, tasks: list[tuple[str, int]], where: str)
         label = f"{where}: {named.name} on {suite}:{task_id}"
         if lowest < MIN_HEIGHT_M:
             raise G3VLAError(
-                f"{label}: elevation {elevation:.1f} - {shift.elevation_deg[1]} deg at {1 - shift.distance_fraction[1]:.2f} of the distance "
+                f"{label}: elevation {elevation:.1f} - {shift.elevation_deg[1]} deg "
+                f"at {1 - shift.distance_fraction[1]:.2f} of the distance "
                 f"puts the camera {lowest:.3f} m above the work surface (at least {MIN_HEIGHT_M} m): under the table"
             )
         if elevation + shift.elevation_deg[1] > MAX_ELEVATION_DEG:
             raise G3VLAError(
-                f"{label}: elevation {elevation:.1f} + {shift.elevation_deg[1]} deg passes {MAX_ELEVATION_DEG} deg, over the top of the look-at point"
+                f"{label}: elevation {elevation:.1f} + {shift.elevation_deg[1]} deg passes {MAX_ELEVATION_DEG} deg, "
+                "over the top of the look-at point"
             )
         low, high = nominal.fovy_deg - shift.fovy_deg[1], nominal.fovy_deg + shift.fovy_deg[1]
         if not (0 < low and high < 180):

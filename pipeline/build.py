@@ -103,7 +103,8 @@ def _check_same_build(cache: Cache, config: BuildConfig, teacher: TeacherInfo) -
     mismatches = []
     if a["teacher"] != json.loads(json.dumps(teacher.as_attrs())):
         mismatches.append(
-            f"teacher {a['teacher']['name']} (sha256 {a['teacher']['checkpoint_sha256']}) vs {teacher.name} (sha256 {teacher.checkpoint_sha256}) or its configuration"
+            f"teacher {a['teacher']['name']} (sha256 {a['teacher']['checkpoint_sha256']}) "
+            f"vs {teacher.name} (sha256 {teacher.checkpoint_sha256}) or its configuration"
         )
     if a["shard_size"] != config.shard_size:
         mismatches.append(f"shard size {a['shard_size']} vs {config.shard_size}")

@@ -129,7 +129,8 @@ def record_libero_cmd(
 @click.option("--quiet", is_flag=True, help="No progress bars.")
 @exit_on_user_error
 def replay_libero_cmd(demos: tuple[Path, ...], out: Path, size: int, quiet: bool) -> None:
-    """Render LIBERO's HDF5 demonstrations (files, or folders of *.hdf5) into a new LeRobot v3 dataset with depth and calibration; prints its path last."""
+    """Render LIBERO's HDF5 demonstrations (files, or folders of *.hdf5) into a new LeRobot v3 dataset
+    with depth and calibration; prints its path last."""
     from cache_schemas.lerobot_dataset import info_path
     from libero_sim.replay import replay_libero_demos
 
@@ -233,7 +234,10 @@ def _teacher_help() -> str:
     default="local",
     type=click.Choice(["serial", "local", "ray"]),
     show_default=True,
-    help="serial: every step in this process, one shard at a time (for debugging); local: stage processes on this machine; ray: a Ray cluster.",
+    help=(
+        "serial: every step in this process, one shard at a time (for debugging); "
+        "local: stage processes on this machine; ray: a Ray cluster."
+    ),
 )
 @click.option("--address", default=None, help="Ray cluster address (auto or HOST:PORT); default starts a local instance.")
 @click.option(
@@ -334,7 +338,8 @@ def verify(path: Path, as_json: bool, workers: int | None, quiet: bool) -> None:
     if not is_sound(report):
         damaged = ", ".join(report["damaged"]) or "none"
         raise CacheError(
-            f"cache {report['path']} is not sound: damaged shards {damaged}; {len(report['not_done'])} shards not done; repair with: {report['repair']}"
+            f"cache {report['path']} is not sound: damaged shards {damaged}; {len(report['not_done'])} shards not done; "
+            f"repair with: {report['repair']}"
         )
 
 

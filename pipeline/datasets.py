@@ -33,7 +33,8 @@ def resolve_dataset(name_or_path: str, profile: str | Path | None = None, camera
         root = embedded_root(name_or_path)
         if not is_lerobot_dataset(root):
             raise DatasetError(
-                f"the embedded '{name_or_path}' dataset is not recorded yet at {root}; run `g3vla-cache record-libero --out {root}` (or `make cache`)"
+                f"the embedded '{name_or_path}' dataset is not recorded yet at {root}; "
+                f"run `g3vla-cache record-libero --out {root}` (or `make cache`)"
             )
     else:
         root = Path(name_or_path)

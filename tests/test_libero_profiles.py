@@ -75,7 +75,8 @@ def test_hand_eye_wrist_pose_is_the_simulators_over_whole_episodes(libero_episod
     truth = cols["observation.calib.wrist.extrinsics"].reshape(-1, 4, 4)
     position, rotation = _pose_errors(_camera("libero_hub", "wrist").hand_eye.c2w(state), truth)
     print(
-        f"wrist pose from state vs simulator, {len(state)} frames: position max {position.max():.2e} m, rotation max {rotation.max():.2e} rad"
+        f"wrist pose from state vs simulator, {len(state)} frames: "
+        f"position max {position.max():.2e} m, rotation max {rotation.max():.2e} rad"
     )
     assert position.max() < POSITION_TOL and rotation.max() < ROTATION_TOL
     # What the check covers: both suites, and the fingers closing and opening within each episode.
@@ -136,7 +137,8 @@ def test_replica_cache_matches_the_recorder_cache_frame_by_frame(layout, replica
     ref_rgb, rep_rgb = ref.array("rgb")[:][rows].astype(np.int16), rep.array("rgb")[:].astype(np.int16)
     rgb_err, mirrored_err = np.abs(ref_rgb - rep_rgb).mean(), np.abs(ref_rgb[..., ::-1] - rep_rgb).mean()
     print(
-        f"{layout}: K {K_err:.1e}, position {position.max():.1e} m, rotation {rotation.max():.1e} rad, rgb mean |diff| {rgb_err:.2f} (mirrored {mirrored_err:.1f})"
+        f"{layout}: K {K_err:.1e}, position {position.max():.1e} m, rotation {rotation.max():.1e} rad, "
+        f"rgb mean |diff| {rgb_err:.2f} (mirrored {mirrored_err:.1f})"
     )
     assert K_err < K_TOL and position.max() < POSITION_TOL and rotation.max() < ROTATION_TOL
     # The replica's frames went through a second lossy encoding; a wrong orientation is 10x worse.

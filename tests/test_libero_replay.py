@@ -17,9 +17,10 @@ pytest.importorskip("libero")
 pytest.importorskip("lerobot")
 h5py = pytest.importorskip("h5py")
 
+# These imports need libero, lerobot and h5py, so they come after the importorskip calls (skip, not fail, without them).
 from cache_schemas.errors import DatasetError  # noqa: E402
 from libero_sim import dataset_layout, episode_start, scripted_policy, scripted_rollout, simulator  # noqa: E402
-from libero_sim import replay as libero_replay
+from libero_sim import replay as libero_replay  # noqa: E402
 from pipeline.cli import main  # noqa: E402
 from pipeline.datasets import resolve_dataset  # noqa: E402
 

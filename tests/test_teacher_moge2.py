@@ -315,7 +315,10 @@ def _with(path: tuple[str, ...], value: object) -> dict:
         (
             ("trained_area_range",),
             [1, 2],
-            "model_config: unknown key 'trained_area_range' (known: encoder, neck, points_head, mask_head, normal_head, scale_head, remap_output, num_tokens_range)",
+            (
+                "model_config: unknown key 'trained_area_range' "
+                "(known: encoder, neck, points_head, mask_head, normal_head, scale_head, remap_output, num_tokens_range)"
+            ),
         ),
         (("mask_head",), None, "model_config: no mask_head; the moge2 teacher needs the points, mask and scale heads"),
         (("scale_head", "dims"), [31, 16, 1], "model_config: scale_head.dims is [31, 16, 1]; expected [32, ..., 1]"),

@@ -101,13 +101,15 @@ def load_policy(path_or_run_dir: Path | str, device: str = "cpu") -> TrainedPoli
     model = build_policy(recipe, file.spec)
     if model.tokenizer.name != file.metadata["tokenizer"]["name"]:
         raise PolicyFileError(
-            f"{file.path} was trained with tokenizer {file.metadata['tokenizer']['name']!r}, but its policy now builds {model.tokenizer.name!r}"
+            f"{file.path} was trained with tokenizer {file.metadata['tokenizer']['name']!r}, "
+            f"but its policy now builds {model.tokenizer.name!r}"
         )
     missing, unexpected = model.load_state_dict(file.tensors, strict=False)
     missing = [k for k in missing if not k.startswith("point_head.")]  # training-only, never saved
     if missing or unexpected:
         raise PolicyFileError(
-            f"{file.path} does not fit its {recipe.policy} policy: {len(missing)} missing and {len(unexpected)} unexpected weights (e.g. {(missing or unexpected)[0]})"
+            f"{file.path} does not fit its {recipe.policy} policy: {len(missing)} missing and {len(unexpected)} unexpected weights "
+            f"(e.g. {(missing or unexpected)[0]})"
         )
     model.to(dev).eval()
     try:

@@ -142,7 +142,8 @@ def read_policy_file(path_or_run_dir: Path) -> PolicyFile:
         raise PolicyFileError(f"{path}: its g3vla metadata is not valid JSON") from None
     if metadata.get("format") != FORMAT or metadata.get("format_version") != FORMAT_VERSION:
         raise PolicyFileError(
-            f"{path} is policy format {metadata.get('format')!r} version {metadata.get('format_version')}; this tool reads {FORMAT!r} version {FORMAT_VERSION}"
+            f"{path} is policy format {metadata.get('format')!r} version {metadata.get('format_version')}; "
+            f"this tool reads {FORMAT!r} version {FORMAT_VERSION}"
         )
     missing = [k for k in _REQUIRED if k not in metadata]
     if missing:

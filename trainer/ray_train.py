@@ -37,7 +37,8 @@ def run_ray_ranks(run: TrainRunConfig, nproc: int, gpus_per_worker: float = 0, a
         gpus = ray.cluster_resources().get("GPU", 0)
         if gpus_per_worker * nproc > gpus:  # Ray would wait for them without end
             raise G3VLAError(
-                f"{nproc} worker(s) x --gpus-per-worker {gpus_per_worker} need {gpus_per_worker * nproc:g} GPUs; the Ray cluster has {gpus:g}"
+                f"{nproc} worker(s) x --gpus-per-worker {gpus_per_worker} need {gpus_per_worker * nproc:g} GPUs; "
+                f"the Ray cluster has {gpus:g}"
             )
         trainer = TorchTrainer(
             ray_rank,

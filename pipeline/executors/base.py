@@ -77,7 +77,8 @@ class BuildReport:
         rate = self.frames / self.elapsed_s if self.elapsed_s > 0 else float("nan")
         return (
             f"built {self.frames} frames in {self.elapsed_s:.1f} s ({rate:.1f} frames/s; setup {self.setup_s:.1f} s); "
-            f"stage seconds (summed over processes): read {t.read:.1f}, convert {t.convert:.1f}, teacher {t.teacher:.1f}, write {t.write:.1f}"
+            f"stage seconds (summed over processes): "
+            f"read {t.read:.1f}, convert {t.convert:.1f}, teacher {t.teacher:.1f}, write {t.write:.1f}"
         )
 
 
@@ -105,7 +106,9 @@ class PipelineExecutor(ABC):
         teacher = self.config.describe_teacher()
         with build_lock(self.config.out, create=lambda: create_skeleton(self.config, source, teacher)):
             self.cache = open_for_build(self.config, source, teacher)
-            del source
+            # Release the dataset before the shards run; rebinding (not `del`) also clears the reference held by the
+            # `create` lambda, which build_lock has already called, so the lambda is never called with None.
+            source = None
             if self.repair:
                 from pipeline.repair import clear_damaged_shards
 

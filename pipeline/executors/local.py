@@ -78,7 +78,8 @@ class LocalExecutor(PipelineExecutor):
         if need > free:
             raise CacheError(
                 f"--shard-size {self.config.shard_size} needs {need / 2**30:.1f} GiB of shared memory for {workers} worker(s) x "
-                f"{MAX_IN_FLIGHT} shards in flight, and {SHARED_MEMORY} has {free / 2**30:.1f} GiB free; use a smaller --shard-size or fewer --workers"
+                f"{MAX_IN_FLIGHT} shards in flight, and {SHARED_MEMORY} has {free / 2**30:.1f} GiB free; "
+                "use a smaller --shard-size or fewer --workers"
             )
 
     def run(self, todo: list[ShardRecord]) -> Tally:

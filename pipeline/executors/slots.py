@@ -28,9 +28,9 @@ from pathlib import Path
 import numpy as np
 
 from cache_schemas.format import CHANNELS, RESOLUTION
+from pipeline.record import LARGE_ARRAYS, ShardRecord
 
 SHARED_MEMORY = "/dev/shm"  # where multiprocessing.shared_memory's slots live on Linux
-from pipeline.record import LARGE_ARRAYS, ShardRecord
 
 
 @dataclass(frozen=True)

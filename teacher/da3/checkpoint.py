@@ -57,7 +57,8 @@ def checkpoint_files(path: str | Path) -> tuple[Path, Path]:
         raise CheckpointError(f"da3 checkpoint not found: {path}")
     if path.suffix != ".safetensors":
         raise CheckpointError(
-            f"{path} is not a Depth Anything 3 checkpoint: expected a Hub folder holding {CONFIG_FILE} and {WEIGHTS_FILE} (depth-anything/DA3-*)"
+            f"{path} is not a Depth Anything 3 checkpoint: "
+            f"expected a Hub folder holding {CONFIG_FILE} and {WEIGHTS_FILE} (depth-anything/DA3-*)"
         )
     return path.parent / CONFIG_FILE, path
 
@@ -66,7 +67,8 @@ def read_preset(config_path: Path, expected: str | None = None) -> str:
     """The preset config.json names; `expected` (our --da3-preset), when given, must agree."""
     if not config_path.is_file():
         raise CheckpointError(
-            f"{config_path} is missing: a Depth Anything 3 checkpoint is a Hub folder with {CONFIG_FILE} (naming the model) and {WEIGHTS_FILE}"
+            f"{config_path} is missing: "
+            f"a Depth Anything 3 checkpoint is a Hub folder with {CONFIG_FILE} (naming the model) and {WEIGHTS_FILE}"
         )
     try:
         config = json.loads(config_path.read_text())

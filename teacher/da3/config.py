@@ -161,8 +161,8 @@ class DA3Config:
     @classmethod
     def giant(cls) -> DA3Config:  # configs/da3-giant.yaml: vitg (its GS head and adapter are not built)
         return cls(
-            preset="giant", embed_dim=1536, depth=40, num_heads=24, ffn="swiglu", out_layers=(19, 27, 33, 39), alt_start=13, qknorm_start=13,
-            rope_start=13, head_features=256, head_out_channels=(256, 512, 1024, 1024),
+            preset="giant", embed_dim=1536, depth=40, num_heads=24, ffn="swiglu", out_layers=(19, 27, 33, 39), alt_start=13,
+            qknorm_start=13, rope_start=13, head_features=256, head_out_channels=(256, 512, 1024, 1024),
         )  # fmt: skip
 
     @classmethod

@@ -111,7 +111,8 @@ class PI0G3Policy(G3Policy):
         self.num_views = spec.num_views
         if options.pretrained is None and not options.random_init:
             raise G3VLAError(
-                "--policy pi0 needs --pretrained PATH (a LeRobot PI0 checkpoint folder); random weights only with the recipe's pi0.random_init"
+                "--policy pi0 needs --pretrained PATH (a LeRobot PI0 checkpoint folder); "
+                "random weights only with the recipe's pi0.random_init"
             )
         config = self._config(options, spec)
         logging.getLogger("lerobot").setLevel(logging.ERROR)
@@ -157,7 +158,8 @@ class PI0G3Policy(G3Policy):
             )
         if spec.state_dim > config.max_state_dim or spec.action_dim > config.max_action_dim:
             raise G3VLAError(
-                f"state {spec.state_dim} / action {spec.action_dim} exceed pi0's max_state_dim {config.max_state_dim} / max_action_dim {config.max_action_dim}"
+                f"state {spec.state_dim} / action {spec.action_dim} exceed pi0's "
+                f"max_state_dim {config.max_state_dim} / max_action_dim {config.max_action_dim}"
             )
         if tuple(config.image_resolution) != (spec.image_size, spec.image_size):
             raise G3VLAError(f"pi0 expects {config.image_resolution} images; the cache holds {spec.image_size}x{spec.image_size}")
