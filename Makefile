@@ -1,5 +1,5 @@
 # make cache dataset=libero   -- set up, record LIBERO in the simulator, build the ground-truth cache
-# make test                   -- set up if needed, run the test suite (make test-fast: the tests under a few seconds)
+# make test                   -- set up if needed, lint, run the test suite (make test-fast: the tests under a few seconds)
 # make serve policy=RUN_DIR   -- serve a trained policy (openpi's websocket protocol) on 127.0.0.1:$(port)
 # make experiment spec=experiments/libero_object_small.json -- the ablation: record, cache, train and evaluate every variant
 # make compare-teachers dataset=libero -- every teacher's cache of the dataset, compared with the ground truth
@@ -42,7 +42,7 @@ for p in "$$(command -v python3.12 || true)" "$$(pyenv root 2>/dev/null || echo 
 done; echo "error: Python 3.12 not found (install python3.12 or pyenv install 3.12)" >&2; exit 1
 endef
 
-.PHONY: setup cache train serve openpi-client teacher-reference compare-teachers audit test test-fast bench eval experiment
+.PHONY: setup cache train serve openpi-client teacher-reference compare-teachers audit lint test test-fast bench eval experiment
 
 $(VENV)/.installed: pyproject.toml
 	@t0=$$(date +%s); py=$$($(find_python312)); \
@@ -119,13 +119,18 @@ train: setup
 serve: setup
 	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port)
 
-# One pytest worker per core (pytest-xdist); tests that must not overlap share an xdist_group.
-test: setup openpi-client teacher-reference
+# The lint first (seconds), then one pytest worker per core (pytest-xdist); tests that must not
+# overlap share an xdist_group.
+test: setup openpi-client teacher-reference lint
 	@$(PY) -m pytest -q -n auto --dist loadgroup tests
 
 # The edit loop: every test that takes under a few seconds (those marked slow left out).
 test-fast: setup
 	@$(PY) -m pytest -q -n auto --dist loadgroup -m "not slow" tests
+
+# ruff (pyproject.toml [tool.ruff]): its rules, the 140-column limit among them, and its formatting.
+lint: setup
+	@$(PY) -m ruff check --quiet . && $(PY) -m ruff format --check --quiet .
 
 bench: setup
 	@$(VENV)/bin/g3vla-cache record-libero --episodes $(episodes) >/dev/null
