@@ -131,7 +131,14 @@ def libero_dataset(libero_recording) -> Path:
 
 @pytest.fixture(scope="session")
 def libero_cache(libero_dataset, tmp_path_factory) -> Path:
-    """A simulator-depth cache of `libero_dataset`."""
-    out = tmp_path_factory.mktemp("libero_cache") / "cache"
-    build_cache(libero_dataset, out, shard_size=16)
+    """A simulator-depth cache of `libero_dataset`, built by the first pytest-xdist worker that asks
+    for it (the others wait for it and read it, as they do the recording)."""
+    from filelock import FileLock
+
+    shared = run_folder(tmp_path_factory) / "libero"
+    out, done = shared / "cache", shared / "cache.done"
+    with FileLock(str(shared / ".cache.lock")):
+        if not done.is_file():
+            build_cache(libero_dataset, out, shard_size=16)
+            done.touch()
     return out

@@ -181,6 +181,9 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
             time.sleep(0.2)
         assert victims, "no Ray trial worker found"
         _wait_for_a_request(server, proc)  # a trial is stepping: its env is built
+        # Listed again: Ray's worker pool may have ended a worker listed before the trial stepped.
+        victims = _ray_trial_processes()
+        assert victims, "no Ray trial worker left to kill"
         assert not read_results(out), "a trial finished before a worker could be killed inside one"  # none can: the replies are held
         victims[0].send_signal(signal.SIGKILL)
         policy.release.set()

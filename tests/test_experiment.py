@@ -19,6 +19,7 @@ import pytest
 pytest.importorskip("libero")
 
 from click.testing import CliRunner
+from support.builds import outlived
 from support.cli import REPO, assert_one_line_error
 from support.experiment import (
     assert_new_from,
@@ -115,7 +116,7 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
     assert len(servers) == 1 and read_results(one(out, "eval-full-seed0-*")) == []
     proc.kill()
     proc.wait()
-    _, alive = psutil.wait_procs(servers, timeout=300)  # they die at once; only a hang waits this long
+    alive = outlived(servers, timeout_s=300)  # they die at once; only a hang waits this long
 
     # 3. Run to the end.
     last = run_to_end(spec, out, base / "3.log")

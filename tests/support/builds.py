@@ -87,15 +87,36 @@ def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeo
 @contextlib.contextmanager
 def frozen(processes: list[psutil.Process]) -> Iterator[list[psutil.Process]]:
     """The processes stopped (SIGSTOP) while the test acts, then continued, so what the test saw
-    still holds when it acts, however fast the machine is."""
+    still holds when it acts, however fast the machine is. Yields those it stopped: one that ended
+    since it was listed is left out."""
+    stopped = []
     for p in processes:
-        p.suspend()
+        with contextlib.suppress(psutil.NoSuchProcess):
+            p.suspend()
+            stopped.append(p)
     try:
-        yield processes
+        yield stopped
     finally:
-        for p in processes:
+        for p in stopped:
             with contextlib.suppress(psutil.NoSuchProcess):
                 p.resume()
+
+
+def outlived(processes: list[psutil.Process], timeout_s: float) -> list[psutil.Process]:
+    """Those of `processes` still running after up to `timeout_s`. A zombie has ended and is not
+    counted: it waits only for its reaper, and an orphan's (the system's init) reaps when it will."""
+
+    def running(p: psutil.Process) -> bool:
+        try:
+            return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return False
+
+    deadline, left = time.monotonic() + timeout_s, list(processes)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.05)
+        left = [p for p in left if running(p)]
+    return [p for p in left if running(p)]
 
 
 def frozen_stage_processes(build_pid: int):
