@@ -163,6 +163,24 @@ def frozen(processes: list[psutil.Process]) -> Iterator[list[psutil.Process]]:
                 p.resume()
 
 
+def outlived(processes: list[psutil.Process], timeout_s: float) -> list[psutil.Process]:
+    """Those of `processes` still running after up to `timeout_s`. A zombie has ended and is not
+    counted: it waits only for its reaper, and an orphan's (the system's init) reaps when it will."""
+    import time
+
+    def running(p: psutil.Process) -> bool:
+        try:
+            return p.is_running() and p.status() != psutil.STATUS_ZOMBIE
+        except psutil.NoSuchProcess:
+            return False
+
+    deadline, left = time.monotonic() + timeout_s, list(processes)
+    while left and time.monotonic() < deadline:
+        time.sleep(0.05)
+        left = [p for p in left if running(p)]
+    return [p for p in left if running(p)]
+
+
 def frozen_stage_processes(build_pid: int):
     """The stage processes of the build in process `build_pid` frozen: on a fast machine an
     unfrozen build of 15 shards can finish between "a shard is done" and the kill."""

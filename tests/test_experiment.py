@@ -19,7 +19,7 @@ import pytest
 pytest.importorskip("libero")
 
 from click.testing import CliRunner
-from conftest import REPO, assert_one_line_error
+from conftest import REPO, assert_one_line_error, outlived
 
 from evaluation.results import read_results
 from experiment.cli import main
@@ -124,7 +124,7 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
     assert len(servers) == 1 and read_results(one(out, "eval-full-seed0-*")) == []
     proc.kill()
     proc.wait()
-    _, alive = psutil.wait_procs(servers, timeout=30)
+    alive = outlived(servers, timeout_s=30)
 
     # 3. Run to the end.
     last = run_to_end(spec, out, base / "3.log")

@@ -7,9 +7,8 @@ from __future__ import annotations
 import signal
 from pathlib import Path
 
-import psutil
 import pytest
-from conftest import build_cache, cache_digest, frozen_stage_processes, start_build, wait_for_done_shards
+from conftest import build_cache, cache_digest, frozen_stage_processes, outlived, start_build, wait_for_done_shards
 
 from cache_schemas.errors import CacheError
 from cache_schemas.format import open_cache
@@ -55,7 +54,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     with frozen_stage_processes(proc.pid) as children:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    _, alive = psutil.wait_procs(children, timeout=10)
+    alive = outlived(children, timeout_s=10)
     assert not alive, f"stage processes outlived the killed build: {alive}"
     cache = open_cache(out, require_complete=False)
     assert not cache.is_complete(), "the build finished before it could be killed"

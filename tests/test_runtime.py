@@ -14,6 +14,7 @@ from pathlib import Path
 
 import psutil
 import pytest
+from conftest import outlived
 
 from runtime.children import how_it_ended
 from runtime.pool import StopRun, TaskPool
@@ -89,8 +90,7 @@ def test_a_child_dies_with_its_parent(tmp_path):
     assert child.name() == "g3vla-sleeper"
     parent.kill()
     parent.wait()
-    gone, _ = psutil.wait_procs([child], timeout=20)
-    assert gone, "the child outlived its killed parent"
+    assert not outlived([child], timeout_s=20), "the child outlived its killed parent"
 
 
 COMMAND_PARENT = """
@@ -122,8 +122,7 @@ def test_a_command_child_outlives_the_thread_that_started_it_and_dies_with_its_p
     assert child.name() == "g3vla-sleeper" and child.is_running()  # PR_SET_PDEATHSIG would have killed it with the thread
     parent.kill()
     parent.wait()
-    gone, _ = psutil.wait_procs([child], timeout=20)
-    assert gone, "the command child outlived its killed parent"
+    assert not outlived([child], timeout_s=20), "the command child outlived its killed parent"
 
 
 GROUP_PARENT = """
