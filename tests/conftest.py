@@ -152,13 +152,17 @@ def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeo
 @contextlib.contextmanager
 def frozen(processes: list[psutil.Process]) -> Iterator[list[psutil.Process]]:
     """The processes stopped (SIGSTOP) while the test acts, then continued, so what the test saw
-    still holds when it acts, however fast the machine is."""
+    still holds when it acts, however fast the machine is. Yields those it stopped: one that ended
+    since it was listed is left out."""
+    stopped = []
     for p in processes:
-        p.suspend()
+        with contextlib.suppress(psutil.NoSuchProcess):
+            p.suspend()
+            stopped.append(p)
     try:
-        yield processes
+        yield stopped
     finally:
-        for p in processes:
+        for p in stopped:
             with contextlib.suppress(psutil.NoSuchProcess):
                 p.resume()
 

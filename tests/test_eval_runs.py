@@ -154,7 +154,9 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
             time.sleep(0.2)
         assert victims, "no Ray trial worker found"
         _wait_for_a_request(server, proc)  # a trial is stepping: its env is built
-        with frozen(victims):
+        # Listed again: Ray's worker pool may have ended a worker listed before the trial stepped.
+        with frozen(_ray_trial_processes()) as victims:
+            assert victims, "no Ray trial worker left to kill"
             assert not read_results(out), "a trial finished before a worker could be killed inside one"
             victims[0].send_signal(signal.SIGKILL)
         stdout, stderr = proc.communicate(timeout=600)
