@@ -23,8 +23,8 @@ from trainer.train import RunResult, TrainRunConfig, train
 
 
 def run_ray_ranks(run: TrainRunConfig, nproc: int, gpus_per_worker: float = 0, address: str | None = None) -> RunResult:
-    from ray.train import ScalingConfig
     from ray.train import RunConfig as RayRunConfig
+    from ray.train import ScalingConfig
     from ray.train.torch import TorchTrainer
 
     out = run.out.resolve()  # the workers' working folders are Ray's own: every path absolute
