@@ -29,8 +29,16 @@ WIDTH = 100  # help is wrapped at a fixed width, so the text does not depend on 
 CLI_MD = Path(__file__).resolve().parent / "cli.md"
 
 
+def _context(command: click.Command, name: str, parent: click.Context | None) -> click.Context:
+    """The context the command's own invocation makes (its context_settings, e.g. `-h` for
+    --help): click caches a command's help option from the first context that asks, so a context
+    without them would print whichever an earlier `--help` in the same process left."""
+    settings = {**command.context_settings, "terminal_width": WIDTH, "max_content_width": WIDTH}
+    return click.Context(command, info_name=name, parent=parent, **settings)
+
+
 def help_text(command: click.Command, name: str, parent: click.Context | None = None) -> str:
-    with click.Context(command, info_name=name, parent=parent, terminal_width=WIDTH, max_content_width=WIDTH) as ctx:
+    with _context(command, name, parent) as ctx:
         return command.get_help(ctx)
 
 
@@ -38,7 +46,7 @@ def sections(command: click.Command, name: str, parent: click.Context | None = N
     """(`g3vla-x sub`, its help) for the command and, for a group, each subcommand in turn."""
     out = [(name if parent is None else f"{parent.command_path} {name}", help_text(command, name, parent))]
     if isinstance(command, click.Group):
-        ctx = click.Context(command, info_name=name, parent=parent, terminal_width=WIDTH, max_content_width=WIDTH)
+        ctx = _context(command, name, parent)
         for sub in command.list_commands(ctx):
             out += sections(command.get_command(ctx, sub), sub, ctx)
     return out

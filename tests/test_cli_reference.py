@@ -15,3 +15,14 @@ def test_every_subcommand_has_its_section() -> None:
     paths = [path for name, command in COMMANDS for path, _ in sections(command, name)]
     assert {"g3vla-cache build", "g3vla-eval libero", "g3vla-experiment results", "g3vla-train", "g3vla-serve"} <= set(paths)
     assert all(f"# {path}\n" in text for path in paths)
+
+
+def test_the_reference_does_not_depend_on_an_earlier_help_in_this_process() -> None:
+    """click caches a command's help option from the first context that asks: g3vla-train's own
+    invocation (`-h, --help`) first must not change what the reference prints."""
+    from click.testing import CliRunner
+
+    from trainer.cli import main
+
+    assert CliRunner().invoke(main, ["--help"]).exit_code == 0
+    assert reference() == CLI_MD.read_text()
