@@ -48,16 +48,25 @@ def test_the_file_holds_everything_to_act(run_dir):
 
 def test_a_checkpoints_policy_is_the_runs_own_export(run_dir, tmp_path):
     """One export (trainer.train.save_policy): the policy file of the run's last checkpoint, as the
-    experiment writes one to evaluate a run part-way, is the file the run's end wrote, byte for byte."""
+    experiment writes one to evaluate a run part-way, is the file the run's end wrote: the same header
+    and the same tensor bytes (safetensors writes its metadata keys in a per-process order, so the
+    header's bytes may be ordered differently)."""
     from trainer.recipe import recipe_from_dict
     from trainer.train import TrainRunConfig, checkpoint_policy
 
     meta = read_policy_file(run_dir).metadata  # the run's recipe and cache; train_tiny trains 2 steps
     run = TrainRunConfig(cache=Path(meta["trained_on"]["cache"]), out=run_dir, recipe=recipe_from_dict(meta["recipe"]))
     out = checkpoint_policy(run, 2, tmp_path / "policies" / "last.safetensors")
-    assert out.read_bytes() == (run_dir / "policy.safetensors").read_bytes()
+    assert _header_and_data(out) == _header_and_data(run_dir / "policy.safetensors")
     with pytest.raises(G3VLAError, match="has no checkpoint at step 1000"):
         checkpoint_policy(run, 1000, tmp_path / "never.safetensors")
+
+
+def _header_and_data(path: Path) -> tuple[dict, bytes]:
+    """A safetensors file as its parsed header and its data bytes."""
+    raw = path.read_bytes()
+    size = int.from_bytes(raw[:8], "little")
+    return json.loads(raw[8 : 8 + size]), raw[8 + size :]
 
 
 def _rewritten(run_dir, tmp_path, edit) -> str:
