@@ -50,7 +50,7 @@ import numpy as np
 from pydantic import Field
 
 from cache_schemas.errors import G3VLAError, read_json_file
-from cache_schemas.validation import NonNegativeFloat, parse, schema
+from cache_schemas.validation import parse, schema
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
@@ -66,6 +66,9 @@ RECORDING_DEFAULT, EVALUATION_DEFAULT = RECORDING_CHOICES[0], EVALUATION_CHOICES
 # (11 cm or more between neighbouring centres), so the scene keeps LIBERO's layout and its objects stay
 # in the arm's reach (README, "Where objects start").
 DEFAULT_RADIUS_M = 0.06
+# The largest half-width a ring may have: LIBERO's tables are 0.8 m across, so a square wider than
+# one puts objects off the table (or out of the arm's reach) from any region's centre.
+MAX_RADIUS_M = 0.4
 # The scripted grasp closes its fingers along the world's y axis (the hand keeps its start
 # orientation), so a flat box turned by more than about 40 degrees puts its 7.7-8.3 cm side across
 # the gripper's 8 cm opening: libero_object task 1's cream cheese, drawn at any yaw, was picked in 5
@@ -80,6 +83,7 @@ FLAT_BOX_YAW_DEG = 30.0
 MAX_DRAWS = 100
 MAX_DEAD_ENDS = 50
 Yaw = Annotated[float, Field(ge=0, le=180)]
+Radius = Annotated[float, Field(ge=0, le=MAX_RADIUS_M)]
 
 
 @schema
@@ -88,8 +92,8 @@ class Ring:
     """Where an object's centre may start about its region's centre: Chebyshev distance in
     [min_m, max_m], turned about the vertical by up to yaw_deg either way."""
 
-    min_m: NonNegativeFloat = 0.0
-    max_m: NonNegativeFloat = DEFAULT_RADIUS_M
+    min_m: Radius = 0.0
+    max_m: Radius = DEFAULT_RADIUS_M
     yaw_deg: Yaw = 180.0
 
 
@@ -143,8 +147,8 @@ def resolve(
         raise G3VLAError(f"{radius_where} applies to {where} {WIDE} only, not {text!r}")
     if text == WIDE:
         radius = DEFAULT_RADIUS_M if radius_m is None else radius_m
-        if not (math.isfinite(radius) and radius >= 0):
-            raise G3VLAError(f"{radius_where} {radius}: a half-width in metres, 0 or more")
+        if not (math.isfinite(radius) and 0 <= radius <= MAX_RADIUS_M):
+            raise G3VLAError(f"{radius_where} {radius}: a half-width in metres, 0 to {MAX_RADIUS_M} (LIBERO's tables are 0.8 m across)")
         return NamedPlacement(WIDE, wide(radius))
     if text in choices:
         return NamedPlacement(text)

@@ -14,7 +14,9 @@ import subprocess
 import sys
 import threading
 import time
+from collections.abc import Callable
 from pathlib import Path
+from typing import TypeVar
 
 import psutil
 import pytest
@@ -196,19 +198,23 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
 # Longer than websockets' default keepalive lets a silent peer live (a ping every 20 s, closed with
 # 1011 when its pong is 20 s late), which ended evaluations whose clients were starved or stopped.
 FREEZE_S = 20 + 20 + 1
+T = TypeVar("T")
 
 
-def _frozen_when_connected(proc: subprocess.Popen, port: int, timeout: float = 300) -> None:
-    """Stop (SIGSTOP) the first client process seen holding a connection to the server for FREEZE_S
-    seconds, then continue it: a trial's connection stays silent all that while."""
+def _frozen_when_connected(proc: subprocess.Popen, port: int, meanwhile: Callable[[], T], timeout: float = 300) -> T:
+    """Stop (SIGSTOP) the first client process seen holding a connection to the server for at least
+    FREEZE_S seconds, then continue it: a trial's connection stays silent all that while. The test
+    does `meanwhile` in that time (it would otherwise wait idle) and gets its result."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline and proc.poll() is None:
         for client in _client_processes(proc.pid):
             with contextlib.suppress(psutil.NoSuchProcess):
                 if any(c.raddr and c.raddr.port == port and c.status == psutil.CONN_ESTABLISHED for c in client.net_connections("tcp")):
                     with frozen([client]):
-                        time.sleep(FREEZE_S)
-                    return
+                        thawed_at = time.monotonic() + FREEZE_S
+                        result = meanwhile()
+                        time.sleep(max(0.0, thawed_at - time.monotonic()))
+                    return result
         time.sleep(0.05)
     raise AssertionError(f"no client process connected to the server (exit {proc.poll()})")
 
@@ -217,10 +223,18 @@ def _frozen_when_connected(proc: subprocess.Popen, port: int, timeout: float = 3
 def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     """The validation in small: two scripted trials served by `g3vla-serve --policy scripted` to
     two client processes succeed, in the same number of steps as the in-process reference, though
-    one client is stopped mid-trial for longer than a default websocket keepalive would allow."""
+    one client is stopped mid-trial for longer than a default websocket keepalive would allow (the
+    reference trial runs in that time)."""
     from evaluation.protocol import TrialSpec
     from evaluation.scripted_reference import reference_trial
     from evaluation.trial import EnvPool, EvalRunConfig
+
+    def reference() -> dict:
+        envs = EnvPool()
+        try:
+            return reference_trial(TrialSpec("libero_object", 0, 0), EvalRunConfig(server="", out=str(tmp_path)), envs)
+        finally:
+            envs.close()
 
     server = subprocess.Popen(
         [sys.executable, "-m", "serving.cli", "--policy", "scripted", "--port", "0"],
@@ -253,7 +267,7 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
             "1",
             "--quiet",
         )
-        _frozen_when_connected(proc, int(url.rsplit(":", 1)[1]))
+        expected = _frozen_when_connected(proc, int(url.rsplit(":", 1)[1]), reference)
         _, stderr = proc.communicate(timeout=1500)
     finally:
         server.terminate()
@@ -264,12 +278,7 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     assert sorted(records) == [0, 1] and all(r["success"] for r in records.values()), records
     assert all(r["timing"]["requests"] == r["steps"] for r in records.values())  # chunks of one action
     assert (out / records[0]["video"]).name == "task00_trial000_success.mp4"
-    envs = EnvPool()
-    try:
-        reference = reference_trial(TrialSpec("libero_object", 0, 0), EvalRunConfig(server="", out=str(tmp_path)), envs)
-    finally:
-        envs.close()
-    assert reference["success"] and reference["steps"] == records[0]["steps"]
+    assert expected["success"] and expected["steps"] == records[0]["steps"]
     summary = json.loads(run_eval("report", out, "--json").stdout)
     assert summary["all"]["successes"] == 2 and summary["protocol_step_limits"] is True
     assert (out / "report.png").stat().st_size > 0

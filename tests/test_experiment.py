@@ -1,7 +1,8 @@
 """`g3vla-experiment` as a user runs it, on a micro spec: 2 recorded episodes of 5 steps, a
-3 + 3-step run of a tiny recipe per variant, one evaluation trial of 5 steps. One experiment folder
-serves the module: it is SIGKILLed in the middle of training, then in the middle of evaluation, and
-run to the end; later tests add a variant to it. Bad input is one `error:` line before anything runs."""
+3 + 3-step run of a tiny recipe per variant, one evaluation trial of 5 steps at each of two camera
+shifts. One experiment folder serves the module: it is SIGKILLed in the middle of training, then in
+the middle of evaluation, and run to the end; then a variant on demonstrations of its own is added
+to it. Bad input is one `error:` line before anything runs."""
 
 from __future__ import annotations
 
@@ -41,6 +42,13 @@ pytestmark = pytest.mark.xdist_group("experiment")
 
 EXPERIMENT = [sys.executable, "-m", "experiment.cli"]
 TRAIN_STEPS = 6
+SHIFTS = ["none", "small"]
+# The variant added to the experiment: full, on demonstrations from a moving camera.
+MOVING = {"name": "full_moving", "like": "full", "record": {"camera_randomization": "small"}}
+
+
+def evaluation_at_shifts() -> dict:
+    return {**micro_spec()["evaluation"], "camera_shifts": SHIFTS}
 
 
 def write_spec(folder: Path, **changes) -> Path:
@@ -92,7 +100,7 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
     from trainer.checkpoint import latest_checkpoint
 
     base = tmp_path_factory.mktemp("experiment")
-    spec, out = write_spec(base / "spec"), base / "out"
+    spec, out = write_spec(base / "spec", evaluation=evaluation_at_shifts()), base / "out"
 
     # 1. Killed in the middle of training: the first checkpoint exists, the run is not finished.
     proc = start(spec, out, base / "1.log")
@@ -121,20 +129,34 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
     # 3. Run to the end.
     last = run_to_end(spec, out, base / "3.log")
     return SimpleNamespace(
-        base=base, spec=spec, out=out, logs=[(base / f"{k}.log").read_text() for k in (1, 2)] + [last], servers_left=alive
+        base=base,
+        spec=spec,
+        out=out,
+        logs=[(base / f"{k}.log").read_text() for k in (1, 2)] + [last],
+        servers_left=alive,
+        results=json.loads((out / "results.json").read_text()),  # as they were before a variant was added
     )
+
+
+@pytest.fixture(scope="module")
+def added(experiment) -> SimpleNamespace:
+    """The experiment with MOVING added to its spec and run again: each step folder's done.json
+    mtime before and after, and the run's stderr."""
+    before = done_mtimes(experiment.out)
+    spec = write_spec(experiment.base / "added", variants=["full", "baseline", MOVING], evaluation=evaluation_at_shifts())
+    log = run_to_end(spec, experiment.out, experiment.base / "added.log")
+    return SimpleNamespace(before=before, after=done_mtimes(experiment.out), log=log)
 
 
 @pytest.mark.slow
 def test_results_hold_every_variant_with_wilson_intervals(experiment) -> None:
-    out = experiment.out
-    results = json.loads((out / "results.json").read_text())
+    out, results = experiment.out, experiment.results
     assert [v["name"] for v in results["variants"]] == ["full", "baseline"]
     for v in results["variants"]:
-        assert v["complete"] and v["pooled"]["trials"] == 1
+        assert v["complete"] and v["pooled"]["trials"] == len(SHIFTS)
         lo, hi = v["pooled"]["ci95"]
         assert 0.0 <= lo <= v["pooled"]["rate"] <= hi <= 1.0 and hi > lo
-        assert [(t["suite"], t["task_id"], t["trials"]) for t in v["tasks"]] == [("libero_object", 0, 1)]
+        assert [(t["suite"], t["task_id"], t["trials"]) for t in v["tasks"]] == [("libero_object", 0, len(SHIFTS))]
         assert v["training"][0]["steps"] == TRAIN_STEPS and v["training"][0]["loss_curve"] == f"runs/{v['name']}-seed0/loss.png"
     full = results["variants"][0]
     assert full["vs_baseline"]["ci95"][0] <= full["vs_baseline"]["difference"] <= full["vs_baseline"]["ci95"][1]
@@ -168,20 +190,28 @@ def test_a_sigkilled_experiment_resumes_where_it_was(experiment) -> None:
     assert experiment.servers_left == [], "the policy server outlived its SIGKILLed experiment"
     steps = [r["step"] for r in read_metrics(experiment.out / "runs/full-seed0/metrics.jsonl")]
     assert steps == list(range(1, TRAIN_STEPS + 1))
-    assert len(read_results(experiment.out / "evals/full-seed0")) == 1
+    assert len(read_results(experiment.out / "evals/full-seed0")) == len(SHIFTS)
 
 
 @pytest.mark.slow
-def test_an_added_variant_runs_alone(experiment) -> None:
+def test_an_added_variant_runs_alone(experiment, added) -> None:
+    """Only the added variant's steps run (its recording, cache, training and evaluation); every
+    step done before is skipped and left as it was."""
     out = experiment.out
-    before = done_mtimes(out)
-    log = run_to_end(experiment.spec, out, experiment.base / "added.log", "--variants", "full,baseline,no_ray")
-    after = done_mtimes(out)
-    assert {name: after[name] for name in before} == before
-    assert sorted(set(after) - set(before)) == sorted([one(out, "train-no_ray-seed0-*").name, one(out, "eval-no_ray-seed0-*").name])
-    assert log.count("start ") == 2 and log.count("skip  ") == len(before)
+    assert {name: added.after[name] for name in added.before} == added.before
+    new = sorted(set(added.after) - set(added.before))
+    cache = [p.parent.name for p in out.glob("cache-sim_depth-*/done.json") if p.parent.name not in added.before]
+    assert new == sorted(
+        [
+            one(out, "record-libero-camera-small-*").name,
+            *cache,
+            one(out, "train-full_moving-seed0-*").name,
+            one(out, "eval-full_moving-seed0-*").name,
+        ]
+    )
+    assert len(cache) == 1 and added.log.count("start ") == 4 and added.log.count("skip  ") == len(added.before)
     results = json.loads((out / "results.json").read_text())
-    assert [v["name"] for v in results["variants"]] == ["full", "baseline", "no_ray"]
+    assert [v["name"] for v in results["variants"]] == ["full", "baseline", "full_moving"]
 
 
 @pytest.mark.slow
@@ -206,55 +236,36 @@ def test_a_changed_recipe_is_a_new_training_step(experiment) -> None:
 
 
 @pytest.mark.slow
-def test_a_viewpoint_experiment_compares_each_variant_with_its_own_datas_baseline_at_each_shift(tmp_path) -> None:
-    """Demonstrations with a moving camera for full, fixed-camera ones for full_fixed and
-    baseline_fixed; every policy evaluated at shifts none and small. A variant is compared with the
-    baseline trained on its own data (full has none), at each shift; the figure of success against
-    shift is made."""
+def test_a_viewpoint_experiment_compares_each_variant_with_its_own_datas_baseline_at_each_shift(experiment, added) -> None:
+    """full and baseline on fixed-camera demonstrations, full_moving on a moving camera's; every
+    policy evaluated at shifts none and small. A variant is compared with the baseline trained on
+    its own data (full_moving has none), at each shift; the figure of success against shift is made."""
     from libero_sim.recording_parts import recording_record
 
-    fixed = {"camera_randomization": "none"}
-    variants = [
-        "full",
-        {"name": "full_fixed", "like": "full", "record": fixed},
-        {"name": "baseline_fixed", "like": "baseline", "record": fixed},
-    ]
-    record = {**micro_spec()["data"]["record"], "camera_randomization": "small"}
-    spec = write_spec(
-        tmp_path / "spec",
-        data={"record": record},
-        variants=variants,
-        evaluation={**micro_spec()["evaluation"], "camera_shifts": ["none", "small"]},
-    )
-    out = tmp_path / "out"
-    run_to_end(spec, out, tmp_path / "run.log")
+    out = experiment.out
     moved = recording_record(one(out, "record-libero-camera-small-*") / "dataset")
     (fixed_recording,) = [p for p in out.glob("record-libero-*") if "camera" not in p.name]
     still = recording_record(fixed_recording / "dataset")
     assert all(e["camera"] is not None for e in moved["episodes"]) and all(e["camera"] is None for e in still["episodes"])
     results = json.loads((out / "results.json").read_text())
     by_name = {v["name"]: v for v in results["variants"]}
-    # full's data has no baseline trained on it; full_fixed's has
-    assert {n: v["baseline"] for n, v in by_name.items()} == {
-        "full": None,
-        "full_fixed": "baseline_fixed",
-        "baseline_fixed": "baseline_fixed",
-    }
+    # full_moving's data has no baseline trained on it; full's has
+    assert {n: v["baseline"] for n, v in by_name.items()} == {"full": "baseline", "baseline": "baseline", "full_moving": None}
     assert results["camera_shifts"] == ["none", "small"]
     for v in by_name.values():
         assert {k: r["trials"] for k, r in v["by_shift"].items()} == {"none": 1, "small": 1}
-    assert set(by_name["full_fixed"]["vs_baseline_by_shift"]) == {"none", "small"}
+    assert set(by_name["full"]["vs_baseline_by_shift"]) == {"none", "small"}
     # the two policies ran the same trial (init state and camera) at each shift, so the trials pair up
-    assert {k: d["pairs"] for k, d in by_name["full_fixed"]["vs_baseline_paired_by_shift"].items()} == {"none": 1, "small": 1}
-    assert by_name["full_fixed"]["vs_baseline_paired"]["pairs"] == 2
-    assert by_name["full"]["vs_baseline_by_shift"] == {} and by_name["baseline_fixed"]["vs_baseline_by_shift"] == {}
-    assert by_name["full"]["vs_baseline_paired"] is None and by_name["baseline_fixed"]["vs_baseline_paired_by_shift"] == {}
+    assert {k: d["pairs"] for k, d in by_name["full"]["vs_baseline_paired_by_shift"].items()} == {"none": 1, "small": 1}
+    assert by_name["full"]["vs_baseline_paired"]["pairs"] == 2
+    assert by_name["full_moving"]["vs_baseline_by_shift"] == {} and by_name["baseline"]["vs_baseline_by_shift"] == {}
+    assert by_name["full_moving"]["vs_baseline_paired"] is None and by_name["baseline"]["vs_baseline_paired_by_shift"] == {}
     trials = read_results(out / "evals" / "full-seed0")
     cameras = {r["camera_shift"]: r["camera"]["c2w"] for r in trials}
     assert cameras.keys() == {"none", "small"} and cameras["none"] != cameras["small"]
     markdown = (out / "results.md").read_text()
     assert (out / "camera_shift.png").is_file() and "## Success by camera shift" in markdown
-    assert "| full_fixed - baseline_fixed | paired |" in markdown and "| full_fixed - baseline_fixed | Newcombe |" in markdown
+    assert "| full - baseline | paired |" in markdown and "| full - baseline | Newcombe |" in markdown
 
 
 @pytest.mark.slow
@@ -268,9 +279,9 @@ def test_a_run_evaluated_at_a_checkpoint_trains_as_one_run(experiment, tmp_path)
 
     out = experiment.out
     full = one(out, "train-full-seed0-*")
-    recipe = json.loads((full / "step.json").read_text())["options"]["recipe"]
-    dataset = one(out, "record-libero-*") / "dataset"
-    train_run(tmp_path / "run", one(out, "cache-sim_depth-*") / "cache", dataset, recipe, [3], progress=False)
+    step = json.loads((full / "step.json").read_text())
+    cache = one(out, f"cache-*-{step['deps'][0][:12]}") / "cache"  # a step folder ends in its key's first 12 digits
+    train_run(tmp_path / "run", cache, Path(step["options"]["dataset_root"]), step["options"]["recipe"], [3], progress=False)
     assert load_policy(checkpoint_policy_path(tmp_path / "run", 3), "cpu").metadata["action_dim"] == 7
     ours, theirs = load_file(str(tmp_path / "run/policy.safetensors")), load_file(str(full / "policy.safetensors"))
     assert ours.keys() == theirs.keys() and all(ours[k].equal(theirs[k]) for k in ours)

@@ -32,8 +32,9 @@ from libero_sim.placements import (
 @pytest.mark.parametrize(
     ("text", "radius", "rings", "needles"),
     [
-        ("wide", -0.01, None, ["--placement-radius -0.01", "0 or more"]),
+        ("wide", -0.01, None, ["--placement-radius -0.01", "a half-width in metres, 0 to"]),
         ("wide", math.nan, None, ["--placement-radius nan"]),
+        ("wide", 1e9, None, ["--placement-radius 1000000000.0", "0 to 0.4"]),
         ("fresh", 0.05, None, ["--placement-radius", "wide only", "'fresh'"]),
         ("sideways", None, None, ["'sideways'", "fresh, benchmark, wide"]),
         ("ring.json", None, {"default": {"min_m": 0.07, "max_m": 0.04}}, ["default", "min_m < max_m", "min_m 0.07"]),
@@ -41,6 +42,7 @@ from libero_sim.placements import (
         ("ring.json", None, {"default": {"min_m": 0.05, "max_m": 0.05}}, ["default", "or both 0"]),
         ("ring.json", None, {"default": {"max": 0.04}}, ["unknown key 'max'", "min_m, max_m, yaw_deg"]),
         ("ring.json", None, {"default": {"max_m": -0.04}}, ["default.max_m", "greater than or equal to 0"]),
+        ("ring.json", None, {"objects": {"basket": {"max_m": 2.0}}}, ["objects.basket.max_m", "less than or equal to 0.4"]),
         ("ring.json", None, {"default": {"yaw_deg": 270}}, ["default.yaw_deg", "less than or equal to 180"]),
         ("ring.json", None, "{not json", ["ring.json is not valid JSON"]),
         ("wide.json", None, {}, ["its name 'wide' is a placement choice's"]),
@@ -48,6 +50,7 @@ from libero_sim.placements import (
     ids=[
         "negative-radius",
         "nan-radius",
+        "radius-past-the-table",
         "radius-without-wide",
         "unknown-choice",
         "ring-reversed",
@@ -55,6 +58,7 @@ from libero_sim.placements import (
         "ring-of-no-width",
         "unknown-key",
         "negative-ring",
+        "ring-past-the-table",
         "yaw-over-half-turn",
         "malformed-file",
         "file-named-like-a-choice",
