@@ -81,6 +81,10 @@ class ProcessGroup:
         try:
             raise_if_dead(self.children, self.what)
         except ChildDied as died:
+            # The others are stopped first: left running, they would keep the events (and the work)
+            # coming while this looks for the dead child's own error, and a build would go on to its
+            # end before the death was raised.
+            stop_children(list(self.children.values()))
             # A child that failed by itself sent its error before exiting: raise that one, not the bare exit status.
             while True:
                 try:

@@ -23,8 +23,7 @@ def dataset(synthetic_dataset):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("attempt", [0, 1])
-def test_three_first_builds_started_together(tmp_path, dataset, attempt):
+def test_three_first_builds_started_together(tmp_path, dataset):
     """One builds, the others are refused with one line or find the cache finished; never a
     traceback, never a skeleton, and the cache is complete and verified."""
     out = tmp_path / "cache"

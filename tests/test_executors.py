@@ -141,7 +141,9 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     _wait_for_done_shards(out, build)
     with frozen_stage_processes(os.getpid()):
         target.send_signal(signal.SIGKILL)
-    build.join(timeout=600)  # a hang fails here
+        # The build stops its other stage processes, still frozen, as it finds the dead one: no
+        # shard is done after the kill, however the machine schedules the build's thread.
+        build.join(timeout=600)  # a hang fails here
     assert isinstance(build.error, StageProcessError), build.error
     message = str(build.error)
     assert f"build stage process {victim} (pid {target.pid}) was killed by SIGKILL" in message and "rerun the build to resume" in message

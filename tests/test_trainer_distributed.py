@@ -96,8 +96,9 @@ def test_gradient_accumulation_equals_the_whole_batch(cache, one_rank, tmp_path)
 
 
 @slow
-@pytest.mark.parametrize("fsdp", [False, True], ids=["ddp", "fsdp"])
-def test_two_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path, fsdp):
+def test_two_fsdp_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path):
+    """The hardest resume: the optimiser state in shards of another world size, mid stage 2 (a
+    DDP run's checkpoint is whole files, as one rank's, which tests/test_trainer_run.py resumes)."""
     reference, reference_out = one_rank
     recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
     # 2 ranks (started by --nproc), stopped after step 5: the last checkpoint is step 4, in stage 2.
@@ -105,13 +106,12 @@ def test_two_ranks_interrupted_resume_on_one_rank(cache, one_rank, tmp_path, fsd
     from trainer.recipe import recipe_from_dict
     from trainer.train import TrainRunConfig
 
-    run = TrainRunConfig(cache=cache, out=out, recipe=recipe_from_dict(RECIPE), progress=False, threads=1, stop_after=5, fsdp=fsdp)
+    run = TrainRunConfig(cache=cache, out=out, recipe=recipe_from_dict(RECIPE), progress=False, threads=1, stop_after=5, fsdp=True)
     part = run_local_ranks(run, nproc=2)
     assert not part.finished and part.steps == 5
     assert max(p.name for p in (out / "checkpoints").iterdir()) == "step_0000004"
-    # Mid stage 2: weights and optimiser state, whole files or (FSDP) shards resharded on load.
-    step4 = out / "checkpoints" / "step_0000004"
-    assert (step4 / "sharded").is_dir() if fsdp else (step4 / "optimizer.safetensors").is_file()
+    # Mid stage 2: weights and optimiser state as shards, resharded on load.
+    assert (out / "checkpoints" / "step_0000004" / "sharded").is_dir()
     resumed = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--resume"))
     assert resumed.exit_code == 0, resumed.output
     _assert_same_run(read_metrics(out / "metrics.jsonl"), reference.records, out, reference_out)
