@@ -2,7 +2,8 @@
 
     g3vla-eval libero --server ws://127.0.0.1:8000 --suites libero_spatial,libero_object,libero_goal,libero_10
                       [--tasks 0,3] [--trials-per-task 50] [--seed 7] [--clients 4 | --executor ray [--address auto]]
-                      [--videos-per-task 2] [--camera-shift none,small,large|SPEC.json] [--withhold none,wrist,agentview,images]
+                      [--videos-per-task 2] [--camera-shift none,small,large|SPEC.json]
+                      [--withhold none,wrist,agentview,images [--withhold-trials-per-task 20]]
                       [--placements benchmark|fresh|wide|RINGS.json [--placement-radius 0.06]] [--out DIR]
     g3vla-eval report DIR[,DIR...] [--json] [--figure PATH]
     g3vla-eval compare A[,A...] B[,B...] [--json] [--figure PATH] [--twins-only] [--a-withheld CAMERAS] [--b-withheld CAMERAS]
@@ -76,6 +77,13 @@ def _interrupt(signum: int, frame: object) -> None:
     help="Send these cameras as mid-grey images (true K and pose): none, images (every camera), wrist, agentview; each is run.",
 )
 @click.option(
+    "--withhold-trials-per-task",
+    type=click.IntRange(min=1),
+    default=None,
+    help="Trials per task under each withholding: the first N of --trials-per-task, each paired with its twin seen whole "
+    "[default: --trials-per-task].",
+)
+@click.option(
     "--placements",
     default=EVALUATION_DEFAULT,
     show_default=True,
@@ -117,6 +125,7 @@ def libero(
     max_steps,
     camera_shifts,
     withhold,
+    withhold_trials_per_task,
     placements,
     placement_radius,
     api_key,
@@ -142,6 +151,7 @@ def libero(
         [s.name for s in shifts],
         conditions,
         placement.name,
+        withhold_trials_per_task,
     )
     scenes = sorted({(s.suite, s.task_id) for s in specs})
     for shift in shifts:

@@ -74,12 +74,19 @@ def trial_specs(
     camera_shifts: Sequence[str] = ("none",),
     withhold: Sequence[tuple[str, ...]] = ((),),
     placements: str = BENCHMARK,
+    withheld_trials_per_task: int | None = None,
 ) -> list[TrialSpec]:
     """Every trial of the run at each camera shift under each withholding, ordered by suite, task,
     shift, withholding and trial (so a client keeps its env). Benchmark placements have as many
-    trials as the task has init states; drawn ones any number."""
+    trials as the task has init states; drawn ones any number. A withholding runs the first
+    `withheld_trials_per_task` of them (None: all), so each of its trials has its twin seen whole."""
     from libero_sim import simulator
 
+    withheld = trials_per_task if withheld_trials_per_task is None else withheld_trials_per_task
+    if withheld > trials_per_task:
+        raise EvaluationError(
+            f"{withheld} withheld trials per task, of {trials_per_task}: a withheld trial is one of the trials seen whole"
+        )
     specs = []
     for suite in suites:
         max_steps(suite)  # unknown suites fail before any work
@@ -95,6 +102,6 @@ def trial_specs(
                 TrialSpec(suite, task_id, k, shift, tuple(w), placements)
                 for shift in camera_shifts
                 for w in withhold
-                for k in range(trials_per_task)
+                for k in range(withheld if w else trials_per_task)
             ]
     return specs

@@ -33,7 +33,14 @@ def eval_step(step: ExperimentStep, ctx: Context) -> None:
     placement = NamedPlacement(BENCHMARK) if i.placements is None else NamedPlacement.from_dict(i.placements)
     host, api_key = server_address(ctx)
     with policy_server(policy, out / SERVER_LOG, host=host, device=i.device, api_key=api_key) as url:
-        specs = trial_specs(i.tasks, i.trials_per_task, [s.name for s in shifts] or ["none"], [(), *(i.withhold or ())], placement.name)
+        specs = trial_specs(
+            i.tasks,
+            i.trials_per_task,
+            [s.name for s in shifts] or ["none"],
+            [(), *(i.withhold or ())],
+            placement.name,
+            i.withhold_trials_per_task,
+        )
         run_trials(
             specs,
             out,
@@ -52,16 +59,22 @@ def eval_step(step: ExperimentStep, ctx: Context) -> None:
 
 
 def trial_specs(
-    tasks: Sequence[Task], trials_per_task: int, camera_shifts: list[str], withhold: list[tuple[str, ...]], placements: str = BENCHMARK
+    tasks: Sequence[Task],
+    trials_per_task: int,
+    camera_shifts: list[str],
+    withhold: list[tuple[str, ...]],
+    placements: str = BENCHMARK,
+    withheld_trials_per_task: int | None = None,
 ) -> list:
     """The trials of `tasks` ((suite, id) pairs, any suites) at each camera shift under each
-    withholding (() withholds nothing), from `placements`, in the protocol's order per task."""
+    withholding (() withholds nothing; the others run the first `withheld_trials_per_task`), from
+    `placements`, in the protocol's order per task."""
     from evaluation.protocol import trial_specs as protocol_specs
 
     return [
         spec
         for suite, task_id in tasks
-        for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts, withhold, placements)
+        for spec in protocol_specs([suite], [task_id], trials_per_task, camera_shifts, withhold, placements, withheld_trials_per_task)
     ]
 
 

@@ -84,8 +84,9 @@ def plan_experiment(spec: ExperimentSpec, out: Path) -> Plan:
         checkpoints = checkpoints_of(spec, variant.name)
         for seed in spec.seeds:
             train = plan.add(_train_step(variant.name, seed, {**patched, "seed": seed}, cache, checkpoints, root))
+            withheld = withhold if spec.evaluation.withhold_variants is None or variant.name in spec.evaluation.withhold_variants else []
             evals = {
-                k: plan.add(_eval_step(spec, train, k, tasks, shifts, withhold if k is None else [], placement)).key
+                k: plan.add(_eval_step(spec, train, k, tasks, shifts, withheld if k is None else [], placement)).key
                 for k in (None, *checkpoints)
             }
             plan.runs.append(Run(variant.name, seed, train.key, evals, canonical_json(data_ref)))
@@ -100,9 +101,10 @@ def checkpoints_of(spec: ExperimentSpec, variant: str) -> tuple[int, ...]:
 
 def _check_variants(spec: ExperimentSpec) -> None:
     """Every variant is built in or defined by the spec; the pi3x ones need the teacher's checkpoint."""
-    unknown = sorted(set(spec.evaluation.checkpoint_variants or ()) - {v.name for v in spec.variants})
-    if unknown:
-        raise G3VLAError(f"evaluation.checkpoint_variants names {', '.join(unknown)}, which the experiment does not run")
+    for field_name in ("checkpoint_variants", "withhold_variants"):
+        unknown = sorted(set(getattr(spec.evaluation, field_name) or ()) - {v.name for v in spec.variants})
+        if unknown:
+            raise G3VLAError(f"evaluation.{field_name} names {', '.join(unknown)}, which the experiment does not run")
     pi3x = sorted(v.name for v in spec.variants if variant_cache(v) != MAIN)
     if pi3x and spec.pi3x_checkpoint is None:
         raise G3VLAError(f'variant(s) {", ".join(pi3x)} need "pi3x_checkpoint": PATH (the released model.safetensors) in the spec')
@@ -165,9 +167,17 @@ def withheld_conditions(spec: ExperimentSpec) -> list[list[str]]:
     """evaluation.withhold as camera name lists (evaluation/withhold.py), each a set of cameras withheld."""
     from evaluation.withhold import parse_conditions
 
-    if not spec.evaluation.withhold:
+    ev = spec.evaluation
+    if (ev.withhold_trials_per_task is not None or ev.withhold_variants is not None) and not ev.withhold:
+        raise G3VLAError("evaluation.withhold_trials_per_task and withhold_variants apply to evaluation.withhold, which is empty")
+    if ev.withhold_trials_per_task is not None and ev.withhold_trials_per_task > ev.trials_per_task:
+        raise G3VLAError(
+            f"evaluation.withhold_trials_per_task {ev.withhold_trials_per_task} is more than trials_per_task {ev.trials_per_task}: "
+            "a withheld trial is one of the trials seen whole"
+        )
+    if not ev.withhold:
         return []
-    conditions = parse_conditions(spec.evaluation.withhold, "evaluation.withhold")
+    conditions = parse_conditions(ev.withhold, "evaluation.withhold")
     if () in conditions:
         raise G3VLAError("evaluation.withhold: 'none' is the evaluation itself, which always runs; list the cameras to withhold")
     return [list(c) for c in conditions]
@@ -381,6 +391,7 @@ def _eval_step(
         device=ev.device,
         camera_shifts=None if [s["name"] for s in shifts] == ["none"] else tuple(shifts),
         withhold=tuple(map(tuple, withhold)) or None,
+        withhold_trials_per_task=(ev.withhold_trials_per_task or trials) if withhold else None,
         placements=placement,
     )
     name = train.name if checkpoint is None else f"{train.name}-step{checkpoint}"

@@ -167,11 +167,12 @@ def _preamble(records: Path) -> list[str]:
 
 def _experiment_section(experiment: RecordedExperiment, figures: Path, doc_folder: Path) -> list[str]:
     found = experiment.folders
-    trials = {name: _seen(read_seeds(list(seeds.values())).records) for name, seeds in found.items()}
+    records = {name: read_seeds(list(seeds.values())).records for name, seeds in found.items()}
+    trials = {name: _seen(rs) for name, rs in records.items()}
     summaries = {name: eval_report.summarize(rs) for name, rs in trials.items()}
     lines = [f"## {experiment.name}", ""]
     lines += _setting(experiment, trials)
-    lines += _missing(experiment, trials)
+    lines += _missing(experiment, records)
     lines += _variant_table(experiment, summaries)
     shifts = eval_report.shift_order(r.get("camera_shift", "none") for rs in trials.values() for r in rs)
     by_shift = {name: {s: eval_report.summarize(rs)["all"] for s, rs in _group(trials[name], "camera_shift").items()} for name in found}
@@ -214,7 +215,7 @@ def _setting(experiment: RecordedExperiment, trials: dict[str, list[dict[str, An
 
 
 def _missing(experiment: RecordedExperiment, trials: dict[str, list[dict[str, Any]]]) -> list[str]:
-    """What the spec asks for that the records do not hold."""
+    """What the spec asks for that the records (`trials`, withheld ones included) do not hold."""
     spec, found = experiment.spec, experiment.folders
     if spec is None:
         return []
@@ -232,13 +233,17 @@ def _missing(experiment: RecordedExperiment, trials: dict[str, list[dict[str, An
     for name, seeds in found.items():
         if missing := [s for s in spec.seeds if s not in seeds]:
             notes.append(f"`{name}` lacks the records of seed(s) {_listed(missing)}")
-    asked, short = spec.evaluation.trials_per_task, {}
+    asked = spec.evaluation.trials_per_task
+    withheld_asked = spec.evaluation.withhold_trials_per_task or asked
+    short: dict[tuple[str, int], list[str]] = {}
     for name, records in trials.items():
-        counts = sorted({len(rs) for rs in _trial_groups(records).values()})
-        if counts != [asked]:
-            short.setdefault("/".join(map(str, counts)), []).append(name)
+        for under_withholding, want in ((False, asked), (True, withheld_asked)):
+            counts = sorted({len(rs) for key, rs in _trial_groups(records).items() if bool(key[-1]) == under_withholding})
+            if counts and counts != [want]:
+                short.setdefault(("/".join(map(str, counts)) + (" withheld" if under_withholding else ""), want), []).append(name)
     notes += [
-        f"{_names(names)} ran {n} trials per task, seed and camera shift, where the spec asks for {asked}" for n, names in short.items()
+        f"{_names(names)} ran {n} trials per task, seed and camera shift, where the spec asks for {want}"
+        for (n, want), names in short.items()
     ]
     if spec.evaluation.checkpoints:
         notes.append(f"the evaluations at checkpoints {_listed(spec.evaluation.checkpoints)} are not committed")
@@ -253,7 +258,8 @@ def _names(names: list[str]) -> str:
 def _trial_groups(records: list[dict[str, Any]]) -> dict[tuple, list[dict[str, Any]]]:
     groups: dict[tuple, list] = {}
     for r in records:
-        groups.setdefault((r[SEED_FIELD], r["suite"], r["task_id"], r.get("camera_shift", "none")), []).append(r)
+        key = (r[SEED_FIELD], r["suite"], r["task_id"], r.get("camera_shift", "none"), tuple(r.get("withhold", ())))
+        groups.setdefault(key, []).append(r)
     return groups
 
 

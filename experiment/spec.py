@@ -146,6 +146,10 @@ class EvaluationSpec:
     # Each run's final policy is evaluated again with these cameras withheld (sent mid-grey, true K
     # and pose: evaluation/withhold.py), e.g. ["wrist", "agentview", "images"], on the same trials.
     withhold: tuple[NonEmpty, ...] = ()
+    # The withheld evaluations may be smaller (the first N trials of each task, each paired with its
+    # twin seen whole) and of some variants only: None means trials_per_task, and every variant.
+    withhold_trials_per_task: Positive | None = None
+    withhold_variants: tuple[NonEmpty, ...] | None = None
     # Where every trial's objects start (libero_sim/placements.py): the init states, or the trial's own draw.
     placements: NonEmpty = BENCHMARK
     placement_radius: float | None = None  # wide placements' half-width (None: the default)
@@ -197,10 +201,12 @@ def with_overrides(
         picked = tuple(defined.get(n, Variant(n)) for n in names)
         check_variants(picked, "--variants")
         spec = dataclasses.replace(spec, variants=picked)
-        # The spec's checkpoint_variants still says which variants get checkpoint evaluations, among those now run.
-        if (chosen := spec.evaluation.checkpoint_variants) is not None:
-            kept = tuple(n for n in chosen if n in names)
-            spec = dataclasses.replace(spec, evaluation=dataclasses.replace(spec.evaluation, checkpoint_variants=kept))
+        # The spec's checkpoint_variants and withhold_variants still say which variants get checkpoint
+        # and withheld evaluations, among those now run.
+        for field_name in ("checkpoint_variants", "withhold_variants"):
+            if (chosen := getattr(spec.evaluation, field_name)) is not None:
+                kept = tuple(n for n in chosen if n in names)
+                spec = dataclasses.replace(spec, evaluation=dataclasses.replace(spec.evaluation, **{field_name: kept}))
     if tasks is not None:
         chosen = tuple(parse_task(t, "--tasks") for t in tasks.split(",") if t.strip())
         if not chosen:

@@ -173,6 +173,7 @@ class EvalInputs(StepInputs):
     device: str
     camera_shifts: tuple[dict[str, Any], ...] | None = None  # each NamedShift.as_dict(); None: the nominal camera alone
     withhold: tuple[tuple[str, ...], ...] | None = None  # camera sets withheld besides nothing; None: none
+    withhold_trials_per_task: int | None = None  # trials per task under each withholding; None: nothing withheld
     placements: dict[str, Any] | None = None  # NamedPlacement.as_dict(); None: the benchmark's init states
 
     @property

@@ -471,7 +471,17 @@ def test_inputs_added_before_the_format_rule_are_keyed_only_when_set(tmp_path, l
 
     plain = fields()
     assert plain["record"] == {"tasks", "episodes_per_task", "placements", "keep", "max_steps", "seed", "size"}
-    assert plain["eval"] == {"train", "checkpoint", "tasks", "trials_per_task", "seed", "max_steps", "videos_per_task", "device"}
+    assert plain["eval"] == {
+        "train",
+        "checkpoint",
+        "tasks",
+        "trials_per_task",
+        "seed",
+        "max_steps",
+        "videos_per_task",
+        "device",
+        "withhold_trials_per_task",  # added after the rule: keyed always
+    }
     every = fields(
         record_change(camera_randomization="small"),
         evaluation_change(camera_shifts=["none", "small"], withhold=["wrist"], placements="wide"),

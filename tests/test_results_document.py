@@ -11,6 +11,7 @@ from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
+from support.eval_results import results_folder, trial_record
 
 from experiment.cli import main
 from experiment.results_document import write_document
@@ -46,6 +47,29 @@ def test_a_variant_without_its_baseline_records_says_so(tmp_path: Path) -> None:
     assert "no difference of `full` to their baseline `baseline`, whose records are not committed" in text
     assert "### `full` against" not in text
     assert (tmp_path / "docs/results/libero_viewpoint_small_camera_shift.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+SHORT = "`full` ran 2 withheld trials per task, seed and camera shift, where the spec asks for 1"
+
+
+@pytest.mark.parametrize(("withheld_asked", "note"), [(2, None), (1, SHORT)])
+def test_withheld_trials_are_counted_against_the_withheld_count(tmp_path: Path, withheld_asked: int, note: str | None) -> None:
+    """Three trials per task seen whole and the first two with the wrist withheld: what a spec with
+    withhold_trials_per_task 2 asks for, and short of nothing; against 1, the note says so."""
+    spec = {
+        "data": {"record": {"tasks": ["libero_object:0"], "episodes_per_task": 1}},
+        "recipe": str(REPO / "trainer/recipes/small_cpu.json"),
+        "variants": ["full"],
+        "evaluation": {"trials_per_task": 3, "withhold": ["wrist"], "withhold_trials_per_task": withheld_asked},
+    }
+    (tmp_path / "experiments").mkdir()
+    (tmp_path / "experiments/w.json").write_text(json.dumps(spec))
+    whole = [trial_record(0, k, True) for k in range(3)]
+    results_folder(tmp_path / "experiments/results/w/full-seed0", whole + [{**r, "withhold": ["wrist"]} for r in whole[:2]])
+    text = write_document(tmp_path / "experiments/results", tmp_path / "results.md")
+    assert ("ran 2 withheld trials" in text) == (note is not None) and "ran 3 trials" not in text
+    if note:
+        assert note in text
 
 
 def test_a_folder_without_records_is_one_error_line(tmp_path: Path) -> None:

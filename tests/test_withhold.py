@@ -145,18 +145,18 @@ def test_the_experiment_reports_withheld_trials_apart_paired_seed_by_seed() -> N
     assert [p["rate"] for p in row["seeds"]["per_seed"]] == [0.4, 0.2]
 
 
-def _plan(folder: Path, withhold: list[str] | None):
+def _plan(folder: Path, withhold: list[str] | None, variants: str | None = None, **evaluation):
     from experiment.plan import plan_experiment
-    from experiment.spec import spec_from_dict
+    from experiment.spec import spec_from_dict, with_overrides
 
-    evaluation = {"trials_per_task": 1, **({} if withhold is None else {"withhold": withhold})}
+    evaluation = {"trials_per_task": 1, **({} if withhold is None else {"withhold": withhold}), **evaluation}
     spec = {
         "data": {"record": {"tasks": ["libero_object:0"], "episodes_per_task": 1}},
         "recipe": "trainer/recipes/small_cpu.json",
         "variants": ["baseline", "blind"],
         "evaluation": evaluation,
     }
-    return plan_experiment(spec_from_dict(spec, "withhold", folder), folder / "out")
+    return plan_experiment(with_overrides(spec_from_dict(spec, "withhold", folder), variants=variants), folder / "out")
 
 
 def test_an_experiment_evaluates_its_final_policies_with_cameras_withheld(tmp_path: Path, libero_loaded) -> None:
@@ -175,3 +175,31 @@ def test_an_experiment_evaluates_its_final_policies_with_cameras_withheld(tmp_pa
     for bad, needle in ((["none"], "'none' is the evaluation itself"), (["elbow"], "'elbow' is not a set of cameras")):
         with pytest.raises(G3VLAError, match=needle):
             _plan(tmp_path, bad)
+
+
+def test_withheld_evaluations_may_be_fewer_trials_and_of_some_variants(tmp_path: Path, libero_loaded) -> None:
+    """evaluation.withhold_trials_per_task: the first N of each task's trials, each paired with its
+    twin seen whole; evaluation.withhold_variants: the variants evaluated with cameras withheld."""
+    from experiment.evaluating import trial_specs
+
+    plan = _plan(tmp_path, ["wrist"], trials_per_task=3, withhold_trials_per_task=2, withhold_variants=["baseline"])
+    evals = {s.name: s.inputs for s in plan.steps.values() if s.kind == "eval"}
+    assert (evals["baseline-seed0"].withhold, evals["baseline-seed0"].withhold_trials_per_task) == ((("wrist",),), 2)
+    assert (evals["blind-seed0"].withhold, evals["blind-seed0"].withhold_trials_per_task) == (None, None)
+    i = evals["baseline-seed0"]
+    specs = trial_specs(i.tasks, i.trials_per_task, ["none"], [(), *i.withhold], "benchmark", i.withhold_trials_per_task)
+    assert [(s.trial, s.withhold) for s in specs] == [(0, ()), (1, ()), (2, ()), (0, ("wrist",)), (1, ("wrist",))]
+    # the default: every trial, every variant
+    every = {s.name: s.inputs for s in _plan(tmp_path, ["wrist"], trials_per_task=3).steps.values() if s.kind == "eval"}
+    assert {n: e.withhold_trials_per_task for n, e in every.items()} == {"baseline-seed0": 3, "blind-seed0": 3}
+    # --variants keeps withhold_variants to those still run
+    alone = _plan(tmp_path, ["wrist"], variants="blind", withhold_variants=["baseline"])
+    assert [s.inputs.withhold for s in alone.steps.values() if s.kind == "eval"] == [None]
+    for changes, needle in (
+        ({"withhold_trials_per_task": 4, "trials_per_task": 3}, "withhold_trials_per_task 4 is more than trials_per_task 3"),
+        ({"withhold_variants": ["full"]}, "evaluation.withhold_variants names full, which the experiment does not run"),
+    ):
+        with pytest.raises(G3VLAError, match=needle):
+            _plan(tmp_path, ["wrist"], **changes)
+    with pytest.raises(G3VLAError, match="apply to evaluation.withhold, which is empty"):
+        _plan(tmp_path, None, withhold_trials_per_task=1)
