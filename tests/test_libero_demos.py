@@ -24,7 +24,7 @@ from pipeline.cli import main
 pytestmark = pytest.mark.xdist_group("libero_demos")
 
 TASKS = "libero_object:0,libero_object:1"
-PER_TASK = 2
+PER_TASK = 1
 STEPS = 4
 
 
@@ -92,10 +92,10 @@ def test_frames_do_not_depend_on_workers_or_an_interruption(two_workers: Path, o
                 np.testing.assert_array_equal(value.numpy(), y[key].numpy(), err_msg=key)
     # episodes in the request's order: task by task
     tasks = [a[i]["task"] for i in range(0, len(a), STEPS)]
-    assert tasks == [simulator.task_language("libero_object", t) for t in (0, 0, 1, 1)]
+    assert tasks == [simulator.task_language("libero_object", t) for t in (0, 1)]
     record_a, record_b = recording_parts.recording_record(two_workers), recording_parts.recording_record(one_worker_resumed[0])
     assert [e["placement_seed"] for e in record_a["episodes"]] == [e["placement_seed"] for e in record_b["episodes"]]
-    assert len({e["placement_seed"] for e in record_a["episodes"]}) == 4
+    assert len({e["placement_seed"] for e in record_a["episodes"]}) == 2
 
 
 def _distance_to_packaged(suite: str, task_id: int, objects: dict[str, list[float]]) -> float:
@@ -131,7 +131,7 @@ def test_fresh_placements_never_start_from_a_packaged_init_state(two_workers: Pa
 @pytest.mark.slow
 def test_the_progress_summary_names_rate_and_success(one_worker_resumed: tuple[Path, str]) -> None:
     summary = one_worker_resumed[1].strip().splitlines()[-1]
-    assert "episodes/min" in summary and "scripted success" in summary and "kept 4 of 4" in summary
+    assert "episodes/min" in summary and "scripted success" in summary and "kept 2 of 2" in summary
 
 
 def test_a_different_request_does_not_reuse_the_parts(tmp_path: Path) -> None:

@@ -34,6 +34,8 @@ TOLERANCE_PX = 2.0
 SCENES = [("libero_object", 0), ("libero_spatial", 0)]  # floor scene and table scene
 # Objects fully in view at init state 0, at least: the table scene's wrist camera sees only parts.
 MIN_OBJECTS = {("libero_object", 0): {"agentview": 7, "wrist": 2}, ("libero_spatial", 0): {"agentview": 5, "wrist": 0}}
+# One worker runs the module, so each scene's env (the module fixture) is made once, not once a worker.
+pytestmark = pytest.mark.xdist_group("test_projection_sim")
 
 
 @pytest.fixture(scope="module", params=SCENES, ids=[f"{s}-{t}" for s, t in SCENES])

@@ -26,6 +26,8 @@ from trainer.inference import load_policy
 API_KEY = "test-key-123"
 MAX_MESSAGE_BYTES = 1_000_000
 HEADERS = {"Authorization": f"Api-Key {API_KEY}"}
+# One worker runs the module, so its trained policy and server (module fixtures) are made once, not once a worker.
+pytestmark = pytest.mark.xdist_group("test_serving")
 
 
 @pytest.fixture(scope="module")
