@@ -237,8 +237,9 @@ def _missing(experiment: RecordedExperiment, trials: dict[str, list[dict[str, An
     withheld_asked = spec.evaluation.withhold_trials_per_task or asked
     short: dict[tuple[str, int], list[str]] = {}
     for name, records in trials.items():
+        groups = _trial_groups(records)
         for under_withholding, want in ((False, asked), (True, withheld_asked)):
-            counts = sorted({len(rs) for key, rs in _trial_groups(records).items() if bool(key[-1]) == under_withholding})
+            counts = sorted({len(rs) for key, rs in groups.items() if bool(key[-1]) == under_withholding})
             if counts and counts != [want]:
                 short.setdefault(("/".join(map(str, counts)) + (" withheld" if under_withholding else ""), want), []).append(name)
     notes += [
