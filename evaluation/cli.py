@@ -24,7 +24,7 @@ import click
 
 from cache_schemas.errors import FiniteFloatRange, OneLineGroup, exit_on_user_error
 from evaluation import protocol
-from libero_sim.placements import DEFAULT_RADIUS_M, EVALUATION_CHOICES, EVALUATION_DEFAULT
+from libero_sim.placements import EVALUATION_CHOICES, EVALUATION_DEFAULT, RADIUS_OPTION
 
 
 @click.group(cls=OneLineGroup)
@@ -91,13 +91,7 @@ def _interrupt(signum: int, frame: object) -> None:
     help="Where the objects start: trial k's packaged init state k, or trial k's own seeded placement by the env's reset (fresh), "
     "within --placement-radius of each region's centre with any yaw (wide), or in a JSON file's rings.",
 )
-@click.option(
-    "--placement-radius",
-    type=float,
-    default=None,
-    metavar="METRES",
-    help=f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].",
-)
+@click.option("--placement-radius", **RADIUS_OPTION)
 @click.option(
     "--api-key", default=lambda: os.environ.get("G3VLA_API_KEY"), help="Sent as 'Authorization: Api-Key KEY' [env G3VLA_API_KEY]."
 )

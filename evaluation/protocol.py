@@ -82,6 +82,8 @@ def trial_specs(
     `withheld_trials_per_task` of them (None: all), so each of its trials has its twin seen whole."""
     from libero_sim import simulator
 
+    if withheld_trials_per_task is not None and not any(withhold):
+        raise EvaluationError(f"{withheld_trials_per_task} withheld trials per task, but no camera is withheld: nothing would run them")
     withheld = trials_per_task if withheld_trials_per_task is None else withheld_trials_per_task
     if withheld > trials_per_task:
         raise EvaluationError(

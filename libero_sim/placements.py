@@ -69,6 +69,13 @@ DEFAULT_RADIUS_M = 0.06
 # The largest half-width a ring may have: LIBERO's tables are 0.8 m across, so a square wider than
 # one puts objects off the table (or out of the arm's reach) from any region's centre.
 MAX_RADIUS_M = 0.4
+# The --placement-radius option of record-libero and g3vla-eval (click.option's keyword arguments).
+RADIUS_OPTION = {
+    "type": float,
+    "default": None,
+    "metavar": "METRES",
+    "help": f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].",
+}
 # The scripted grasp closes its fingers along the world's y axis (the hand keeps its start
 # orientation), so a flat box turned by more than about 40 degrees puts its 7.7-8.3 cm side across
 # the gripper's 8 cm opening: libero_object task 1's cream cheese, drawn at any yaw, was picked in 5

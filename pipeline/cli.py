@@ -13,7 +13,7 @@ import click
 
 from cache_schemas.errors import FiniteFloatRange, OneLineGroup, exit_on_user_error
 from libero_sim import recording_plan
-from libero_sim.placements import DEFAULT_RADIUS_M, RECORDING_CHOICES, RECORDING_DEFAULT
+from libero_sim.placements import RADIUS_OPTION, RECORDING_CHOICES, RECORDING_DEFAULT
 
 
 @click.group(cls=OneLineGroup)
@@ -45,13 +45,7 @@ def main() -> None:
     help="fresh: objects placed by the env's own seeded reset, never a packaged init state (which evaluation uses); benchmark: the "
     "packaged init states; wide: every movable object within --placement-radius of its region's centre, any yaw; or a JSON file of rings.",
 )
-@click.option(
-    "--placement-radius",
-    type=float,
-    default=None,
-    metavar="METRES",
-    help=f"Half-width of wide placements' squares [default: {DEFAULT_RADIUS_M}].",
-)
+@click.option("--placement-radius", **RADIUS_OPTION)
 @click.option(
     "--keep",
     type=click.Choice(recording_plan.KEEP_CHOICES),

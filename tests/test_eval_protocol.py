@@ -85,6 +85,8 @@ def test_protocol_constants() -> None:
     assert [(s.trial, s.withhold) for s in fewer] == [(0, ()), (1, ()), (2, ()), (0, ("wrist",)), (1, ("wrist",))]
     with pytest.raises(protocol.EvaluationError, match="4 withheld trials per task, of 3"):
         protocol.trial_specs(["libero_object"], [0], 3, ["none"], [(), ("wrist",)], withheld_trials_per_task=4)
+    with pytest.raises(protocol.EvaluationError, match="but no camera is withheld"):
+        protocol.trial_specs(["libero_object"], [0], 3, ["none"], [()], withheld_trials_per_task=2)
     assert all(s.init_state == s.trial for s in specs)
     with pytest.raises(protocol.EvaluationError):
         protocol.trial_specs(["libero_object"], [10], 1)

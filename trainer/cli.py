@@ -8,10 +8,14 @@ starts N ranks on this machine itself.
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import click
 
 from cache_schemas.errors import FiniteFloatRange, G3VLAError, OneLineCommand, exit_on_user_error
+
+if TYPE_CHECKING:
+    from trainer.train import RunResult, TrainRunConfig
 
 
 @click.command(cls=OneLineCommand, context_settings={"help_option_names": ["-h", "--help"]})
@@ -99,76 +103,8 @@ def main(
 ) -> None:
     """Train under lambda_act L_act + lambda_distill L_distill with the two-stage curriculum; writes
     checkpoints, metrics.jsonl and loss.png to --out."""
-    result = _run(
-        cache,
-        policy,
-        recipe_file,
-        stage1_steps,
-        stage2_steps,
-        out,
-        resume,
-        no_ray,
-        no_prope,
-        one_stage,
-        pretrained,
-        dataset,
-        batch_size,
-        grad_accum,
-        nproc,
-        executor,
-        address,
-        gpus_per_worker,
-        fsdp,
-        workers,
-        seed,
-        device,
-        threads,
-        allow_incomplete,
-        quiet,
-    )
-    if result is None:
-        return  # a rank other than 0: rank 0 reports
-    first, last = (result.records[0], result.records[-1]) if result.records else ({}, {})
-    if result.records:
-        click.echo(
-            f"trained {result.steps} steps in {result.seconds:.1f} s; loss {first['loss']:.4f} -> {last['loss']:.4f} "
-            f"(distill {first['loss_distill']:.4f} -> {last['loss_distill']:.4f}, act {first['loss_act']:.4f} -> {last['loss_act']:.4f})",
-            err=True,
-        )
-    click.echo(str(result.out))
-
-
-def _run(
-    cache,
-    policy,
-    recipe_file,
-    stage1_steps,
-    stage2_steps,
-    out,
-    resume,
-    no_ray,
-    no_prope,
-    one_stage,
-    pretrained,
-    dataset,
-    batch_size,
-    grad_accum,
-    nproc,
-    executor,
-    address,
-    gpus_per_worker,
-    fsdp,
-    workers,
-    seed,
-    device,
-    threads,
-    allow_incomplete,
-    quiet,
-):
-    from trainer.distributed import Ranks, ranks_from_env
-    from trainer.launch import run_local_ranks
     from trainer.recipe import DEFAULT_RECIPE, load_recipe, with_overrides
-    from trainer.train import TrainRunConfig, train
+    from trainer.train import TrainRunConfig
 
     recipe = load_recipe(recipe_file if recipe_file is not None else DEFAULT_RECIPE[policy or "small"])
     if pretrained is not None and (policy or recipe.policy) != "pi0":
@@ -200,11 +136,31 @@ def _run(
         threads=threads,
         fsdp=fsdp,
     )
+    result = _launch(run, executor, nproc, gpus_per_worker, address)
+    if result is None:
+        return  # a rank other than 0: rank 0 reports
+    first, last = (result.records[0], result.records[-1]) if result.records else ({}, {})
+    if result.records:
+        click.echo(
+            f"trained {result.steps} steps in {result.seconds:.1f} s; loss {first['loss']:.4f} -> {last['loss']:.4f} "
+            f"(distill {first['loss_distill']:.4f} -> {last['loss_distill']:.4f}, act {first['loss_act']:.4f} -> {last['loss_act']:.4f})",
+            err=True,
+        )
+    click.echo(str(result.out))
+
+
+def _launch(run: TrainRunConfig, executor: str, nproc: int, gpus_per_worker: float, address: str | None) -> RunResult | None:
+    """The run on its ranks: this process alone, --nproc local ranks or Ray Train workers; rank 0's
+    result (None on the other ranks under torchrun, since rank 0 reports)."""
+    from trainer.distributed import Ranks, ranks_from_env
+    from trainer.launch import run_local_ranks
+    from trainer.train import train
+
     ranks = ranks_from_env()
     if executor == "ray" or nproc > 1:
         if ranks.distributed:
             raise G3VLAError("--nproc and --executor ray start their own ranks; under torchrun, leave them out")
-        Ranks(world=nproc).share(recipe.batch_size, recipe.grad_accum)  # refused here, before any rank starts
+        Ranks(world=nproc).share(run.recipe.batch_size, run.recipe.grad_accum)  # refused here, before any rank starts
         if executor == "ray":
             from trainer.ray_train import run_ray_ranks
 
