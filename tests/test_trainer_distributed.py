@@ -128,7 +128,9 @@ def test_fsdp_on_two_ranks_equals_one_rank(cache, one_rank, tmp_path):
 
 
 @slow
-def test_ray_train_with_two_cpu_workers_equals_one_rank(cache, one_rank, tmp_path):
+def test_ray_train_with_two_cpu_workers_equals_one_rank(cache, one_rank, tmp_path, monkeypatch):
+    # Ray Train's controller polls its workers every 2 s by default: the run's last poll is idle time.
+    monkeypatch.setenv("RAY_TRAIN_HEALTH_CHECK_INTERVAL_S", "0.1")
     reference, reference_out = one_rank
     recipe, out = write_recipe(tmp_path / "recipe.json", RECIPE), tmp_path / "run"
     result = CliRunner().invoke(main, _cli_args(cache, recipe, out, "--executor", "ray", "--nproc", "2"))
