@@ -84,7 +84,20 @@ def test_far_clip_depth_is_gated_off_in_a_sim_depth_cache(dataset, tmp_path):
     out = tmp_path / "cache"
     result = CliRunner().invoke(
         main,
-        ["build", "--dataset", str(root), "--profile", str(profile), "--out", str(out), "--shard-size", "2", "--quiet", "--executor", "serial"],
+        [
+            "build",
+            "--dataset",
+            str(root),
+            "--profile",
+            str(profile),
+            "--out",
+            str(out),
+            "--shard-size",
+            "2",
+            "--quiet",
+            "--executor",
+            "serial",
+        ],
     )
     assert result.exit_code == 0, result.output
     cache = open_cache(out)
