@@ -362,6 +362,22 @@ def test_variants_override_keeps_checkpoint_evaluations_only_for_variants_still_
     assert with_overrides(spec, variants="full,no_ray").evaluation.checkpoint_variants == ("full",)
 
 
+COMMITTED_SPECS = sorted(p for p in (REPO / "experiments").glob("*.json") if "variants" in json.loads(p.read_text()))
+
+
+@pytest.mark.parametrize("path", COMMITTED_SPECS, ids=lambda p: p.name)
+def test_every_committed_spec_plans(path: Path, libero_loaded, tmp_path) -> None:
+    """A committed spec that no longer loads or plans (a renamed recipe, a key the schema dropped)
+    fails here, not after a user's hours of recording: one training run per variant and seed."""
+    from experiment.plan import plan_experiment
+    from experiment.spec import load_spec
+
+    spec = load_spec(path)
+    plan = plan_experiment(spec, tmp_path / "out")
+    trains = [s for s in plan.steps.values() if s.kind == "train"]
+    assert len(trains) == len(spec.variants) * len(spec.seeds) and {s.kind for s in plan.steps.values()} >= {"record", "cache", "eval"}
+
+
 # The plan's keys, without running a step (support/experiment.py plans them).
 TINY_DA3 = {"random_init": True, "teacher_size": "tiny"}
 OWN_VARIANT = {"name": "mine", "like": "full", "overrides": {"peak_lr": 2e-3}}
