@@ -19,10 +19,11 @@ if TYPE_CHECKING:
 
 
 def server_cameras(metadata: dict[str, Any]) -> list[str]:
-    """The cameras a server wants, checked against the ones the simulator renders."""
+    """The cameras a server wants, checked against the ones the simulator renders. A privileged
+    policy (one that reads the simulator's state, as the scripted one does) may want none."""
     cameras = list(metadata.get("cameras") or [])
     unknown = [c for c in cameras if c not in simulator.CAMERAS]
-    if not cameras or unknown:
+    if unknown or not (cameras or metadata.get("privileged")):
         raise EvaluationError(f"the policy server asks for cameras {cameras}; the LIBERO client renders {', '.join(simulator.CAMERAS)}")
     return cameras
 
@@ -32,8 +33,9 @@ def wire_observation(
 ) -> tuple[dict[str, Any], dict[str, simulator.CameraFrame]]:
     """(the request, the camera frames it was made from) for the env's current observation; each
     camera in `withhold` is sent as a mid-grey image of its size with its true K and pose
-    (evaluation/withhold.py). The frames stay the rendered ones (videos show the scene)."""
-    frames = simulator.camera_frames(env, obs)
+    (evaluation/withhold.py). The frames stay the rendered ones (videos show the scene); a server
+    that wants no camera gets none, and nothing is read from the cameras for it."""
+    frames = simulator.camera_frames(env, obs) if cameras else {}
     request: dict[str, Any] = {}
     for camera in cameras:
         frame = frames[camera]

@@ -150,7 +150,7 @@ def rollout(
             timing.observation += time.perf_counter() - t
             if video is not None:
                 t = time.perf_counter()
-                video.add(frames)
+                video.add(frames if cameras else simulator.camera_frames(env, obs))
                 timing.video += time.perf_counter() - t
         if not plan:
             t = time.perf_counter()
@@ -164,9 +164,9 @@ def rollout(
             timing.requests += 1
             plan.extend(_chunk(reply, simulator.ACTION_DIM)[: protocol.REPLAN_STEPS])
         t = time.perf_counter()
-        # Render only a step whose observation is read: the one before the next request (the chunk's
-        # last action), or every step of a trial whose video is kept.
-        with simulator.rendering(env, on=len(plan) == 1 or video is not None):
+        # Render only a step whose images are read: the one before the next request (the chunk's
+        # last action) if the server wants a camera, or every step of a trial whose video is kept.
+        with simulator.rendering(env, on=(bool(cameras) and len(plan) == 1) or video is not None):
             obs, _, done, _ = env.step(plan.popleft())
         timing.env_step += time.perf_counter() - t
         outcome.steps += 1

@@ -59,4 +59,5 @@ def check_against_server(conditions: Iterable[Withhold], server_cameras: Sequenc
     """Withholding a camera the policy never gets would change nothing the record claims it did."""
     missing = sorted({c for w in conditions for c in w} - set(server_cameras))
     if missing:
-        raise EvaluationError(f"cannot withhold {', '.join(missing)}: the policy server takes only {', '.join(server_cameras)}")
+        taken = ", ".join(server_cameras) or "no camera"
+        raise EvaluationError(f"cannot withhold {', '.join(missing)}: the policy server takes only {taken}")

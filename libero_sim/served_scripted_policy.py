@@ -103,7 +103,7 @@ class ServedScriptedPolicy:
     def __init__(self) -> None:
         self.metadata: dict[str, Any] = {
             "policy": "scripted",
-            "cameras": list(simulator.CAMERAS),
+            "cameras": [],  # the script reads no image: its trials render only for their videos
             "state_dim": simulator.STATE_DIM,
             "action_dim": simulator.ACTION_DIM,
             "action_horizon": 1,

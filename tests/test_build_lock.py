@@ -51,8 +51,8 @@ def test_three_first_builds_started_together(tmp_path, dataset):
             assert_one_line_error(code, stderr, "another build is running on")
     assert open_cache(out).is_complete()
     assert not list(tmp_path.glob("cache.creating*"))
-    verify = subprocess.run([*CLI, "verify", str(out), "--quiet"], cwd=REPO, capture_output=True, text=True)
-    assert verify.returncode == 0, verify.stderr
+    verify = CliRunner().invoke(main, ["verify", str(out), "--quiet"])
+    assert verify.exit_code == 0, verify.output
 
 
 def _skeleton_without_targets(tmp_path, dataset, done: bool):

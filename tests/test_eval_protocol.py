@@ -1,6 +1,7 @@
 """The evaluation protocol against the real LIBERO simulator and a fake policy server on 127.0.0.1
 that records what it was asked and returns known actions: wait, chunking, step limit, success
-from `done`, the observation on the wire (equal to the recorder's frame), videos."""
+from `done`, the observation on the wire (equal to the recorder's frame), the steps that render,
+videos."""
 
 from __future__ import annotations
 
@@ -34,6 +35,7 @@ class StepSpy:
     def __init__(self, env, done_at: int | None = None) -> None:
         self._env = env
         self.actions: list[np.ndarray] = []
+        self.rendered: list[bool] = []  # per step: did any camera render
         self.done_at = done_at
 
     def __getattr__(self, name):
@@ -42,6 +44,7 @@ class StepSpy:
     def step(self, action):
         self.actions.append(np.array(action, dtype=np.float64))
         obs, reward, done, info = self._env.step(action)
+        self.rendered.append(any(obs[f"{camera}_image"].size > 0 for camera in simulator.CAMERAS.values()))
         if self.done_at is not None:
             done = len(self.actions) - protocol.WAIT_STEPS == self.done_at
         return obs, reward, done, info
@@ -112,6 +115,29 @@ def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> No
     assert not any(k.startswith("observation/privileged/") for k in first)  # not asked for by the metadata
     # Each request is the observation after the actions executed before it: the state moves.
     assert not np.array_equal(server.requests[0]["observation/state"], server.requests[1]["observation/state"])
+    # Only the step before each request renders (the last wait step, then each chunk's fifth action).
+    rendered = [i for i, on in enumerate(env.rendered) if on]
+    assert rendered == [protocol.WAIT_STEPS - 1, protocol.WAIT_STEPS + 4, protocol.WAIT_STEPS + 9]
+
+
+@pytest.mark.slow
+def test_a_privileged_policy_may_take_no_camera_and_then_no_step_renders(envs, tmp_path: Path) -> None:
+    """A policy that reads the simulator's state (the scripted one) may take no camera: its
+    requests carry no image and no step of its trial renders one. Any other policy must take one."""
+    policy = KnownActions(horizon=8, cameras=())
+    policy.metadata["privileged"] = True
+    env = StepSpy(envs.get(SUITE, TASK))
+    config = EvalRunConfig(server="", out=str(tmp_path), max_steps_override=12)
+    with FakeServer(policy) as server, PolicyClient(server.url) as client:
+        outcome = rollout(env, client, TrialSpec(SUITE, TASK, 1), config)
+    assert outcome.steps == 12 and len(server.requests) == 3
+    camera_keys = ("observation/images/", "observation/intrinsics/", "observation/extrinsics/")
+    assert not any(k.startswith(camera_keys) for r in server.requests for k in r)
+    assert "observation/privileged/suite" in server.requests[0]  # what it reads instead
+    assert not any(env.rendered[protocol.WAIT_STEPS :])
+    with FakeServer(KnownActions(cameras=())) as server, PolicyClient(server.url) as client:
+        with pytest.raises(protocol.EvaluationError, match=r"the policy server asks for cameras \[\]"):
+            rollout(StepSpy(envs.get(SUITE, TASK)), client, TrialSpec(SUITE, TASK, 1), config)
 
 
 @pytest.mark.slow

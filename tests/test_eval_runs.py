@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import contextlib
 import json
+import math
 import os
 import signal
 import socket
@@ -27,6 +28,7 @@ from support.builds import frozen  # noqa: E402
 from support.cli import REPO  # noqa: E402
 from support.fake_policy_server import FakeServer, HeldReplies, KnownActions  # noqa: E402
 
+from evaluation import protocol  # noqa: E402
 from evaluation.results import read_results  # noqa: E402
 
 EVAL = [sys.executable, "-m", "evaluation.cli"]
@@ -75,29 +77,6 @@ def _keys(out: Path) -> list[tuple]:
 
 
 @pytest.mark.slow
-def test_sigkilled_client_loses_only_its_running_trial(tmp_path: Path) -> None:
-    out = tmp_path / "eval"
-    args = ["--trials-per-task", "3", "--max-steps", "3", "--out", out, *SMOKE]
-    with FakeServer(KnownActions(horizon=8)) as server:
-        proc = start_eval("libero", "--server", server.url, *args)
-        _wait_for_lines(out, proc, at_least=1)
-        os.killpg(proc.pid, signal.SIGKILL)
-        proc.wait(timeout=30)
-        finished = read_results(out)
-        assert 1 <= len(finished) < 3
-        with open(out / "results.jsonl", "ab") as f:  # as if killed in the middle of writing a line
-            f.write(b'{"suite": "libero_obj')
-        rerun = run_eval("libero", "--server", server.url, *args)
-    assert rerun.returncode == 0, rerun.stderr[-2000:]
-    assert f"{len(finished)} of 3 trials already in" in rerun.stderr
-    records = read_results(out)
-    assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # each trial once, none lost
-    assert records[: len(finished)] == finished  # finished trials untouched
-    assert all(r["steps"] == 3 and r["success"] is False and r["error"] is None for r in records)
-    assert "0/3" in rerun.stdout.replace(" ", "")  # the table of all three
-
-
-@pytest.mark.slow
 def test_server_going_away_mid_run(tmp_path: Path) -> None:
     port = _free_port()
     # One request per trial (max-steps 4 <= 5 of a chunk of 8); the server dies at the second.
@@ -143,26 +122,44 @@ def _client_processes(pid: int) -> list[psutil.Process]:
 
 
 @pytest.mark.slow
-def test_killed_client_process_has_its_trial_run_again(tmp_path: Path) -> None:
+def test_a_killed_client_and_a_sigkilled_run_lose_only_their_running_trials(tmp_path: Path) -> None:
+    """A client process SIGKILLed inside a trial: its trial runs again, once. Then the whole run
+    SIGKILLed with one trial finished and its results file torn mid-line: the rerun keeps the
+    finished trial as it was and runs each of the others once."""
     out = tmp_path / "eval"
+    max_steps = 12
+    args = ["--trials-per-task", "3", "--max-steps", str(max_steps), "--out", out, *SMOKE]
     policy = HeldReplies(KnownActions(horizon=8))
     with FakeServer(policy) as server:
-        proc = start_eval(
-            "libero", "--server", server.url, "--clients", "2", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE
-        )
+        proc = start_eval("libero", "--server", server.url, "--clients", "2", *args)
         deadline = time.monotonic() + 300
-        while len(clients := _client_processes(proc.pid)) < 2 and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-        assert len(clients) >= 2, "no client processes found"
-        _wait_for_a_request(server, proc)
-        # Both clients hold a trial from the start, and none can finish while the replies are held.
-        assert not read_results(out), "a trial finished before a client could be killed inside one"
+        while (len(clients := _client_processes(proc.pid)) < 2 or policy.waiting < 2) and time.monotonic() < deadline:
+            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
+            time.sleep(0.05)
+        # Both clients hold a trial and wait for its first reply: none can finish yet.
+        assert len(clients) == 2 and policy.waiting == 2, "the two clients never both asked for actions"
+        assert not read_results(out)
         clients[0].send_signal(signal.SIGKILL)
-        policy.release.set()
-        stdout, stderr = proc.communicate(timeout=600)
-    assert proc.returncode == 0, stderr.decode()[-2000:]
-    assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # the killed client's trial ran again, once
-    assert all(r["error"] is None and r["steps"] == 12 for r in read_results(out))
+        # The killed client's reply (to no one), then the replies of one trial and one short of a
+        # second, taken in whatever order the live clients ask: exactly one trial can finish.
+        per_trial = math.ceil(max_steps / protocol.REPLAN_STEPS)
+        policy.release(1 + per_trial + per_trial - 1)
+        _wait_for_lines(out, proc, at_least=1)
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=30)
+        finished = read_results(out)
+        assert len(finished) == 1
+        with open(out / "results.jsonl", "ab") as f:  # as if killed in the middle of writing a line
+            f.write(b'{"suite": "libero_obj')
+        policy.release()
+        rerun = run_eval("libero", "--server", server.url, *args)  # one client: how many is not what it checks
+    assert rerun.returncode == 0, rerun.stderr[-2000:]
+    assert "1 of 3 trials already in" in rerun.stderr
+    records = read_results(out)
+    assert _keys(out) == [("libero_object", 0, k) for k in range(3)]  # each trial once, none lost
+    assert records[:1] == finished  # the finished trial untouched
+    assert all(r["steps"] == max_steps and r["success"] is False and r["error"] is None for r in records)
+    assert "0/3" in rerun.stdout.replace(" ", "")  # the table of all three
 
 
 def _ray_trial_processes() -> list[psutil.Process]:
@@ -188,7 +185,7 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
         assert victims, "no Ray trial worker left to kill"
         assert not read_results(out), "a trial finished before a worker could be killed inside one"  # none can: the replies are held
         victims[0].send_signal(signal.SIGKILL)
-        policy.release.set()
+        policy.release()
         stdout, stderr = proc.communicate(timeout=600)
     assert proc.returncode == 0, stderr.decode()[-2000:]
     assert _keys(out) == [("libero_object", 0, k) for k in range(3)]
@@ -264,7 +261,7 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
             "--tasks",
             "0",
             "--videos-per-task",
-            "1",
+            "0",  # a video renders every step; tests/test_eval_protocol.py checks videos
             "--quiet",
         )
         expected = _frozen_when_connected(proc, int(url.rsplit(":", 1)[1]), reference)
@@ -277,7 +274,6 @@ def test_scripted_policy_through_server_and_two_clients(tmp_path: Path) -> None:
     records = {r["trial"]: r for r in read_results(out)}
     assert sorted(records) == [0, 1] and all(r["success"] for r in records.values()), records
     assert all(r["timing"]["requests"] == r["steps"] for r in records.values())  # chunks of one action
-    assert (out / records[0]["video"]).name == "task00_trial000_success.mp4"
     assert expected["success"] and expected["steps"] == records[0]["steps"]
     summary = json.loads(run_eval("report", out, "--json").stdout)
     assert summary["all"]["successes"] == 2 and summary["protocol_step_limits"] is True

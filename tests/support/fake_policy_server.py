@@ -38,15 +38,31 @@ class KnownActions:
 
 
 class HeldReplies:
-    """`policy`'s replies held back until `release` is set: while they are, no trial can finish, so a
-    test acts inside running trials without racing them."""
+    """`policy`'s replies held back until a test releases them, all at once or a number at a time:
+    while they are held, no trial can finish, so a test acts inside running trials without racing
+    them. `waiting` is how many requests wait for a reply."""
 
     def __init__(self, policy: Any) -> None:
-        self.policy, self.metadata, self.release = policy, policy.metadata, threading.Event()
+        self.policy, self.metadata = policy, policy.metadata
+        self.waiting = 0
+        self._left: int | None = 0  # replies still to give; None: every one
+        self._changed = threading.Condition()
+
+    def release(self, replies: int | None = None) -> None:
+        """Let `replies` more replies go (every one from now on when None)."""
+        with self._changed:
+            self._left = None if replies is None or self._left is None else self._left + replies
+            self._changed.notify_all()
 
     def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
-        if not self.release.wait(600):  # only a test that hangs waits this long
-            raise TimeoutError("the held replies were never released")
+        with self._changed:
+            self.waiting += 1
+            given = self._changed.wait_for(lambda: self._left is None or self._left > 0, timeout=600)  # 600 s: only a hang
+            self.waiting -= 1
+            if not given:
+                raise TimeoutError("the held replies were never released")
+            if self._left is not None:
+                self._left -= 1
         return self.policy.infer(observation)
 
 
