@@ -38,8 +38,13 @@ class PolicyClient:
         self.reply_timeout_s = reply_timeout_s
         headers = {"Authorization": f"Api-Key {api_key}"} if api_key else None
         self._ws = self._connect(headers, connect_timeout_s)
-        first = self._ws.recv(timeout=reply_timeout_s)
+        try:
+            first = self._receive()
+        except PolicyServerError:
+            self.close()
+            raise
         if isinstance(first, str):
+            self.close()
             raise PolicyServerError(f"{self.url}: {first}")
         self.metadata: dict[str, Any] = codec.unpackb(first)
 
@@ -63,7 +68,8 @@ class PolicyClient:
                 ).__enter__()
             except InvalidStatus as exc:  # the server answered and said no (e.g. 401): final
                 raise PolicyServerError(f"{self.url} refused the connection: HTTP {exc.response.status_code}") from None
-            except (OSError, TimeoutError, InvalidHandshake) as exc:
+            # ConnectionClosed: a server dying mid-handshake resets the socket; like one not yet up, try again.
+            except (OSError, TimeoutError, InvalidHandshake, ConnectionClosed) as exc:
                 if time.monotonic() >= deadline:
                     raise PolicyServerError(f"no policy server at {self.url} after {timeout_s:.0f} s ({type(exc).__name__})") from None
                 time.sleep(min(wait, max(0.0, deadline - time.monotonic())))
@@ -72,19 +78,34 @@ class PolicyClient:
     def infer(self, observation: dict[str, Any]) -> dict[str, Any]:
         try:
             self._ws.send(codec.packb(observation))
-            reply = self._ws.recv(timeout=self.reply_timeout_s)
         except ConnectionClosed as exc:
-            raise PolicyConnectionLost(
-                f"the policy server at {self.url} closed the connection ({exc.rcvd.code if exc.rcvd else 'no close frame'})"
-            ) from None
-        except TimeoutError:
-            raise PolicyServerError(f"the policy server at {self.url} sent no reply within {self.reply_timeout_s} s") from None
+            raise self._lost(exc) from None
+        reply = self._receive()
         if isinstance(reply, str):
             raise PolicyRequestError(reply)
         return codec.unpackb(reply)
 
+    def _receive(self) -> str | bytes:
+        """The next frame; a connection that drops before it (the metadata frame too: a server
+        dying as it accepted) is PolicyConnectionLost, not a failure of whatever was being run."""
+        try:
+            return self._ws.recv(timeout=self.reply_timeout_s)
+        except ConnectionClosed as exc:
+            raise self._lost(exc) from None
+        except TimeoutError:
+            raise PolicyServerError(f"the policy server at {self.url} sent no reply within {self.reply_timeout_s} s") from None
+
+    def _lost(self, exc: ConnectionClosed) -> PolicyConnectionLost:
+        code = exc.rcvd.code if exc.rcvd else "no close frame"
+        return PolicyConnectionLost(f"the policy server at {self.url} closed the connection ({code})")
+
     def close(self) -> None:
-        self._ws.close()
+        """Close the connection; one the server already dropped is closed (websockets raises its
+        close error again from close(), which would hide what was being handled)."""
+        try:
+            self._ws.close()
+        except ConnectionClosed:
+            pass
 
     def __enter__(self) -> PolicyClient:
         return self

@@ -359,3 +359,20 @@ def test_requests_beyond_the_inflight_bound_are_told_the_server_is_busy(policy):
         assert all(r.startswith("error: server busy") and "--max-inflight-bytes" in r for r in busy), busy
         send_one(url)  # the bound is free again
         assert isinstance(replies[-1], bytes)
+
+
+def test_a_server_that_drops_the_connection_before_its_metadata_is_a_lost_connection():
+    """A server dying as it accepts (the handshake done, no metadata frame yet) is a dropped
+    connection the caller may retry, not an error of whatever the caller was running."""
+    from websockets.sync.server import serve
+
+    from serving.client import PolicyConnectionLost
+
+    with serve(lambda ws: ws.close(1011, "going away"), "127.0.0.1", 0) as dropping:
+        thread = threading.Thread(target=dropping.serve_forever, daemon=True)
+        thread.start()
+        port = dropping.socket.getsockname()[1]
+        with pytest.raises(PolicyConnectionLost, match="closed the connection"):
+            PolicyClient(f"ws://127.0.0.1:{port}", connect_timeout_s=5)
+        dropping.shutdown()
+    thread.join(10)
