@@ -100,12 +100,7 @@ class PolicyClient:
         return PolicyConnectionLost(f"the policy server at {self.url} closed the connection ({code})")
 
     def close(self) -> None:
-        """Close the connection; one the server already dropped is closed (websockets raises its
-        close error again from close(), which would hide what was being handled)."""
-        try:
-            self._ws.close()
-        except ConnectionClosed:
-            pass
+        self._ws.close()  # websockets' close() already ignores a connection the server dropped
 
     def __enter__(self) -> PolicyClient:
         return self
