@@ -10,7 +10,9 @@ cache each one trains on. `trainer.recipe.recipe_from_dict` validates what they 
                   all parameters for the same total steps: the paper's pi0 row
     blind         the baseline with every image a mid-grey constant in training and when served
                   (`blind`, trainer/transforms.py; K and pose kept): what the state and the prompt
-                  alone achieve, the control every claim about vision needs
+                  alone achieve, the control every claim about vision needs; it keeps the state
+                  whatever the recipe's `stateless` says, so it is the strongest policy that does
+                  not look
     pi3x          the full recipe on a cache of pi3X targets (spec: pi3x_checkpoint)
     pi3x_aligned  the full recipe on the pi3X cache with its log depth shifted, per frame and camera,
                   to the simulator depth's median (`g3vla-cache align`, diagnostics/align.py)
@@ -70,7 +72,7 @@ def baseline(recipe: Recipe) -> Recipe:
 
 
 def blind(recipe: Recipe) -> Recipe:
-    return deep_merge(baseline(recipe), {"blind": True})
+    return deep_merge(baseline(recipe), {"blind": True, "stateless": False})
 
 
 def total_steps(recipe: Recipe) -> int:

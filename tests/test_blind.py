@@ -70,7 +70,7 @@ def test_the_blind_variant_is_the_baseline_with_blind_images() -> None:
     from trainer.recipe import recipe_from_dict
 
     blind = variant_recipe(TINY_RECIPE, Variant("blind"))
-    assert blind == {**baseline(TINY_RECIPE), "blind": True} and recipe_from_dict(blind).blind
+    assert blind == {**baseline(TINY_RECIPE), "blind": True, "stateless": False} and recipe_from_dict(blind).blind
     cache = ExperimentStep("pi3x", AlignInputs(teacher_cache="t", gt_cache="g", method="median"))
     keyed = {
         name: _train_step(name, 0, recipe, cache, (), Path("dataset")).inputs.recipe

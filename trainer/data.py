@@ -65,6 +65,7 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         allow_incomplete: bool = False,
         video_backend: str = "pyav",
         blind: bool = False,
+        stateless: bool = False,
     ):
         self.cache_path = Path(cache_path)
         self.cache = CacheReader(self.cache_path, require_complete=not allow_incomplete)
@@ -82,7 +83,8 @@ class CacheTrainingDataset(torch.utils.data.Dataset):
         self.chunk_size = int(chunk_size)
 
         # The observation-to-model path shared with inference (the policy sets the tokenizer).
-        self.transforms = dataclasses.replace(_training_transforms(self.attrs, lerobot.meta.stats, columns, profile), blind=blind)
+        transforms = _training_transforms(self.attrs, lerobot.meta.stats, columns, profile)
+        self.transforms = dataclasses.replace(transforms, blind=blind, stateless=stateless)
         self.state = self.transforms.states(columns.state)
         self.action = self.transforms.actions(columns.action)
         self.task = columns.task

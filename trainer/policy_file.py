@@ -104,7 +104,8 @@ class PolicyFile:
             state=Normalisation.from_dict(norm[STATE_KEY]),
             action=Normalisation.from_dict(norm[ACTION_KEY]),
             tokenizer=tokenizer,
-            blind=self.metadata["recipe"].get("blind", False),  # files from before the blind control have no such key
+            blind=self.metadata["recipe"].get("blind", False),  # files from before a switch have no such key
+            stateless=self.metadata["recipe"].get("stateless", False),
         )
 
 

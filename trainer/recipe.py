@@ -72,6 +72,11 @@ class Recipe:
     # file holds the recipe; trainer/transforms.py), K and pose kept: the blind control, what the
     # state and the prompt alone achieve.
     blind: bool = False
+    # The state the policy is given is zeros, in training and when served (as `blind`): where the
+    # arm is and whether it holds something must then be read from the images. A policy imitating
+    # scripted reaches from its state can learn to continue the arm's motion instead of looking where
+    # the object is (the copycat shortcut); a policy without it has no such shortcut.
+    stateless: bool = False
     log_every: Positive = 10
     checkpoint_every: Positive = 1000
     geometry: GeometryConfig = field(default_factory=GeometryConfig)

@@ -342,7 +342,12 @@ def check_finite(loss_act: torch.Tensor, loss_distill: torch.Tensor, grad_norm: 
 def open_data(run: TrainRunConfig) -> CacheTrainingDataset:
     """The run's cache joined with its dataset, as training and every export of the run read it."""
     return CacheTrainingDataset(
-        run.cache, chunk_size=run.recipe.chunk_size, dataset_root=run.dataset, allow_incomplete=run.allow_incomplete, blind=run.recipe.blind
+        run.cache,
+        chunk_size=run.recipe.chunk_size,
+        dataset_root=run.dataset,
+        allow_incomplete=run.allow_incomplete,
+        blind=run.recipe.blind,
+        stateless=run.recipe.stateless,
     )
 
 

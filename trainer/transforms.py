@@ -18,7 +18,8 @@ Input group, one step each:
 - prompt: tokenised;
 - `model_batch`: the dict every policy takes (rgb, K, c2w, valid, state, tokens, token_mask); a
   blind policy's rgb is MID_GREY in every pixel of every view, whatever it was given, with K and
-  c2w untouched (training and serving both pass here, so a blind policy never sees an image).
+  c2w untouched (training and serving both pass here, so a blind policy never sees an image); a
+  stateless policy's state is zeros, the same way.
 Training reads views already converted (the cache's rgb, K and c2w, written by the same
 convert_view), and applies the state, action and prompt steps here to the dataset's columns.
 
@@ -92,6 +93,7 @@ class PolicyTransforms:
     action: Normalisation
     tokenizer: Tokenizer | None = None
     blind: bool = False  # the recipe's `blind`: every image replaced by MID_GREY
+    stateless: bool = False  # the recipe's `stateless`: the state replaced by zeros
 
     @property
     def camera_names(self) -> list[str]:
@@ -137,6 +139,8 @@ class PolicyTransforms:
         0), normalised states and the task texts."""
         if self.blind:
             rgb = torch.full_like(rgb, MID_GREY) if torch.is_tensor(rgb) else np.full_like(rgb, MID_GREY)
+        if self.stateless:
+            state = torch.zeros_like(state) if torch.is_tensor(state) else np.zeros_like(state)
         arrays = {"rgb": rgb, "K": K, "c2w": c2w, "valid": valid, "state": state, **self.prompts(texts)}
         return {k: v if torch.is_tensor(v) else torch.from_numpy(np.ascontiguousarray(v)) for k, v in arrays.items()}
 
