@@ -13,6 +13,7 @@ their bytes cannot be checked, and a cache is derived data that the build reprod
 
 from __future__ import annotations
 
+import atexit
 import datetime as _dt
 import functools
 import json
@@ -30,6 +31,7 @@ from zarr.codecs import BloscCodec, Crc32cCodec
 
 from cache_schemas.checksums import CHECKSUMS, COLUMNS_ATTR, SEAL_KEY_ATTR, SEALS, check_one_chunk_arrays, layout_of, seal_key
 from cache_schemas.errors import CacheError
+from cache_schemas.zarr_exit import stop_zarr_io_thread
 
 SCHEMA_NAME = "g3vla_cache"
 SCHEMA_VERSION = 2
@@ -52,6 +54,8 @@ LOCK_FILE = ".build.lock"
 BUILD_TIMES_FILE = "build_times.json"
 _FLOAT16_EXPONENT = 0x7C00
 STAGING_SUFFIX = ".creating"  # beside the cache while its skeleton is built: <name>.creating-<pid>
+# atexit runs the last-registered handler first, so this runs before the one zarr registered on import.
+atexit.register(stop_zarr_io_thread)
 for _name in (LOCK_FILE, BUILD_TIMES_FILE):
     warnings.filterwarnings("ignore", message=rf"Object at {re.escape(_name)} is not recognized")
 

@@ -55,21 +55,33 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-def _wait_for_lines(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 400) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        if len(read_results(out)) >= at_least:
-            return
-        time.sleep(0.2)
-    raise AssertionError(f"no {at_least} finished trials in {out} (exit {proc.poll()})")
+# A wait's limit guards against a hang; it is not how long the step should take (with a recording
+# beside the suite, starting Ray and a trial's env took over 300 s).
+HANG_S = 900
+T = TypeVar("T")
 
 
-def _wait_for_a_request(server: FakeServer, proc: subprocess.Popen, timeout: float = 300) -> None:
-    """Until the policy server has been asked for actions: a trial is past its env's start-up."""
+def _wait_until(ready: Callable[[], T], proc: subprocess.Popen, what: str, timeout: float = HANG_S) -> T:
+    """Poll `ready` until it returns something true and return that; fail naming `what`, and the
+    evaluation's exit code and the end of its stderr when it ended first."""
     deadline = time.monotonic() + timeout
-    while not server.requests and time.monotonic() < deadline and proc.poll() is None:
+    while time.monotonic() < deadline:
+        if result := ready():
+            return result
+        if proc.poll() is not None:
+            stderr = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
+            raise AssertionError(f"{what}: the evaluation ended first (exit {proc.returncode}): {stderr[-2000:]}")
         time.sleep(0.05)
-    assert server.requests, f"no request reached the policy server (exit {proc.poll()})"
+    raise AssertionError(f"{what}: not within {timeout:.0f} s")
+
+
+def _wait_for_lines(out: Path, proc: subprocess.Popen, at_least: int) -> None:
+    _wait_until(lambda: len(read_results(out)) >= at_least, proc, f"{at_least} finished trials in {out}")
+
+
+def _wait_for_a_request(server: FakeServer, proc: subprocess.Popen) -> None:
+    """Until the policy server has been asked for actions: a trial is past its env's start-up."""
+    _wait_until(lambda: server.requests, proc, "a request reaching the policy server")
 
 
 def _keys(out: Path) -> list[tuple]:
@@ -175,10 +187,7 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
         proc = start_eval(
             "libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE
         )
-        deadline = time.monotonic() + 300
-        while not (victims := _ray_trial_processes()) and time.monotonic() < deadline and proc.poll() is None:
-            time.sleep(0.2)
-        assert victims, "no Ray trial worker found"
+        _wait_until(_ray_trial_processes, proc, "a Ray trial worker")
         _wait_for_a_request(server, proc)  # a trial is stepping: its env is built
         # Listed again: Ray's worker pool may have ended a worker listed before the trial stepped.
         victims = _ray_trial_processes()
@@ -195,10 +204,9 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
 # Longer than websockets' default keepalive lets a silent peer live (a ping every 20 s, closed with
 # 1011 when its pong is 20 s late), which ended evaluations whose clients were starved or stopped.
 FREEZE_S = 20 + 20 + 1
-T = TypeVar("T")
 
 
-def _frozen_when_connected(proc: subprocess.Popen, port: int, meanwhile: Callable[[], T], timeout: float = 300) -> T:
+def _frozen_when_connected(proc: subprocess.Popen, port: int, meanwhile: Callable[[], T], timeout: float = HANG_S) -> T:
     """Stop (SIGSTOP) the first client process seen holding a connection to the server for at least
     FREEZE_S seconds, then continue it: a trial's connection stays silent all that while. The test
     does `meanwhile` in that time (it would otherwise wait idle) and gets its result."""
