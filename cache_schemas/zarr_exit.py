@@ -4,7 +4,8 @@ zarr (3.x, `zarr.core.sync.cleanup_resources`) asks its event-loop thread to sto
 it, then closes the loop whether or not it stopped. On a loaded machine the thread is not scheduled
 in time, `loop.close()` raises "Cannot close a running event loop", and every process that touched
 a cache (a build refused with one line, say) ends its output with a traceback. Waiting here, before
-zarr's handler runs (cache_schemas/format.py registers it), lets that handler find a stopped loop and close it cleanly.
+zarr's handler runs (cache_schemas/format.py registers this one after zarr's), lets that handler
+find a stopped loop and close it cleanly.
 """
 
 from __future__ import annotations
