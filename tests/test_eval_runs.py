@@ -144,10 +144,12 @@ def test_a_killed_client_and_a_sigkilled_run_lose_only_their_running_trials(tmp_
     policy = HeldReplies(KnownActions(horizon=8))
     with FakeServer(policy) as server:
         proc = start_eval("libero", "--server", server.url, "--clients", "2", *args)
-        deadline = time.monotonic() + 300
-        while (len(clients := _client_processes(proc.pid)) < 2 or policy.waiting < 2) and time.monotonic() < deadline:
-            assert proc.poll() is None, proc.stderr.read().decode()[-2000:]
-            time.sleep(0.05)
+
+        def both_asking() -> list[psutil.Process] | None:
+            clients = _client_processes(proc.pid)
+            return clients if len(clients) >= 2 and policy.waiting >= 2 else None
+
+        clients = _wait_until(both_asking, proc, "two clients asking for actions")
         # Both clients hold a trial and wait for its first reply: none can finish yet.
         assert len(clients) == 2 and policy.waiting == 2, "the two clients never both asked for actions"
         assert not read_results(out)
