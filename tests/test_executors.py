@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import psutil
 import pytest
-from support.builds import build_cache, cache_digest, frozen_stage_processes
+from support.builds import build_cache, cache_digest, done_shards, frozen_stage_processes
 from support.threads import torch_threads
 
 from cache_schemas.format import open_cache
@@ -112,8 +112,7 @@ class _BuildInAThread(threading.Thread):
 
 def _wait_for_done_shards(out: Path, build: _BuildInAThread, timeout: float = 180) -> None:
     deadline = time.monotonic() + timeout
-    done = out / "shard_done" / "c"
-    while build.is_alive() and time.monotonic() < deadline and not (done.is_dir() and any(done.iterdir())):
+    while build.is_alive() and time.monotonic() < deadline and not done_shards(out):
         time.sleep(0.005)
     assert build.is_alive(), f"the build ended before a stage process could be killed ({build.error})"
 

@@ -73,12 +73,19 @@ def start_build(root: Path, profile: Path, out: Path, *extra: str) -> subprocess
     return subprocess.Popen(list(map(str, args)), cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
 
 
+def done_shards(out: Path) -> int:
+    """How many shards of the cache at `out` are marked done, read from the marks' chunk files.
+    zarr writes each one as `<shard>.<uuid>.partial` beside it and renames it into place, so only
+    the names that are a shard's number count: a temp file is a mark still being written."""
+    done_dir = out / "shard_done" / "c"
+    return sum(p.name.isdigit() for p in done_dir.iterdir()) if done_dir.is_dir() else 0
+
+
 def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 600) -> None:
     """Until `at_least` shards of the build in `proc` are done. A build that ends first fails the
     test, and so does one that hangs: the bound is generous, only a hang reaches it."""
     deadline = time.monotonic() + timeout
-    done_dir = out / "shard_done" / "c"
-    while (done := len(list(done_dir.iterdir())) if done_dir.is_dir() else 0) < at_least:
+    while (done := done_shards(out)) < at_least:
         assert proc.poll() is None, f"the build ended (exit {proc.returncode}) with {done} done shards, before {at_least}"
         assert time.monotonic() < deadline, f"{done} done shards after {timeout} s, waiting for {at_least}: the build hangs"
         time.sleep(0.005)
