@@ -27,6 +27,7 @@ pytest.importorskip("libero")
 from support.builds import frozen  # noqa: E402
 from support.cli import REPO  # noqa: E402
 from support.fake_policy_server import FakeServer, HeldReplies, KnownActions  # noqa: E402
+from support.waits import exited, wait_until  # noqa: E402
 
 from evaluation import protocol  # noqa: E402
 from evaluation.results import read_results  # noqa: E402
@@ -55,33 +56,13 @@ def _free_port() -> int:
         return s.getsockname()[1]
 
 
-# A wait's limit guards against a hang; it is not how long the step should take (with a recording
-# beside the suite, starting Ray and a trial's env took over 300 s).
-HANG_S = 900
-T = TypeVar("T")
-
-
-def _wait_until(ready: Callable[[], T], proc: subprocess.Popen, what: str, timeout: float = HANG_S) -> T:
-    """Poll `ready` until it returns something true and return that; fail naming `what`, and the
-    evaluation's exit code and the end of its stderr when it ended first."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if result := ready():
-            return result
-        if proc.poll() is not None:
-            stderr = proc.stderr.read().decode(errors="replace") if proc.stderr else ""
-            raise AssertionError(f"{what}: the evaluation ended first (exit {proc.returncode}): {stderr[-2000:]}")
-        time.sleep(0.05)
-    raise AssertionError(f"{what}: not within {timeout:.0f} s")
-
-
 def _wait_for_lines(out: Path, proc: subprocess.Popen, at_least: int) -> None:
-    _wait_until(lambda: len(read_results(out)) >= at_least, proc, f"{at_least} finished trials in {out}")
+    wait_until(lambda: len(read_results(out)) >= at_least, f"{at_least} finished trials in {out}", exited(proc))
 
 
 def _wait_for_a_request(server: FakeServer, proc: subprocess.Popen) -> None:
     """Until the policy server has been asked for actions: a trial is past its env's start-up."""
-    _wait_until(lambda: server.requests, proc, "a request reaching the policy server")
+    wait_until(lambda: server.requests, "a request reaching the policy server", exited(proc))
 
 
 def _keys(out: Path) -> list[tuple]:
@@ -149,7 +130,7 @@ def test_a_killed_client_and_a_sigkilled_run_lose_only_their_running_trials(tmp_
             clients = _client_processes(proc.pid)
             return clients if len(clients) >= 2 and policy.waiting >= 2 else None
 
-        clients = _wait_until(both_asking, proc, "two clients asking for actions")
+        clients = wait_until(both_asking, "two clients asking for actions", exited(proc))
         # Both clients hold a trial and wait for its first reply: none can finish yet.
         assert len(clients) == 2 and policy.waiting == 2, "the two clients never both asked for actions"
         assert not read_results(out)
@@ -189,7 +170,7 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
         proc = start_eval(
             "libero", "--server", server.url, "--executor", "ray", "--trials-per-task", "3", "--max-steps", "12", "--out", out, *SMOKE
         )
-        _wait_until(_ray_trial_processes, proc, "a Ray trial worker")
+        wait_until(_ray_trial_processes, "a Ray trial worker", exited(proc))
         _wait_for_a_request(server, proc)  # a trial is stepping: its env is built
         # Listed again: Ray's worker pool may have ended a worker listed before the trial stepped.
         victims = _ray_trial_processes()
@@ -203,27 +184,31 @@ def test_ray_executor_retries_a_killed_worker(tmp_path: Path) -> None:
     assert all(r["error"] is None and r["steps"] == 12 for r in read_results(out))
 
 
+T = TypeVar("T")
+
 # Longer than websockets' default keepalive lets a silent peer live (a ping every 20 s, closed with
 # 1011 when its pong is 20 s late), which ended evaluations whose clients were starved or stopped.
 FREEZE_S = 20 + 20 + 1
 
 
-def _frozen_when_connected(proc: subprocess.Popen, port: int, meanwhile: Callable[[], T], timeout: float = HANG_S) -> T:
+def _frozen_when_connected(proc: subprocess.Popen, port: int, meanwhile: Callable[[], T]) -> T:
     """Stop (SIGSTOP) the first client process seen holding a connection to the server for at least
     FREEZE_S seconds, then continue it: a trial's connection stays silent all that while. The test
     does `meanwhile` in that time (it would otherwise wait idle) and gets its result."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline and proc.poll() is None:
-        for client in _client_processes(proc.pid):
-            with contextlib.suppress(psutil.NoSuchProcess):
-                if any(c.raddr and c.raddr.port == port and c.status == psutil.CONN_ESTABLISHED for c in client.net_connections("tcp")):
-                    with frozen([client]):
-                        thawed_at = time.monotonic() + FREEZE_S
-                        result = meanwhile()
-                        time.sleep(max(0.0, thawed_at - time.monotonic()))
-                    return result
-        time.sleep(0.05)
-    raise AssertionError(f"no client process connected to the server (exit {proc.poll()})")
+    client = wait_until(lambda: _connected_client(proc.pid, port), "a client process connected to the server", exited(proc))
+    with frozen([client]):
+        thawed_at = time.monotonic() + FREEZE_S
+        result = meanwhile()
+        time.sleep(max(0.0, thawed_at - time.monotonic()))
+    return result
+
+
+def _connected_client(pid: int, port: int) -> psutil.Process | None:
+    for client in _client_processes(pid):
+        with contextlib.suppress(psutil.NoSuchProcess):
+            if any(c.raddr and c.raddr.port == port and c.status == psutil.CONN_ESTABLISHED for c in client.net_connections("tcp")):
+                return client
+    return None
 
 
 @pytest.mark.slow

@@ -5,10 +5,10 @@ process, is test_resume.py's); the queues bound how far readers run ahead of a s
 
 from __future__ import annotations
 
+import contextlib
 import os
 import signal
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +16,7 @@ import psutil
 import pytest
 from support.builds import build_cache, cache_digest, done_shards, frozen_stage_processes
 from support.threads import torch_threads
+from support.waits import wait_until
 
 from cache_schemas.format import open_cache
 from pipeline.executors.local import MAX_IN_FLIGHT, StageProcessError
@@ -109,25 +110,20 @@ class _BuildInAThread(threading.Thread):
         except BaseException as exc:  # noqa: BLE001 -- the test looks at it
             self.error = exc
 
-
-def _wait_for_done_shards(out: Path, build: _BuildInAThread, timeout: float = 180) -> None:
-    deadline = time.monotonic() + timeout
-    while build.is_alive() and time.monotonic() < deadline and not done_shards(out):
-        time.sleep(0.005)
-    assert build.is_alive(), f"the build ended before a stage process could be killed ({build.error})"
+    def ended(self) -> str | None:
+        """For `wait_until`: why the build can no longer be waited on, if it ended."""
+        return None if self.is_alive() else f"the build ended ({self.error})"
 
 
-def _stage_process(build: psutil.Process, name: str, timeout: float = 300) -> psutil.Process:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        for child in build.children(recursive=True):
-            try:
+def _stage_process(build: _BuildInAThread, name: str) -> psutil.Process:
+    def named() -> psutil.Process | None:
+        for child in psutil.Process().children(recursive=True):
+            with contextlib.suppress(psutil.NoSuchProcess):
                 if child.name() == f"g3vla-{name}":
                     return child
-            except psutil.NoSuchProcess:
-                continue
-        time.sleep(0.05)
-    raise AssertionError(f"no stage process {name} found")
+        return None
+
+    return wait_until(named, f"a stage process {name}", build.ended)
 
 
 @pytest.mark.slow
@@ -136,8 +132,9 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     root, profile = long_dataset
     out = tmp_path / "cache"
     build = _BuildInAThread(lambda: build_cache(root, out, profile, executor="local", workers=2))
-    target = _stage_process(psutil.Process(), victim)  # named as it starts, before any shard is done
-    _wait_for_done_shards(out, build)
+    target = _stage_process(build, victim)  # named as it starts, before any shard is done
+    wait_until(lambda: done_shards(out), "a done shard", build.ended)
+    assert build.is_alive(), f"the build ended before a stage process could be killed ({build.error})"
     with frozen_stage_processes(os.getpid()):
         target.send_signal(signal.SIGKILL)
         # The build stops its other stage processes, still frozen, as it finds the dead one: no

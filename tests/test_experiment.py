@@ -10,7 +10,6 @@ import dataclasses
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 from types import SimpleNamespace
 
@@ -33,6 +32,7 @@ from support.experiment import (
     record_change,
     spec_change,
 )
+from support.waits import exited, wait_until
 
 from evaluation.results import read_results
 from experiment.cli import main
@@ -72,17 +72,6 @@ def run_to_end(spec: Path, out: Path, log: Path, *args: str) -> str:
     return log.read_text()
 
 
-def wait_for(condition, proc: subprocess.Popen, log: Path, what: str, timeout: float = 600) -> None:
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        if condition():
-            return
-        if proc.poll() is not None:
-            raise AssertionError(f"the experiment exited ({proc.returncode}) before {what}:\n{log.read_text()[-3000:]}")
-        time.sleep(0.05)
-    raise AssertionError(f"no {what} within {timeout} s")
-
-
 def one(out: Path, pattern: str) -> Path:
     found = list(out.glob(pattern))
     assert len(found) == 1, (pattern, found)
@@ -104,7 +93,9 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
 
     # 1. Killed in the middle of training: the first checkpoint exists, the run is not finished.
     proc = start(spec, out, base / "1.log")
-    wait_for(lambda: any(latest_checkpoint(p) for p in out.glob("train-full-seed0-*")), proc, base / "1.log", "a training checkpoint")
+    wait_until(
+        lambda: any(latest_checkpoint(p) for p in out.glob("train-full-seed0-*")), "a training checkpoint", exited(proc, base / "1.log")
+    )
     psutil.Process(proc.pid).suspend()
     assert not (one(out, "train-full-seed0-*") / "policy.safetensors").exists()
     proc.kill()
@@ -112,11 +103,10 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
 
     # 2. Killed in the middle of evaluation: its policy server is up, no trial is finished.
     proc = start(spec, out, base / "2.log")
-    wait_for(
+    wait_until(
         lambda: any("serving" in p.read_text() for p in out.glob("eval-full-seed0-*/server.log")),
-        proc,
-        base / "2.log",
         "a serving policy server",
+        exited(proc, base / "2.log"),
     )
     experiment_process = psutil.Process(proc.pid)
     experiment_process.suspend()

@@ -6,13 +6,13 @@ from __future__ import annotations
 
 import signal
 import subprocess
-import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 from click.testing import CliRunner
 from support.cli import CLI, REPO, assert_one_line_error
+from support.waits import exited, wait_until
 
 pytest.importorskip("libero")
 pytest.importorskip("lerobot")
@@ -61,9 +61,7 @@ def one_worker_resumed(tmp_path_factory) -> tuple[Path, str]:
     out = tmp_path_factory.mktemp("demos") / "one"
     parts = out.with_name(out.name + ".parts")
     proc = subprocess.Popen([*CLI, *_args(out, 1)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
-    deadline = time.monotonic() + 240
-    while time.monotonic() < deadline and proc.poll() is None and not list(parts.glob("*-ep*.json")):
-        time.sleep(0.05)
+    wait_until(lambda: list(parts.glob("*-ep*.json")), "a first recorded episode", exited(proc))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
     done_before = len(list(parts.glob("*-ep*.json")))

@@ -5,27 +5,20 @@ Ray build checks both: each costs a Ray start-up)."""
 from __future__ import annotations
 
 import signal
-import time
 
 import psutil
 import pytest
 from support.builds import cache_digest, start_build, wait_for_done_shards
+from support.waits import exited, wait_until
 
 from cache_schemas.format import open_cache
 
 STAGE_ACTORS = ("ray::MapWorker(MapBatches(StepActor)",)  # the actors of every step's pool
 
 
-def _shard_actor_processes(timeout: float = 60) -> list[psutil.Process]:
-    """Ray Data's actors of the three stages; a pool whose stage is finished is shut down, so the
-    ones alive now are looked for until some are found."""
-    deadline = time.monotonic() + timeout
-    while time.monotonic() < deadline:
-        found = [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith(STAGE_ACTORS)]
-        if found:
-            return found
-        time.sleep(0.05)
-    return []
+def _shard_actor_processes() -> list[psutil.Process]:
+    """Ray Data's actors of the three stages alive now (a pool whose stage is finished is shut down)."""
+    return [p for p in psutil.process_iter(["cmdline"]) if " ".join(p.info["cmdline"] or []).startswith(STAGE_ACTORS)]
 
 
 @pytest.mark.slow
@@ -36,8 +29,7 @@ def test_killed_worker_is_replaced_and_its_shard_retried(long_dataset, long_refe
     build = start_build(root, profile, out, "--executor", "ray", "--workers", "2")
     wait_for_done_shards(out, build, at_least=1)
     assert build.poll() is None, "build ended before a worker could be killed"
-    victims = _shard_actor_processes()
-    assert victims, "no Ray shard worker process found"
+    victims = wait_until(_shard_actor_processes, "a Ray shard worker process", exited(build))
     victims[0].send_signal(signal.SIGKILL)
     _, stderr = build.communicate(timeout=600)
     assert build.returncode == 0, stderr.decode()[-2000:]

@@ -9,12 +9,12 @@ import functools
 import os
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import psutil
 import pytest
 from support.builds import outlived
+from support.waits import wait_until
 
 from runtime.children import how_it_ended
 from runtime.pool import StopRun, TaskPool
@@ -84,10 +84,7 @@ def test_a_child_dies_with_its_parent(tmp_path):
     script.write_text(PARENT)
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, cwd=Path(__file__).parent.parent)
     child = psutil.Process(int(parent.stdout.readline()))
-    deadline = time.monotonic() + 300  # a spawned child's start on a loaded machine takes seconds; only a hang takes this long
-    while child.name() != "g3vla-sleeper" and time.monotonic() < deadline:  # named once it runs
-        time.sleep(0.05)
-    assert child.name() == "g3vla-sleeper"
+    wait_until(lambda: child.name() == "g3vla-sleeper", "the child named")  # once it runs
     parent.kill()
     parent.wait()
     assert not outlived([child], timeout_s=300), "the child outlived its killed parent"
@@ -116,10 +113,8 @@ def test_a_command_child_outlives_the_thread_that_started_it_and_dies_with_its_p
     parent = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, text=True, env=env)
     child = psutil.Process(int(parent.stdout.readline()))
     assert parent.stdout.readline().strip() == "thread ended"
-    deadline = time.monotonic() + 30
-    while child.name() != "g3vla-sleeper" and time.monotonic() < deadline:  # named once it runs, after its watch started
-        time.sleep(0.05)
-    assert child.name() == "g3vla-sleeper" and child.is_running()  # PR_SET_PDEATHSIG would have killed it with the thread
+    wait_until(lambda: child.name() == "g3vla-sleeper", "the command child named")  # once it runs, after its watch started
+    assert child.is_running()  # PR_SET_PDEATHSIG would have killed it with the thread
     parent.kill()
     parent.wait()
     assert not outlived([child], timeout_s=300), "the command child outlived its killed parent"

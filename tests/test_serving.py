@@ -13,8 +13,9 @@ import urllib.request
 
 import numpy as np
 import pytest
-from support.serving import OPENPI_PYTHON, ServerProcess, train_tiny, wait_until
+from support.serving import OPENPI_PYTHON, ServerProcess, train_tiny
 from support.trainer import synthetic_cache
+from support.waits import wait_until
 from websockets.exceptions import ConnectionClosed, InvalidStatus
 from websockets.sync.client import connect
 
@@ -350,7 +351,7 @@ def test_requests_beyond_the_inflight_bound_are_told_the_server_is_busy(policy):
         threads = [threading.Thread(target=send_one, args=(url,)) for _ in range(3)]
         for t in threads:
             t.start()
-        assert wait_until(lambda: len(replies) >= 2, timeout_s=300), replies
+        wait_until(lambda: len(replies) >= 2, "two of the three clients answered")
         release.set()
         for t in threads:
             t.join(300)

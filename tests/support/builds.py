@@ -15,6 +15,7 @@ import psutil
 
 from cache_schemas.format import BUILD_TIMES_FILE
 from support.cli import CLI, REPO
+from support.waits import exited, wait_until
 
 
 def build_cache(
@@ -81,14 +82,9 @@ def done_shards(out: Path) -> int:
     return sum(p.name.isdigit() for p in done_dir.iterdir()) if done_dir.is_dir() else 0
 
 
-def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int, timeout: float = 600) -> None:
-    """Until `at_least` shards of the build in `proc` are done. A build that ends first fails the
-    test, and so does one that hangs: the bound is generous, only a hang reaches it."""
-    deadline = time.monotonic() + timeout
-    while (done := done_shards(out)) < at_least:
-        assert proc.poll() is None, f"the build ended (exit {proc.returncode}) with {done} done shards, before {at_least}"
-        assert time.monotonic() < deadline, f"{done} done shards after {timeout} s, waiting for {at_least}: the build hangs"
-        time.sleep(0.005)
+def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int) -> None:
+    """Until `at_least` shards of the build in `proc` are done; a build that ends first fails the test."""
+    wait_until(lambda: done_shards(out) >= at_least, f"{at_least} done shards in {out}", exited(proc))
 
 
 @contextlib.contextmanager

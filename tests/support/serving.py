@@ -7,7 +7,6 @@ import os
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -90,12 +89,3 @@ def observation_from_frame(item: dict, cache_attrs: dict) -> Observation:
     return Observation(
         images=images, intrinsics=intrinsics, extrinsics=extrinsics, state=item["observation.state"].numpy(), prompt=item["task"]
     )
-
-
-def wait_until(predicate, timeout_s: float = 30.0, step_s: float = 0.1) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(step_s)
-    return False
