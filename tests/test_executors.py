@@ -133,7 +133,7 @@ def test_killed_stage_process_is_one_clear_error_and_the_rerun_completes(victim,
     out = tmp_path / "cache"
     build = _BuildInAThread(lambda: build_cache(root, out, profile, executor="local", workers=2))
     target = _stage_process(build, victim)  # named as it starts, before any shard is done
-    wait_until(lambda: done_shards(out), "a done shard", build.ended)
+    wait_until(lambda: done_shards(out), "a done shard", build.ended, step_s=0.005)
     assert build.is_alive(), f"the build ended before a stage process could be killed ({build.error})"
     with frozen_stage_processes(os.getpid()):
         target.send_signal(signal.SIGKILL)

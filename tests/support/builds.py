@@ -84,7 +84,8 @@ def done_shards(out: Path) -> int:
 
 def wait_for_done_shards(out: Path, proc: subprocess.Popen, at_least: int) -> None:
     """Until `at_least` shards of the build in `proc` are done; a build that ends first fails the test."""
-    wait_until(lambda: done_shards(out) >= at_least, f"{at_least} done shards in {out}", exited(proc))
+    # Polled often: a small build's shards take tens of milliseconds, and the kill tests want it part-way.
+    wait_until(lambda: done_shards(out) >= at_least, f"{at_least} done shards in {out}", exited(proc), step_s=0.005)
 
 
 @contextlib.contextmanager

@@ -18,9 +18,12 @@ HANG_S = 900
 T = TypeVar("T")
 
 
-def wait_until(ready: Callable[[], T], what: str, ended: Callable[[], str | None] = lambda: None, timeout: float = HANG_S) -> T:
-    """Poll `ready` until it returns something true and return that. Fail naming `what`: at once
-    when `ended` returns why what was to make it true has stopped, or after `timeout`."""
+def wait_until(
+    ready: Callable[[], T], what: str, ended: Callable[[], str | None] = lambda: None, timeout: float = HANG_S, step_s: float = 0.05
+) -> T:
+    """Poll `ready` every `step_s` until it returns something true and return that. Fail naming
+    `what`: at once when `ended` returns why what was to make it true has stopped, or after
+    `timeout`."""
     deadline = time.monotonic() + timeout
     while True:
         gone = ended()  # looked at before `ready`: what it did before it stopped still counts
@@ -30,7 +33,7 @@ def wait_until(ready: Callable[[], T], what: str, ended: Callable[[], str | None
             raise AssertionError(f"{what}: {gone} first")
         if time.monotonic() > deadline:
             raise AssertionError(f"{what}: not within {timeout:.0f} s")
-        time.sleep(0.05)
+        time.sleep(step_s)
 
 
 def exited(proc: subprocess.Popen, log: Path | None = None) -> Callable[[], str | None]:
