@@ -28,6 +28,7 @@ BENCHMARKS: dict[str, tuple[str, list[str]]] = {
     "eval": ("benchmarks.bench_eval", ["--steps", "120", "--trials", "2"]),
     "serve": ("benchmarks.bench_serve", ["--dataset", "{dataset}"]),
     "checksums": ("benchmarks.bench_checksums", ["--dataset", "{dataset}"]),
+    "merge": ("benchmarks.bench_merge", ["--dataset", "{dataset}"]),
     "pi3x": ("benchmarks.bench_pi3x", ["--config", "full", "--device", "cpu", "--batch-sizes", "1,2", "--iters", "2"]),
     "teachers": (
         "benchmarks.bench_teachers",
@@ -183,6 +184,13 @@ def rows(results: dict) -> list[tuple[str, str, str]]:
         "every chunk of every shard read, checked, decoded",
         "{:.0f}",
     )
+    for row in get("merge", "rows") or []:
+        add(
+            f"recording merge of {row['copies']} parts, packed / own video files",
+            row["ratio_packed_over_own"],
+            f"lerobot aggregate_datasets, one after the other; packed {row['packed_s']:.1f} s, own files {row['own_files_s']:.1f} s "
+            f"({get('merge', 'episodes_per_copy')} episodes a part)",
+        )
     for row in get("pi3x", "rows") or []:
         add(
             f"pi3x full frames/s, batch {row['batch_size']}",

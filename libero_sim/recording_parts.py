@@ -3,7 +3,9 @@ one-episode dataset under `<root>.parts/`, beside a result file that marks it do
 the request it was made for (`request.json`), so an interrupted recording resumes only with the same
 request. When every episode is there, LeRobot's own `aggregate_datasets` merges the kept parts, in
 the recording's order, into `root`, with the per-episode record (RECORDING_FILE) beside LeRobot's
-metadata.
+metadata. Each episode keeps its own video files: packing them into shared mp4s remuxes the growing
+file once per episode (up to LeRobot's 200 MB a file), a cost that grows with the square of the
+recording (benchmarks/bench_merge.py).
 """
 
 from __future__ import annotations
@@ -88,8 +90,14 @@ def merge_parts(root: Path, parts: Path, recording: Recording, results: list[Epi
     partial = root.with_name(root.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     names = [r.episode.name for r in kept]
-    with _quiet_lerobot():
-        aggregate_datasets([recording.repo_id] * len(kept), recording.repo_id, roots=[parts / n for n in names], aggr_root=partial)
+    with quiet_lerobot():
+        aggregate_datasets(
+            [recording.repo_id] * len(kept),
+            recording.repo_id,
+            roots=[parts / n for n in names],
+            aggr_root=partial,
+            concatenate_videos=False,
+        )
     record_file = partial / RECORDING_FILE
     record_file.write_text(
         json.dumps(
@@ -106,7 +114,7 @@ def merge_parts(root: Path, parts: Path, recording: Recording, results: list[Epi
 
 
 @contextlib.contextmanager
-def _quiet_lerobot() -> Iterator[None]:
+def quiet_lerobot() -> Iterator[None]:
     """aggregate_datasets logs at INFO and draws a tqdm bar of its own for every step of the merge
     (the recorder's bar already counted the episodes); FFmpeg reports every remux."""
     import av.logging

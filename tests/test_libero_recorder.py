@@ -61,6 +61,16 @@ def test_layout_and_features(recording: tuple[Path, list[dict]]) -> None:
     assert tuple(features["action"]["shape"]) == (7,)
 
 
+def test_each_episode_keeps_its_own_video_files(dataset) -> None:
+    """The merge leaves each episode's mp4s as the recorder wrote them (no remux into shared files),
+    and LeRobot's lookup finds each episode at the start of its own file."""
+    episodes = dataset.meta.episodes
+    for key in dataset.meta.video_keys:
+        files = {(e[f"videos/{key}/chunk_index"], e[f"videos/{key}/file_index"]) for e in episodes}
+        assert len(files) == len(episodes) == len(LIBERO_SUITES), key
+        assert all(e[f"videos/{key}/from_timestamp"] == 0 for e in episodes), key
+
+
 def test_frames_round_trip(recording: tuple[Path, list[dict]], dataset) -> None:
     _, frames = recording
     specs = episode_start.episode_schedule(LIBERO_SUITES, len(LIBERO_SUITES), seed=0)
