@@ -34,7 +34,8 @@ def test_a_pooled_rate_is_the_count_in_the_records(tmp_path: Path, monkeypatch: 
     lines = [json.loads(t) for t in (RECORDS / "libero_viewpoint_small/full-seed0/results.jsonl").read_text().splitlines() if t.strip()]
     wins = sum(r["success"] for r in lines)
     text = write_document(RECORDS, tmp_path / "results.md")
-    row = next(line for line in text.splitlines() if line.startswith("| `full` | 0 |"))
+    section = text.split("\n## libero_viewpoint_small\n", 1)[1]  # other experiments have a `full` too
+    row = next(line for line in section.splitlines() if line.startswith("| `full` | 0 |"))
     assert f"| {wins}/{len(lines)} ({wins / len(lines):.1%})" in row
 
 
