@@ -15,7 +15,7 @@ import tempfile
 import time
 from pathlib import Path
 
-from benchmarks.report import write_json
+from benchmarks.report import int_list, write_json
 from libero_sim.recording_parts import quiet_lerobot
 from pipeline.datasets import resolve_dataset
 
@@ -33,7 +33,7 @@ def merge_s(root: Path, copies: int, out: Path, packed: bool) -> float:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--dataset", default="libero")
-    parser.add_argument("--copies", default="25,100", help="comma-separated numbers of parts merged")
+    parser.add_argument("--copies", type=int_list(1), default="25,100", help="comma-separated numbers of parts merged")
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
 
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> dict:
     meta = LeRobotDatasetMetadata("local/part", root=root)
     result: dict = {"dataset": str(root), "episodes_per_copy": meta.total_episodes, "video_keys": len(meta.video_keys), "rows": []}
     with tempfile.TemporaryDirectory() as tmp:
-        for copies in map(int, args.copies.split(",")):
+        for copies in args.copies:
             packed = merge_s(root, copies, Path(tmp) / "packed", packed=True)
             own = merge_s(root, copies, Path(tmp) / "own", packed=False)
             result["rows"].append({"copies": copies, "packed_s": packed, "own_files_s": own, "ratio_packed_over_own": packed / own})

@@ -20,7 +20,7 @@ import torch
 from torch._subclasses.fake_tensor import FakeTensorMode
 from torch.utils.flop_counter import FlopCounterMode
 
-from benchmarks.report import write_json
+from benchmarks.report import int_list, write_json
 from teacher.pi3x import Pi3XConfig, Pi3XNet, Pi3XTeacher
 
 SIZE = 224
@@ -61,7 +61,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--config", choices=("full", "tiny"), default="full")
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--dtype", choices=tuple(DTYPES), default="auto", help="auto: bf16 on CUDA, fp32 on CPU")
-    parser.add_argument("--batch-sizes", default="1,4,16")
+    parser.add_argument("--batch-sizes", type=int_list(1), default="1,4,16")
     parser.add_argument("--iters", type=int, default=5)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument("--peak-tflops", type=float, default=None, help="device peak for the chosen dtype")
@@ -72,14 +72,13 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     if args.threads:
         torch.set_num_threads(args.threads)
     config = Pi3XConfig.full() if args.config == "full" else Pi3XConfig.tiny()
-    batch_sizes = [int(b) for b in args.batch_sizes.split(",")]
     flops = flops_per_frame(config)
     teacher = Pi3XTeacher.random_init(config, device=args.device, seed=0, dtype=DTYPES[args.dtype])
     device = teacher.device
     device_name = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu ({torch.get_num_threads()} threads)"
 
     rows = []
-    for batch_size in batch_sizes:
+    for batch_size in args.batch_sizes:
         seconds = measure(teacher, batch_size, args.iters, args.warmup)
         fps = batch_size / seconds
         tflops = flops * fps / 1e12

@@ -33,7 +33,7 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.report import write_json
+from benchmarks.report import int_list, write_json
 from cache_schemas.observation import Observation
 from serving import codec, protocol
 from serving.client import PolicyClient
@@ -185,7 +185,7 @@ def main() -> None:
     parser.add_argument("--policy", type=Path, default=None)
     parser.add_argument("--cache", type=Path, default=None)
     parser.add_argument("--dataset", default="libero")
-    parser.add_argument("--clients", default="1,2,4,8")
+    parser.add_argument("--clients", type=int_list(1), default="1,2,4,8")
     parser.add_argument("--requests", type=int, default=16, help="per client")
     parser.add_argument("--window-ms", type=float, default=5.0)
     parser.add_argument("--serialisation-iters", type=int, default=10)
@@ -225,7 +225,7 @@ def main() -> None:
                 meta = probe.metadata
             observations = [protocol.encode_observation(observation(meta["cameras"], meta["state_dim"], i)) for i in range(16)]
             rows = []
-            for k, n in enumerate(int(x) for x in args.clients.split(",")):
+            for k, n in enumerate(args.clients):
                 row = {"clients": n}
                 order = list(servers) if k % 2 == 0 else list(servers)[::-1]  # neither side always goes first
                 for name in order:

@@ -34,7 +34,7 @@ from pathlib import Path
 
 import torch
 
-from benchmarks.report import write_json
+from benchmarks.report import int_list, write_json
 from trainer.data import CacheTrainingDataset, batch_rows
 from trainer.text import ByteTokenizer
 
@@ -133,7 +133,7 @@ def main(argv: list[str] | None = None) -> dict:
     parser.add_argument("--rounds", type=int, default=3)
     parser.add_argument("--batch-size", type=int, default=8)
     parser.add_argument("--chunk-size", type=int, default=10)
-    parser.add_argument("--workers", default="0,1", help="comma-separated DataLoader worker counts")
+    parser.add_argument("--workers", type=int_list(0), default="0,1", help="comma-separated DataLoader worker counts")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
@@ -149,7 +149,7 @@ def main(argv: list[str] | None = None) -> dict:
         ds, rgb_keys = lerobot_dataset(data, args.chunk_size)
         per_round = max(1, args.batches // args.rounds)
         rows = []
-        for workers in [int(w) for w in args.workers.split(",")]:
+        for workers in args.workers:
             totals = {"cache": [0, 0.0, 0.0], "lerobot": [0, 0.0, 0.0]}
             for r in range(args.rounds):
                 batches = [
