@@ -3,6 +3,7 @@ which the paper follows; docs/design.md, "Facts the code relies on")."""
 
 from __future__ import annotations
 
+import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -65,6 +66,15 @@ def max_steps(suite: str, override: int | None = None) -> int:
     if suite not in MAX_STEPS:
         raise EvaluationError(f"unknown suite {suite!r}; expected one of {', '.join(MAX_STEPS)}")
     return MAX_STEPS[suite]
+
+
+def noise_seed(seed: int, suite: str, task_id: int, trial: int, request: int) -> int:
+    """The policy's noise seed for request `request` (0, 1, ...) of trial `trial`, in [0, 2**63): a
+    rerun of a trial asks with the same seeds, so the same policy acts the same (the server's seeded
+    noise is batch-invariant, docs/serving.md). It depends on neither the camera shift nor the
+    withheld cameras, so twins differ only in what they vary, and two policies meet the same noise."""
+    entropy = [zlib.crc32(b"noise"), seed, zlib.crc32(suite.encode()), task_id, trial, request]
+    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
 def trial_specs(

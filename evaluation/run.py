@@ -64,10 +64,13 @@ def run_trials(
     metadata = server_metadata(server, api_key, connect_timeout_s)
     check_against_server({s.withhold for s in specs}, metadata["cameras"])
     # Placements as None for the init states: what a run.json written before placements reads as.
+    # A run.json without policy_noise was written when every request drew fresh noise, unseeded:
+    # its folder is not resumed with seeded trials.
     check_run(
         out,
         {
             "seed": seed,
+            "policy_noise": "seeded",
             "max_steps_override": max_steps,
             "policy": json.loads(json.dumps(metadata, default=str)),
             "placements": None if placement.name == BENCHMARK else placement.as_dict(),

@@ -32,6 +32,7 @@ from libero_sim.episode_start import place_fresh, place_from_init_state, settle
 from libero_sim.placements import BENCHMARK, NamedPlacement, objects_start, trial_seed, widened
 from libero_sim.served_scripted_policy import privileged_observation
 from serving.client import PolicyClient, PolicyConnectionLost, PolicyRequestError, PolicyServerError
+from serving.protocol import NOISE_SEED_KEY
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
@@ -157,6 +158,7 @@ def rollout(
             if privileged:
                 request.update(privileged_observation(env, obs, spec.suite, spec.task_id, episode, first=timing.requests == 0))
             timing.observation += time.perf_counter() - t
+            request[NOISE_SEED_KEY] = protocol.noise_seed(config.seed, spec.suite, spec.task_id, spec.trial, timing.requests)
             t = time.perf_counter()
             reply = client.infer(request)
             timing.request += time.perf_counter() - t

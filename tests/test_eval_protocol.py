@@ -120,6 +120,41 @@ def test_wait_then_first_five_of_each_chunk_in_order(envs, tmp_path: Path) -> No
     assert rendered == [protocol.WAIT_STEPS - 1, protocol.WAIT_STEPS + 4, protocol.WAIT_STEPS + 9]
 
 
+class NoiseActions:
+    """Actions drawn from each request's noise seed alone, as the real policy's are (its seeded
+    noise is batch-invariant: test_serving)."""
+
+    metadata = KnownActions().metadata
+
+    def infer(self, observation: dict) -> dict:
+        chunk = np.random.default_rng(observation["noise_seed"]).uniform(-0.2, 0.2, (8, 7)).astype(np.float32)
+        chunk[:, 6] = -1.0
+        return {"actions": chunk}
+
+
+@pytest.mark.slow
+def test_a_rerun_trial_asks_with_the_same_noise_seeds_and_acts_the_same(envs, tmp_path: Path) -> None:
+    """Request r of trial k carries a noise seed of (evaluation seed, task, k, r): a rerun asks the
+    same, so the policy acts the same; a withheld twin meets the same noise (it differs only in what
+    it sees); another trial or evaluation seed meets other noise."""
+
+    def asked(spec: TrialSpec, seed: int = protocol.SEED) -> tuple[list[int], np.ndarray]:
+        env = StepSpy(envs.get(SUITE, TASK))
+        config = EvalRunConfig(server="", out=str(tmp_path), seed=seed, max_steps_override=12)
+        with FakeServer(NoiseActions()) as server, PolicyClient(server.url) as client:
+            rollout(env, client, spec, config)
+        return [r["noise_seed"] for r in server.requests], np.stack(env.actions)
+
+    seeds, actions = asked(TrialSpec(SUITE, TASK, 1))
+    assert len(set(seeds)) == 3 and all(isinstance(s, int) and 0 <= s < 2**63 for s in seeds)  # 5 + 5 + 2 actions
+    again, actions_again = asked(TrialSpec(SUITE, TASK, 1))
+    assert again == seeds
+    np.testing.assert_array_equal(actions_again, actions)
+    assert asked(TrialSpec(SUITE, TASK, 1, withhold=("wrist",)))[0] == seeds
+    assert set(asked(TrialSpec(SUITE, TASK, 2))[0]).isdisjoint(seeds)
+    assert set(asked(TrialSpec(SUITE, TASK, 1), seed=8)[0]).isdisjoint(seeds)
+
+
 @pytest.mark.slow
 def test_a_privileged_policy_may_take_no_camera_and_then_no_step_renders(envs, tmp_path: Path) -> None:
     """A policy that reads the simulator's state (the scripted one) may take no camera: its
