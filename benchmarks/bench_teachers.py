@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from benchmarks.report import write_json
+from benchmarks.report import int_list, write_json
 from pipeline.teacher_batch import probe_batch_size
 from teacher.base import BuildTarget, Teacher, TeacherBatch
 from teacher.registry import TeacherSpec, build_teacher
@@ -89,13 +89,18 @@ def bench_one(spec: str, device: str, batch_sizes: list[int] | None, iters: int,
     }
 
 
+def _batch_sizes(text: str) -> list[int] | None:
+    """`--batch-sizes`: 'probe' (None: the batch the build would probe on the device) or a list."""
+    return None if text == "probe" else int_list(1)(text)
+
+
 def main(argv: list[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument(
         "--teachers", default="pi3x,da3:small,da3:base,da3:large,da3:giant,moge2:vits-normal,moge2:vitb-normal,moge2:vitl-normal"
     )
     parser.add_argument("--device", default="cpu")
-    parser.add_argument("--batch-sizes", default="1,4", help="comma-separated, or 'probe'")
+    parser.add_argument("--batch-sizes", type=_batch_sizes, default="1,4", help="comma-separated, or 'probe'")
     parser.add_argument("--iters", type=int, default=2)
     parser.add_argument("--warmup", type=int, default=1)
     parser.add_argument(
@@ -105,7 +110,6 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
-    batch_sizes = None if args.batch_sizes == "probe" else [int(b) for b in args.batch_sizes.split(",")]
     device_name = torch.cuda.get_device_name() if args.device.startswith("cuda") else f"cpu ({torch.get_num_threads()} threads)"
     results = {
         "device": device_name,
@@ -113,7 +117,7 @@ def main(argv: list[str] | None = None) -> dict[str, Any]:
         "iters": args.iters,
         "warmup": args.warmup,
         "torch": torch.__version__,
-        "teachers": [bench_one(spec, args.device, batch_sizes, args.iters, args.warmup) for spec in args.teachers.split(",")],
+        "teachers": [bench_one(spec, args.device, args.batch_sizes, args.iters, args.warmup) for spec in args.teachers.split(",")],
     }
     if args.json:
         write_json(args.json, results)
