@@ -114,7 +114,7 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
     assert len(servers) == 1 and read_results(one(out, "eval-full-seed0-*")) == []
     proc.kill()
     proc.wait()
-    alive = outlived(servers, timeout_s=300)  # they die at once; only a hang waits this long
+    alive = outlived(servers)  # they die at once
 
     # 3. Run to the end.
     last = run_to_end(spec, out, base / "3.log")

@@ -53,7 +53,7 @@ def test_sigkill_then_rerun_equals_uninterrupted_build(done_shards, dataset, ref
     with frozen_stage_processes(proc.pid) as children:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
-    alive = outlived(children, timeout_s=300)  # they die at once; only a hang waits this long
+    alive = outlived(children)  # they die at once
     assert not alive, f"stage processes outlived the killed build: {alive}"
     cache = open_cache(out, require_complete=False)
     assert not cache.is_complete(), "the build finished before it could be killed"

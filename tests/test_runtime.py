@@ -87,7 +87,7 @@ def test_a_child_dies_with_its_parent(tmp_path):
     wait_until(lambda: child.name() == "g3vla-sleeper", "the child named")  # once it runs
     parent.kill()
     parent.wait()
-    assert not outlived([child], timeout_s=300), "the child outlived its killed parent"
+    assert not outlived([child]), "the child outlived its killed parent"
 
 
 COMMAND_PARENT = """
@@ -117,7 +117,7 @@ def test_a_command_child_outlives_the_thread_that_started_it_and_dies_with_its_p
     assert child.is_running()  # PR_SET_PDEATHSIG would have killed it with the thread
     parent.kill()
     parent.wait()
-    assert not outlived([child], timeout_s=300), "the command child outlived its killed parent"
+    assert not outlived([child]), "the command child outlived its killed parent"
 
 
 GROUP_PARENT = """

@@ -7,7 +7,6 @@ import contextlib
 import hashlib
 import json
 import subprocess
-import time
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -106,9 +105,10 @@ def frozen(processes: list[psutil.Process]) -> Iterator[list[psutil.Process]]:
                 p.resume()
 
 
-def outlived(processes: list[psutil.Process], timeout_s: float) -> list[psutil.Process]:
-    """Those of `processes` still running after up to `timeout_s`. A zombie has ended and is not
-    counted: it waits only for its reaper, and an orphan's (the system's init) reaps when it will."""
+def outlived(processes: list[psutil.Process]) -> list[psutil.Process]:
+    """Those of `processes` still running after a wait that only a hang outlasts (waits.HANG_S). A
+    zombie has ended and is not counted: it waits only for its reaper, and an orphan's (the
+    system's init) reaps when it will."""
 
     def running(p: psutil.Process) -> bool:
         try:
@@ -116,11 +116,9 @@ def outlived(processes: list[psutil.Process], timeout_s: float) -> list[psutil.P
         except psutil.NoSuchProcess:
             return False
 
-    deadline, left = time.monotonic() + timeout_s, list(processes)
-    while left and time.monotonic() < deadline:
-        time.sleep(0.05)
-        left = [p for p in left if running(p)]
-    return [p for p in left if running(p)]
+    with contextlib.suppress(AssertionError):  # the wait's failure is the answer: who is left
+        wait_until(lambda: not any(running(p) for p in processes), "the processes to end")
+    return [p for p in processes if running(p)]
 
 
 def frozen_stage_processes(build_pid: int):
