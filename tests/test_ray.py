@@ -26,7 +26,7 @@ def _shard_actor_processes() -> list[psutil.Process]:
 def test_killed_worker_is_replaced_and_its_shard_retried(long_dataset, long_reference, tmp_path):
     root, profile = long_dataset
     out = tmp_path / "cache"
-    build = start_build(root, profile, out, "--executor", "ray", "--workers", "2")
+    build = start_build(root, profile, out, "--executor", "ray", "--workers", "1")
     wait_for_done_shards(out, build, at_least=1)
     assert build.poll() is None, "build ended before a worker could be killed"
     victims = wait_until(_shard_actor_processes, "a Ray shard worker process", exited(build))
