@@ -120,7 +120,7 @@ serve: setup
 	@$(VENV)/bin/g3vla-serve --policy $(policy) --port $(port)
 
 # The lint first (seconds), then one pytest worker per core (pytest-xdist); tests that must not
-# overlap share an xdist_group.
+# overlap share an xdist_group, and a module is one unless its test names another (tests/conftest.py).
 test: setup openpi-client teacher-reference lint
 	@$(PY) -m pytest -q -n auto --dist loadgroup tests
 
