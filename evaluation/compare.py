@@ -1,5 +1,6 @@
 """`g3vla-eval compare A B`: policy A against policy B from their evaluation folders, at each camera
-shift, each withholding, per task and over all trials: each side's rate with its Wilson interval,
+shift, each withholding, per task and over all trials (the rows but those by withholding over the trials
+with nothing withheld, where a side ran any): each side's rate with its Wilson interval,
 the difference A - B over the trials both ran alike (Tango's paired interval) and over all of each
 side's trials (Newcombe's), as a table, JSON or a PNG (success and difference against shift or task,
 and with several seeds each seed's rates). Trials pair when they start alike: the same training seed,
@@ -136,11 +137,15 @@ def compare(
                 f"no trial of {', '.join(map(str, folders_a))} has a twin in {', '.join(map(str, folders_b))} "
                 f"(the same {', '.join(pair_fields)})"
             )
-    shifts = shift_order(_shift(r) for r in a + b)
     withholds = in_order(withheld(r) for r in a + b)
-    groups = {
-        name: (_by(a, key), _by(b, key)) for name, key in (("shift", _shift), ("task", _task), ("withheld", withheld), ("seed", _seed))
-    }
+    by_withheld = (_by(a, withheld), _by(b, withheld))
+    # A rate by shift, task or seed is of one withholding (nothing withheld, where a side ran it), not
+    # of a mixture whose make-up is set by how many withheld trials each side happened to run.
+    if not across:
+        a, b = by_withheld[0][withholds[0]], by_withheld[1][withholds[0]]
+    shifts = shift_order(_shift(r) for r in a + b)
+    groups = {name: (_by(a, key), _by(b, key)) for name, key in (("shift", _shift), ("task", _task), ("seed", _seed))}
+    groups["withheld"] = by_withheld
 
     def rows(group: str, keys: list, name: Callable[[Any], str]) -> list[dict[str, Any]]:
         mine, theirs = groups[group]
@@ -156,6 +161,7 @@ def compare(
         "unpaired_method": UNPAIRED_METHOD,
         "pair_fields": pair_fields,
         "twins_only": twins_only,
+        "rows_withheld": None if across else label(withholds[0]),
         "camera_shifts": rows("shift", shifts, str) if len(shifts) > 1 else [],
         "withheld": rows("withheld", withholds, label) if len(withholds) > 1 and not across else [],
         "tasks": rows("task", sorted(groups["task"][0].keys() | groups["task"][1].keys()), lambda t: f"{t[0]} task {t[1]}"),
@@ -220,6 +226,8 @@ def format_table(summary: dict[str, Any]) -> str:
         f"paired: {summary['paired_method']}, over trials matched on {', '.join(summary['pair_fields'])}",
         f"unpaired: {summary['unpaired_method']}, over {over}",
     ]
+    if summary["withheld"]:
+        lines.append(f"rows but those by withheld cameras: the trials with {summary['rows_withheld']} withheld")
     if seeds:
         lines.append(f"over seeds: {seeds['method']}; the rates and intervals above pool all seeds' trials")
     return "\n".join(lines)

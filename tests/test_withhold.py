@@ -106,13 +106,17 @@ def test_a_bad_withhold_is_one_error_line(value: str, needle: str) -> None:
 
 def test_compare_splits_by_withholding_and_pairs_across_it(tmp_path: Path) -> None:
     """One policy's folder: trials 0-9 seen whole (wins 0-7, lines without `withhold`, as written
-    before withholding existed) and with the wrist withheld (wins 0-2)."""
+    before withholding existed) and with the wrist withheld (wins 0-2). Rows by withholding split
+    them; every other row is of the trials seen whole."""
     seen = [trial_record(0, k, k < 8) for k in range(10)]
     blind_wrist = [{**trial_record(0, k, k < 3), "withhold": ["wrist"]} for k in range(10)]
     folder = results_folder(tmp_path / "full", seen + blind_wrist)
     both = json.loads(run_compare(str(folder), str(folder), "--json").stdout)
     assert [r["name"] for r in both["withheld"]] == ["none", "wrist"]  # against itself: every trial its own twin
     assert all(r["paired"]["only_a"] == r["paired"]["only_b"] == 0 and r["paired"]["pairs"] == 10 for r in both["withheld"])
+    # The rows by task and over all trials are of the trials seen whole, not 11 wins of 20 pooled.
+    assert both["rows_withheld"] == "none" and (both["all"]["a"]["successes"], both["all"]["a"]["trials"]) == (8, 10)
+    assert [(r["a"]["successes"], r["a"]["trials"]) for r in both["tasks"]] == [(8, 10)]
     across = json.loads(run_compare(str(folder), str(folder), "--json", "--b-withheld", "wrist").stdout)
     assert across["withheld"] == [] and across["all"]["paired"] == {**across["all"]["paired"], "only_a": 5, "only_b": 0, "pairs": 10}
     assert (across["all"]["a"]["successes"], across["all"]["b"]["successes"]) == (8, 3) and "withhold" not in across["pair_fields"]
