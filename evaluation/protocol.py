@@ -3,7 +3,6 @@ which the paper follows; docs/design.md, "Facts the code relies on")."""
 
 from __future__ import annotations
 
-import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 
@@ -11,6 +10,7 @@ import numpy as np
 
 from cache_schemas.errors import G3VLAError
 from libero_sim.placements import BENCHMARK
+from libero_sim.seed_streams import stream
 
 IMAGE_SIZE = 256  # OffScreenRenderEnv camera_heights = camera_widths
 SEED = 7  # numpy and env.seed
@@ -73,8 +73,7 @@ def noise_seed(seed: int, suite: str, task_id: int, trial: int, request: int) ->
     rerun of a trial asks with the same seeds, so the same policy acts the same (the server's seeded
     noise is batch-invariant, docs/serving.md). It depends on neither the camera shift nor the
     withheld cameras, so twins differ only in what they vary, and two policies meet the same noise."""
-    entropy = [zlib.crc32(b"noise"), seed, zlib.crc32(suite.encode()), task_id, trial, request]
-    return int(np.random.SeedSequence(entropy).generate_state(1, np.uint64)[0] >> np.uint64(1))
+    return int(stream("noise", seed, suite, task_id, trial, request).generate_state(1, np.uint64)[0] >> np.uint64(1))
 
 
 def trial_specs(

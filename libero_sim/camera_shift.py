@@ -26,7 +26,6 @@ from __future__ import annotations
 import dataclasses
 import math
 import weakref
-import zlib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Annotated
@@ -36,6 +35,7 @@ from pydantic import Field
 
 from cache_schemas.errors import G3VLAError, read_json_file
 from cache_schemas.validation import parse, schema
+from libero_sim.seed_streams import stream
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
@@ -177,8 +177,7 @@ def check_bands(shift: CameraShift, where: str) -> CameraShift:
 def draw(seed: int, *parts: str | int) -> np.ndarray:
     """UNIT_DRAWS numbers in [-1, 1] from (seed, parts...): the same trial draws the same numbers at
     every level and in every process."""
-    entropy = [seed, *(zlib.crc32(p.encode()) if isinstance(p, str) else p for p in parts), zlib.crc32(b"camera")]
-    return np.random.default_rng(np.random.SeedSequence(entropy)).uniform(-1.0, 1.0, UNIT_DRAWS)
+    return np.random.default_rng(stream(seed, *parts, "camera")).uniform(-1.0, 1.0, UNIT_DRAWS)
 
 
 @dataclass(frozen=True)

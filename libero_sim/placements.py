@@ -40,7 +40,6 @@ import contextlib
 import copy
 import functools
 import math
-import zlib
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -51,6 +50,7 @@ from pydantic import Field
 
 from cache_schemas.errors import G3VLAError, read_json_file
 from cache_schemas.validation import parse, schema
+from libero_sim.seed_streams import stream
 
 if TYPE_CHECKING:
     from libero.libero.envs import OffScreenRenderEnv
@@ -193,8 +193,7 @@ def check_on_tasks(named: NamedPlacement, tasks: Sequence[tuple[str, int]], wher
 def trial_seed(seed: int, suite: str, task_id: int, trial: int) -> int:
     """The env seed of evaluation trial `trial`'s placement: its own stream ("eval" first), so it is
     the same on every run and machine, and never a recording's (recording_plan.placement_seed)."""
-    entropy = [zlib.crc32(b"eval"), seed, zlib.crc32(suite.encode()), task_id, trial]
-    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+    return int(stream("eval", seed, suite, task_id, trial).generate_state(1)[0])
 
 
 def objects_start(env: OffScreenRenderEnv | ControlEnv) -> dict[str, list[float]]:

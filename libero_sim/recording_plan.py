@@ -11,11 +11,8 @@ placement choices from libero_sim/placements.py).
 from __future__ import annotations
 
 import json
-import zlib
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass
-
-import numpy as np
 
 from cache_schemas.errors import DatasetError
 from libero_sim import simulator
@@ -24,6 +21,7 @@ from libero_sim.dataset_layout import MIN_EPISODE_FRAMES
 from libero_sim.episode_start import episode_schedule
 from libero_sim.placements import BENCHMARK, RECORDING_DEFAULT, NamedPlacement
 from libero_sim.scripted_policy import pick_place_goal
+from libero_sim.seed_streams import stream
 
 KEEP_SUCCESSFUL, KEEP_ALL = "successful", "all"
 KEEP_CHOICES = (KEEP_SUCCESSFUL, KEEP_ALL)
@@ -149,5 +147,4 @@ def scheduled_episodes(suites: Sequence[str], episodes: int, seed: int, placemen
 def placement_seed(seed: int, episode: Episode, attempt: int) -> int:
     """The env seed of a fresh placement: a function of the recording seed, the task, the slot and
     the attempt alone, so the episode is the same whichever worker records it."""
-    entropy = [seed, zlib.crc32(episode.suite.encode()), episode.task_id, episode.slot, attempt]
-    return int(np.random.SeedSequence(entropy).generate_state(1)[0])
+    return int(stream(seed, episode.suite, episode.task_id, episode.slot, attempt).generate_state(1)[0])
