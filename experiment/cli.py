@@ -4,6 +4,7 @@
                          [--trials-per-task N] [--seeds N] [--executor local|ray [--address auto]] [--num-gpus G]
                          [--parallel] [--quiet]
     g3vla-experiment report DIR [--json]
+    g3vla-experiment publish DIR [--records experiments/results]
     g3vla-experiment results RECORDS [--out docs/results.md] [--specs DIR]
 
 Every user error is one `error: ...` line and exit status 1, found before any step runs.
@@ -122,6 +123,24 @@ def report_cmd(out: Path, as_json: bool) -> None:
 
     summary = write_report(out)
     click.echo(json.dumps(summary, indent=2) if as_json else format_markdown(summary))
+
+
+@main.command("publish")
+@click.argument("out", type=click.Path(path_type=Path, file_okay=False, exists=True), metavar="DIR")
+@click.option(
+    "--records",
+    type=click.Path(path_type=Path, file_okay=False),
+    default=Path("experiments/results"),
+    show_default=True,
+    help="The committed records folder; DIR's records go into RECORDS/<experiment>/<variant>-seed<k>/.",
+)
+@exit_on_user_error
+def publish_cmd(out: Path, records: Path) -> None:
+    """Copy each finished evaluation's trial records and its training's metrics from the experiment folder DIR into RECORDS."""
+    from experiment.publish import publish
+
+    for folder in publish(out, records):
+        click.echo(str(folder))
 
 
 @main.command("results")

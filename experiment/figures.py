@@ -1,6 +1,6 @@
 """The experiment's figures (matplotlib, Agg): the ablation in the shape of the paper's figure (one
 bar per variant with its 95% Wilson interval and one point per training seed, dashed lines at the
-baseline's and the full model's rates), the training loss of every run, success against training step when checkpoints were
+baseline's and the full model's rates), the training action loss of every run, success against training step when checkpoints were
 evaluated, and success against camera shift when policies were evaluated under several."""
 
 from __future__ import annotations
@@ -36,27 +36,26 @@ def ablation_figure(summary: dict[str, Any], path: Path) -> Path:
     return save(fig, path)
 
 
-def loss_figure(summary: dict[str, Any], out: Path, path: Path) -> Path | None:
-    """Total loss against step of every run, one colour per variant; None when no run logged any."""
-    from trainer.metrics import read_metrics
-
+def loss_figure(title: str, runs: dict[str, list[list[dict[str, Any]]]], path: Path) -> Path | None:
+    """Action loss against step of every run (each variant's runs, one per seed, as trainer/metrics.py
+    records them), one colour per variant; None when no run logged any. The action loss, not the
+    total: the total adds the distillation term only some variants have."""
     plt = pyplot()
     fig, ax = plt.subplots(figsize=(7, 4.2))
     drawn = False
-    for i, variant in enumerate(summary["variants"]):
-        for run in variant["training"]:
-            records = read_metrics(out / run["run"] / "metrics.jsonl")
-            if records:
-                label = variant["name"] if run is variant["training"][0] else None
-                ax.plot([r["step"] for r in records], [r["loss"] for r in records], color=f"C{i}", linewidth=1, label=label)
-                drawn = True
+    for i, (variant, records_per_run) in enumerate(runs.items()):
+        for k, records in enumerate(r for r in records_per_run if r):
+            ax.plot(
+                [r["step"] for r in records], [r["loss_act"] for r in records], color=f"C{i}", linewidth=1, label=None if k else variant
+            )
+            drawn = True
     if not drawn:
         plt.close(fig)
         return None
     ax.set_yscale("log")
     ax.set_xlabel("step")
-    ax.set_ylabel("loss (lambda_act L_act + lambda_distill L_distill)")
-    ax.set_title(f"{summary['experiment']}: training loss")
+    ax.set_ylabel("action loss (flow matching), one line per seed")
+    ax.set_title(f"{title}: training action loss")
     ax.legend(fontsize=8)
     return save(fig, path)
 

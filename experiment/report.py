@@ -30,7 +30,7 @@ def write_report(out: Path) -> dict[str, Any]:
     if any(v["pooled"] for v in summary["variants"]):
         figures["ablation"] = ablation_figure(summary, out / ABLATION).name
     for name, made in (
-        ("losses", loss_figure(summary, out, out / LOSSES)),
+        ("losses", loss_figure(summary["experiment"], _metrics(summary, out), out / LOSSES)),
         ("success_vs_step", success_vs_step_figure(summary, out / SUCCESS_VS_STEP)),
         ("camera_shift", camera_shift_figure(summary, out / CAMERA_SHIFT)),
     ):
@@ -40,6 +40,13 @@ def write_report(out: Path) -> dict[str, Any]:
     write_json_atomic(out / RESULTS_JSON, summary)
     (out / RESULTS_MD).write_text(format_markdown(summary))
     return summary
+
+
+def _metrics(summary: dict[str, Any], out: Path) -> dict[str, list[list[dict[str, Any]]]]:
+    """Each variant's training runs' metrics, one list per seed."""
+    from trainer.metrics import read_metrics
+
+    return {v["name"]: [read_metrics(out / t["run"] / "metrics.jsonl") for t in v["training"]] for v in summary["variants"]}
 
 
 def interval(ci: list[float]) -> str:
@@ -110,7 +117,7 @@ def format_markdown(summary: dict[str, Any]) -> str:
         lines += _shift_table(summary)
     for name, title in (
         ("ablation", "Ablation"),
-        ("losses", "Training loss"),
+        ("losses", "Training action loss"),
         ("success_vs_step", "Success during training"),
         ("camera_shift", "Success against camera shift"),
     ):

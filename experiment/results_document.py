@@ -3,7 +3,8 @@
 
 The records folder holds one folder per experiment, named as its spec (`experiments/<name>.json`),
 with one `g3vla-eval` output folder per variant and training seed (`<variant>-seed<k>/`:
-results.jsonl, run.json), and folders of the scripted policy's episode lines
+results.jsonl, run.json, and the training's metrics as training.jsonl; `g3vla-experiment publish`
+copies them from an experiment folder, experiment/publish.py), and folders of the scripted policy's episode lines
 (`python -m libero_sim.scripted_success`: a results.jsonl whose first line is the request). Every
 number comes from the statistics the reports share (evaluation/report.py for rates,
 evaluation/compare.py for paired and unpaired differences, evaluation/stats.py underneath), and
@@ -25,7 +26,8 @@ from evaluation.results import RESULTS, withheld
 from evaluation.seeds import SEED_FIELD, read_seeds
 from evaluation.stats import rate
 from evaluation.withhold import in_order, label
-from experiment.figures import ablation_figure, camera_shift_figure
+from experiment.figures import ablation_figure, camera_shift_figure, loss_figure
+from experiment.publish import TRAINING
 from experiment.report import difference_cell, interval, paired_cell, seeds_cell
 from experiment.spec import ExperimentSpec, Variant, load_spec
 from experiment.steps import canonical_json
@@ -183,6 +185,7 @@ def _experiment_section(experiment: RecordedExperiment, figures: Path, doc_folde
     for c, summary in compared:
         lines += _comparison_table(c, summary)
     lines += _withheld_table(experiment)
+    lines += _training_table(experiment, figures, doc_folder)
     return lines
 
 
@@ -248,7 +251,8 @@ def _missing(experiment: RecordedExperiment, trials: dict[str, list[dict[str, An
     ]
     if spec.evaluation.checkpoints:
         notes.append(f"the evaluations at checkpoints {_listed(spec.evaluation.checkpoints)} are not committed")
-    notes.append("training runs (loss curves, wall times) are not part of the records")
+    if untrained := [f"`{n}` seed {s}" for n, seeds in found.items() for s, folder in seeds.items() if not (folder / TRAINING).is_file()]:
+        notes.append(f"the training records ({TRAINING}: loss curves, step times) of {_listed(untrained)}")
     return ["Not in the records: " + "; ".join(notes) + ".", ""]
 
 
@@ -353,6 +357,32 @@ def _withheld_table(experiment: RecordedExperiment) -> list[str]:
         *rows,
         "",
     ]
+
+
+def _training_table(experiment: RecordedExperiment, figures: Path, doc_folder: Path) -> list[str]:
+    """Per training run with its records: steps, step time, the final action loss; and the loss curves."""
+    from trainer.metrics import read_metrics, run_summary
+
+    runs = {
+        name: {s: read_metrics(f / TRAINING) for s, f in seeds.items() if (f / TRAINING).is_file()}
+        for name, seeds in experiment.folders.items()
+    }
+    rows = [(name, seed, run_summary(records)) for name, by_seed in runs.items() for seed, records in by_seed.items() if records]
+    if not rows:
+        return []
+    lines = [
+        "Training, from each run's logged steps (the step time is the median over the logged steps, on the machine that trained "
+        "it, beside whatever else ran there; steps x median leaves out start-up, checkpoints and pauses):",
+        "",
+        "| variant | seed | steps | step time (median) | steps x median | action loss, mean over the last 10% of steps |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, seed, r in rows:
+        median = "-" if r["median_step_s"] is None else f"{r['median_step_s']:.3f} s"
+        total = "-" if r["steps_times_median_s"] is None else f"{r['steps_times_median_s'] / 60:.1f} min"
+        lines.append(f"| `{name}` | {seed} | {r['steps']} | {median} | {total} | {r['final_action_loss']:.4f} |")
+    path = loss_figure(experiment.name, {n: list(by_seed.values()) for n, by_seed in runs.items()}, figures / f"{experiment.name}_loss.png")
+    return [*lines, "", f"![{experiment.name}: training action loss]({path.relative_to(doc_folder).as_posix()})", ""]
 
 
 def _figures(

@@ -166,6 +166,33 @@ def test_results_hold_every_variant_with_wilson_intervals(experiment) -> None:
 
 
 @pytest.mark.slow
+def test_publish_copies_each_finished_runs_records_and_never_loses_a_trial(experiment, tmp_path) -> None:
+    from experiment.index import read_index
+    from experiment.results_document import write_document
+
+    out, records = experiment.out, tmp_path / "experiments/results"
+    published = CliRunner().invoke(main, ["publish", str(out), "--records", str(records)])
+    assert published.exit_code == 0, published.output
+    runs = [f"{r['variant']}-seed{r['seed']}" for r in read_index(out)["runs"]]
+    assert published.output.split() == [str(records / "micro" / run) for run in runs]
+    for run in runs:
+        folder = records / "micro" / run
+        assert (folder / "results.jsonl").read_bytes() == (out / "evals" / run / "results.jsonl").read_bytes()
+        assert (folder / "run.json").read_bytes() == (out / "evals" / run / "run.json").read_bytes()
+        assert (folder / "training.jsonl").read_bytes() == (out / "runs" / run / "metrics.jsonl").read_bytes()
+    text = write_document(records, tmp_path / "results.md", specs=experiment.spec.parent)
+    assert f"| `full` | 0 | {TRAIN_STEPS} |" in text and "training records" not in text
+
+    # A trial the experiment folder lacks (an earlier evaluation's) is kept, not overwritten.
+    kept = records / "micro" / runs[0] / "results.jsonl"
+    before = kept.read_text() + json.dumps({**json.loads(kept.read_text().splitlines()[0]), "trial": 99}) + "\n"
+    kept.write_text(before)
+    again = CliRunner().invoke(main, ["publish", str(out), "--records", str(records)])
+    assert_one_line_error(again.exit_code, again.output, "holds 1 trial(s) that", "publishing would lose them")
+    assert kept.read_text() == before
+
+
+@pytest.mark.slow
 def test_a_sigkilled_experiment_resumes_where_it_was(experiment) -> None:
     from trainer.metrics import read_metrics
 

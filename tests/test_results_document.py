@@ -73,6 +73,23 @@ def test_withheld_trials_are_counted_against_the_withheld_count(tmp_path: Path, 
         assert note in text
 
 
+def test_a_runs_training_records_give_its_row_and_loss_curve(tmp_path: Path) -> None:
+    """100 steps logged every 10: 0.5 s a step but one 30 s pause (a checkpoint, a suspended
+    process), action loss 1.0 until the last logged step's 0.2. The row's step time is the median,
+    not the mean the pause would drag to 3.2 s; the final loss is over the last 10 steps alone."""
+    found = results_folder(tmp_path / "records/x/full-seed0", [trial_record(0, k, k < 2) for k in range(3)])
+    results_folder(tmp_path / "records/x/baseline-seed0", [trial_record(0, k, k < 1) for k in range(3)])
+    logged = [
+        {"step": s, "stage": 1, "loss": 1.0, "loss_act": 0.2 if s == 100 else 1.0, "step_time_s": 30.0 if s == 50 else 0.5}
+        for s in range(10, 101, 10)
+    ]
+    (found / "training.jsonl").write_text("".join(json.dumps(r) + "\n" for r in logged))
+    text = write_document(tmp_path / "records", tmp_path / "results.md")
+    assert "| `full` | 0 | 100 | 0.500 s | 0.8 min | 0.2000 |" in text
+    assert "| `baseline` | 0 |" not in text.split("Training, from", 1)[1]  # no training records: no row
+    assert (tmp_path / "results/x_loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
 def test_a_folder_without_records_is_one_error_line(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     result = CliRunner().invoke(main, ["results", str(tmp_path / "empty"), "--out", str(tmp_path / "results.md")])

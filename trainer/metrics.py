@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import statistics
 from pathlib import Path
 
 
@@ -57,3 +58,20 @@ def plot_losses(records: list[dict], path: Path, title: str = "") -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def run_summary(records: list[dict], tail: float = 0.1) -> dict:
+    """What a table says of a run: its steps, the median step time of the logged steps (each record's
+    `step_time_s` is the time of that one step), their product (the training's time without start-up,
+    checkpoints and pauses, which a resumed run's wall time would mix in), and the mean action loss
+    over the last `tail` of the steps (one logged step's loss is noisy)."""
+    steps = records[-1]["step"]
+    times = [r["step_time_s"] for r in records if "step_time_s" in r]
+    median = statistics.median(times) if times else None
+    last = [r["loss_act"] for r in records if r["step"] > steps * (1 - tail)]
+    return {
+        "steps": steps,
+        "median_step_s": median,
+        "steps_times_median_s": None if median is None else steps * median,
+        "final_action_loss": statistics.fmean(last),
+    }

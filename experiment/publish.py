@@ -1,0 +1,63 @@
+"""`g3vla-experiment publish DIR`: copy an experiment folder's finished records into the committed
+records folder (experiments/results/<experiment>/<variant>-seed<k>/), where the results document
+reads them. A checkout may lose runs/; these few files are what the figures are made from.
+
+Per training run whose final evaluation is done: the evaluation's results.jsonl and run.json, and
+the training's metrics.jsonl as training.jsonl (its losses and step times: the loss curves and the
+training-time table). Checkpoint evaluations and videos stay behind. A folder already published is
+replaced only by records that hold every trial it holds, so a shorter rerun cannot lose trials.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+
+from cache_schemas.errors import G3VLAError
+from evaluation.results import RESULTS, finished_keys
+from experiment.index import read_index
+from experiment.steps import is_done
+
+RUN_FILE = "run.json"
+TRAINING = "training.jsonl"  # the training's metrics.jsonl (trainer/metrics.py)
+
+
+def publish(out: Path, records: Path) -> list[Path]:
+    """Copy each finished (variant, seed)'s records; return the folders written, in the plan's order."""
+    out, records = Path(out), Path(records)
+    index = read_index(out)
+    written = []
+    for run in index["runs"]:
+        (final,) = [ev for ev in run["evals"] if ev["checkpoint"] is None]
+        evaluation, training = out / final["folder"], out / run["train"]
+        if not is_done(evaluation):
+            continue
+        folder = records / index["experiment"] / f"{run['variant']}-seed{run['seed']}"
+        _check_keeps_every_trial(folder, evaluation)
+        sources = {RESULTS: evaluation / RESULTS, RUN_FILE: evaluation / RUN_FILE}
+        if is_done(training):
+            sources[TRAINING] = training / "metrics.jsonl"
+        _copy(sources, folder)
+        written.append(folder)
+    return written
+
+
+def _check_keeps_every_trial(folder: Path, evaluation: Path) -> None:
+    if not (folder / RESULTS).is_file():
+        return
+    lost = finished_keys(folder) - finished_keys(evaluation)
+    if lost:
+        raise G3VLAError(
+            f"{folder} holds {len(lost)} trial(s) that {evaluation} lacks; publishing would lose them "
+            "(move the folder away first if that is meant)"
+        )
+
+
+def _copy(sources: dict[str, Path], folder: Path) -> None:
+    """Each file through a temporary name and an atomic rename, so a reader sees old or new, never half."""
+    folder.mkdir(parents=True, exist_ok=True)
+    for name, source in sources.items():
+        tmp = folder / f".{name}.tmp"
+        shutil.copyfile(source, tmp)
+        os.replace(tmp, folder / name)
