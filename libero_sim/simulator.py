@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import importlib.metadata
 import importlib.util
 import os
@@ -57,7 +58,9 @@ def _write_libero_config() -> None:
 
     LIBERO reads (and on first import creates, prompting when run on a terminal) a config.yaml with
     its data paths. One we rewrite on every run never goes stale when the venv moves and never
-    touches the user's ~/.libero. It has no "assets" entry: LIBERO finds meshes through
+    touches the user's ~/.libero. Its folder is named by the install it describes, so two checkouts
+    on one machine (an experiment beside a clean clone's tests) never read each other's paths, which
+    vanish with the other venv. It has no "assets" entry: LIBERO finds meshes through
     get_assets_path() instead, which `_libero()` points at `assets_dir()`.
     """
     package = importlib.util.find_spec("libero.libero")  # imports only the empty top-level `libero`
@@ -73,7 +76,7 @@ def _write_libero_config() -> None:
         "datasets": str(benchmark_root.parent / "datasets"),
     }
     cache = Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache")
-    folder = cache / "g3vla" / "libero_config"
+    folder = cache / "g3vla" / "libero_config" / hashlib.sha256(str(benchmark_root).encode()).hexdigest()[:16]
     folder.mkdir(parents=True, exist_ok=True)
     tmp = folder / f"config.yaml.{os.getpid()}"
     tmp.write_text(yaml.safe_dump(config))
