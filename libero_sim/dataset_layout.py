@@ -31,6 +31,7 @@ from cache_schemas.profiles import (
 from libero_sim import simulator
 
 if TYPE_CHECKING:
+    from lerobot.configs.video import DepthEncoderConfig
     from lerobot.datasets import LeRobotDataset
 
 FPS = simulator.CONTROL_FREQ_HZ  # one frame per control step
@@ -77,22 +78,31 @@ def dataset_frame(frames: dict[str, simulator.CameraFrame], state: np.ndarray, a
     return frame
 
 
+def quiet_encoders() -> DepthEncoderConfig:
+    """FFmpeg, x265 and SVT-AV1 report every file they encode or remux on stderr, burying the
+    progress bars: errors only from here on, and the depth encoder's config that says so to x265.
+    Both FFmpeg levels: PyAV's callback filters by its own, and LeRobot restores FFmpeg's default
+    callback after each encode, which then prints at FFmpeg's level (INFO unless set)."""
+    import av.logging
+    from lerobot.configs.video import DepthEncoderConfig
+
+    av.logging.set_level(av.logging.ERROR)
+    av.logging.set_libav_level(av.logging.ERROR)
+    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
+    depth_encoder = DepthEncoderConfig()
+    depth_encoder.extra_options["x265-params"] += ":log-level=error"
+    return depth_encoder
+
+
 @contextlib.contextmanager
 def partial_dataset(root: Path, repo_id: str, size: int) -> Iterator[LeRobotDataset]:
     """A LeRobot dataset written under `<root>.partial` and renamed to `root` once finalized, so an
     interrupted recording never leaves a folder that looks finished."""
-    import av.logging
     from datasets import disable_progress_bars
-    from lerobot.configs.video import DepthEncoderConfig
     from lerobot.datasets import LeRobotDataset
 
-    # FFmpeg, x265 and SVT-AV1 report every encoded file on stderr, and Hugging Face datasets draws
-    # a bar for every episode it writes, burying the progress bars.
-    av.logging.set_level(av.logging.ERROR)
-    disable_progress_bars()
-    os.environ.setdefault("SVT_LOG", "1")  # SVT-AV1: errors only
-    depth_encoder = DepthEncoderConfig()
-    depth_encoder.extra_options["x265-params"] += ":log-level=error"
+    depth_encoder = quiet_encoders()
+    disable_progress_bars()  # Hugging Face datasets draws a bar for every episode it writes
     root = Path(root)
     if root.exists():
         raise DatasetError(f"{root} exists; a dataset is only written to a new folder (delete it or choose another)")

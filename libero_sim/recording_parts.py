@@ -21,7 +21,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 
 from cache_schemas.errors import DatasetError
-from libero_sim.dataset_layout import partial_dataset
+from libero_sim.dataset_layout import partial_dataset, quiet_encoders
 from libero_sim.recording_plan import Episode, Recording
 
 RECORDING_FILE = "meta/g3vla_recording.json"  # beside LeRobot's metadata; LeRobot never reads it
@@ -117,12 +117,10 @@ def merge_parts(root: Path, parts: Path, recording: Recording, results: list[Epi
 def quiet_lerobot() -> Iterator[None]:
     """aggregate_datasets logs at INFO and draws a tqdm bar of its own for every step of the merge
     (the recorder's bar already counted the episodes); FFmpeg reports every remux."""
-    import av.logging
-
     logger = logging.getLogger("lerobot")
     level = logger.level
     logger.setLevel(logging.WARNING)
-    av.logging.set_level(av.logging.ERROR)
+    quiet_encoders()
     try:
         with contextlib.redirect_stderr(io.StringIO()):
             yield

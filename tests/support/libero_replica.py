@@ -12,7 +12,6 @@ one test that needs ground-truth targets.
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -44,10 +43,9 @@ def write_replica(
 ) -> Path:
     """A replica of `layout` at `root` from a recorder-layout `recording` (every episode, or its
     first `frames_per_episode` frames; `task` replaces the instruction, for bad-input tests)."""
-    import av.logging
-    from lerobot.configs.video import DepthEncoderConfig
     from lerobot.datasets import LeRobotDataset
 
+    from libero_sim.dataset_layout import quiet_encoders
     from pipeline.datasets import resolve_dataset
     from pipeline.sources.lerobot_source import LeRobotSource
 
@@ -70,10 +68,7 @@ def write_replica(
     features[keys["state"]] = {"dtype": "float32", "shape": (8,), "names": None}
     features[keys["action"]] = {"dtype": "float32", "shape": (7,), "names": None}
 
-    av.logging.set_level(av.logging.ERROR)
-    os.environ.setdefault("SVT_LOG", "1")
-    depth_encoder = DepthEncoderConfig()
-    depth_encoder.extra_options["x265-params"] += ":log-level=error"
+    depth_encoder = quiet_encoders()
     out = LeRobotDataset.create(
         f"replica/{layout}", source.fps, features, root=root, use_videos=True, video_backend="pyav", depth_encoder=depth_encoder
     )
