@@ -102,4 +102,4 @@ def test_the_readme_table_is_the_documents() -> None:
     rows = [line for line in readme.splitlines() if line.startswith("|")]
     document = (REPO / "docs/results.md").read_text().splitlines()
     assert len(rows) > 3 and all(row in document for row in rows), "README's results table is not docs/results.md's: copy it from there"
-    assert "](docs/results/libero_viewpoint_small_camera_shift.png)" in readme
+    assert "](docs/results/libero_object_wide_success.png)" in readme
