@@ -22,9 +22,10 @@ from typing import Any
 from cache_schemas.errors import G3VLAError
 from evaluation import report as eval_report
 from evaluation.compare import compare
-from evaluation.results import RESULTS, withheld
+from evaluation.results import RESULTS, read_trials, withheld
 from evaluation.seeds import SEED_FIELD, read_seeds
 from evaluation.stats import rate
+from evaluation.wall_time import wall_time
 from evaluation.withhold import in_order, label
 from experiment.figures import ablation_figure, camera_shift_figure, loss_figure
 from experiment.publish import TRAINING
@@ -185,6 +186,7 @@ def _experiment_section(experiment: RecordedExperiment, figures: Path, doc_folde
     for c, summary in compared:
         lines += _comparison_table(c, summary)
     lines += _withheld_table(experiment)
+    lines += _evaluation_time_table(experiment)
     lines += _training_table(experiment, figures, doc_folder)
     return lines
 
@@ -357,6 +359,41 @@ def _withheld_table(experiment: RecordedExperiment) -> list[str]:
         *rows,
         "",
     ]
+
+
+def _evaluation_time_table(experiment: RecordedExperiment) -> list[str]:
+    """Per evaluation: its trials, the clock time they ran, and where the trials' time went."""
+    rows = []
+    for name, seeds in experiment.folders.items():
+        for seed, folder in seeds.items():
+            t = wall_time(read_trials(folder).records)
+            if t is None:
+                continue
+            shares = t["shares"]
+            rows.append(
+                f"| `{name}` | {seed} | {t['trials']} | {t['running_s'] / 60:.1f} min | {t['trial_s'] / t['trials']:.1f} s "
+                f"| {_number(t['overlap'])} | {_share(shares, 'env_step')} | {_share(shares, 'request')} | {_share(shares, 'reset')} |"
+            )
+    if not rows:
+        return []
+    return [
+        "Evaluation time, from the trial records (running: the clock time at least one trial ran, so a pause before a resumption "
+        "is left out; busy clients: trial seconds per running second; the shares are of the trials' own seconds, on the machine "
+        "that ran them, beside whatever else ran there):",
+        "",
+        "| variant | seed | trials | running | per trial (mean) | busy clients | simulator steps | policy requests | resets |",
+        "|---|---|---|---|---|---|---|---|---|",
+        *rows,
+        "",
+    ]
+
+
+def _number(x: float | None) -> str:
+    return "-" if x is None else f"{x:.2f}"
+
+
+def _share(shares: dict[str, float], part: str) -> str:
+    return f"{shares[part]:.0%}" if part in shares else "-"
 
 
 def _training_table(experiment: RecordedExperiment, figures: Path, doc_folder: Path) -> list[str]:

@@ -90,6 +90,23 @@ def test_a_runs_training_records_give_its_row_and_loss_curve(tmp_path: Path) -> 
     assert (tmp_path / "results/x_loss.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_an_evaluations_time_is_the_clock_time_its_trials_ran(tmp_path: Path) -> None:
+    """Two clients: trials 0 and 1 at once (0-10 s and 5-15 s), then a 1,000 s pause (an
+    interrupted run) before trial 2 resumes alone (1,015-1,035 s). Running: 15 + 20 = 35 s, not
+    the 1,035 s span nor the 40 s the trials sum to; the simulator's share is of those 40 s."""
+    starts, walls = (0.0, 5.0, 1015.0), (10.0, 10.0, 20.0)
+    records = [
+        {**trial_record(0, k, True), "started_at": 1e9 + t0, "wall_s": w, "timing": {"env_step": w / 2, "request": w / 4, "reset": 2.0}}
+        for k, (t0, w) in enumerate(zip(starts, walls, strict=True))
+    ]
+    results_folder(tmp_path / "records/x/full-seed0", records)
+    results_folder(tmp_path / "records/x/baseline-seed0", [trial_record(0, k, False) for k in range(3)])  # no times: no row
+    text = write_document(tmp_path / "records", tmp_path / "results.md")
+    table = text.split("Evaluation time, from", 1)[1]
+    assert "| `full` | 0 | 3 | 0.6 min | 13.3 s | 1.14 | 50% | 25% | 15% |" in table
+    assert "| `baseline` |" not in table
+
+
 def test_a_folder_without_records_is_one_error_line(tmp_path: Path) -> None:
     (tmp_path / "empty").mkdir()
     result = CliRunner().invoke(main, ["results", str(tmp_path / "empty"), "--out", str(tmp_path / "results.md")])
