@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 from pathlib import Path
 from typing import Any
 
@@ -22,6 +23,11 @@ from experiment.variants import is_baseline
 
 INDEX = "steps.json"
 RUNS, EVALS = "runs", "evals"
+RUN_LABEL = re.compile(r"^(?P<variant>.+)-seed(?P<seed>\d+)$")  # <variant>-seed<k>; a checkpoint's evaluation adds -step<N>
+
+
+def run_label(variant: str, seed: int) -> str:
+    return f"{variant}-seed{seed}"
 
 
 def write_index(plan: Plan, out: Path) -> None:
@@ -51,7 +57,7 @@ def write_index(plan: Plan, out: Path) -> None:
         },
     )
     for run in runs:
-        label = f"{run['variant']}-seed{run['seed']}"
+        label = run_label(run["variant"], run["seed"])
         link(out / RUNS / label, run["train"])
         for ev in run["evals"]:
             link(out / EVALS / (label if ev["checkpoint"] is None else f"{label}-step{ev['checkpoint']}"), ev["folder"])
@@ -62,6 +68,17 @@ def baselines(plan: Plan) -> dict[str, str | None]:
     data = {r.variant: r.data for r in plan.runs}
     base = {data[v.name]: v.name for v in plan.spec.variants if is_baseline(v)}
     return {v.name: base.get(data[v.name]) for v in plan.spec.variants}
+
+
+def linked_runs(out: Path) -> list[tuple[str, int, Path, Path]]:
+    """(variant, seed, training folder, final evaluation folder) of every run any `run` of this
+    folder planned, whatever the latest plan's --variants and --seeds: the links outlive the index."""
+    found = []
+    for evaluation in sorted((Path(out) / EVALS).glob("*")):
+        training = Path(out) / RUNS / evaluation.name
+        if (m := RUN_LABEL.match(evaluation.name)) and training.is_symlink():
+            found.append((m["variant"], int(m["seed"]), training.resolve(), evaluation.resolve()))
+    return found
 
 
 def read_index(out: Path) -> dict[str, Any]:

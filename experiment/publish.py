@@ -2,7 +2,8 @@
 records folder (experiments/results/<experiment>/<variant>-seed<k>/), where the results document
 reads them. A checkout may lose runs/; these few files are what the figures are made from.
 
-Per training run whose final evaluation is done: the evaluation's results.jsonl and run.json, and
+Per training run whose final evaluation is done, of any `run` of the folder (an earlier one with
+other --variants or --seeds too: experiment/index.py linked_runs): the evaluation's results.jsonl and run.json, and
 the training's metrics.jsonl as training.jsonl (its losses and step times: the loss curves and the
 training-time table). Checkpoint evaluations and videos stay behind. A folder already published is
 replaced only by records that hold every trial it holds, so a shorter rerun cannot lose trials.
@@ -16,7 +17,7 @@ from pathlib import Path
 
 from cache_schemas.errors import G3VLAError
 from evaluation.results import RESULTS, finished_keys
-from experiment.index import read_index
+from experiment.index import linked_runs, read_index, run_label
 from experiment.steps import is_done
 
 RUN_FILE = "run.json"
@@ -24,16 +25,14 @@ TRAINING = "training.jsonl"  # the training's metrics.jsonl (trainer/metrics.py)
 
 
 def publish(out: Path, records: Path) -> list[Path]:
-    """Copy each finished (variant, seed)'s records; return the folders written, in the plan's order."""
+    """Copy each finished (variant, seed)'s records; return the folders written, by variant and seed."""
     out, records = Path(out), Path(records)
-    index = read_index(out)
+    experiment = read_index(out)["experiment"]
     written = []
-    for run in index["runs"]:
-        (final,) = [ev for ev in run["evals"] if ev["checkpoint"] is None]
-        evaluation, training = out / final["folder"], out / run["train"]
+    for variant, seed, training, evaluation in linked_runs(out):
         if not is_done(evaluation):
             continue
-        folder = records / index["experiment"] / f"{run['variant']}-seed{run['seed']}"
+        folder = records / experiment / run_label(variant, seed)
         _check_keeps_every_trial(folder, evaluation)
         sources = {RESULTS: evaluation / RESULTS, RUN_FILE: evaluation / RUN_FILE}
         if is_done(training):

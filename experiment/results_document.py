@@ -14,7 +14,6 @@ regenerates it and compares."""
 from __future__ import annotations
 
 import json
-import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,13 +27,13 @@ from evaluation.stats import rate
 from evaluation.wall_time import wall_time
 from evaluation.withhold import in_order, label
 from experiment.figures import ablation_figure, camera_shift_figure, loss_figure
+from experiment.index import RUN_LABEL
 from experiment.publish import TRAINING
 from experiment.report import difference_cell, interval, paired_cell, seeds_cell
 from experiment.spec import ExperimentSpec, Variant, load_spec
 from experiment.steps import canonical_json
 from experiment.variants import is_baseline, variant_cache
 
-SEED_FOLDER = re.compile(r"^(?P<variant>.+)-seed(?P<seed>\d+)$")
 COMMAND = "g3vla-experiment results"
 
 
@@ -89,7 +88,7 @@ def read_records(records: Path, specs: Path) -> tuple[list[RecordedExperiment], 
             continue
         found: dict[str, dict[int, Path]] = {}
         for sub in sorted(p for p in folder.iterdir() if p.is_dir()):
-            if (m := SEED_FOLDER.match(sub.name)) and (sub / RESULTS).is_file():
+            if (m := RUN_LABEL.match(sub.name)) and (sub / RESULTS).is_file():
                 found.setdefault(m["variant"], {})[int(m["seed"])] = sub
         if found:
             spec_file = specs / f"{folder.name}.json"

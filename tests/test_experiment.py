@@ -167,13 +167,23 @@ def test_results_hold_every_variant_with_wilson_intervals(experiment) -> None:
 
 @pytest.mark.slow
 def test_publish_copies_each_finished_runs_records_and_never_loses_a_trial(experiment, tmp_path) -> None:
-    from experiment.index import read_index
+    """Every finished run is published, also after a later `run --variants baseline` whose plan
+    (steps.json) no longer names full."""
+    from experiment.index import INDEX, read_index, write_index
+    from experiment.plan import plan_experiment
     from experiment.results_document import write_document
+    from experiment.spec import load_spec, with_overrides
 
     out, records = experiment.out, tmp_path / "experiments/results"
-    published = CliRunner().invoke(main, ["publish", str(out), "--records", str(records)])
+    runs = sorted(f"{r['variant']}-seed{r['seed']}" for r in read_index(out)["runs"])
+    whole_plan = (out / INDEX).read_bytes()
+    try:
+        write_index(plan_experiment(with_overrides(load_spec(experiment.spec), variants="baseline"), out), out)
+        assert [r["variant"] for r in read_index(out)["runs"]] == ["baseline"]
+        published = CliRunner().invoke(main, ["publish", str(out), "--records", str(records)])
+    finally:
+        (out / INDEX).write_bytes(whole_plan)
     assert published.exit_code == 0, published.output
-    runs = [f"{r['variant']}-seed{r['seed']}" for r in read_index(out)["runs"]]
     assert published.output.split() == [str(records / "micro" / run) for run in runs]
     for run in runs:
         folder = records / "micro" / run
