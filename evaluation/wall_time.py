@@ -8,16 +8,13 @@ from __future__ import annotations
 
 from typing import Any
 
-# The parts of a trial's `timing` (evaluation/trial.py Timing) a reader compares; `policy` is the
-# server's own share, inside `request`.
-PARTS = ("env_step", "request", "policy", "reset", "video")
+# The parts of a trial's `timing` (evaluation/trial.py Timing) the results document reports.
+PARTS = ("env_step", "request", "reset")
 
 
-def running_s(records: list[dict[str, Any]]) -> float | None:
-    """Seconds during which at least one of `records` ran; None for no records."""
+def running_s(records: list[dict[str, Any]]) -> float:
+    """Seconds during which at least one of `records` (at least one) ran."""
     spans = sorted((r["started_at"], r["started_at"] + r["wall_s"]) for r in records)
-    if not spans:
-        return None
     total, (start, end) = 0.0, spans[0]
     for s, e in spans[1:]:
         if s > end:
