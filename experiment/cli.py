@@ -1,7 +1,7 @@
 """`g3vla-experiment`: run an experiment spec, or report an experiment folder.
 
     g3vla-experiment run SPEC.json --out DIR [--variants full,baseline,...] [--tasks SUITE:ID,...]
-                         [--trials-per-task N] [--seeds N] [--executor local|ray [--address auto]] [--num-gpus G]
+                         [--trials-per-task N] [--seeds N | --seed K ...] [--executor local|ray [--address auto]] [--num-gpus G]
                          [--parallel] [--quiet]
     g3vla-experiment report DIR [--json]
     g3vla-experiment publish DIR [--records experiments/results]
@@ -21,7 +21,7 @@ from typing import Any
 
 import click
 
-from cache_schemas.errors import OneLineGroup, exit_on_user_error
+from cache_schemas.errors import G3VLAError, OneLineGroup, exit_on_user_error
 
 
 @click.group(cls=OneLineGroup)
@@ -46,6 +46,13 @@ def _interrupt(signum: int, frame: object) -> None:
 @click.option("--trials-per-task", type=int, default=None, help="Evaluation trials per task (default: the spec's).")
 @click.option("--seeds", type=int, default=None, help="Seeds 0..N-1 of every variant (default: the spec's).")
 @click.option(
+    "--seed",
+    "seed_list",
+    type=int,
+    multiple=True,
+    help="Only seed K of every variant (repeatable), in place of --seeds: e.g. the seeds a lost folder still lacks.",
+)
+@click.option(
     "--executor",
     type=click.Choice(["local", "ray"]),
     default="local",
@@ -66,6 +73,7 @@ def run(
     tasks: str | None,
     trials_per_task: int | None,
     seeds: int | None,
+    seed_list: tuple[int, ...],
     executor: str,
     address: str | None,
     num_gpus: float,
@@ -82,8 +90,11 @@ def run(
 
     # SIGTERM unwinds like Ctrl-C: the step in progress stops its server and client processes.
     signal.signal(signal.SIGTERM, _interrupt)
+    if seeds is not None and seed_list:
+        raise G3VLAError("give --seeds N or --seed K, not both")
     out = out.resolve()
-    spec = with_overrides(load_spec(spec_file), variants=variants, tasks=tasks, trials_per_task=trials_per_task, seeds=seeds)
+    chosen_seeds = seed_list or seeds
+    spec = with_overrides(load_spec(spec_file), variants=variants, tasks=tasks, trials_per_task=trials_per_task, seeds=chosen_seeds)
     plan = plan_experiment(spec, out)
     out.mkdir(parents=True, exist_ok=True)
     write_index(plan, out)

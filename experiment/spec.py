@@ -192,7 +192,7 @@ def with_overrides(
     variants: str | None = None,
     tasks: str | None = None,
     trials_per_task: int | None = None,
-    seeds: int | None = None,
+    seeds: int | tuple[int, ...] | None = None,
 ) -> ExperimentSpec:
     """The spec as the command line changes it; `--tasks` changes the recorded tasks too."""
     if variants is not None:
@@ -218,7 +218,10 @@ def with_overrides(
         trials = parse(Positive, trials_per_task, "--trials-per-task")
         spec = dataclasses.replace(spec, evaluation=dataclasses.replace(spec.evaluation, trials_per_task=trials))
     if seeds is not None:
-        spec = dataclasses.replace(spec, seeds=parse(Indices, seeds, "--seeds"))
+        # A count N is seeds 0..N-1; a tuple (from --seed) is those seeds.
+        flag = "--seeds" if isinstance(seeds, int) else "--seed"
+        spec = dataclasses.replace(spec, seeds=parse(Indices, seeds, flag))
+        check_seeds(spec.seeds, flag)
     return spec
 
 

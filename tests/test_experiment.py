@@ -389,6 +389,24 @@ def test_variants_override_keeps_checkpoint_evaluations_only_for_variants_still_
     assert with_overrides(spec, variants="full,no_ray").evaluation.checkpoint_variants == ("full",)
 
 
+def test_seed_flags_plan_only_the_seeds_named_with_the_same_steps(libero_loaded, tmp_path) -> None:
+    """`--seed 2` (e.g. the seed a lost folder still lacks) plans seed 2 alone, as the very step
+    `--seeds 3` plans for it, so either command resumes the other's training."""
+    from experiment.plan import plan_experiment
+    from experiment.spec import load_spec, with_overrides
+
+    spec = load_spec(REPO / "experiments/libero_object_wide.json")
+
+    def train_keys(seeds: int | tuple[int, ...]) -> set[str]:
+        plan = plan_experiment(with_overrides(spec, variants="baseline", seeds=seeds), tmp_path)
+        return {step.key for step in plan.steps.values() if step.kind == "train"}
+
+    trains = {label: train_keys(seeds) for label, seeds in (("count", 3), ("one", (2,)), ("two", (1, 2)))}
+    assert len(trains["count"]) == 3 and len(trains["one"]) == 1 and len(trains["two"]) == 2
+    assert trains["one"] < trains["two"] < trains["count"]
+    assert with_overrides(spec, seeds=(2, 1)).seeds == (2, 1)
+
+
 COMMITTED_SPECS = sorted(p for p in (REPO / "experiments").glob("*.json") if "variants" in json.loads(p.read_text()))
 
 
@@ -653,6 +671,8 @@ def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
         ),
         ({"variants": ["full", "baseline", "full"]}, [], ["a variant is named twice"]),
         ({"seeds": [0, 0]}, [], ["seeds: give distinct seeds"]),
+        ({}, ["--seed", "1", "--seed", "1"], ["--seed: give distinct seeds"]),
+        ({}, ["--seeds", "2", "--seed", "1"], ["give --seeds N or --seed K, not both"]),
         ({"evaluation": {"camera_shifts": ["none", "small", "none"]}}, [], ["evaluation.camera_shifts: give distinct shifts"]),
         ({"evaluation": {"withhold": ["wrist", "agentview", "wrist"]}}, [], ["evaluation.withhold: give distinct conditions"]),
     ],
@@ -668,6 +688,8 @@ def test_a_step_folder_holding_another_step_is_refused(tmp_path) -> None:
         "recorded-task-twice",
         "variant-twice",
         "seed-twice",
+        "seed-flag-twice",
+        "seeds-and-seed",
         "camera-shift-twice",
         "withheld-camera-twice",
     ],
