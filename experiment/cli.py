@@ -2,7 +2,7 @@
 
     g3vla-experiment run SPEC.json --out DIR [--variants full,baseline,...] [--tasks SUITE:ID,...]
                          [--trials-per-task N] [--seeds N | --seed K ...] [--executor local|ray [--address auto]] [--num-gpus G]
-                         [--parallel] [--quiet]
+                         [--parallel] [--quiet] [--publish RECORDS]
     g3vla-experiment report DIR [--json]
     g3vla-experiment publish DIR [--records experiments/results]
     g3vla-experiment results RECORDS [--out docs/results.md] [--specs DIR]
@@ -65,6 +65,13 @@ def _interrupt(signum: int, frame: object) -> None:
     "--parallel", is_flag=True, help="Run steps side by side (an evaluation while the next variant trains) on a machine with few cores too."
 )
 @click.option("--quiet", is_flag=True, help="No progress bars inside the steps (the step lines stay).")
+@click.option(
+    "--publish",
+    "records",
+    type=click.Path(path_type=Path, file_okay=False),
+    default=None,
+    help="As each evaluation finishes, copy the finished records into this folder, as `publish` does (e.g. experiments/results).",
+)
 @exit_on_user_error
 def run(
     spec_file: Path,
@@ -79,6 +86,7 @@ def run(
     num_gpus: float,
     parallel: bool,
     quiet: bool,
+    records: Path | None,
 ) -> None:
     """Run (or resume) every step of the experiment, then write DIR/results.md, results.json and ablation.png."""
     from experiment.context import Context
@@ -92,7 +100,7 @@ def run(
     signal.signal(signal.SIGTERM, _interrupt)
     if seeds is not None and seed_list:
         raise G3VLAError("give --seeds N or --seed K, not both")
-    out = out.resolve()
+    out, records = out.resolve(), records and records.resolve()
     chosen_seeds = seed_list or seeds
     spec = with_overrides(load_spec(spec_file), variants=variants, tasks=tasks, trials_per_task=trials_per_task, seeds=chosen_seeds)
     plan = plan_experiment(spec, out)
@@ -101,7 +109,7 @@ def run(
     try:
         with _ray(executor, address):
             run_plan(
-                Context(out, plan, progress=not quiet, executor=executor, address=address, num_gpus=num_gpus),
+                Context(out, plan, progress=not quiet, executor=executor, address=address, num_gpus=num_gpus, records=records),
                 side_by_side(parallel, executor),
             )
     except KeyboardInterrupt:

@@ -17,6 +17,7 @@ class Context:
     executor: str = "local"  # local | ray
     address: str | None = None  # Ray cluster address (None: a local instance)
     num_gpus: float = 0.0  # per training run, under Ray
+    records: Path | None = None  # where each finished evaluation is published (None: not published)
 
     def folder(self, key: str) -> Path:
         return self.plan.folder(self.out, key)

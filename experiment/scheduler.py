@@ -1,5 +1,6 @@
 """Runs a plan's steps, each once: a done step is skipped, an unfinished one resumed, a new one
-started; one line on stderr when a step starts and when it ends, with its time.
+started; one line on stderr when a step starts and when it ends, with its time. With a records
+folder (`run --publish`), each evaluation's end also publishes the folder's finished records.
 
 In sequence, steps run in the plan's order. Side by side (`--parallel`, a machine with at least
 PARALLEL_MIN_CORES cores, or Ray), a step starts as soon as the steps it reads are done and its lane
@@ -18,9 +19,11 @@ import threading
 import time
 from collections import Counter
 from collections.abc import Callable
+from pathlib import Path
 
 from experiment import data_steps, evaluating, training
 from experiment.context import Context
+from experiment.publish import publish
 from experiment.steps import ExperimentStep, claim, is_done, mark_done
 
 ACTIONS: dict[str, Callable[[ExperimentStep, Context], None]] = {
@@ -49,6 +52,14 @@ def run_plan(ctx: Context, parallel: bool) -> None:
 
 
 def run_step(step: ExperimentStep, ctx: Context) -> None:
+    _run_or_skip(step, ctx)
+    # Also after a skipped evaluation: a run cut off between an evaluation's end and its publishing
+    # publishes it when resumed.
+    if step.kind == "eval" and ctx.records is not None:
+        publish_finished(ctx.out, ctx.records)
+
+
+def _run_or_skip(step: ExperimentStep, ctx: Context) -> None:
     folder = ctx.folder(step.key)
     if is_done(folder):
         say(f"skip  {step.title} (done in {folder.name})")
@@ -67,6 +78,13 @@ def run_step(step: ExperimentStep, ctx: Context) -> None:
     wall = time.perf_counter() - t0
     mark_done(folder, step, wall, resumed)
     say(f"done  {step.title} in {seconds(wall)}")
+
+
+def publish_finished(out: Path, records: Path) -> None:
+    """The folder's finished records into the committed records folder as soon as an evaluation ends,
+    so that a checkout which loses runs/ later keeps them (experiment/publish.py)."""
+    if written := publish(out, records):
+        say(f"publish {', '.join(f.name for f in written)} into {written[0].parent}")
 
 
 def _run_side_by_side(steps: list[ExperimentStep], ctx: Context, capacity: dict[str, int]) -> None:

@@ -116,8 +116,8 @@ def experiment(tmp_path_factory) -> SimpleNamespace:
     proc.wait()
     alive = outlived(servers)  # they die at once
 
-    # 3. Run to the end.
-    last = run_to_end(spec, out, base / "3.log")
+    # 3. Run to the end, publishing each evaluation as it finishes.
+    last = run_to_end(spec, out, base / "3.log", "--publish", str(base / "records"))
     return SimpleNamespace(
         base=base,
         spec=spec,
@@ -200,6 +200,19 @@ def test_publish_copies_each_finished_runs_records_and_never_loses_a_trial(exper
     again = CliRunner().invoke(main, ["publish", str(out), "--records", str(records)])
     assert_one_line_error(again.exit_code, again.output, "holds 1 trial(s) that", "publishing would lose them")
     assert kept.read_text() == before
+
+
+@pytest.mark.slow
+def test_run_publishes_each_evaluation_as_it_finishes(experiment) -> None:
+    """`run --publish RECORDS` copies full's records before the baseline's training starts, not only
+    at the end, so a session cut off later keeps them; the records are the evaluation's own."""
+    last = experiment.logs[-1]
+    records = experiment.base / "records" / "micro"
+    full_published = last.index(f"publish full-seed0 into {records}")
+    assert last.index("done  eval full-seed0") < full_published < last.index("start train baseline-seed0")
+    assert f"publish baseline-seed0, full-seed0 into {records}" in last[full_published:]
+    for run in ("full-seed0", "baseline-seed0"):
+        assert (records / run / "results.jsonl").read_bytes() == (experiment.out / "evals" / run / "results.jsonl").read_bytes()
 
 
 @pytest.mark.slow
