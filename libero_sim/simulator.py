@@ -21,6 +21,7 @@ import hashlib
 import importlib.metadata
 import importlib.util
 import os
+import sys
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -118,11 +119,24 @@ def _is_installed(distribution: str) -> bool:
     return True
 
 
+@contextlib.contextmanager
+def _notices_to_stderr() -> Iterator[None]:
+    """LIBERO and robosuite print notices on stdout as they load ("[info] using task orders ...",
+    "Warning: make sure gym is installed ..."). A command's stdout is its result (record-libero's
+    dataset path, for `$(...)`), so the notices go to stderr."""
+    with contextlib.redirect_stdout(sys.stderr):
+        yield
+
+
 @functools.cache
 def _libero() -> Any:
-    """Import LIBERO once, with its config written and its meshes and textures found in `assets_dir()`."""
+    """Import LIBERO once, robosuite with it, with its config written and its meshes and textures
+    found in `assets_dir()`."""
     _write_libero_config()  # LIBERO reads its config when first imported
-    import libero.libero as libero_root
+    with _notices_to_stderr():
+        import libero.libero as libero_root
+        import libero.libero.envs  # noqa: F401  (robosuite, which warns as it loads)
+        import robosuite.wrappers  # noqa: F401  (prints without gym; robosuite.utils.camera_utils imports it later)
 
     # get_assets_path() returns this cache when it exists, instead of downloading from a hub.
     libero_root._assets_path_cache = str(assets_dir())
@@ -137,7 +151,8 @@ def _suite(suite: str) -> Any:
     suites = benchmark.get_benchmark_dict()
     if suite not in suites:
         raise ValueError(f"unknown LIBERO suite {suite!r}; expected one of {', '.join(sorted(suites))}")
-    return suites[suite]()  # task order 0: task_id i is the i-th task of LIBERO's task map
+    with _notices_to_stderr():
+        return suites[suite]()  # task order 0: task_id i is the i-th task of LIBERO's task map
 
 
 def num_tasks(suite: str) -> int:
@@ -248,9 +263,9 @@ def make_env(suite: str, task_id: int, size: int = 256, depth: bool = True, hard
 
 def make_env_from_bddl(bddl: Path, size: int = 256, depth: bool = True, hard_reset: bool = True) -> OffScreenRenderEnv:
     """An offscreen LIBERO env for a BDDL task file, both cameras rendering RGB (and depth, if asked)."""
+    _libero()
     import robosuite.macros
 
-    _libero()
     if robosuite.macros.IMAGE_CONVENTION != "opengl":
         # pinhole_from_raw assumes robosuite's default bottom-up rows; a private robosuite macro
         # file that flips them would silently mirror every image and calibration.

@@ -60,10 +60,15 @@ def one_worker_resumed(tmp_path_factory) -> tuple[Path, str]:
     """One worker, killed (SIGKILL) once its first episode is done, then run again."""
     out = tmp_path_factory.mktemp("demos") / "one"
     parts = out.with_name(out.name + ".parts")
-    proc = subprocess.Popen([*CLI, *_args(out, 1)], cwd=REPO, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True)
+    stdout, stderr = out.with_name("stdout"), out.with_name("stderr")
+    with open(stdout, "w") as sink, open(stderr, "w") as errors:
+        proc = subprocess.Popen([*CLI, *_args(out, 1)], cwd=REPO, stdout=sink, stderr=errors, start_new_session=True)
     wait_until(lambda: list(parts.glob("*-ep*.json")), "a first recorded episode", exited(proc))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
+    # A command's stdout is its result (the dataset's path, which this run never reached): LIBERO's
+    # and robosuite's notices, printed as they load in this fresh process, are on stderr.
+    assert stdout.read_text() == "" and "using task orders" in stderr.read_text()
     done_before = len(list(parts.glob("*-ep*.json")))
     assert 1 <= done_before < PER_TASK * 2 and not out.exists()
     result = CliRunner().invoke(main, _args(out, 1))
