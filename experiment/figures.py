@@ -1,7 +1,8 @@
 """The experiment's figures (matplotlib, Agg): the ablation in the shape of the paper's figure (one
 bar per variant with its 95% Wilson interval and one point per training seed, dashed lines at the
 baseline's and the full model's rates), the training action loss of every run, success against training step when checkpoints were
-evaluated, and success against camera shift when policies were evaluated under several."""
+evaluated, success against camera shift when policies were evaluated under several, and where the
+picked object started in the trials each policy won and lost."""
 
 from __future__ import annotations
 
@@ -140,3 +141,39 @@ def camera_shift_figure(summary: dict[str, Any], path: Path) -> Path | None:
         ax.set_xlabel("camera shift at evaluation")
         ax.legend(fontsize=8)
     return save(fig, path)
+
+
+def starts_figure(title: str, panels: dict[str, dict[str, list[Any]]], path: Path) -> Path:
+    """Where the picked object started (world x, y in cm) in each placement, a row per variant and a
+    column per task (`panels`: variant -> task label -> experiment/starts.py Starts): green where
+    every training seed succeeded from it, orange where some did, a grey cross where none did."""
+    plt = pyplot()
+    variants, tasks = list(panels), list(dict.fromkeys(t for by_task in panels.values() for t in by_task))
+    fig, axes = plt.subplots(
+        len(variants), len(tasks), figsize=(3.2 * len(tasks), 3.0 * len(variants)), squeeze=False, sharex="col", sharey="col"
+    )
+    for row, variant in enumerate(variants):
+        for col, task in enumerate(tasks):
+            ax, points = axes[row][col], panels[variant].get(task, [])
+            for kind, pick, style in OUTCOMES:
+                chosen = [p for p in points if pick(p)]
+                ax.scatter([100 * p.x for p in chosen], [100 * p.y for p in chosen], label=kind, **style)
+            won = sum(p.successes for p in points), sum(p.trials for p in points)
+            ax.set_title(f"{variant}, {task}: {won[0]}/{won[1]}", fontsize=8)
+            ax.set_aspect("equal", adjustable="box")
+            ax.tick_params(labelsize=7)
+            if col == 0:
+                ax.set_ylabel("y (cm)", fontsize=8)
+            if row == len(variants) - 1:
+                ax.set_xlabel("x (cm)", fontsize=8)
+    fig.suptitle(f"{title}: where the picked object started, by outcome", fontsize=10)
+    axes[0][0].legend(fontsize=6, loc="best")
+    return save(fig, path)
+
+
+# A placement's outcome over the training seeds evaluated there: its legend label, test, marker.
+OUTCOMES = (
+    ("no seed succeeded", lambda p: p.successes == 0, {"marker": "x", "color": "tab:gray", "s": 14}),
+    ("some seeds did", lambda p: 0 < p.successes < p.trials, {"marker": "o", "color": "tab:orange", "s": 16}),
+    ("every seed did", lambda p: p.successes == p.trials, {"marker": "o", "color": "tab:green", "s": 16}),
+)

@@ -26,11 +26,12 @@ from evaluation.seeds import SEED_FIELD, read_seeds
 from evaluation.stats import rate
 from evaluation.wall_time import wall_time
 from evaluation.withhold import in_order, label
-from experiment.figures import ablation_figure, camera_shift_figure, loss_figure
+from experiment.figures import ablation_figure, camera_shift_figure, loss_figure, starts_figure
 from experiment.index import RUN_LABEL
 from experiment.publish import TRAINING
 from experiment.report import difference_cell, interval, paired_cell, seeds_cell
 from experiment.spec import ExperimentSpec, Variant, load_spec
+from experiment.starts import has_starts, starts
 from experiment.steps import canonical_json
 from experiment.variants import is_baseline, variant_cache
 
@@ -182,6 +183,7 @@ def _experiment_section(experiment: RecordedExperiment, figures: Path, doc_folde
         lines += _shift_table(shifts, by_shift)
     compared = [(c, _compare(experiment, c)) for c in comparisons(experiment)]
     lines += _figures(experiment, summaries, by_shift, shifts, compared, figures, doc_folder)
+    lines += _starts(experiment.name, trials, figures, doc_folder)
     for c, summary in compared:
         lines += _comparison_table(c, summary)
     lines += _withheld_table(experiment)
@@ -456,6 +458,24 @@ def _figures(
     if (shift := camera_shift_figure(summary, figures / f"{experiment.name}_camera_shift.png")) is not None:
         drawn.append(("success against camera shift", shift))
     return [line for title, path in drawn for line in (f"![{experiment.name}: {title}]({path.relative_to(doc_folder).as_posix()})", "")]
+
+
+def _starts(name: str, trials: dict[str, list[dict[str, Any]]], figures: Path, doc_folder: Path) -> list[str]:
+    """Where the picked object started in the trials seen whole, by outcome, when the records say."""
+    if not all(has_starts(rs) for rs in trials.values()):
+        return []
+    panels = {
+        variant: {f"{suite} task {task_id}": points for (suite, task_id), points in starts(rs).items()} for variant, rs in trials.items()
+    }
+    path = starts_figure(name, panels, figures / f"{name}_starts.png")
+    return [
+        "Where the picked object started in each placement seen whole (the evaluation seed fixes the placements, so a task's "
+        "panels show the same points), green where every training seed succeeded from it, orange where some did, a grey cross "
+        "where none did; the other objects, the basket among them, moved too:",
+        "",
+        f"![{name}: where the picked object started]({path.relative_to(doc_folder).as_posix()})",
+        "",
+    ]
 
 
 def _scripted_section(name: str, lines: list[dict[str, Any]], records: Path) -> list[str]:

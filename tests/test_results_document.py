@@ -120,3 +120,25 @@ def test_the_readme_table_is_the_documents() -> None:
     document = (REPO / "docs/results.md").read_text().splitlines()
     assert len(rows) > 3 and all(row in document for row in rows), "README's results table is not docs/results.md's: copy it from there"
     assert "](docs/results/libero_object_wide_success.png)" in readme
+
+
+def test_a_placements_start_is_the_picked_objects_with_each_seeds_outcome(libero_loaded) -> None:
+    """libero_object task 0 picks the alphabet soup: its start, not the basket's or a distractor's,
+    is the point, and the two seeds' trials of one placement are one point with one success of two.
+    Seeds whose trial started elsewhere, or a record without the picked object, are one error line."""
+    from cache_schemas.errors import G3VLAError
+    from experiment.starts import Start, starts
+
+    def trial(seed_won: bool, trial_id: int, soup: list[float]) -> dict:
+        scene = {"basket_1_main": [0.3, 0.2, 0.0, 0.0], "alphabet_soup_1_main": soup, "milk_1_main": [-0.3, -0.3, 0.0, 0.0]}
+        return {**trial_record(0, trial_id, seed_won), "objects_start": scene}
+
+    soup, other = [-0.08, -0.2, 0.01, 1.0], [-0.1, -0.25, 0.01, 0.0]
+    points = starts([trial(True, 0, soup), trial(False, 0, soup), trial(False, 1, other)])
+    assert points == {("libero_object", 0): [Start(-0.08, -0.2, 1, 2), Start(-0.1, -0.25, 0, 1)]}
+    with pytest.raises(G3VLAError, match="trial 0: its seeds' trials started from different places"):
+        starts([trial(True, 0, soup), trial(False, 0, other)])
+    without = trial(True, 0, soup)
+    del without["objects_start"]["alphabet_soup_1_main"]
+    with pytest.raises(G3VLAError, match="objects_start has no alphabet_soup_1_main"):
+        starts([without])
