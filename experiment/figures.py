@@ -146,7 +146,8 @@ def camera_shift_figure(summary: dict[str, Any], path: Path) -> Path | None:
 def starts_figure(title: str, panels: dict[str, dict[str, list[Any]]], path: Path) -> Path:
     """Where the picked object started (world x, y in cm) in each placement, a row per variant and a
     column per task (`panels`: variant -> task label -> experiment/starts.py Starts): green where
-    every training seed succeeded from it, orange where some did, a grey cross where none did."""
+    every trial from it succeeded (one per training seed and camera shift), orange where some did,
+    a grey cross where none did."""
     plt = pyplot()
     variants, tasks = list(panels), list(dict.fromkeys(t for by_task in panels.values() for t in by_task))
     fig, axes = plt.subplots(
@@ -171,9 +172,9 @@ def starts_figure(title: str, panels: dict[str, dict[str, list[Any]]], path: Pat
     return save(fig, path)
 
 
-# A placement's outcome over the training seeds evaluated there: its legend label, test, marker.
+# A placement's outcome over its trials (training seeds, camera shifts): its legend label, test, marker.
 OUTCOMES = (
-    ("no seed succeeded", lambda p: p.successes == 0, {"marker": "x", "color": "tab:gray", "s": 14}),
-    ("some seeds did", lambda p: 0 < p.successes < p.trials, {"marker": "o", "color": "tab:orange", "s": 16}),
-    ("every seed did", lambda p: p.successes == p.trials, {"marker": "o", "color": "tab:green", "s": 16}),
+    ("no trial won", lambda p: p.successes == 0, {"marker": "x", "color": "tab:gray", "s": 14}),
+    ("some trials won", lambda p: 0 < p.successes < p.trials, {"marker": "o", "color": "tab:orange", "s": 16}),
+    ("every trial won", lambda p: p.successes == p.trials, {"marker": "o", "color": "tab:green", "s": 16}),
 )

@@ -469,9 +469,9 @@ def _starts(name: str, trials: dict[str, list[dict[str, Any]]], figures: Path, d
     }
     path = starts_figure(name, panels, figures / f"{name}_starts.png")
     return [
-        "Where the picked object started in each placement seen whole (the evaluation seed fixes the placements, so a task's "
-        "panels show the same points), green where every training seed succeeded from it, orange where some did, a grey cross "
-        "where none did; the other objects, the basket among them, moved too:",
+        "Where the picked object started in each placement seen whole (the evaluation seed fixes trial k's placement, so a "
+        "task's panels show the same points), green where every trial from it succeeded (one per training seed and camera "
+        "shift), orange where some did, a grey cross where none did; the other objects, the basket among them, moved too:",
         "",
         f"![{name}: where the picked object started]({path.relative_to(doc_folder).as_posix()})",
         "",

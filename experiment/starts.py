@@ -4,9 +4,9 @@ points of the results document's placement figure (experiment/figures.py `starts
 A trial record's `objects_start` holds every movable body's start (body -> [x, y, z, yaw], world
 metres). The picked object is the task's goal's (libero_sim.scripted_policy.pick_place_goal, read
 from the task's BDDL file); its body there is robosuite's root body of the object, `<name>_main`.
-The evaluation seed fixes each trial's placement, so seed s's trial k of every variant starts from
-the same scene: a point is one placement, with the share of the training seeds that succeeded
-from it.
+The evaluation seed fixes trial k's placement (libero_sim.placements.trial_seed), whatever the
+training seed and the camera shift, so trial k of every variant starts from the same scene: a point
+is one placement, with how many of its trials (one per training seed and camera shift) succeeded.
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ from cache_schemas.errors import G3VLAError
 
 @dataclass(frozen=True)
 class Start:
-    """One placement of a task: where its picked object started, and the seeds that succeeded from it."""
+    """One placement of a task: where its picked object started, and how many of its trials succeeded."""
 
     x: float
     y: float
@@ -44,11 +44,10 @@ def has_starts(records: list[dict[str, Any]]) -> bool:
 
 
 def starts(records: list[dict[str, Any]]) -> dict[tuple[str, int], list[Start]]:
-    """Per (suite, task id), one Start per placement (its trial and camera shift)."""
-    grouped: dict[tuple[str, int], dict[tuple, list[dict[str, Any]]]] = {}
+    """Per (suite, task id), one Start per placement (trial index)."""
+    grouped: dict[tuple[str, int], dict[int, list[dict[str, Any]]]] = {}
     for r in records:
-        placement = (r["trial"], r.get("camera_shift", "none"))
-        grouped.setdefault((r["suite"], r["task_id"]), {}).setdefault(placement, []).append(r)
+        grouped.setdefault((r["suite"], r["task_id"]), {}).setdefault(r["trial"], []).append(r)
     out = {}
     for (suite, task_id), placements in sorted(grouped.items()):
         body = picked_body(suite, task_id)
@@ -56,7 +55,7 @@ def starts(records: list[dict[str, Any]]) -> dict[tuple[str, int], list[Start]]:
         for trials in placements.values():
             x, y = _position(trials[0], body)
             if any(_position(t, body) != (x, y) for t in trials):
-                raise G3VLAError(f"{suite} task {task_id} trial {trials[0]['trial']}: its seeds' trials started from different places")
+                raise G3VLAError(f"{suite} task {task_id} trial {trials[0]['trial']}: its trials started from different places")
             points.append(Start(x, y, sum(bool(t["success"]) for t in trials), len(trials)))
         out[(suite, task_id)] = points
     return out

@@ -136,7 +136,7 @@ def test_a_placements_start_is_the_picked_objects_with_each_seeds_outcome(libero
     soup, other = [-0.08, -0.2, 0.01, 1.0], [-0.1, -0.25, 0.01, 0.0]
     points = starts([trial(True, 0, soup), trial(False, 0, soup), trial(False, 1, other)])
     assert points == {("libero_object", 0): [Start(-0.08, -0.2, 1, 2), Start(-0.1, -0.25, 0, 1)]}
-    with pytest.raises(G3VLAError, match="trial 0: its seeds' trials started from different places"):
+    with pytest.raises(G3VLAError, match="trial 0: its trials started from different places"):
         starts([trial(True, 0, soup), trial(False, 0, other)])
     without = trial(True, 0, soup)
     del without["objects_start"]["alphabet_soup_1_main"]
