@@ -20,8 +20,10 @@ import functools
 import hashlib
 import importlib.metadata
 import importlib.util
+import io
+import logging
 import os
-import sys
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -119,24 +121,25 @@ def _is_installed(distribution: str) -> bool:
     return True
 
 
-@contextlib.contextmanager
-def _notices_to_stderr() -> Iterator[None]:
-    """LIBERO and robosuite print notices on stdout as they load ("[info] using task orders ...",
-    "Warning: make sure gym is installed ..."). A command's stdout is its result (record-libero's
-    dataset path, for `$(...)`), so the notices go to stderr."""
-    with contextlib.redirect_stdout(sys.stderr):
-        yield
-
-
 @functools.cache
 def _libero() -> Any:
     """Import LIBERO once, robosuite with it, with its config written and its meshes and textures
     found in `assets_dir()`."""
     _write_libero_config()  # LIBERO reads its config when first imported
-    with _notices_to_stderr():
-        import libero.libero as libero_root
-        import libero.libero.envs  # noqa: F401  (robosuite, which warns as it loads)
-        import robosuite.wrappers  # noqa: F401  (prints without gym; robosuite.utils.camera_utils imports it later)
+    # As it loads, robosuite announces two things this project does not use: that it has no private
+    # macro file (three warnings on its logger) and that gym is missing for its Gym wrapper (a print
+    # on stdout, where a command's result goes: record-libero's dataset path, for `$(...)`). They
+    # would stand before every user error's one line, so they are dropped; its later warnings show.
+    robosuite_log = logging.getLogger("robosuite_logs")
+    robosuite_log.setLevel(logging.ERROR)
+    try:
+        with contextlib.redirect_stdout(io.StringIO()), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)  # its logger.warn calls
+            import libero.libero as libero_root
+            import libero.libero.envs  # noqa: F401  (robosuite with it)
+            import robosuite.wrappers  # noqa: F401  (the printer; robosuite.utils.camera_utils imports it later)
+    finally:
+        robosuite_log.setLevel(logging.NOTSET)
 
     # get_assets_path() returns this cache when it exists, instead of downloading from a hub.
     libero_root._assets_path_cache = str(assets_dir())
@@ -151,8 +154,11 @@ def _suite(suite: str) -> Any:
     suites = benchmark.get_benchmark_dict()
     if suite not in suites:
         raise ValueError(f"unknown LIBERO suite {suite!r}; expected one of {', '.join(sorted(suites))}")
-    with _notices_to_stderr():
-        return suites[suite]()  # task order 0: task_id i is the i-th task of LIBERO's task map
+    # Task order 0: task_id i is the i-th task of LIBERO's task map. Building a suite prints that
+    # order ("[info] using task orders ..."), always the same here, so the print is dropped: on
+    # stderr it would stand before a user error's one line.
+    with contextlib.redirect_stdout(io.StringIO()):
+        return suites[suite]()
 
 
 def num_tasks(suite: str) -> int:

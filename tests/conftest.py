@@ -114,8 +114,7 @@ def libero_recording(tmp_path_factory) -> tuple[Path, list[dict]]:
 
 @pytest.fixture(scope="session")
 def libero_loaded() -> None:
-    """LIBERO's task lists loaded before a CliRunner captures stderr: robosuite warns there on its
-    first import, which would break a test's one-error-line check."""
+    """LIBERO and its task lists loaded (the test skipped where LIBERO is not installed)."""
     pytest.importorskip("libero")
     from libero_sim.recording_plan import check_task
 

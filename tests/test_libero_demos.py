@@ -66,9 +66,10 @@ def one_worker_resumed(tmp_path_factory) -> tuple[Path, str]:
     wait_until(lambda: list(parts.glob("*-ep*.json")), "a first recorded episode", exited(proc))
     proc.send_signal(signal.SIGKILL)
     proc.wait()
-    # A command's stdout is its result (the dataset's path, which this run never reached): LIBERO's
-    # and robosuite's notices, printed as they load in this fresh process, are on stderr.
-    assert stdout.read_text() == "" and "using task orders" in stderr.read_text()
+    # A command's stdout is its result (the dataset's path, which this run never reached), and its
+    # stderr its own lines: what LIBERO and robosuite print as they load in this fresh process is dropped.
+    assert stdout.read_text() == ""
+    assert not [n for n in ("using task orders", "gym is installed", "private macro file") if n in stderr.read_text()]
     done_before = len(list(parts.glob("*-ep*.json")))
     assert 1 <= done_before < PER_TASK * 2 and not out.exists()
     result = CliRunner().invoke(main, _args(out, 1))
