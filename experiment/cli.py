@@ -155,7 +155,8 @@ def report_cmd(out: Path, as_json: bool) -> None:
 )
 @exit_on_user_error
 def publish_cmd(out: Path, records: Path) -> None:
-    """Copy each finished evaluation's trial records and its training's metrics from the experiment folder DIR into RECORDS."""
+    """Copy each finished evaluation's trial records and its training's metrics from the experiment folder DIR into RECORDS,
+    and print the folders that changed."""
     from experiment.publish import publish
 
     for folder in publish(out, records):

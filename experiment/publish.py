@@ -6,7 +6,9 @@ Per training run whose final evaluation is done, of any `run` of the folder (an 
 other --variants or --seeds too: experiment/index.py linked_runs): the evaluation's results.jsonl and run.json, and
 the training's metrics.jsonl as training.jsonl (its losses and step times: the loss curves and the
 training-time table). Checkpoint evaluations and videos stay behind. A folder already published is
-replaced only by records that hold every trial it holds, so a shorter rerun cannot lose trials.
+replaced only by records that hold every trial it holds, so a shorter rerun cannot lose trials, and
+a file already as published is left alone, so publishing again (each resumed evaluation of
+`run --publish`) copies only what changed.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ TRAINING = "training.jsonl"  # the training's metrics.jsonl (trainer/metrics.py)
 
 
 def publish(out: Path, records: Path) -> list[Path]:
-    """Copy each finished (variant, seed)'s records; return the folders written, by variant and seed."""
+    """Copy each finished (variant, seed)'s records; return the folders that changed, by variant and seed."""
     out, records = Path(out), Path(records)
     experiment = read_index(out)["experiment"]
     written = []
@@ -37,8 +39,8 @@ def publish(out: Path, records: Path) -> list[Path]:
         sources = {RESULTS: evaluation / RESULTS, RUN_FILE: evaluation / RUN_FILE}
         if is_done(training):
             sources[TRAINING] = training / "metrics.jsonl"
-        _copy(sources, folder)
-        written.append(folder)
+        if _copy(sources, folder):
+            written.append(folder)
     return written
 
 
@@ -53,10 +55,17 @@ def _check_keeps_every_trial(folder: Path, evaluation: Path) -> None:
         )
 
 
-def _copy(sources: dict[str, Path], folder: Path) -> None:
-    """Each file through a temporary name and an atomic rename, so a reader sees old or new, never half."""
+def _copy(sources: dict[str, Path], folder: Path) -> bool:
+    """Each file that differs from its source, through a temporary name and an atomic rename, so a
+    reader sees old or new, never half; whether any was copied."""
     folder.mkdir(parents=True, exist_ok=True)
-    for name, source in sources.items():
+    changed = [name for name, source in sources.items() if not _same_bytes(source, folder / name)]
+    for name in changed:
         tmp = folder / f".{name}.tmp"
-        shutil.copyfile(source, tmp)
+        shutil.copyfile(sources[name], tmp)
         os.replace(tmp, folder / name)
+    return bool(changed)
+
+
+def _same_bytes(source: Path, copy: Path) -> bool:
+    return copy.is_file() and copy.stat().st_size == source.stat().st_size and copy.read_bytes() == source.read_bytes()

@@ -190,6 +190,11 @@ def test_publish_copies_each_finished_runs_records_and_never_loses_a_trial(exper
         assert (folder / "results.jsonl").read_bytes() == (out / "evals" / run / "results.jsonl").read_bytes()
         assert (folder / "run.json").read_bytes() == (out / "evals" / run / "run.json").read_bytes()
         assert (folder / "training.jsonl").read_bytes() == (out / "runs" / run / "metrics.jsonl").read_bytes()
+    # Publishing again copies nothing: every file there is as published.
+    copied_at = {f: f.stat().st_mtime_ns for f in records.rglob("*") if f.is_file()}
+    unchanged = CliRunner().invoke(main, ["publish", str(out), "--records", str(records)])
+    assert unchanged.exit_code == 0 and unchanged.output == "", unchanged.output
+    assert {f: f.stat().st_mtime_ns for f in records.rglob("*") if f.is_file()} == copied_at
     text = write_document(records, tmp_path / "results.md", specs=experiment.spec.parent)
     assert f"| `full` | 0 | {TRAIN_STEPS} |" in text and "training records" not in text
 
@@ -208,9 +213,12 @@ def test_run_publishes_each_evaluation_as_it_finishes(experiment) -> None:
     at the end, so a session cut off later keeps them; the records are the evaluation's own."""
     last = experiment.logs[-1]
     records = experiment.base / "records" / "micro"
-    full_published = last.index(f"publish full-seed0 into {records}")
+    full_line = f"publish full-seed0 into {records}"
+    full_published = last.index(full_line)
     assert last.index("done  eval full-seed0") < full_published < last.index("start train baseline-seed0")
-    assert f"publish baseline-seed0, full-seed0 into {records}" in last[full_published:]
+    # The baseline's end publishes the baseline alone: full's records there are as published.
+    assert f"publish baseline-seed0 into {records}" in last[full_published:]
+    assert "full-seed0 into" not in last[full_published + len(full_line) :]
     for run in ("full-seed0", "baseline-seed0"):
         assert (records / run / "results.jsonl").read_bytes() == (experiment.out / "evals" / run / "results.jsonl").read_bytes()
 
