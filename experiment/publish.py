@@ -13,6 +13,7 @@ a file already as published is left alone, so publishing again (each resumed eva
 
 from __future__ import annotations
 
+import filecmp
 import os
 import shutil
 from pathlib import Path
@@ -68,4 +69,4 @@ def _copy(sources: dict[str, Path], folder: Path) -> bool:
 
 
 def _same_bytes(source: Path, copy: Path) -> bool:
-    return copy.is_file() and copy.stat().st_size == source.stat().st_size and copy.read_bytes() == source.read_bytes()
+    return copy.is_file() and filecmp.cmp(source, copy, shallow=False)
