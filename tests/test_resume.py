@@ -98,6 +98,39 @@ def test_sigkill_of_the_process_group_leaves_no_slots_after_the_next_build(datas
     assert cache_digest(out) == reference[1]
 
 
+def test_a_rebuild_in_the_same_process_keeps_the_semaphores_of_queues_still_alive(tmp_path):
+    """A build that failed in this process can leave its queues alive (its exception's traceback
+    holds them), and Python unlinks their semaphores when it collects them: the next build of the
+    cache must remove only a dead process's semaphores, or collecting warns FileNotFoundError."""
+    import gc
+    import multiprocessing as mp
+    import subprocess
+    import sys
+
+    from pipeline.executors.slots import SHARED_MEMORY, named_semaphores, remove_leftovers, slot_prefix
+
+    prefix = slot_prefix(tmp_path / "cache")
+    with named_semaphores(prefix):
+        queue = mp.get_context("forkserver").Queue()
+    alive = sorted(Path(SHARED_MEMORY).glob(f"sem.{prefix}-sem-*"))
+    assert alive, "the queue made no named semaphore: nothing to test"
+    # A semaphore named as one by a process that has ended (its pid is not running).
+    ended = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True, check=True)
+    dead = Path(SHARED_MEMORY) / f"sem.{prefix}-sem-{ended.stdout.strip()}-leftover"
+    dead.touch()
+    assert remove_leftovers(prefix) == [dead.name]
+    assert all(path.exists() for path in alive)
+    unraisable = []
+    hook, sys.unraisablehook = sys.unraisablehook, unraisable.append
+    try:
+        del queue
+        gc.collect()
+    finally:
+        sys.unraisablehook = hook
+    assert not unraisable, unraisable[0].exc_value
+    assert not any(path.exists() for path in alive)
+
+
 class SecondBuildAfterTheFirstShard(Step):
     """A step after the write that, once the first shard is written, starts a second build of
     the same cache while the first still runs (and holds its lock)."""

@@ -9,9 +9,9 @@ side alone here, more than compressing them. Only the slot's number and the smal
 The parent creates every slot before the stage processes start and unlinks them when the build
 ends; a worker owns its slots (MAX_IN_FLIGHT of them), which is what bounds its read-ahead. Slots
 are named by the cache they build (`slot_prefix`), and so are the semaphores of the build's queues
-(`named_semaphores`): the next build of that cache, holding its build lock, unlinks what a SIGKILL
-of a whole build's process group (Python's resource tracker with it) left in /dev/shm. Nothing else
-can have those names.
+(`named_semaphores`, which also carry the pid of the process that made them): the next build of that
+cache, holding its build lock, unlinks what a SIGKILL of a whole build's process group (Python's
+resource tracker with it) left in /dev/shm. Nothing else can have those names.
 """
 
 from __future__ import annotations
@@ -124,12 +124,12 @@ def slot_prefix(cache: Path) -> str:
 
 @contextmanager
 def named_semaphores(prefix: str) -> Iterator[None]:
-    """Semaphores made in the block (a queue's locks) are named `<prefix>-sem-...`, not Python's
-    `mp-...`. multiprocessing keeps that prefix in the process's config ("semprefix"), its only
-    handle on the names; it is restored after the block."""
+    """Semaphores made in the block (a queue's locks) are named `<prefix>-sem-<pid>-...`, not
+    Python's `mp-...`. multiprocessing keeps that prefix in the process's config ("semprefix"), its
+    only handle on the names; it is restored after the block."""
     config = mp.current_process()._config
     previous = config.get("semprefix")
-    config["semprefix"] = f"/{prefix}-sem"
+    config["semprefix"] = f"/{prefix}-sem-{os.getpid()}"
     try:
         yield
     finally:
@@ -137,8 +137,10 @@ def named_semaphores(prefix: str) -> Iterator[None]:
 
 
 def remove_leftovers(prefix: str) -> list[str]:
-    """Unlink the slots (`<prefix>-<k>`) and semaphores (`sem.<prefix>-sem-...`, as glibc names
-    them in /dev/shm) that a killed build left; returns their names."""
+    """Unlink the slots (`<prefix>-<k>`) and semaphores (`sem.<prefix>-sem-<pid>-...`, as glibc
+    names them in /dev/shm) that a killed build left; returns their names. The semaphores of a live
+    process are kept: a build that failed in this process may still hold its queues, and Python
+    unlinks their semaphores when it collects them (it warns if they are gone by then)."""
     removed = []
     for path in sorted(Path(SHARED_MEMORY).glob(f"{prefix}-*")):
         try:
@@ -149,9 +151,25 @@ def remove_leftovers(prefix: str) -> list[str]:
         stale.unlink()
         removed.append(path.name)
     for path in sorted(Path(SHARED_MEMORY).glob(f"sem.{prefix}-sem-*")):
+        if _maker_is_alive(path.name.removeprefix(f"sem.{prefix}-sem-")):
+            continue
         try:
             os.unlink(path)
         except FileNotFoundError:
             continue
         removed.append(path.name)
     return removed
+
+
+def _maker_is_alive(suffix: str) -> bool:
+    """Whether the process whose pid starts `suffix` (`<pid>-<n>`) is running."""
+    pid = suffix.split("-", 1)[0]
+    if not pid.isdigit():
+        return False  # named before semaphores carried their maker's pid
+    try:
+        os.kill(int(pid), 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True  # another user's process
+    return True
