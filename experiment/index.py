@@ -1,9 +1,10 @@
 """Where a human finds things in an experiment folder, written when a run starts:
 
-steps.json                the plan of the latest `run`: every step (kind, name, key, folder, the
-                          folders it reads), per (variant, seed) its training and evaluation
-                          folders, and each variant's baseline (the baseline trained on the same
-                          data); `g3vla-experiment report` reads it
+steps.json                every step (kind, name, key, folder, the folders it reads), per (variant,
+                          seed) its training and evaluation folders, and each variant's baseline
+                          (the baseline trained on the same data), of every `run` of this folder
+                          that differed from the latest only in its --variants and --seeds (the
+                          latest's spec with them); `g3vla-experiment report` reads it
 runs/<variant>-seed<k>    symlink to the training run (g3vla-train's --out: metrics.jsonl,
                           loss.png, policy.safetensors, checkpoints/)
 evals/<variant>-seed<k>[-step<N>]   symlink to the evaluation (g3vla-eval's --out)
@@ -31,6 +32,19 @@ def run_label(variant: str, seed: int) -> str:
 
 
 def write_index(plan: Plan, out: Path) -> None:
+    index = _plan_index(plan)
+    earlier = Path(out) / INDEX
+    if earlier.is_file():
+        index = _with_earlier(index, json.loads(earlier.read_text()))
+    write_json_atomic(out / INDEX, index)
+    for run in index["runs"]:
+        label = run_label(run["variant"], run["seed"])
+        link(out / RUNS / label, run["train"])
+        for ev in run["evals"]:
+            link(out / EVALS / (label if ev["checkpoint"] is None else f"{label}-step{ev['checkpoint']}"), ev["folder"])
+
+
+def _plan_index(plan: Plan) -> dict[str, Any]:
     steps = [
         {"key": s.key, "kind": s.kind, "name": s.name, "folder": s.folder_name, "deps": [plan.steps[d].folder_name for d in s.deps]}
         for s in plan.steps.values()
@@ -44,23 +58,38 @@ def write_index(plan: Plan, out: Path) -> None:
         }
         for r in plan.runs
     ]
-    variants = [v.name for v in plan.spec.variants]
-    write_json_atomic(
-        out / INDEX,
-        {
-            "experiment": plan.spec.name,
-            "spec": plan.spec.as_dict(),
-            "variants": variants,
-            "baselines": baselines(plan),
-            "steps": steps,
-            "runs": runs,
-        },
-    )
-    for run in runs:
-        label = run_label(run["variant"], run["seed"])
-        link(out / RUNS / label, run["train"])
-        for ev in run["evals"]:
-            link(out / EVALS / (label if ev["checkpoint"] is None else f"{label}-step{ev['checkpoint']}"), ev["folder"])
+    return {
+        "experiment": plan.spec.name,
+        "spec": plan.spec.as_dict(),
+        "variants": [v.name for v in plan.spec.variants],
+        "baselines": baselines(plan),
+        "steps": steps,
+        "runs": runs,
+    }
+
+
+def _with_earlier(index: dict[str, Any], earlier: dict[str, Any]) -> dict[str, Any]:
+    """`index` with the runs (and their steps) of the earlier index that it does not plan again,
+    when the two are the same experiment but for which variants and seeds run: `run --seed 1` after
+    `run --seed 0` reports both seeds. A changed spec (recipe, data, evaluation) starts afresh."""
+    if _scope_free(earlier.get("spec", {})) != _scope_free(index["spec"]):
+        return index
+    planned = {(r["variant"], r["seed"]) for r in index["runs"]}
+    runs = index["runs"] + [r for r in earlier["runs"] if (r["variant"], r["seed"]) not in planned]
+    folders = {s["folder"] for s in index["steps"]}
+    return {
+        **index,
+        "variants": [*earlier["variants"], *(v for v in index["variants"] if v not in earlier["variants"])],
+        "baselines": {**earlier.get("baselines", {}), **index["baselines"]},
+        "steps": index["steps"] + [s for s in earlier["steps"] if s["folder"] not in folders],
+        "runs": runs,
+    }
+
+
+def _scope_free(spec: dict[str, Any]) -> dict[str, Any]:
+    """The spec without what --variants and --seeds change (with_overrides)."""
+    evaluation = {k: v for k, v in spec.get("evaluation", {}).items() if k not in ("checkpoint_variants", "withhold_variants")}
+    return {**{k: v for k, v in spec.items() if k not in ("variants", "seeds")}, "evaluation": evaluation}
 
 
 def baselines(plan: Plan) -> dict[str, str | None]:

@@ -167,8 +167,8 @@ def test_results_hold_every_variant_with_wilson_intervals(experiment) -> None:
 
 @pytest.mark.slow
 def test_publish_copies_each_finished_runs_records_and_never_loses_a_trial(experiment, tmp_path) -> None:
-    """Every finished run is published, also after a later `run --variants baseline` whose plan
-    (steps.json) no longer names full."""
+    """Every finished run is published, also when the folder's index (steps.json) no longer names
+    full."""
     from experiment.index import INDEX, read_index, write_index
     from experiment.plan import plan_experiment
     from experiment.results_document import write_document
@@ -178,8 +178,12 @@ def test_publish_copies_each_finished_runs_records_and_never_loses_a_trial(exper
     runs = sorted(f"{r['variant']}-seed{r['seed']}" for r in read_index(out)["runs"])
     whole_plan = (out / INDEX).read_bytes()
     try:
+        # `run --variants baseline` keeps full in the index (the same experiment); an index that no
+        # longer names it (a changed spec's) leaves its links, which publish follows.
         write_index(plan_experiment(with_overrides(load_spec(experiment.spec), variants="baseline"), out), out)
-        assert [r["variant"] for r in read_index(out)["runs"]] == ["baseline"]
+        index = read_index(out)
+        assert sorted(f"{r['variant']}-seed{r['seed']}" for r in index["runs"]) == runs
+        (out / INDEX).write_text(json.dumps({**index, "runs": [r for r in index["runs"] if r["variant"] == "baseline"]}))
         published = CliRunner().invoke(main, ["publish", str(out), "--records", str(records)])
     finally:
         (out / INDEX).write_bytes(whole_plan)
@@ -426,6 +430,37 @@ def test_seed_flags_plan_only_the_seeds_named_with_the_same_steps(libero_loaded,
     assert len(trains["count"]) == 3 and len(trains["one"]) == 1 and len(trains["two"]) == 2
     assert trains["one"] < trains["two"] < trains["count"]
     assert with_overrides(spec, seeds=(2, 1)).seeds == (2, 1)
+
+
+def test_the_index_keeps_earlier_runs_of_the_same_experiment_and_drops_a_changed_ones(libero_loaded, tmp_path) -> None:
+    """`run --seed 1` after `run --seed 0` and `run --variants baseline` after that: the folder's
+    index (what `report` reads) holds every run, variants in the order first run; a changed recipe
+    is another experiment, whose index holds its own runs alone."""
+    from experiment.index import read_index, write_index
+    from experiment.plan import plan_experiment
+    from experiment.spec import load_spec, with_overrides
+
+    spec, out = load_spec(REPO / "experiments/libero_object_wide.json"), tmp_path / "out"
+    out.mkdir()
+
+    def index_after(changed, **overrides) -> dict:
+        plan = plan_experiment(with_overrides(changed, **overrides), out)
+        write_index(plan, out)
+        return read_index(out)
+
+    def runs(index: dict) -> set[tuple[str, int]]:
+        return {(r["variant"], r["seed"]) for r in index["runs"]}
+
+    index_after(spec, variants="full,baseline", seeds=(0,))
+    index_after(spec, variants="full,baseline", seeds=(1,))
+    index = index_after(spec, variants="baseline", seeds=(2,))
+    assert runs(index) == {("full", 0), ("baseline", 0), ("full", 1), ("baseline", 1), ("baseline", 2)}
+    assert index["variants"] == ["full", "baseline"] and index["baselines"] == {"full": "baseline", "baseline": "baseline"}
+    folders = [s["folder"] for s in index["steps"]]
+    assert len(folders) == len(set(folders)) and {r["train"] for r in index["runs"]} <= set(folders)
+    assert {p.name for p in (out / "evals").iterdir()} == {f"{v}-seed{s}" for v, s in runs(index)}
+    changed = dataclasses.replace(spec, recipe_overrides={**spec.recipe_overrides, "peak_lr": 5e-3})
+    assert runs(index_after(changed, variants="full", seeds=(0,))) == {("full", 0)}
 
 
 COMMITTED_SPECS = sorted(p for p in (REPO / "experiments").glob("*.json") if "variants" in json.loads(p.read_text()))
