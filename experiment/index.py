@@ -75,14 +75,15 @@ def _with_earlier(index: dict[str, Any], earlier: dict[str, Any]) -> dict[str, A
     if _scope_free(earlier.get("spec", {})) != _scope_free(index["spec"]):
         return index
     planned = {(r["variant"], r["seed"]) for r in index["runs"]}
+    variants = [*earlier["variants"], *(v for v in index["variants"] if v not in earlier["variants"])]
     runs = index["runs"] + [r for r in earlier["runs"] if (r["variant"], r["seed"]) not in planned]
     folders = {s["folder"] for s in index["steps"]}
     return {
         **index,
-        "variants": [*earlier["variants"], *(v for v in index["variants"] if v not in earlier["variants"])],
+        "variants": variants,
         "baselines": {**earlier.get("baselines", {}), **index["baselines"]},
         "steps": index["steps"] + [s for s in earlier["steps"] if s["folder"] not in folders],
-        "runs": runs,
+        "runs": sorted(runs, key=lambda r: (variants.index(r["variant"]), r["seed"])),
     }
 
 

@@ -454,7 +454,8 @@ def test_the_index_keeps_earlier_runs_of_the_same_experiment_and_drops_a_changed
     index_after(spec, variants="full,baseline", seeds=(0,))
     index_after(spec, variants="full,baseline", seeds=(1,))
     index = index_after(spec, variants="baseline", seeds=(2,))
-    assert runs(index) == {("full", 0), ("baseline", 0), ("full", 1), ("baseline", 1), ("baseline", 2)}
+    ordered = [(r["variant"], r["seed"]) for r in index["runs"]]
+    assert ordered == [("full", 0), ("full", 1), ("baseline", 0), ("baseline", 1), ("baseline", 2)]
     assert index["variants"] == ["full", "baseline"] and index["baselines"] == {"full": "baseline", "baseline": "baseline"}
     folders = [s["folder"] for s in index["steps"]]
     assert len(folders) == len(set(folders)) and {r["train"] for r in index["runs"]} <= set(folders)
