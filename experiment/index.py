@@ -12,7 +12,6 @@ evals/<variant>-seed<k>[-step<N>]   symlink to the evaluation (g3vla-eval's --ou
 
 from __future__ import annotations
 
-import json
 import os
 import re
 from pathlib import Path
@@ -33,9 +32,8 @@ def run_label(variant: str, seed: int) -> str:
 
 def write_index(plan: Plan, out: Path) -> None:
     index = _plan_index(plan)
-    earlier = Path(out) / INDEX
-    if earlier.is_file():
-        index = _with_earlier(index, json.loads(earlier.read_text()))
+    if (Path(out) / INDEX).is_file():
+        index = _with_earlier(index, read_index(out))
     write_json_atomic(out / INDEX, index)
     for run in index["runs"]:
         label = run_label(run["variant"], run["seed"])
@@ -112,12 +110,12 @@ def linked_runs(out: Path) -> list[tuple[str, int, Path, Path]]:
 
 
 def read_index(out: Path) -> dict[str, Any]:
-    from cache_schemas.errors import G3VLAError
+    from cache_schemas.errors import G3VLAError, read_json_file
 
     path = Path(out) / INDEX
     if not path.is_file():
         raise G3VLAError(f"{out} is not an experiment folder ({INDEX} missing; made by g3vla-experiment run)")
-    return json.loads(path.read_text())
+    return read_json_file(path, "experiment index")
 
 
 def link(path: Path, folder: str) -> None:

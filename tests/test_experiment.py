@@ -432,6 +432,18 @@ def test_seed_flags_plan_only_the_seeds_named_with_the_same_steps(libero_loaded,
     assert with_overrides(spec, seeds=(2, 1)).seeds == (2, 1)
 
 
+def test_a_broken_index_is_one_error_line_for_run_and_report(libero_loaded, tmp_path) -> None:
+    """`run` reads the folder's earlier index to keep its runs: a broken one is named, not a traceback."""
+    out = tmp_path / "out"
+    out.mkdir()
+    (out / "steps.json").write_text("{not json")
+    spec = str(REPO / "experiments/libero_object_wide.json")
+    for args in (["run", spec, "--out", str(out), "--variants", "baseline", "--seed", "0"], ["report", str(out)]):
+        result = CliRunner().invoke(main, args)
+        assert_one_line_error(result.exit_code, result.output, "experiment index", "steps.json is not valid JSON")
+    assert (out / "steps.json").read_text() == "{not json"
+
+
 def test_the_index_keeps_earlier_runs_of_the_same_experiment_and_drops_a_changed_ones(libero_loaded, tmp_path) -> None:
     """`run --seed 1` after `run --seed 0` and `run --variants baseline` after that: the folder's
     index (what `report` reads) holds every run, variants in the order first run; a changed recipe

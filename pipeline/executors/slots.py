@@ -26,6 +26,7 @@ from multiprocessing import shared_memory
 from pathlib import Path
 
 import numpy as np
+import psutil
 
 from cache_schemas.format import CHANNELS, RESOLUTION
 from pipeline.record import LARGE_ARRAYS, ShardRecord
@@ -164,12 +165,5 @@ def remove_leftovers(prefix: str) -> list[str]:
 def _maker_is_alive(suffix: str) -> bool:
     """Whether the process whose pid starts `suffix` (`<pid>-<n>`) is running."""
     pid = suffix.split("-", 1)[0]
-    if not pid.isdigit():
-        return False  # named before semaphores carried their maker's pid
-    try:
-        os.kill(int(pid), 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True  # another user's process
-    return True
+    # Not a pid: named before semaphores carried their maker's pid.
+    return pid.isdigit() and psutil.pid_exists(int(pid))
